@@ -1,0 +1,1 @@
+"""The embedded plant (unicycles, sensing, switching graphs) and the in-process simulator."""
