@@ -1,0 +1,424 @@
+"""Scenario files: a typed TOML schema (msgspec), validation with field paths, and resolution into
+a :class:`swarm.sim.simulator.SimSetup`. The format is documented in ``docs/config.md``.
+
+Every error is a :class:`swarm.errors.ConfigError` whose message names the field path
+(``$.limits.v_max_m_s``); formulas are parsed by :mod:`swarm.core.expr`, never evaluated as code.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from swarm.core.bounds import DerivedBounds, derive_intervals
+from swarm.core.expr import Signal
+from swarm.core.reference import ReferenceSpec, ReshapeEvent, reference_on_grid
+from swarm.core.state import EstimatorState, LawParams
+from swarm.errors import ConfigError, SwarmError
+from swarm.sim.graphs import RangeGraph, SwitchingGraphs, strongly_connected
+from swarm.sim.simulator import InitialConditions, SimSetup
+
+Pos = Annotated[float, msgspec.Meta(gt=0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0)]
+Vec2 = Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)]
+Mat4 = Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)]
+
+
+class Base(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=False):
+    """Every table rejects keys it does not know (a typo is an error, not a silent default)."""
+
+
+class Pattern(Base):
+    d_star: list[Pos]
+    phi_r: list[float]
+    phi_star: list[float] | None = None
+
+
+class Reshape(Base):
+    at_s: NonNeg
+    over_s: Pos
+    scale: float | None = None
+    matrix: Mat4 | None = None
+
+
+class Reference(Base):
+    r0: Vec2
+    psi0: float
+    v0: str
+    omega0: str
+    orientation: Literal["natural", "fixed", "predefined"] = "natural"
+    psi_c: str | None = None
+    G0: list[str] | None = None
+    G0_scale: str | None = None
+    varpi0: float = 0.0
+    reshape: list[Reshape] = []
+
+
+class Gains(Base):
+    alpha1: Pos = 2.0
+    alpha2: Pos = 1.0
+    beta1: Pos = 3.0
+    beta2: Pos = 3.0
+    beta3: Pos = 2.0
+    beta4: Pos = 1.0
+    beta5: Pos = 5.0
+    gamma1: Pos = 2.0
+    gamma2: Pos = 0.8
+    gamma3: Pos = 1.0
+    c1: Pos = 2.0
+    c2: Pos = 1.0
+    delta: Pos = 0.3
+    eps_velocity_m_s: Pos = 1e-3
+
+
+class Limits(Base):
+    v_max_m_s: Pos
+    omega_max_rad_s: Pos
+    v_min_m_s: float | None = None
+    omega_min_rad_s: float | None = None
+    W_rad_s: Vec2 | None = None
+    vartheta_rad_s: Pos | None = None
+    W_margin: NonNeg = 0.1
+
+
+class Baseline(Base):
+    controller: Literal["thesis", "integrator"] = "thesis"
+    saturate: bool = True
+    flow_exchange: bool = True
+    k_integrator: Pos = 1.0
+    k_heading: Pos = 2.0
+
+
+class Order(Base):
+    w_lower: Pos = 1.0
+    w_upper: Pos = 5.0
+    w_initial: float | Literal["random"] = "random"
+    flow_split: Literal["random", "equal"] = "random"
+    zeta_eps: Pos = 1e-6
+
+
+class Graph(Base):
+    kind: Literal["switching", "range"] = "switching"
+    graphs: list[list[list[Annotated[int, msgspec.Meta(ge=0)]]]] = []
+    sequence: list[Annotated[int, msgspec.Meta(ge=1)]] = []
+    period_s: Pos | None = None
+    times_s: list[NonNeg] | None = None
+    r_in_m: Pos | None = None
+    r_out_m: Pos | None = None
+    max_neighbours: Annotated[int, msgspec.Meta(ge=1)] = 8
+    pinned: list[Annotated[int, msgspec.Meta(ge=1)]] = []
+    update_every_s: NonNeg = 0.0
+
+
+class Initial(Base):
+    positions: list[Vec2] | None = None
+    box_m: Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(default_factory=lambda: [-10.0, 10.0, -10.0, 10.0])
+    headings: list[float] | None = None
+    frames: Literal["random", "aligned"] = "random"
+    v_hat: list[float] | None = None
+    v_hat_range_m_s: Vec2 = msgspec.field(default_factory=lambda: [0.0, 1.0])
+    psi_hat: list[float] | None = None
+    c_hat_angle: list[float] | None = None
+    theta_hat: list[float] | None = None
+    varpi_hat: list[float] | None = None
+
+
+class Sensing(Base):
+    noise_pos_m: NonNeg = 0.0
+    noise_angle_rad: NonNeg = 0.0
+
+
+class Scenario(Base):
+    scenario: str
+    mode: Literal["tracking", "rotating"]
+    duration_s: Pos
+    dt_s: Annotated[float, msgspec.Meta(gt=0, le=0.5)]
+    pattern: Pattern
+    reference: Reference
+    limits: Limits
+    graph: Graph
+    title: str = ""
+    seed: int = 0
+    record_dt_s: Pos = 0.1
+    discretisation: Literal["distributed", "exact"] = "distributed"
+    gains: Gains = msgspec.field(default_factory=Gains)
+    baseline: Baseline = msgspec.field(default_factory=Baseline)
+    order: Order = msgspec.field(default_factory=Order)
+    initial: Initial = msgspec.field(default_factory=Initial)
+    sensing: Sensing = msgspec.field(default_factory=Sensing)
+    # Tables a process-swarm run reads; ignored by `swarm sim`. Free-form here, validated by their consumers.
+    runtime: dict[str, object] = {}
+    gateway: dict[str, object] = {}
+
+
+def _path_from_msgspec(msg: str) -> tuple[str, str | None]:
+    # msgspec: "Expected `float`, got `str` - at `$.limits.v_max_m_s`"
+    if " - at `" in msg:
+        text, _, path = msg.rpartition(" - at `")
+        return text, path.rstrip("`")
+    return msg, None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and type-check a scenario TOML file (raises ConfigError naming the field)."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read scenario file {p}: {exc.strerror}") from exc
+    return parse_scenario(raw, source=str(p))
+
+
+def parse_scenario(raw: bytes | str, source: str = "<scenario>") -> Scenario:
+    try:
+        sc = msgspec.toml.decode(raw, type=Scenario)
+    except msgspec.ValidationError as exc:
+        text, field = _path_from_msgspec(str(exc))
+        raise ConfigError(f"{source}: {text}", field) from exc
+    except msgspec.DecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
+    _check(sc)
+    return sc
+
+
+def _check(sc: Scenario) -> None:
+    n = len(sc.pattern.d_star)
+    if n < 1:
+        raise ConfigError("a scenario needs at least one agent", "$.pattern.d_star")
+    if len(sc.pattern.phi_r) != n:
+        raise ConfigError(f"phi_r has {len(sc.pattern.phi_r)} entries for {n} agents", "$.pattern.phi_r")
+    if sc.mode == "tracking":
+        if sc.pattern.phi_star is None:
+            raise ConfigError("tracking needs the alignment phases phi_star (task (iii))", "$.pattern.phi_star")
+        if len(sc.pattern.phi_star) != n:
+            raise ConfigError(f"phi_star has {len(sc.pattern.phi_star)} entries for {n} agents", "$.pattern.phi_star")
+    ref = sc.reference
+    if (ref.G0 is None) == (ref.G0_scale is None):
+        raise ConfigError("give exactly one of G0 (four formulas, row-major) or G0_scale (one formula)", "$.reference.G0")
+    if ref.G0 is not None and len(ref.G0) != 4:
+        raise ConfigError(f"G0 needs 4 formulas (row-major 2x2), got {len(ref.G0)}", "$.reference.G0")
+    if ref.orientation != "natural" and ref.psi_c is None:
+        raise ConfigError(f"orientation '{ref.orientation}' needs psi_c (a constant or a formula of t)", "$.reference.psi_c")
+    for i, rs in enumerate(ref.reshape):
+        if (rs.scale is None) == (rs.matrix is None):
+            raise ConfigError("a reshape gives exactly one of scale or matrix", f"$.reference.reshape[{i}]")
+    if sc.mode == "rotating" and ref.varpi0 == 0.0:
+        raise ConfigError("rotating needs the rotation rate varpi0 (task (iii) of sec. 4.3)", "$.reference.varpi0")
+    lim = sc.limits
+    if lim.v_min_m_s is not None and lim.v_min_m_s >= 0:
+        raise ConfigError("v_min_m_s must be negative (sec. 3.3: v− < 0)", "$.limits.v_min_m_s")
+    if lim.omega_min_rad_s is not None and lim.omega_min_rad_s >= 0:
+        raise ConfigError("omega_min_rad_s must be negative (sec. 3.3: ω− < 0)", "$.limits.omega_min_rad_s")
+    od = sc.order
+    if not od.w_lower < od.w_upper:
+        raise ConfigError("need w_lower < w_upper", "$.order.w_upper")
+    if isinstance(od.w_initial, float) and not od.w_lower <= od.w_initial < od.w_upper:
+        raise ConfigError("w_initial must lie in [w_lower, w_upper)", "$.order.w_initial")
+    g = sc.graph
+    if g.kind == "switching":
+        if not g.graphs:
+            raise ConfigError("switching graphs need at least one graph", "$.graph.graphs")
+        for gi, graph in enumerate(g.graphs):
+            where = f"$.graph.graphs[{gi}]"
+            if len(graph) != n:
+                raise ConfigError(f"graph {gi + 1} lists neighbours for {len(graph)} agents, the pattern has {n}", where)
+            for k, nk in enumerate(graph):
+                for j in nk:
+                    if j > n:
+                        raise ConfigError(f"agent {k + 1} lists neighbour {j}, but there are only {n} agents", f"{where}[{k}]")
+                    if j == k + 1:
+                        raise ConfigError(f"agent {k + 1} lists itself as a neighbour", f"{where}[{k}]")
+            if n > 1 and not strongly_connected(graph):
+                raise ConfigError(f"graph {gi + 1} is not strongly connected (Assumption 3.1)", where)
+            if not any(0 in nk for nk in graph):
+                raise ConfigError(f"graph {gi + 1}: no agent hears the reference (agent 0) (Assumption 3.1)", where)
+        seq = g.sequence or [1]
+        for i, s in enumerate(seq):
+            if s > len(g.graphs):
+                raise ConfigError(f"sequence names graph {s}, only {len(g.graphs)} are defined", f"$.graph.sequence[{i}]")
+        if g.times_s is not None and len(g.times_s) != len(seq):
+            raise ConfigError("times_s needs one switching time per sequence entry", "$.graph.times_s")
+        if g.times_s is not None and any(b <= a for a, b in zip(g.times_s, g.times_s[1:], strict=False)):
+            raise ConfigError("switching times must increase (Definition 2.8)", "$.graph.times_s")
+    else:
+        if g.r_in_m is None or g.r_out_m is None:
+            raise ConfigError("range graphs need r_in_m and r_out_m", "$.graph.r_in_m")
+        if g.r_out_m <= g.r_in_m:
+            raise ConfigError("hysteresis needs r_out_m > r_in_m", "$.graph.r_out_m")
+        if not g.pinned:
+            raise ConfigError("range graphs need at least one pinned agent that hears the reference", "$.graph.pinned")
+        for i, k in enumerate(g.pinned):
+            if k > n:
+                raise ConfigError(f"pinned agent {k} does not exist", f"$.graph.pinned[{i}]")
+    ini = sc.initial
+    for name in ("positions", "headings", "v_hat", "psi_hat", "c_hat_angle", "theta_hat", "varpi_hat"):
+        val = getattr(ini, name)
+        if val is not None and len(val) != n:
+            raise ConfigError(f"{name} has {len(val)} entries for {n} agents", f"$.initial.{name}")
+
+
+def _signal(text: str | float, field: str, variables: tuple[str, ...], rates: dict | None = None) -> Signal:
+    return Signal.from_text(str(text), variables=variables, rates=rates, field=field)
+
+
+def reference_spec(sc: Scenario) -> ReferenceSpec:
+    """Parse the reference formulas (exact derivatives; ``psi0`` allowed in G0 and psi_c)."""
+    ref = sc.reference
+    v0 = _signal(ref.v0, "$.reference.v0", ("t",))
+    omega0 = _signal(ref.omega0, "$.reference.omega0", ("t",))
+    rates = {"psi0": omega0.expr}
+    if ref.G0_scale is not None:
+        g = _signal(ref.G0_scale, "$.reference.G0_scale", ("t", "psi0"), rates)
+        zero = _signal("0", "$.reference.G0_scale", ("t",))
+        G0 = (g, zero, zero, g)
+    else:
+        assert ref.G0 is not None
+        G0 = tuple(_signal(txt, f"$.reference.G0[{i}]", ("t", "psi0"), rates) for i, txt in enumerate(ref.G0))
+    psi_c = _signal(ref.psi_c, "$.reference.psi_c", ("t",)) if ref.psi_c is not None else None
+    if ref.orientation == "fixed" and psi_c is not None and not psi_c.expr.is_constant():
+        raise ConfigError("orientation 'fixed' needs a constant psi_c; use 'predefined' for a signal", "$.reference.psi_c")
+    reshapes = tuple(
+        ReshapeEvent(rs.at_s, rs.over_s, tuple(rs.matrix) if rs.matrix is not None else (rs.scale, 0.0, 0.0, rs.scale))
+        for rs in ref.reshape
+    )
+    return ReferenceSpec(
+        r0_0=(ref.r0[0], ref.r0[1]), psi0_0=ref.psi0, v0=v0, omega0=omega0, G0=G0, orientation=ref.orientation,
+        psi_c=psi_c, varpi0=ref.varpi0, reshapes=reshapes,
+    )
+
+
+def law_phases(sc: Scenario) -> np.ndarray:
+    """φ used in relative phases: φ*_k (tracking; THESIS-NOTES) or φ^r_k (rotating)."""
+    if sc.mode == "tracking":
+        assert sc.pattern.phi_star is not None
+        return np.asarray(sc.pattern.phi_star, dtype=float)
+    return np.asarray(sc.pattern.phi_r, dtype=float)
+
+
+def derive_bounds(sc: Scenario, spec: ReferenceSpec | None = None, duration_s: float | None = None) -> DerivedBounds:
+    """The intervals of (3.19) for this scenario over its horizon (Assumption 3.5 / 4.5)."""
+    spec = spec or reference_spec(sc)
+    T = duration_s if duration_s is not None else sc.duration_s
+    t = np.linspace(0.0, T, int(T / 0.05) + 1)
+    ref = reference_on_grid(spec, t)
+    lim = sc.limits
+    v_lo = lim.v_min_m_s if lim.v_min_m_s is not None else -lim.v_max_m_s
+    om_lo = lim.omega_min_rad_s if lim.omega_min_rad_s is not None else -lim.omega_max_rad_s
+    return derive_intervals(
+        ref, np.asarray(sc.pattern.d_star), law_phases(sc), sc.mode, v_lo, lim.v_max_m_s, om_lo, lim.omega_max_rad_s,
+        sc.gains.gamma1, varpi0=sc.reference.varpi0, W_override=tuple(lim.W_rad_s) if lim.W_rad_s else None,
+        vartheta_override=lim.vartheta_rad_s, W_margin=lim.W_margin,
+    )
+
+
+def law_params(sc: Scenario, bounds: DerivedBounds) -> LawParams:
+    g, b, o = sc.gains, sc.baseline, sc.order
+    return LawParams(
+        mode=sc.mode, alpha1=g.alpha1, alpha2=g.alpha2, beta1=g.beta1, beta2=g.beta2, beta3=g.beta3, beta4=g.beta4,
+        beta5=g.beta5, gamma1=g.gamma1, gamma2=g.gamma2, gamma3=g.gamma3, c1=g.c1, c2=g.c2, delta=g.delta,
+        varpi0=sc.reference.varpi0, w_lower=o.w_lower, w_upper=o.w_upper, flow_exchange=b.flow_exchange,
+        saturate=b.saturate, controller=b.controller, k_integrator=b.k_integrator, k_heading=b.k_heading,
+        eps_velocity=g.eps_velocity_m_s, zeta_eps=o.zeta_eps, intervals=bounds.intervals,
+    )
+
+
+def switching_schedule(sc: Scenario) -> SwitchingGraphs:
+    g = sc.graph
+    seq = [s - 1 for s in (g.sequence or [1])]
+    if g.times_s is not None:
+        times = list(g.times_s)
+        order = seq
+    elif g.period_s is not None:
+        count = int(np.ceil(sc.duration_s / g.period_s)) + 1
+        times = [i * g.period_s for i in range(count)]
+        order = [seq[i % len(seq)] for i in range(count)]
+    else:
+        times, order = [0.0], seq[:1]
+    return SwitchingGraphs(graphs=[[list(nk) for nk in gr] for gr in g.graphs], times_s=times, sequence=order)
+
+
+def initial_conditions(sc: Scenario, seeds: list[int]) -> InitialConditions:
+    """Initial values for each seed (S = len(seeds)); what the file leaves out is drawn from the seed.
+
+    Independent random streams per quantity, so that e.g. changing only the frames O_k leaves every
+    other draw as it was (the frame-invariance test relies on it).
+    """
+    n = len(sc.pattern.d_star)
+    ini = sc.initial
+    S = len(seeds)
+    r = np.zeros((S, n, 2))
+    psi = np.zeros((S, n))
+    O = np.zeros((S, n))
+    c_ang = np.zeros((S, n))
+    v_hat = np.zeros((S, n))
+    psi_hat = np.zeros((S, n))
+    theta = np.zeros((S, n))
+    varpi = np.zeros((S, n))
+    w = np.zeros((S, n))
+    x0, x1, y0, y1 = ini.box_m
+    for i, seed in enumerate(seeds):
+        def rng(stream: int, seed: int = seed) -> np.random.Generator:
+            return np.random.default_rng([seed, stream])
+
+        if ini.positions is not None:
+            r[i] = np.asarray(ini.positions)
+        else:
+            r[i] = np.stack((rng(1).uniform(x0, x1, n), rng(2).uniform(y0, y1, n)), -1)
+        psi[i] = ini.headings if ini.headings is not None else rng(3).uniform(-np.pi, np.pi, n)
+        O[i] = rng(4).uniform(-np.pi, np.pi, n) if ini.frames == "random" else 0.0
+        c_ang[i] = ini.c_hat_angle if ini.c_hat_angle is not None else rng(5).uniform(-np.pi, np.pi, n)
+        v_hat[i] = ini.v_hat if ini.v_hat is not None else rng(6).uniform(*ini.v_hat_range_m_s, n)
+        psi_hat[i] = ini.psi_hat if ini.psi_hat is not None else rng(7).uniform(-np.pi, np.pi, n)
+        theta[i] = ini.theta_hat if ini.theta_hat is not None else rng(8).uniform(-np.pi, np.pi, n)
+        varpi[i] = ini.varpi_hat if ini.varpi_hat is not None else 0.0
+        od = sc.order
+        if sc.mode == "rotating" and sc.baseline.flow_exchange and od.w_initial == "random":
+            w[i] = rng(9).uniform(od.w_lower, od.w_upper, n)
+        else:
+            w[i] = od.w_lower if od.w_initial == "random" else float(od.w_initial)
+    eye = np.broadcast_to(np.eye(2), (S, n, 2, 2)).copy()
+    state = EstimatorState(
+        c_hat=np.stack((np.cos(c_ang), np.sin(c_ang)), -1), z_hat=np.zeros((S, n, 2)), v_hat=v_hat, psi_hat=psi_hat,
+        G_hat=eye, G_hat_dot=np.zeros((S, n, 2, 2)), e_hat=np.zeros((S, n, 2)), theta_hat=theta, varpi_hat=varpi, w=w,
+    )
+    return InitialConditions(r=r, psi=psi, O=O, state_world=state)
+
+
+def build_setup(
+    sc: Scenario,
+    seeds: list[int] | None = None,
+    duration_s: float | None = None,
+    discretisation: str | None = None,
+    frames: str | None = None,
+) -> tuple[SimSetup, DerivedBounds]:
+    """Resolve a scenario into a runnable :class:`SimSetup` (plus the derived saturation bounds)."""
+    seeds = seeds if seeds is not None else [sc.seed]
+    if frames is not None:
+        sc = msgspec.structs.replace(sc, initial=msgspec.structs.replace(sc.initial, frames=frames))
+    duration = duration_s if duration_s is not None else sc.duration_s
+    spec = reference_spec(sc)
+    bounds = derive_bounds(sc, spec, duration)
+    params = law_params(sc, bounds)
+    if sc.graph.kind == "switching":
+        graph: SwitchingGraphs | RangeGraph = switching_schedule(
+            msgspec.structs.replace(sc, duration_s=duration))
+    else:
+        g = sc.graph
+        assert g.r_in_m is not None and g.r_out_m is not None
+        graph = RangeGraph(len(sc.pattern.d_star), g.r_in_m, g.r_out_m, g.max_neighbours, list(g.pinned))
+    every = max(1, int(round(sc.graph.update_every_s / sc.dt_s))) if sc.graph.kind == "range" else 1
+    setup = SimSetup(
+        params=params, reference=spec, d_star=np.asarray(sc.pattern.d_star, dtype=float), phi_law=law_phases(sc),
+        phi_r=np.asarray(sc.pattern.phi_r, dtype=float), graph=graph, dt=sc.dt_s, duration=duration,
+        initial=initial_conditions(sc, seeds), record_dt=sc.record_dt_s,
+        discretisation=discretisation or sc.discretisation, graph_update_every=every,
+        sensing_noise_pos_m=sc.sensing.noise_pos_m, sensing_noise_angle_rad=sc.sensing.noise_angle_rad,
+        rng_seed=seeds[0], flow_split=sc.order.flow_split,
+    )
+    return setup, bounds
+
+
+__all__ = ["ConfigError", "Scenario", "SwarmError", "build_setup", "derive_bounds", "load_scenario", "parse_scenario"]

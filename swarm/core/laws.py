@@ -1,0 +1,221 @@
+"""One agent's whole update: estimators, order estimator, controller — the function every runtime calls.
+
+| step                              | equations            | function                   |
+|-----------------------------------|----------------------|----------------------------|
+| consensus on v0, ψ0, G0           | (3.28)-(3.30)        | :func:`agent_update`       |
+| center vector (tracking)          | (3.27)               | :func:`agent_update`       |
+| flow exchange + order (rotating)  | (4.4), (4.5), (4.13) | :func:`agent_update`       |
+| controller                        | (3.19)/(4.14)        | :func:`agent_update`       |
+| observer                          | (3.31)/(4.12)        | :func:`agent_update`       |
+| what neighbours need, packed      | —                    | :func:`pack_published`     |
+| neighbour data into own frame     | Remark 3.5           | :func:`unpack_neighbours`  |
+
+Discrete use by a distributed agent at tick n (a Jacobi step across ticks, ARCHITECTURE §1):
+it holds each neighbour's state at t_n and the derivatives that neighbour used at t_{n−1}, calls
+:func:`agent_update`, applies (v, ω), advances its state by dt (:func:`swarm.core.state.euler_advance`
+then :func:`finish_step`) and publishes :func:`pack_published` of the new state with this tick's
+derivatives.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from swarm.core import control, estimators, order
+from swarm.core.geometry import unit
+from swarm.core.state import Derivatives, EstimatorState, LawParams, NeighbourView, OwnData
+
+
+class Update(NamedTuple):
+    """Result of :func:`agent_update` (leading shape ``...``).
+
+    ``deriv``: state derivatives. ``v``, ``omega``: the saturated command, m/s and rad/s.
+    ``c_used``, ``z_used``, ``z_dot_used``: ĉ_k, ẑ_k, ẑ̇_k the laws used (for rotating these come from
+    θ̂_k by (4.13)). ``flows_out`` (..., M): f_kj handed to each neighbour slot. ``holding``: no
+    neighbours, so the agent holds (v = ω = 0) and freezes its estimates. ``clamped``: the final
+    [v±]×[ω±] clamp was active. ``v_check``, ``omega_check``, ``zeta``: diagnostics.
+    """
+
+    deriv: Derivatives
+    v: np.ndarray
+    omega: np.ndarray
+    c_used: np.ndarray
+    z_used: np.ndarray
+    z_dot_used: np.ndarray
+    flows_out: np.ndarray
+    holding: np.ndarray
+    clamped: np.ndarray
+    v_check: np.ndarray
+    omega_check: np.ndarray
+    zeta: np.ndarray
+
+
+def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourView, flow_split: np.ndarray) -> Update:
+    """Compute agent k's derivatives and saturated command from its state and neighbour view.
+
+    ``flow_split`` (..., M): fractions used to partition Φ_k over N_k (drawn by the caller, at random
+    per the thesis; ignored for tracking or without flow exchange).
+    """
+    mask = nbr.mask
+    n = mask.sum(axis=-1)
+    holding = n == 0
+    inv_n = 1.0 / np.maximum(n, 1)
+
+    v_hat_dot = estimators.speed_rate(s.v_hat, nbr.v_hat, nbr.v_hat_dot, mask, inv_n, p.beta1)
+    psi_hat_dot = estimators.heading_rate(s.psi_hat, nbr.psi_hat, nbr.psi_hat_dot, mask, inv_n, p.beta2)
+    G_hat_ddot = estimators.affine_accel(
+        s.G_hat, s.G_hat_dot, nbr.G_hat, nbr.G_hat_dot, nbr.G_hat_ddot, mask, inv_n, p.beta3, p.beta4
+    )
+
+    zeros = np.zeros_like(s.w)
+    if p.mode == "rotating":
+        theta_tilde = order.phase_errors(s.theta_hat, own.phi_star, nbr.theta_hat, nbr.phi_star)
+        zeta = order.phase_penalty(theta_tilde, nbr.phase_mask)
+        if p.flow_exchange:
+            Phi, flows_out = order.penalty_flow(s.w, zeta, p.w_lower, flow_split, nbr.phase_mask)
+            w_dot = order.weight_rate(zeta, Phi, nbr.flow_in, nbr.phase_mask, p.delta, p.zeta_eps)
+        else:
+            flows_out = np.zeros_like(nbr.flow_in)
+            w_dot = zeros
+        theta_dot, varpi_dot = order.order_rates(s.varpi_hat, s.w, theta_tilde, nbr.w, nbr.phase_mask, p.c1, p.c2, p.varpi0)
+        c_used, z_used, z_dot = order.center_from_phase(s.theta_hat, s.varpi_hat, varpi_dot)
+        c_dot = np.zeros_like(s.c_hat)
+        z_dot_state = np.zeros_like(s.z_hat)
+    else:
+        c_dot, z_dot = estimators.center_vector_rates(
+            s.c_hat, s.z_hat, own.phi_star, nbr.phi_star, nbr.c_hat, nbr.z_hat, nbr.z_hat_dot, mask, inv_n, p.alpha1, p.alpha2
+        )
+        c_used, z_used, z_dot_state = s.c_hat, s.z_hat, z_dot
+        theta_dot = varpi_dot = w_dot = zeta = zeros
+        flows_out = np.zeros_like(nbr.flow_in)
+
+    w_vec, w_vec_dot = control.desired_velocity(
+        s.v_hat, v_hat_dot, s.psi_hat, psi_hat_dot, own.d_star, s.G_hat, s.G_hat_dot, G_hat_ddot, c_used, z_used, z_dot
+    )
+    v_check, psi_check, omega_check = control.unicycle_form(w_vec, w_vec_dot, p.eps_velocity)
+
+    e_dot_free = estimators.error_observer_rate(
+        s.e_hat, own.d_star, s.G_hat, s.G_hat_dot, c_used, z_used, s.v_hat, s.psi_hat,
+        zeros, own.psi, nbr.e_hat, nbr.r_rel, nbr.d_star, nbr.G_hat, nbr.c_hat, mask, p.beta5,
+    )
+    if p.controller == "integrator":
+        v, omega = control.integrator_control(w_vec, w_vec_dot, s.e_hat, e_dot_free, own.psi, p.k_integrator, p.k_heading, p.eps_velocity)
+        clamped = np.zeros(np.shape(v), dtype=bool)
+    else:
+        x_t, y_t, psi_t = control.transformed_error(s.e_hat, own.psi, psi_check)
+        v, omega, clamped = control.constrained_control(
+            v_check, omega_check, x_t, y_t, psi_t, p.gamma1, p.gamma2, p.gamma3, p.intervals, p.saturate
+        )
+    e_dot = e_dot_free - v[..., None] * unit(own.psi)
+
+    deriv = Derivatives(
+        c_hat=c_dot, z_hat=z_dot_state, v_hat=v_hat_dot, psi_hat=psi_hat_dot, G_hat=s.G_hat_dot, G_hat_dot=G_hat_ddot,
+        e_hat=e_dot, theta_hat=theta_dot, varpi_hat=varpi_dot, w=w_dot,
+    )
+    if np.any(holding):
+        hold = holding
+        deriv = Derivatives(*(np.where(hold.reshape(hold.shape + (1,) * (d.ndim - hold.ndim)), 0.0, d) for d in deriv))
+        v = np.where(hold, 0.0, v)
+        omega = np.where(hold, 0.0, omega)
+    return Update(deriv, v, omega, c_used, z_used, z_dot, flows_out, holding, clamped, v_check, omega_check, zeta)
+
+
+def finish_step(p: LawParams, s: EstimatorState, w_reset_draw: np.ndarray) -> EstimatorState:
+    """After integrating: the weight reset of sec. 4.4.2 (rotating with flow exchange), else unchanged."""
+    if p.mode == "rotating" and p.flow_exchange:
+        return s._replace(w=order.reset_weights(s.w, p.w_lower, p.w_upper, w_reset_draw))
+    return s
+
+
+# Packed layout of what a neighbour needs (one float row per agent): name -> (start, stop, kind).
+# kind: "v" vector (rotated), "a" angle (shifted), "m" 2x2 matrix row-major (conjugated), "s" frame-free scalar.
+_LAYOUT_SPEC: tuple[tuple[str, int, str], ...] = (
+    ("d_star", 1, "s"), ("phi_star", 1, "s"),
+    ("c_hat", 2, "v"), ("z_hat", 2, "v"), ("z_hat_dot", 2, "v"),
+    ("v_hat", 1, "s"), ("v_hat_dot", 1, "s"),
+    ("psi_hat", 1, "a"), ("psi_hat_dot", 1, "s"),
+    ("G_hat", 4, "m"), ("G_hat_dot", 4, "m"), ("G_hat_ddot", 4, "m"),
+    ("e_hat", 2, "v"), ("theta_hat", 1, "a"), ("w", 1, "s"),
+)
+LAYOUT: dict[str, tuple[int, int, str]] = {}
+_pos = 0
+for _name, _size, _kind in _LAYOUT_SPEC:
+    LAYOUT[_name] = (_pos, _pos + _size, _kind)
+    _pos += _size
+WIDTH = _pos
+del _pos, _name, _size, _kind
+
+
+def pack_rows(
+    p: LawParams,
+    own: OwnData,
+    s: EstimatorState,
+    z_hat_dot: np.ndarray,
+    v_hat_dot: np.ndarray,
+    psi_hat_dot: np.ndarray,
+    G_hat_ddot: np.ndarray,
+) -> np.ndarray:
+    """The row (..., WIDTH) neighbours need: state ``s`` with the given derivatives, own frame.
+    Rotating agents publish ĉ, ẑ derived from θ̂, ϖ̂ by (4.13); tracking agents their integrated ĉ, ẑ."""
+    lead = np.shape(s.v_hat)
+    if p.mode == "rotating":
+        c_hat, z_hat, _ = order.center_from_phase(s.theta_hat, s.varpi_hat, np.zeros_like(s.varpi_hat))
+    else:
+        c_hat, z_hat = s.c_hat, s.z_hat
+    parts = {
+        "d_star": own.d_star, "phi_star": own.phi_star,
+        "c_hat": c_hat, "z_hat": z_hat, "z_hat_dot": z_hat_dot,
+        "v_hat": s.v_hat, "v_hat_dot": v_hat_dot, "psi_hat": s.psi_hat, "psi_hat_dot": psi_hat_dot,
+        "G_hat": s.G_hat, "G_hat_dot": s.G_hat_dot, "G_hat_ddot": G_hat_ddot,
+        "e_hat": s.e_hat, "theta_hat": s.theta_hat, "w": s.w,
+    }
+    out = np.empty((*lead, WIDTH))
+    for name, (a, b, _kind) in LAYOUT.items():
+        out[..., a:b] = np.reshape(parts[name], (*lead, b - a))
+    return out
+
+
+def pack_published(p: LawParams, own: OwnData, s: EstimatorState, u: Update) -> np.ndarray:
+    """What an agent publishes after advancing to t_{n+1}: the new state with tick n's derivatives."""
+    return pack_rows(p, own, s, u.z_dot_used, u.deriv.v_hat, u.deriv.psi_hat, u.deriv.G_hat_dot)
+
+
+def unpack_neighbours(
+    rows: np.ndarray,
+    O_rel: np.ndarray,
+    r_rel: np.ndarray,
+    mask: np.ndarray,
+    phase_mask: np.ndarray,
+    flow_in: np.ndarray,
+) -> NeighbourView:
+    """Build the :class:`NeighbourView` from published rows (..., M, WIDTH) in each sender's frame.
+
+    ``O_rel`` (..., M): relative orientation O_kj = O_k − O_j (sensed); ``r_rel`` (..., M, 2): sensed
+    relative positions in k's frame. Applies Remark 3.5 to every vector, angle and matrix.
+    """
+    lead = rows.shape[:-1]
+    neg = -O_rel
+    c = np.cos(neg)
+    sn = np.sin(neg)
+    fields: dict[str, np.ndarray] = {}
+    for name, (a, b, kind) in LAYOUT.items():
+        x = rows[..., a:b]
+        if kind == "s":
+            fields[name] = x[..., 0]
+        elif kind == "a":
+            fields[name] = x[..., 0] - O_rel
+        elif kind == "v":
+            fields[name] = np.stack((c * x[..., 0] - sn * x[..., 1], sn * x[..., 0] + c * x[..., 1]), axis=-1)
+        else:
+            G = x.reshape(*lead, 2, 2)
+            fields[name] = _conj(c, sn, G)
+    return NeighbourView(mask=mask, phase_mask=phase_mask, r_rel=r_rel, flow_in=flow_in, **fields)
+
+
+def _conj(c: np.ndarray, s: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """R(φ) G R(−φ) given cos φ and sin φ."""
+    a, b, cc, d = G[..., 0, 0], G[..., 0, 1], G[..., 1, 0], G[..., 1, 1]
+    ra, rb, rc, rd = c * a - s * cc, c * b - s * d, s * a + c * cc, s * b + c * d
+    return np.stack((np.stack((ra * c - rb * s, ra * s + rb * c), -1), np.stack((rc * c - rd * s, rc * s + rd * c), -1)), -2)

@@ -1,0 +1,85 @@
+"""Ordered rotating: the phase penalty flow exchange and the order estimator (chapter 4).
+
+| equation        | function                 | meaning                                                  |
+|-----------------|--------------------------|----------------------------------------------------------|
+| Def. 4.1        | :func:`phase_penalty`    | ζ_k = Σ_{j∈N_k} (1 − cos θ̃_kj)                           |
+| Def. 4.2        | :func:`penalty_flow`     | Φ_k = (w_k − w̲) ζ_k and its split f_kj over neighbours   |
+| (4.4)           | :func:`weight_rate`      | ẇ_k = (δ/ζ_k)(−Φ_k + Σ_j f_jk), 0 when ζ_k = 0           |
+| (4.4) reset     | :func:`reset_weights`    | w_k back into [w̲, w̄) when it reaches w̄                  |
+| (4.5)           | :func:`order_rates`      | θ̂̇_k = ϖ̂_k, ϖ̂̇_k = −c1(ϖ̂_k − ϖ0) − c2 Σ (w_k + w_j) sin θ̃_kj |
+| (4.13)          | :func:`center_from_phase`| ĉ_k = u(θ̂_k), ẑ_k, ẑ̇_k                                   |
+
+θ̃_kj = θ̂_k − θ̂_j − φ*_kj with φ*_kj = φ^r_k − φ^r_j; θ̂_j already in k's frame (θ̂_j − O_kj).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarm.core.geometry import unit, unit_perp
+
+
+def phase_errors(theta_hat: np.ndarray, phi_star: np.ndarray, nbr_theta_hat: np.ndarray, nbr_phi_star: np.ndarray) -> np.ndarray:
+    """θ̃_kj = (θ̂_k − θ̂_j) − (φ*_k − φ*_j), shape (..., M), rad (unwrapped: used only through sin/cos)."""
+    return (theta_hat[..., None] - nbr_theta_hat) - (phi_star[..., None] - nbr_phi_star)
+
+
+def phase_penalty(theta_tilde: np.ndarray, phase_mask: np.ndarray) -> np.ndarray:
+    """Definition 4.1: ζ_k = Σ_{j∈N_k} (1 − cos θ̃_kj) ≥ 0, shape (...)."""
+    return np.where(phase_mask, 1.0 - np.cos(theta_tilde), 0.0).sum(axis=-1)
+
+
+def penalty_flow(w: np.ndarray, zeta: np.ndarray, w_lower: float, split: np.ndarray, phase_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Definition 4.2 and the exchange: Φ_k = (w_k − w̲) ζ_k, f_kj = Φ_k · split_kj.
+
+    ``split`` (..., M): non-negative fractions; they are renormalised over N_k so Σ_j f_kj = Φ_k
+    (the thesis partitions at random; the caller draws them). Returns (Φ_k (...), f_kj (..., M)).
+    """
+    Phi = np.maximum(w - w_lower, 0.0) * zeta
+    s = np.where(phase_mask, np.maximum(split, 0.0), 0.0)
+    total = s.sum(axis=-1, keepdims=True)
+    frac = np.divide(s, total, out=np.zeros_like(s), where=total > 0)
+    return Phi, Phi[..., None] * frac
+
+
+def weight_rate(zeta: np.ndarray, Phi: np.ndarray, flow_in: np.ndarray, phase_mask: np.ndarray, delta: float, zeta_eps: float) -> np.ndarray:
+    """Eq. (4.4): ẇ_k = (δ/ζ_k)(−Φ_k + Σ_{j∈N_k} f_jk) if ζ_k ≠ 0, else 0.
+
+    The δ/ζ_k factor is stiff as ζ_k → 0 (THESIS-NOTES): ζ_k below ``zeta_eps`` counts as zero.
+    """
+    inflow = np.where(phase_mask, flow_in, 0.0).sum(axis=-1)
+    active = zeta > zeta_eps
+    safe = np.where(active, zeta, 1.0)
+    return np.where(active, delta * (inflow - Phi) / safe, 0.0)
+
+
+def reset_weights(w: np.ndarray, w_lower: float, w_upper: float, draw: np.ndarray) -> np.ndarray:
+    """Section 4.4.2: when w_k reaches w̄ it is reset to w̲ + draw·(w̄ − w̲), ``draw`` ∈ [0, 1) (lowers V of (4.6)).
+
+    Also keeps w_k ≥ w̲ (the lower bound (4.4) guarantees in continuous time).
+    """
+    reset = w >= w_upper
+    w = np.where(reset, w_lower + draw * (w_upper - w_lower), w)
+    return np.maximum(w, w_lower)
+
+
+def order_rates(
+    varpi_hat: np.ndarray,
+    w: np.ndarray,
+    theta_tilde: np.ndarray,
+    nbr_w: np.ndarray,
+    phase_mask: np.ndarray,
+    c1: float,
+    c2: float,
+    varpi0: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Order estimator, eq. (4.5): θ̂̇_k = ϖ̂_k, ϖ̂̇_k = −c1 (ϖ̂_k − ϖ0) − c2 Σ_{j∈N_k} (w_k + w_j) sin θ̃_kj."""
+    coupling = np.where(phase_mask, (w[..., None] + nbr_w) * np.sin(theta_tilde), 0.0).sum(axis=-1)
+    return varpi_hat, -c1 * (varpi_hat - varpi0) - c2 * coupling
+
+
+def center_from_phase(theta_hat: np.ndarray, varpi_hat: np.ndarray, varpi_hat_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. (4.13): ĉ_k = u(θ̂_k); hence ẑ_k = ĉ̇_k = ϖ̂_k R(π/2) u(θ̂_k) and ẑ̇_k = ϖ̂̇_k R(π/2) u(θ̂_k) − ϖ̂_k² u(θ̂_k)."""
+    u = unit(theta_hat)
+    up = unit_perp(theta_hat)
+    return u, varpi_hat[..., None] * up, varpi_hat_dot[..., None] * up - (varpi_hat**2)[..., None] * u

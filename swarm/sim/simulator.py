@@ -1,0 +1,294 @@
+"""The in-process simulator: every agent's core laws, the plant and sensing, batched over seeds.
+
+Two discretisations of the same laws (:func:`swarm.core.laws.agent_update`, unchanged):
+
+- ``distributed`` (default): what a process agent does each tick. Neighbour values are those
+  published at the previous tick (state at t_n, derivatives of t_{n−1}: the Jacobi step across ticks),
+  estimators advance by forward Euler, the plant integrates the held (v, ω) exactly.
+- ``exact`` (validation): the joint continuous-time system with RK4 and the neighbour-derivative
+  terms solved exactly each stage (:mod:`swarm.core.coupling`).
+
+Arrays carry a leading seed axis S and an agent axis N; the neighbour table has N+1 rows with row 0
+the reference (agent 0). Every agent's estimates live in its own frame (random O_k per seed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm.core import coupling, laws
+from swarm.core.geometry import rotate_vec, conjugate
+from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
+from swarm.core.state import Derivatives, EstimatorState, LawParams, OwnData, euler_advance
+from swarm.sim.graphs import RangeGraph, SwitchingGraphs
+from swarm.sim.plant import step_unicycle
+
+
+@dataclass
+class InitialConditions:
+    """World-frame initial values, leading shape (S, N). Estimates are given in the world frame
+    and converted into each agent's frame with its O_k, so runs differing only in O_k are comparable."""
+
+    r: np.ndarray
+    psi: np.ndarray
+    O: np.ndarray
+    state_world: EstimatorState
+
+
+@dataclass
+class SimSetup:
+    """A resolved scenario, ready to run."""
+
+    params: LawParams
+    reference: ReferenceSpec
+    d_star: np.ndarray
+    phi_law: np.ndarray
+    phi_r: np.ndarray
+    graph: SwitchingGraphs | RangeGraph
+    dt: float
+    duration: float
+    initial: InitialConditions
+    record_dt: float = 0.1
+    discretisation: str = "distributed"
+    graph_update_every: int = 1
+    sensing_noise_pos_m: float = 0.0
+    sensing_noise_angle_rad: float = 0.0
+    rng_seed: int = 0
+    flow_split: str = "random"
+
+
+@dataclass
+class SimRecord:
+    """Recorded world-frame trajectories at ``t`` (T,); agent arrays are (T, S, N, ...)."""
+
+    t: np.ndarray
+    r: np.ndarray
+    psi: np.ndarray
+    v: np.ndarray
+    omega: np.ndarray
+    theta_hat: np.ndarray
+    w: np.ndarray
+    holding: np.ndarray
+    clamped: np.ndarray
+    r0: np.ndarray
+    psi0: np.ndarray
+    psi_c: np.ndarray
+    G0: np.ndarray
+    n_neighbours: np.ndarray
+    v_extreme: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    omega_extreme: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    clamped_steps: int = 0
+
+
+def state_to_local(s: EstimatorState, O: np.ndarray) -> EstimatorState:
+    """World-frame estimates → each agent's frame (Remark 3.5 with the agent's O_k)."""
+    neg = -O
+    return EstimatorState(
+        c_hat=rotate_vec(neg, s.c_hat), z_hat=rotate_vec(neg, s.z_hat), v_hat=s.v_hat, psi_hat=s.psi_hat - O,
+        G_hat=conjugate(neg, s.G_hat), G_hat_dot=conjugate(neg, s.G_hat_dot), e_hat=rotate_vec(neg, s.e_hat),
+        theta_hat=s.theta_hat - O, varpi_hat=s.varpi_hat, w=s.w,
+    )
+
+
+class Simulator:
+    """Runs a :class:`SimSetup`. ``progress`` is called with the fraction done (0..1) now and then."""
+
+    def __init__(self, setup: SimSetup) -> None:
+        self.setup = setup
+        ini = setup.initial
+        self.S, self.N = ini.psi.shape
+        self.p = setup.params
+        self.rng_split = np.random.default_rng([setup.rng_seed, 11])
+        self.rng_reset = np.random.default_rng([setup.rng_seed, 12])
+        self.rng_noise = np.random.default_rng([setup.rng_seed, 13])
+        self.d_star = np.broadcast_to(setup.d_star, (self.S, self.N)).astype(float)
+        self.phi_law = np.broadcast_to(setup.phi_law, (self.S, self.N)).astype(float)
+        self.O = ini.O.astype(float)
+        self.O_all = np.concatenate([np.zeros((self.S, 1)), self.O], axis=1)
+        self.s_ix = np.arange(self.S)[:, None, None]
+        self.k_ix = np.arange(1, self.N + 1)[None, :, None]
+
+    # -- sensing and the neighbour view ------------------------------------------------------------
+    def _view(self, rows_table, r, r0, nbr, mask, phase, flow_table):
+        s_ix = self.s_ix
+        rows = rows_table[s_ix, nbr]
+        pos_all = np.concatenate([np.broadcast_to(r0, (self.S, 1, 2)), r], axis=1)
+        rel_world = pos_all[s_ix, nbr] - r[:, :, None, :]
+        O_k = self.O[:, :, None]
+        O_rel = O_k - self.O_all[s_ix, nbr]
+        if self.setup.sensing_noise_pos_m > 0.0:
+            rel_world = rel_world + self.rng_noise.normal(0.0, self.setup.sensing_noise_pos_m, rel_world.shape)
+        if self.setup.sensing_noise_angle_rad > 0.0:
+            O_rel = O_rel + self.rng_noise.normal(0.0, self.setup.sensing_noise_angle_rad, O_rel.shape)
+        r_rel = rotate_vec(-O_k, rel_world)
+        flow_in = flow_table[s_ix, nbr, self.k_ix] if flow_table is not None else np.zeros(nbr.shape)
+        return laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in), O_rel
+
+    def _own(self, psi):
+        return OwnData(d_star=self.d_star, phi_star=self.phi_law, psi=psi - self.O)
+
+    def _split(self, shape):
+        if self.p.mode != "rotating" or not self.p.flow_exchange:
+            return np.ones(shape)
+        if self.setup.flow_split == "equal":
+            return np.ones(shape)
+        return self.rng_split.random(shape)
+
+    def _graph(self, t, r, step):
+        g = self.setup.graph
+        if isinstance(g, SwitchingGraphs):
+            return g.at(t, self.S)
+        if step % self.setup.graph_update_every == 0 or self._last_graph is None:
+            self._last_graph = g.update(r)
+        return self._last_graph
+
+    # -- the run -------------------------------------------------------------------------------------
+    def run(self, progress: Callable[[float], None] | None = None) -> SimRecord:
+        st = self.setup
+        steps = int(round(st.duration / st.dt))
+        every = max(1, int(round(st.record_dt / st.dt)))
+        exact = st.discretisation == "exact"
+        grid = np.arange(2 * steps + 1) * (st.dt / 2.0) if exact else np.arange(steps + 1) * st.dt
+        ref = reference_on_grid(st.reference, grid)
+        ref_rows = pack_reference(ref)
+        stride = 2 if exact else 1
+
+        ini = st.initial
+        state = state_to_local(ini.state_world, self.O)
+        r = ini.r.astype(float).copy()
+        psi = ini.psi.astype(float).copy()
+        S, N = self.S, self.N
+        self._last_graph = None
+        zeros_rows = None
+
+        n_rec = steps // every + 1
+        rec = {name: [] for name in ("t", "r", "psi", "v", "omega", "theta", "w", "hold", "clamp", "nn")}
+        rec_ref_idx = []
+        v_ext = np.zeros((S, N))
+        om_ext = np.zeros((S, N))
+        v_min = np.zeros((S, N))
+        om_min = np.zeros((S, N))
+        clamped_steps = 0
+        flow_table = np.zeros((S, N + 1, N + 1))
+        own = self._own(psi)
+        # tick n uses neighbours' state at t_n and derivatives of t_{n−1} (zero before the first tick)
+        published = np.empty((S, N + 1, laws.WIDTH))
+        published[:, 1:] = laws.pack_rows(
+            self.p, own, state, np.zeros((S, N, 2)), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2, 2))
+        )
+        last_v = np.zeros((S, N))
+        last_om = np.zeros((S, N))
+        last_hold = np.zeros((S, N), dtype=bool)
+        last_clamp = np.zeros((S, N), dtype=bool)
+        nn = np.zeros((S, N), dtype=int)
+        report_every = max(1, steps // 200)
+        for n in range(steps + 1):
+            t = n * st.dt
+            nbr, mask, phase = self._graph(t, r, n)
+            if n % every == 0:
+                rec["t"].append(t)
+                rec["r"].append(r.copy())
+                rec["psi"].append(psi.copy())
+                rec["theta"].append(state.theta_hat + self.O)
+                rec["w"].append(state.w.copy())
+                rec_ref_idx.append(n * stride)
+                rec["nn"].append(mask.sum(-1))
+            if n == steps:
+                break
+            if exact:
+                state, r, psi, u = self._rk4_step(state, r, psi, ref, ref_rows, n * 2, nbr, mask, phase, own_fn=self._own)
+            else:
+                published[:, 0] = ref_rows[n]
+                own = self._own(psi)
+                view, _ = self._view(published, r, ref.r0[n], nbr, mask, phase, flow_table)
+                u = laws.agent_update(self.p, own, state, view, self._split(mask.shape))
+                state = euler_advance(state, u.deriv, st.dt)
+                state = laws.finish_step(self.p, state, self.rng_reset.random((S, N)))
+                r, psi = step_unicycle(r, psi, u.v, u.omega, st.dt)
+                published[:, 1:] = laws.pack_published(self.p, own, state, u)
+                if self.p.mode == "rotating" and self.p.flow_exchange:
+                    flow_table[:] = 0.0
+                    flow_table[self.s_ix, self.k_ix, nbr] = np.where(phase, u.flows_out, 0.0)
+            v_ext = np.maximum(v_ext, u.v)
+            v_min = np.minimum(v_min, u.v)
+            om_ext = np.maximum(om_ext, u.omega)
+            om_min = np.minimum(om_min, u.omega)
+            clamped_steps += int(np.count_nonzero(u.clamped))
+            if n % every == 0:
+                rec["v"].append(u.v.copy())
+                rec["omega"].append(u.omega.copy())
+                rec["hold"].append(u.holding.copy())
+                rec["clamp"].append(u.clamped.copy())
+            last_v, last_om, last_hold, last_clamp = u.v, u.omega, u.holding, u.clamped
+            if progress is not None and n % report_every == 0:
+                progress(n / steps)
+        # the final record has no command of its own: repeat the last one applied
+        while len(rec["v"]) < len(rec["t"]):
+            rec["v"].append(last_v.copy())
+            rec["omega"].append(last_om.copy())
+            rec["hold"].append(last_hold.copy())
+            rec["clamp"].append(last_clamp.copy())
+        if progress is not None:
+            progress(1.0)
+        idx = np.asarray(rec_ref_idx)
+        del zeros_rows, n_rec, nn
+        return SimRecord(
+            t=np.asarray(rec["t"]), r=np.asarray(rec["r"]), psi=np.asarray(rec["psi"]), v=np.asarray(rec["v"]),
+            omega=np.asarray(rec["omega"]), theta_hat=np.asarray(rec["theta"]), w=np.asarray(rec["w"]),
+            holding=np.asarray(rec["hold"]), clamped=np.asarray(rec["clamp"]), r0=ref.r0[idx], psi0=ref.psi0[idx],
+            psi_c=ref.psi_c[idx], G0=ref.G0[idx], n_neighbours=np.asarray(rec["nn"]),
+            v_extreme=np.stack([v_min, v_ext], -1), omega_extreme=np.stack([om_min, om_ext], -1), clamped_steps=clamped_steps,
+        )
+
+    # -- exact validation path -------------------------------------------------------------------------
+    def _exact_update(self, state, r, psi, ref, ref_rows, i, nbr, mask, phase, split):
+        S, N = self.S, self.N
+        own = self._own(psi)
+        table = np.empty((S, N + 1, laws.WIDTH))
+        table[:, 0] = ref_rows[i]
+        zero = (np.zeros((S, N, 2)), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2, 2)))
+        table[:, 1:] = laws.pack_rows(self.p, own, state, *zero)
+        view, O_rel = self._view(table, r, ref.r0[i], nbr, mask, phase, None)
+        u0 = laws.agent_update(self.p, own, state, view, split)
+        n = mask.sum(-1, keepdims=True)
+        weight = np.where(mask, 1.0 / np.maximum(n, 1), 0.0)
+        weight[:, :, 0] = 0.0  # the reference's derivatives are known, already in g
+        v_dot = coupling.solve_scalar(nbr, weight, u0.deriv.v_hat)
+        psi_dot = coupling.solve_scalar(nbr, weight, u0.deriv.psi_hat)
+        G_ddot = coupling.solve_matrix(nbr, weight, O_rel, u0.deriv.G_hat_dot)
+        if self.p.mode == "rotating":
+            z_dot = u0.z_dot_used
+        else:
+            phi_kj = self.phi_law[:, :, None] - np.concatenate([np.zeros((S, 1)), self.phi_law], 1)[self.s_ix, nbr]
+            z_dot = coupling.solve_vector(nbr, weight, phi_kj - O_rel, u0.deriv.z_hat)
+        table[:, 1:] = laws.pack_rows(self.p, own, state, z_dot, v_dot, psi_dot, G_ddot)
+        flow_table = np.zeros((S, N + 1, N + 1))
+        flow_table[self.s_ix, self.k_ix, nbr] = np.where(phase, u0.flows_out, 0.0)
+        view, _ = self._view(table, r, ref.r0[i], nbr, mask, phase, flow_table)
+        return laws.agent_update(self.p, own, state, view, split)
+
+    def _rk4_step(self, state, r, psi, ref, ref_rows, i, nbr, mask, phase, own_fn):
+        h = self.setup.dt
+        split = self._split(mask.shape)
+
+        def f(s, rr, pp, j):
+            u = self._exact_update(s, rr, pp, ref, ref_rows, j, nbr, mask, phase, split)
+            dr = u.v[..., None] * np.stack((np.cos(pp), np.sin(pp)), -1)
+            return u, dr, u.omega
+
+        def add(s, d: Derivatives, a):
+            return EstimatorState(*(x + a * dx for x, dx in zip(s, d, strict=True)))
+
+        u1, dr1, dp1 = f(state, r, psi, i)
+        u2, dr2, dp2 = f(add(state, u1.deriv, h / 2), r + h / 2 * dr1, psi + h / 2 * dp1, i + 1)
+        u3, dr3, dp3 = f(add(state, u2.deriv, h / 2), r + h / 2 * dr2, psi + h / 2 * dp2, i + 1)
+        u4, dr4, dp4 = f(add(state, u3.deriv, h), r + h * dr3, psi + h * dp3, i + 2)
+        combo = Derivatives(*((a + 2 * b + 2 * c + d) / 6.0 for a, b, c, d in zip(u1.deriv, u2.deriv, u3.deriv, u4.deriv, strict=True)))
+        new_state = add(state, combo, h)
+        new_state = laws.finish_step(self.p, new_state, self.rng_reset.random(psi.shape))
+        r_new = r + h / 6.0 * (dr1 + 2 * dr2 + 2 * dr3 + dr4)
+        psi_new = psi + h / 6.0 * (dp1 + 2 * dp2 + 2 * dp3 + dp4)
+        return new_state, r_new, psi_new, u1
