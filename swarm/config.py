@@ -172,16 +172,56 @@ def load_scenario(path: str | Path) -> Scenario:
     return parse_scenario(raw, source=str(p))
 
 
-def parse_scenario(raw: bytes | str, source: str = "<scenario>") -> Scenario:
+def load_scenario_with(path: str | Path, overrides: list[str]) -> tuple[Scenario, str]:
+    """:func:`load_scenario` with overrides; also returns the file's text for the run directory."""
+    p = Path(path)
     try:
-        sc = msgspec.toml.decode(raw, type=Scenario)
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read scenario file {p}: {exc.strerror}") from exc
+    return parse_scenario(raw, source=str(p), overrides=overrides), raw.decode(errors="replace")
+
+
+def parse_scenario(raw: bytes | str, source: str = "<scenario>", overrides: list[str] | None = None) -> Scenario:
+    """Decode scenario TOML, apply ``KEY=VALUE`` overrides, and type-check (ConfigError names the field)."""
+    try:
+        doc = msgspec.toml.decode(raw)
+    except msgspec.DecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
+    for item in overrides or []:
+        apply_override(doc, item)
+    try:
+        sc = msgspec.convert(doc, type=Scenario, strict=True)
     except msgspec.ValidationError as exc:
         text, field = _path_from_msgspec(str(exc))
         raise ConfigError(f"{source}: {text}", field) from exc
-    except msgspec.DecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
     _check(sc)
     return sc
+
+
+def apply_override(doc: dict, item: str) -> None:
+    """Apply one ``KEY=VALUE`` override to a decoded scenario document, in place.
+
+    Dotted keys address tables (``limits.W_rad_s``); the value is parsed as a TOML literal
+    (``[-1, 1]``, ``false``, ``0.5``, ``"text"``), and anything that is not one is taken as a string.
+    Nothing is evaluated.
+    """
+    key, sep, value = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set needs KEY=VALUE, got {item!r}", "--set")
+    try:
+        parsed = msgspec.toml.decode(f"v = {value}".encode())["v"]
+    except msgspec.DecodeError:
+        parsed = value
+    node = doc
+    parts = key.split(".")
+    for part in parts[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"--set {key}: '{part}' is not a table", f"$.{key}")
+        node = nxt
+    node[parts[-1]] = parsed
 
 
 def _check(sc: Scenario) -> None:
@@ -379,10 +419,12 @@ def initial_conditions(sc: Scenario, seeds: list[int]) -> InitialConditions:
             w[i] = rng(9).uniform(od.w_lower, od.w_upper, n)
         else:
             w[i] = od.w_lower if od.w_initial == "random" else float(od.w_initial)
-    eye = np.broadcast_to(np.eye(2), (S, n, 2, 2)).copy()
+    eye = np.zeros((S, n, 2), dtype=complex)
+    eye[..., 0] = 1.0  # Ĝ(0) = I as an [α, β] pair
     state = EstimatorState(
-        c_hat=np.stack((np.cos(c_ang), np.sin(c_ang)), -1), z_hat=np.zeros((S, n, 2)), v_hat=v_hat, psi_hat=psi_hat,
-        G_hat=eye, G_hat_dot=np.zeros((S, n, 2, 2)), e_hat=np.zeros((S, n, 2)), theta_hat=theta, varpi_hat=varpi, w=w,
+        c_hat=np.exp(1j * c_ang), z_hat=np.zeros((S, n), complex), v_hat=v_hat, psi_hat=psi_hat,
+        G_hat=eye, G_hat_dot=np.zeros((S, n, 2), complex), e_hat=np.zeros((S, n), complex), theta_hat=theta,
+        varpi_hat=varpi, w=w,
     )
     return InitialConditions(r=r, psi=psi, O=O, state_world=state)
 

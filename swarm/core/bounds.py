@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.core.geometry import cross, matvec, sigma_max
 from swarm.core.reference import ReferenceSamples
 from swarm.core.state import Intervals
 from swarm.errors import AssumptionError
@@ -94,6 +93,22 @@ def desired_motion_rotating(
     return _motion(ref, u0, u0p, ang, rate, acc, d, T)
 
 
+def _sigma_max_real(G: np.ndarray) -> np.ndarray:
+    """σ(G), the largest singular value of real (..., 2, 2) matrices, in closed form."""
+    a, b, c, d = G[..., 0, 0], G[..., 0, 1], G[..., 1, 0], G[..., 1, 1]
+    s1 = a * a + b * b + c * c + d * d
+    det = a * d - b * c
+    return np.sqrt(0.5 * (s1 + np.sqrt(np.maximum(s1 * s1 - 4.0 * det * det, 0.0))))
+
+
+def _matvec(G: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return np.einsum("...ij,...j->...i", G, x)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
 def _motion(ref, u0, u0p, ang, rate, acc, d, T):
     c = np.stack((np.cos(ang), np.sin(ang)), -1)
     cp = np.stack((-np.sin(ang), np.cos(ang)), -1)
@@ -103,14 +118,14 @@ def _motion(ref, u0, u0p, ang, rate, acc, d, T):
     Gd = ref.G0_dot[:, None]
     Gdd = ref.G0_ddot[:, None]
     dd = d[..., None]
-    r_dot = ref.v0[:, None, None] * u0 + dd * (matvec(Gd, c) + matvec(G, c_dot))
+    r_dot = ref.v0[:, None, None] * u0 + dd * (_matvec(Gd, c) + _matvec(G, c_dot))
     r_ddot = (
         ref.v0_dot[:, None, None] * u0
         + (ref.v0 * ref.omega0)[:, None, None] * u0p
-        + dd * (matvec(Gdd, c) + 2.0 * matvec(Gd, c_dot) + matvec(G, c_ddot))
+        + dd * (_matvec(Gdd, c) + 2.0 * _matvec(Gd, c_dot) + _matvec(G, c_ddot))
     )
     speed2 = np.maximum((r_dot**2).sum(-1), 1e-300)
-    F = cross(r_dot, r_ddot) / speed2
+    F = _cross(r_dot, r_ddot) / speed2
     return r_dot, r_ddot, F
 
 
@@ -152,8 +167,8 @@ def derive_intervals(
             f"Assumption 3.2 fails: ω0 ranges over [{om0_lo:.4g}, {om0_hi:.4g}] rad/s, which must lie strictly inside "
             f"[ω−, ω+] = [{omega_lo:.4g}, {omega_hi:.4g}] rad/s", f"{where}.omega_max_rad_s")
 
-    sG = sigma_max(ref.G0)
-    sGd = sigma_max(ref.G0_dot)
+    sG = _sigma_max_real(ref.G0)
+    sGd = _sigma_max_real(ref.G0_dot)
     d_max = float(np.max(d_star))
     if mode == "rotating":
         r_dot, _, F = desired_motion_rotating(ref, d_star, phi, varpi0)

@@ -1,4 +1,4 @@
-"""The constrained controller (3.19)/(4.14) and the Sim VIII baseline.
+"""The constrained controller (3.19)/(4.14) and the Sim VIII baseline (complex vectors, [α, β] matrices).
 
 | equation         | function                      | meaning                                                   |
 |------------------|-------------------------------|-----------------------------------------------------------|
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarm.core.geometry import cross, matvec, sat, wrap
+from swarm.core.geometry import apply, sat, wrap
 from swarm.core.state import Intervals
 
 
@@ -33,40 +33,31 @@ def desired_velocity(
     """w_k = v̂_k u(ψ̂_k) + d*_k Ĝ_k ẑ_k + d*_k Ĝ̇_k ĉ_k (the estimate of ṙ*_k, sec. 3.4.3) and
 
     ẇ_k = v̂̇_k u(ψ̂_k) + v̂_k ψ̂̇_k R(π/2)u(ψ̂_k) + d*_k (Ĝ_k ẑ̇_k + 2 Ĝ̇_k ẑ_k + Ĝ̈_k ĉ_k).
-    Both (..., 2), m/s and m/s².
+    Complex (...), m/s and m/s².
     """
-    c = np.cos(psi_hat)
-    s = np.sin(psi_hat)
-    d = d_star[..., None]
-    w = np.stack((v_hat * c, v_hat * s), axis=-1) + d * (matvec(G_hat, z_hat) + matvec(G_hat_dot, c_hat))
-    a = v_hat_dot
-    b = v_hat * psi_hat_dot
-    w_dot = np.stack((a * c - b * s, a * s + b * c), axis=-1) + d * (
-        matvec(G_hat, z_hat_dot) + 2.0 * matvec(G_hat_dot, z_hat) + matvec(G_hat_ddot, c_hat)
+    u = np.exp(1j * psi_hat)
+    w = v_hat * u + d_star * (apply(G_hat, z_hat) + apply(G_hat_dot, c_hat))
+    w_dot = (v_hat_dot + 1j * v_hat * psi_hat_dot) * u + d_star * (
+        apply(G_hat, z_hat_dot) + 2.0 * apply(G_hat_dot, z_hat) + apply(G_hat_ddot, c_hat)
     )
     return w, w_dot
 
 
 def unicycle_form(w: np.ndarray, w_dot: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unicycle form of a velocity: v̌ = |w|, ψ̌ = atan2(w_y, w_x), ω̌ = ψ̌̇ = (w × ẇ)/|w|².
+    """Unicycle form of a velocity: v̌ = |w|, ψ̌ = ∠w, ω̌ = ψ̌̇ = (w × ẇ)/|w|².
 
     Remark 3.6: |w|² is regularised as max(|w|², ε²). THESIS-NOTES: ε = 0.02 m/s flips the heading
     target at a near-cusp; 1e-3 avoids that and saturation clips the spikes it allows.
     """
-    speed2 = w[..., 0] ** 2 + w[..., 1] ** 2
-    v_check = np.sqrt(speed2)
-    psi_check = np.arctan2(w[..., 1], w[..., 0])
-    omega_check = cross(w, w_dot) / np.maximum(speed2, eps * eps)
-    return v_check, psi_check, omega_check
+    speed2 = w.real**2 + w.imag**2
+    omega_check = (np.conj(w) * w_dot).imag / np.maximum(speed2, eps * eps)
+    return np.sqrt(speed2), np.angle(w), omega_check
 
 
 def transformed_error(e_hat: np.ndarray, psi: np.ndarray, psi_check: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(3.17): [x̃_k, ỹ_k]ᵀ = R(−ψ_k) ê_k and ψ̃_k = ψ̌_k − ψ_k wrapped to (−π, π] (the space χ of (3.18))."""
-    c = np.cos(psi)
-    s = np.sin(psi)
-    x = c * e_hat[..., 0] + s * e_hat[..., 1]
-    y = -s * e_hat[..., 0] + c * e_hat[..., 1]
-    return x, y, wrap(psi_check - psi)
+    """(3.17): x̃_k + i ỹ_k = e^{−iψ_k} ê_k, and ψ̃_k = ψ̌_k − ψ_k wrapped to (−π, π] (the space χ of (3.18))."""
+    body = np.exp(-1j * psi) * e_hat
+    return body.real, body.imag, wrap(psi_check - psi)
 
 
 def constrained_control(
@@ -87,7 +78,7 @@ def constrained_control(
     v_k = sat_V(v̌_k) cos ψ̃_k + sat_X(γ3 x̃_k)
 
     With ``saturate=False`` every sat is the identity (the Sim V baseline). With saturation the
-    result is finally clamped to [v−, v+] × [ω−, ω+]; the third output counts where that clamp
+    result is finally clamped to [v−, v+] × [ω−, ω+]; the third output marks where that clamp
     changed anything (it never should when the intervals satisfy Assumption 3.5).
     """
     cos_t = np.cos(psi_tilde)
@@ -99,7 +90,7 @@ def constrained_control(
         push = sat(gamma3 * x_tilde, -iv.X_hi, iv.X_hi)
     else:
         sv, sw, turn, push = v_check, omega_check, gamma2 * sin_t, gamma3 * x_tilde
-    omega = sw + sv * y_tilde * (2.0 - cos_t) / (gamma1 + 0.5 * x_tilde**2 + 0.5 * y_tilde**2) + turn
+    omega = sw + sv * y_tilde * (2.0 - cos_t) / (gamma1 + 0.5 * (x_tilde * x_tilde + y_tilde * y_tilde)) + turn
     v = sv * cos_t + push
     if not saturate:
         return v, omega, np.zeros(np.shape(v), dtype=bool)
@@ -113,17 +104,15 @@ def integrator_control(
     w: np.ndarray, w_dot: np.ndarray, e_hat: np.ndarray, e_hat_dot_free: np.ndarray, psi: np.ndarray, k_p: float, k_psi: float, eps: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Baseline of Sim VIII: the single-integrator design ṙ_k = μ_k = w_k + k_p ê_k of [16, 17],
-    mapped to the unicycle by v_k = μ_kᵀ u(ψ_k), ω_k = (μ_k × μ̇_k)/|μ_k|² + k_ψ sin(∠μ_k − ψ_k).
+    mapped to the unicycle by v_k = μ_k · u(ψ_k), ω_k = (μ_k × μ̇_k)/|μ_k|² + k_ψ sin(∠μ_k − ψ_k).
 
     ``e_hat_dot_free`` is ê̇_k without the −v_k u(ψ_k) term (added here with the v just chosen).
     Unsaturated by design: the 1/|μ|² of the model transformation is where its large inputs come from.
     """
     mu = w + k_p * e_hat
-    c = np.cos(psi)
-    s = np.sin(psi)
-    v = mu[..., 0] * c + mu[..., 1] * s
-    e_dot = e_hat_dot_free - v[..., None] * np.stack((c, s), axis=-1)
-    mu_dot = w_dot + k_p * e_dot
-    speed2 = mu[..., 0] ** 2 + mu[..., 1] ** 2
-    omega = cross(mu, mu_dot) / np.maximum(speed2, eps * eps) + k_psi * np.sin(np.arctan2(mu[..., 1], mu[..., 0]) - psi)
+    u = np.exp(1j * psi)
+    v = (np.conj(u) * mu).real
+    mu_dot = w_dot + k_p * (e_hat_dot_free - v * u)
+    speed2 = mu.real**2 + mu.imag**2
+    omega = (np.conj(mu) * mu_dot).imag / np.maximum(speed2, eps * eps) + k_psi * np.sin(np.angle(mu) - psi)
     return v, omega

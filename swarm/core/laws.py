@@ -24,7 +24,6 @@ from typing import NamedTuple
 import numpy as np
 
 from swarm.core import control, estimators, order
-from swarm.core.geometry import unit
 from swarm.core.state import Derivatives, EstimatorState, LawParams, NeighbourView, OwnData
 
 
@@ -69,7 +68,7 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
         s.G_hat, s.G_hat_dot, nbr.G_hat, nbr.G_hat_dot, nbr.G_hat_ddot, mask, inv_n, p.beta3, p.beta4
     )
 
-    zeros = np.zeros_like(s.w)
+    zeros = np.zeros(np.shape(s.w))
     if p.mode == "rotating":
         theta_tilde = order.phase_errors(s.theta_hat, own.phi_star, nbr.theta_hat, nbr.phi_star)
         zeta = order.phase_penalty(theta_tilde, nbr.phase_mask)
@@ -81,8 +80,8 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
             w_dot = zeros
         theta_dot, varpi_dot = order.order_rates(s.varpi_hat, s.w, theta_tilde, nbr.w, nbr.phase_mask, p.c1, p.c2, p.varpi0)
         c_used, z_used, z_dot = order.center_from_phase(s.theta_hat, s.varpi_hat, varpi_dot)
-        c_dot = np.zeros_like(s.c_hat)
-        z_dot_state = np.zeros_like(s.z_hat)
+        c_dot = np.zeros(np.shape(s.c_hat), dtype=complex)
+        z_dot_state = c_dot
     else:
         c_dot, z_dot = estimators.center_vector_rates(
             s.c_hat, s.z_hat, own.phi_star, nbr.phi_star, nbr.c_hat, nbr.z_hat, nbr.z_hat_dot, mask, inv_n, p.alpha1, p.alpha2
@@ -108,7 +107,7 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
         v, omega, clamped = control.constrained_control(
             v_check, omega_check, x_t, y_t, psi_t, p.gamma1, p.gamma2, p.gamma3, p.intervals, p.saturate
         )
-    e_dot = e_dot_free - v[..., None] * unit(own.psi)
+    e_dot = e_dot_free - v * np.exp(1j * own.psi)
 
     deriv = Derivatives(
         c_hat=c_dot, z_hat=z_dot_state, v_hat=v_hat_dot, psi_hat=psi_hat_dot, G_hat=s.G_hat_dot, G_hat_dot=G_hat_ddot,
@@ -129,23 +128,17 @@ def finish_step(p: LawParams, s: EstimatorState, w_reset_draw: np.ndarray) -> Es
     return s
 
 
-# Packed layout of what a neighbour needs (one float row per agent): name -> (start, stop, kind).
-# kind: "v" vector (rotated), "a" angle (shifted), "m" 2x2 matrix row-major (conjugated), "s" frame-free scalar.
-_LAYOUT_SPEC: tuple[tuple[str, int, str], ...] = (
-    ("d_star", 1, "s"), ("phi_star", 1, "s"),
-    ("c_hat", 2, "v"), ("z_hat", 2, "v"), ("z_hat_dot", 2, "v"),
-    ("v_hat", 1, "s"), ("v_hat_dot", 1, "s"),
-    ("psi_hat", 1, "a"), ("psi_hat_dot", 1, "s"),
-    ("G_hat", 4, "m"), ("G_hat_dot", 4, "m"), ("G_hat_ddot", 4, "m"),
-    ("e_hat", 2, "v"), ("theta_hat", 1, "a"), ("w", 1, "s"),
-)
-LAYOUT: dict[str, tuple[int, int, str]] = {}
-_pos = 0
-for _name, _size, _kind in _LAYOUT_SPEC:
-    LAYOUT[_name] = (_pos, _pos + _size, _kind)
-    _pos += _size
-WIDTH = _pos
-del _pos, _name, _size, _kind
+# Packed layout of what a neighbour needs, one float row per agent. Scalars first; then the complex
+# vectors (ĉ, ẑ, ẑ̇, ê); then the matrices (Ĝ, Ĝ̇, Ĝ̈) as [α, β] pairs. Complex values are
+# consecutive (re, im) floats, so a block is viewed as complex and rotated in one multiply.
+SCALARS = ("d_star", "phi_star", "v_hat", "v_hat_dot", "psi_hat", "psi_hat_dot", "theta_hat", "w")
+VECTORS = ("c_hat", "z_hat", "z_hat_dot", "e_hat")
+MATRICES = ("G_hat", "G_hat_dot", "G_hat_ddot")
+_NS = len(SCALARS)
+VEC_BLOCK = slice(_NS, _NS + 2 * len(VECTORS))
+MAT_BLOCK = slice(VEC_BLOCK.stop, VEC_BLOCK.stop + 4 * len(MATRICES))
+WIDTH = MAT_BLOCK.stop
+ANGLES = ("psi_hat", "theta_hat")  # shifted by −O_kj into the receiver's frame
 
 
 def pack_rows(
@@ -161,19 +154,18 @@ def pack_rows(
     Rotating agents publish ĉ, ẑ derived from θ̂, ϖ̂ by (4.13); tracking agents their integrated ĉ, ẑ."""
     lead = np.shape(s.v_hat)
     if p.mode == "rotating":
-        c_hat, z_hat, _ = order.center_from_phase(s.theta_hat, s.varpi_hat, np.zeros_like(s.varpi_hat))
+        c_hat, z_hat, _ = order.center_from_phase(s.theta_hat, s.varpi_hat, np.zeros(lead))
     else:
         c_hat, z_hat = s.c_hat, s.z_hat
-    parts = {
-        "d_star": own.d_star, "phi_star": own.phi_star,
-        "c_hat": c_hat, "z_hat": z_hat, "z_hat_dot": z_hat_dot,
-        "v_hat": s.v_hat, "v_hat_dot": v_hat_dot, "psi_hat": s.psi_hat, "psi_hat_dot": psi_hat_dot,
-        "G_hat": s.G_hat, "G_hat_dot": s.G_hat_dot, "G_hat_ddot": G_hat_ddot,
-        "e_hat": s.e_hat, "theta_hat": s.theta_hat, "w": s.w,
-    }
     out = np.empty((*lead, WIDTH))
-    for name, (a, b, _kind) in LAYOUT.items():
-        out[..., a:b] = np.reshape(parts[name], (*lead, b - a))
+    for i, x in enumerate((own.d_star, own.phi_star, s.v_hat, v_hat_dot, s.psi_hat, psi_hat_dot, s.theta_hat, s.w)):
+        out[..., i] = x
+    vecs = out[..., VEC_BLOCK].view(complex)
+    for i, x in enumerate((c_hat, z_hat, z_hat_dot, s.e_hat)):
+        vecs[..., i] = x
+    mats = out[..., MAT_BLOCK].view(complex)
+    for i, G in enumerate((s.G_hat, s.G_hat_dot, G_hat_ddot)):
+        mats[..., 2 * i : 2 * i + 2] = G
     return out
 
 
@@ -192,30 +184,20 @@ def unpack_neighbours(
 ) -> NeighbourView:
     """Build the :class:`NeighbourView` from published rows (..., M, WIDTH) in each sender's frame.
 
-    ``O_rel`` (..., M): relative orientation O_kj = O_k − O_j (sensed); ``r_rel`` (..., M, 2): sensed
-    relative positions in k's frame. Applies Remark 3.5 to every vector, angle and matrix.
+    ``O_rel`` (..., M): relative orientation O_kj = O_k − O_j (sensed); ``r_rel`` (..., M) complex:
+    sensed relative positions in k's frame. Remark 3.5: vectors x ↦ R(−O_kj) x = e^{−iO_kj} x,
+    angles ψ ↦ ψ − O_kj, matrices (α, β) ↦ (α, e^{−2iO_kj} β); frame-free scalars unchanged.
     """
-    lead = rows.shape[:-1]
-    neg = -O_rel
-    c = np.cos(neg)
-    sn = np.sin(neg)
-    fields: dict[str, np.ndarray] = {}
-    for name, (a, b, kind) in LAYOUT.items():
-        x = rows[..., a:b]
-        if kind == "s":
-            fields[name] = x[..., 0]
-        elif kind == "a":
-            fields[name] = x[..., 0] - O_rel
-        elif kind == "v":
-            fields[name] = np.stack((c * x[..., 0] - sn * x[..., 1], sn * x[..., 0] + c * x[..., 1]), axis=-1)
-        else:
-            G = x.reshape(*lead, 2, 2)
-            fields[name] = _conj(c, sn, G)
-    return NeighbourView(mask=mask, phase_mask=phase_mask, r_rel=r_rel, flow_in=flow_in, **fields)
-
-
-def _conj(c: np.ndarray, s: np.ndarray, G: np.ndarray) -> np.ndarray:
-    """R(φ) G R(−φ) given cos φ and sin φ."""
-    a, b, cc, d = G[..., 0, 0], G[..., 0, 1], G[..., 1, 0], G[..., 1, 1]
-    ra, rb, rc, rd = c * a - s * cc, c * b - s * d, s * a + c * cc, s * b + c * d
-    return np.stack((np.stack((ra * c - rb * s, ra * s + rb * c), -1), np.stack((rc * c - rd * s, rc * s + rd * c), -1)), -2)
+    rows = np.ascontiguousarray(rows)
+    rot = np.exp(-1j * O_rel)
+    vecs = rows[..., VEC_BLOCK].view(complex) * rot[..., None]
+    factor = np.ones((*O_rel.shape, 1, 2), dtype=complex)
+    factor[..., 0, 1] = rot * rot
+    mats = rows[..., MAT_BLOCK].view(complex).reshape(*O_rel.shape, len(MATRICES), 2) * factor
+    return NeighbourView(
+        mask=mask, phase_mask=phase_mask, r_rel=r_rel, flow_in=flow_in,
+        d_star=rows[..., 0], phi_star=rows[..., 1], v_hat=rows[..., 2], v_hat_dot=rows[..., 3],
+        psi_hat=rows[..., 4] - O_rel, psi_hat_dot=rows[..., 5], theta_hat=rows[..., 6] - O_rel, w=rows[..., 7],
+        c_hat=vecs[..., 0], z_hat=vecs[..., 1], z_hat_dot=vecs[..., 2], e_hat=vecs[..., 3],
+        G_hat=mats[..., 0, :], G_hat_dot=mats[..., 1, :], G_hat_ddot=mats[..., 2, :],
+    )

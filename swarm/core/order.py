@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarm.core.geometry import unit, unit_perp
 
 
 def phase_errors(theta_hat: np.ndarray, phi_star: np.ndarray, nbr_theta_hat: np.ndarray, nbr_phi_star: np.ndarray) -> np.ndarray:
@@ -79,7 +78,9 @@ def order_rates(
 
 
 def center_from_phase(theta_hat: np.ndarray, varpi_hat: np.ndarray, varpi_hat_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eq. (4.13): ĉ_k = u(θ̂_k); hence ẑ_k = ĉ̇_k = ϖ̂_k R(π/2) u(θ̂_k) and ẑ̇_k = ϖ̂̇_k R(π/2) u(θ̂_k) − ϖ̂_k² u(θ̂_k)."""
-    u = unit(theta_hat)
-    up = unit_perp(theta_hat)
-    return u, varpi_hat[..., None] * up, varpi_hat_dot[..., None] * up - (varpi_hat**2)[..., None] * u
+    """Eq. (4.13): ĉ_k = u(θ̂_k); hence ẑ_k = ĉ̇_k = ϖ̂_k R(π/2) u(θ̂_k) and ẑ̇_k = ϖ̂̇_k R(π/2) u(θ̂_k) − ϖ̂_k² u(θ̂_k).
+
+    Complex: ĉ = e^{iθ̂}, ẑ = iϖ̂ ĉ, ẑ̇ = (iϖ̂̇ − ϖ̂²) ĉ.
+    """
+    u = np.exp(1j * theta_hat)
+    return u, 1j * varpi_hat * u, (1j * varpi_hat_dot - varpi_hat**2) * u

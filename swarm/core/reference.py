@@ -22,7 +22,8 @@ from typing import NamedTuple
 import numpy as np
 
 from swarm.core.expr import Signal
-from swarm.core.laws import LAYOUT, WIDTH
+from swarm.core import laws
+from swarm.core.geometry import mat
 
 ORIENTATION_MODES = ("natural", "fixed", "predefined")
 
@@ -199,20 +200,18 @@ def pack_reference(ref: ReferenceSamples) -> np.ndarray:
     ĉ_0 = u(ψ_c) with exact ĉ̇_0, ĉ̈_0; v̂_0 = v0, v̂̇_0 = v̇0; ψ̂_0 = ψ0, ψ̂̇_0 = ω0; Ĝ_0 = G0 with
     Ġ0, G̈0; ê_0 = 0; d*_0 = 0; φ*_0 = 0; θ̂_0 = w_0 = 0 (unused: agent 0 is never in N_k)."""
     T = ref.t.shape[0]
-    rows = np.zeros((T, WIDTH))
-
-    def put(name: str, value: np.ndarray) -> None:
-        a, b, _ = LAYOUT[name]
-        rows[:, a:b] = np.reshape(value, (T, b - a))
-
-    put("c_hat", ref.c0)
-    put("z_hat", ref.c0_dot)
-    put("z_hat_dot", ref.c0_ddot)
-    put("v_hat", ref.v0)
-    put("v_hat_dot", ref.v0_dot)
-    put("psi_hat", ref.psi0)
-    put("psi_hat_dot", ref.omega0)
-    put("G_hat", ref.G0)
-    put("G_hat_dot", ref.G0_dot)
-    put("G_hat_ddot", ref.G0_ddot)
+    rows = np.zeros((T, laws.WIDTH))
+    col = {name: i for i, name in enumerate(laws.SCALARS)}
+    rows[:, col["v_hat"]] = ref.v0
+    rows[:, col["v_hat_dot"]] = ref.v0_dot
+    rows[:, col["psi_hat"]] = ref.psi0
+    rows[:, col["psi_hat_dot"]] = ref.omega0
+    vecs = rows[:, laws.VEC_BLOCK].view(complex)
+    vecs[:, 0] = ref.c0[:, 0] + 1j * ref.c0[:, 1]
+    vecs[:, 1] = ref.c0_dot[:, 0] + 1j * ref.c0_dot[:, 1]
+    vecs[:, 2] = ref.c0_ddot[:, 0] + 1j * ref.c0_ddot[:, 1]
+    mats = rows[:, laws.MAT_BLOCK].view(complex)
+    mats[:, 0:2] = mat(ref.G0)
+    mats[:, 2:4] = mat(ref.G0_dot)
+    mats[:, 4:6] = mat(ref.G0_ddot)
     return rows

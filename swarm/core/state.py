@@ -1,19 +1,20 @@
 """State, neighbour data and parameters of one agent's laws.
 
 Glossary (symbol, field, shape, units, frame). ``...`` is any leading batch shape; ``M`` the padded
-neighbour axis. Every vector, matrix and angle lives in the frame of the agent that holds it
+neighbour axis. Vectors are complex ``(...)`` and 2×2 matrices complex pairs ``(..., 2)`` = [α, β]
+(see :mod:`swarm.core.geometry`). Every vector, matrix and angle lives in the frame of the agent that holds it
 (Remark 3.5); a neighbour's values are rotated into the receiver's frame by
 :func:`swarm.core.estimators.to_own_frame` before any law sees them.
 
 | symbol | field        | shape       | units | meaning                                              |
 |--------|--------------|-------------|-------|------------------------------------------------------|
-| ĉ_k    | c_hat        | (..., 2)    | —     | estimate of the unit center vector c*_k (3.27)       |
-| ẑ_k    | z_hat        | (..., 2)    | 1/s   | ĉ̇_k (3.27)                                            |
+| ĉ_k    | c_hat        | (...) ℂ     | —     | estimate of the unit center vector c*_k (3.27)       |
+| ẑ_k    | z_hat        | (...) ℂ     | 1/s   | ĉ̇_k (3.27)                                            |
 | v̂_k    | v_hat        | (...)       | m/s   | estimate of v0 (3.28)                                |
 | ψ̂_k    | psi_hat      | (...)       | rad   | estimate of ψ0, unwrapped (3.29)                     |
-| Ĝ_k    | G_hat        | (..., 2, 2) | —     | estimate of G0 (3.30)                                |
-| Ĝ̇_k    | G_hat_dot    | (..., 2, 2) | 1/s   | its derivative (3.30)                                |
-| ê_k    | e_hat        | (..., 2)    | m     | estimate of the position error e_k (3.5), (3.31)     |
+| Ĝ_k    | G_hat        | (..., 2) ℂ  | —     | estimate of G0 (3.30), as [α, β]                     |
+| Ĝ̇_k    | G_hat_dot    | (..., 2) ℂ  | 1/s   | its derivative (3.30)                                |
+| ê_k    | e_hat        | (...) ℂ     | m     | estimate of the position error e_k (3.5), (3.31)     |
 | θ̂_k    | theta_hat    | (...)       | rad   | order estimator phase, unwrapped (4.5)               |
 | ϖ̂_k    | varpi_hat    | (...)       | rad/s | its rate (4.5)                                       |
 | w_k    | w            | (...)       | —     | phase weighting parameter (4.4)                      |
@@ -65,7 +66,7 @@ class NeighbourView(NamedTuple):
 
     ``mask`` (..., M): slot is in N̄_k (3.27)-(3.31), the reference slot included when pinned.
     ``phase_mask`` (..., M): slot is in N_k (agents only) for (4.4)-(4.5).
-    ``r_rel`` (..., M, 2): sensed position of j relative to k, r_jk^k = R(−O_k)(r_j − r_k), m.
+    ``r_rel`` (..., M) ℂ: sensed position of j relative to k, r_jk^k = R(−O_k)(r_j − r_k), m.
     ``flow_in`` (..., M): the phase penalty flow f_jk that neighbour j hands to k (4.4).
     The rest mirror :class:`EstimatorState` plus the derivatives each neighbour published
     (z_hat_dot, v_hat_dot, psi_hat_dot, G_hat_ddot) and its pattern constants (d_star, phi_star).
@@ -164,20 +165,15 @@ class LawParams:
 
 
 def zeros_state(shape: tuple[int, ...] = ()) -> EstimatorState:
-    """An all-zero :class:`EstimatorState` of leading shape ``shape`` (Ĝ = I)."""
-    eye = np.broadcast_to(np.eye(2), (*shape, 2, 2)).copy()
+    """An all-zero :class:`EstimatorState` of leading shape ``shape`` (Ĝ = I, i.e. [1, 0])."""
+    eye = np.zeros((*shape, 2), dtype=complex)
+    eye[..., 0] = 1.0
     z = np.zeros(shape)
+    zc = np.zeros(shape, dtype=complex)
     return EstimatorState(
-        c_hat=np.zeros((*shape, 2)),
-        z_hat=np.zeros((*shape, 2)),
-        v_hat=z.copy(),
-        psi_hat=z.copy(),
-        G_hat=eye,
-        G_hat_dot=np.zeros((*shape, 2, 2)),
-        e_hat=np.zeros((*shape, 2)),
-        theta_hat=z.copy(),
-        varpi_hat=z.copy(),
-        w=np.ones(shape),
+        c_hat=zc.copy(), z_hat=zc.copy(), v_hat=z.copy(), psi_hat=z.copy(), G_hat=eye,
+        G_hat_dot=np.zeros((*shape, 2), dtype=complex), e_hat=zc.copy(), theta_hat=z.copy(),
+        varpi_hat=z.copy(), w=np.ones(shape),
     )
 
 

@@ -74,6 +74,7 @@ class SwitchingGraphs:
             self._mask[i, :, : b.shape[1]] = b
             self._phase[i, :, : c.shape[1]] = c
         self._times = np.asarray(self.times_s, dtype=float)
+        self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     @property
     def max_slots(self) -> int:
@@ -84,9 +85,14 @@ class SwitchingGraphs:
         return self.sequence[max(i, 0)]
 
     def at(self, t: float, seeds: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        g = self.index_at(t)
-        shape = (seeds, *self._nbr.shape[1:])
-        return (np.broadcast_to(self._nbr[g], shape), np.broadcast_to(self._mask[g], shape), np.broadcast_to(self._phase[g], shape))
+        """(nbr, mask, phase_mask) of the graph active at ``t``, each (seeds, N, M)."""
+        key = (self.index_at(t), seeds)
+        cached = self._cache.get(key)
+        if cached is None:
+            g, shape = key[0], (seeds, *self._nbr.shape[1:])
+            cached = tuple(np.ascontiguousarray(np.broadcast_to(a[g], shape)) for a in (self._nbr, self._mask, self._phase))
+            self._cache[key] = cached
+        return cached
 
 
 class RangeGraph:

@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.core import coupling, laws
-from swarm.core.geometry import rotate_vec, conjugate
+from swarm.core.geometry import conjugate, rotate, vec
 from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
 from swarm.core.state import Derivatives, EstimatorState, LawParams, OwnData, euler_advance
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
-from swarm.sim.plant import step_unicycle
+from swarm.sim.plant import step_unicycle_complex
 
 
 @dataclass
@@ -87,8 +87,8 @@ def state_to_local(s: EstimatorState, O: np.ndarray) -> EstimatorState:
     """World-frame estimates → each agent's frame (Remark 3.5 with the agent's O_k)."""
     neg = -O
     return EstimatorState(
-        c_hat=rotate_vec(neg, s.c_hat), z_hat=rotate_vec(neg, s.z_hat), v_hat=s.v_hat, psi_hat=s.psi_hat - O,
-        G_hat=conjugate(neg, s.G_hat), G_hat_dot=conjugate(neg, s.G_hat_dot), e_hat=rotate_vec(neg, s.e_hat),
+        c_hat=rotate(neg, s.c_hat), z_hat=rotate(neg, s.z_hat), v_hat=s.v_hat, psi_hat=s.psi_hat - O,
+        G_hat=conjugate(neg, s.G_hat), G_hat_dot=conjugate(neg, s.G_hat_dot), e_hat=rotate(neg, s.e_hat),
         theta_hat=s.theta_hat - O, varpi_hat=s.varpi_hat, w=s.w,
     )
 
@@ -115,15 +115,18 @@ class Simulator:
     def _view(self, rows_table, r, r0, nbr, mask, phase, flow_table):
         s_ix = self.s_ix
         rows = rows_table[s_ix, nbr]
-        pos_all = np.concatenate([np.broadcast_to(r0, (self.S, 1, 2)), r], axis=1)
-        rel_world = pos_all[s_ix, nbr] - r[:, :, None, :]
+        pos_all = np.empty((self.S, self.N + 1), dtype=complex)
+        pos_all[:, 0] = complex(r0[0], r0[1])
+        pos_all[:, 1:] = r
+        rel_world = pos_all[s_ix, nbr] - r[:, :, None]
         O_k = self.O[:, :, None]
         O_rel = O_k - self.O_all[s_ix, nbr]
         if self.setup.sensing_noise_pos_m > 0.0:
-            rel_world = rel_world + self.rng_noise.normal(0.0, self.setup.sensing_noise_pos_m, rel_world.shape)
+            noise = self.rng_noise.normal(0.0, self.setup.sensing_noise_pos_m, (*rel_world.shape, 2))
+            rel_world = rel_world + noise[..., 0] + 1j * noise[..., 1]
         if self.setup.sensing_noise_angle_rad > 0.0:
             O_rel = O_rel + self.rng_noise.normal(0.0, self.setup.sensing_noise_angle_rad, O_rel.shape)
-        r_rel = rotate_vec(-O_k, rel_world)
+        r_rel = np.exp(-1j * O_k) * rel_world
         flow_in = flow_table[s_ix, nbr, self.k_ix] if flow_table is not None else np.zeros(nbr.shape)
         return laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in), O_rel
 
@@ -142,7 +145,7 @@ class Simulator:
         if isinstance(g, SwitchingGraphs):
             return g.at(t, self.S)
         if step % self.setup.graph_update_every == 0 or self._last_graph is None:
-            self._last_graph = g.update(r)
+            self._last_graph = g.update(np.stack((r.real, r.imag), -1))
         return self._last_graph
 
     # -- the run -------------------------------------------------------------------------------------
@@ -158,7 +161,7 @@ class Simulator:
 
         ini = st.initial
         state = state_to_local(ini.state_world, self.O)
-        r = ini.r.astype(float).copy()
+        r = vec(ini.r)  # complex positions inside the loop
         psi = ini.psi.astype(float).copy()
         S, N = self.S, self.N
         self._last_graph = None
@@ -177,7 +180,7 @@ class Simulator:
         # tick n uses neighbours' state at t_n and derivatives of t_{n−1} (zero before the first tick)
         published = np.empty((S, N + 1, laws.WIDTH))
         published[:, 1:] = laws.pack_rows(
-            self.p, own, state, np.zeros((S, N, 2)), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2, 2))
+            self.p, own, state, np.zeros((S, N), complex), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2), complex)
         )
         last_v = np.zeros((S, N))
         last_om = np.zeros((S, N))
@@ -190,7 +193,7 @@ class Simulator:
             nbr, mask, phase = self._graph(t, r, n)
             if n % every == 0:
                 rec["t"].append(t)
-                rec["r"].append(r.copy())
+                rec["r"].append(np.stack((r.real, r.imag), -1))
                 rec["psi"].append(psi.copy())
                 rec["theta"].append(state.theta_hat + self.O)
                 rec["w"].append(state.w.copy())
@@ -207,7 +210,7 @@ class Simulator:
                 u = laws.agent_update(self.p, own, state, view, self._split(mask.shape))
                 state = euler_advance(state, u.deriv, st.dt)
                 state = laws.finish_step(self.p, state, self.rng_reset.random((S, N)))
-                r, psi = step_unicycle(r, psi, u.v, u.omega, st.dt)
+                r, psi = step_unicycle_complex(r, psi, u.v, u.omega, st.dt)
                 published[:, 1:] = laws.pack_published(self.p, own, state, u)
                 if self.p.mode == "rotating" and self.p.flow_exchange:
                     flow_table[:] = 0.0
@@ -249,21 +252,23 @@ class Simulator:
         own = self._own(psi)
         table = np.empty((S, N + 1, laws.WIDTH))
         table[:, 0] = ref_rows[i]
-        zero = (np.zeros((S, N, 2)), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2, 2)))
+        zero = (np.zeros((S, N), complex), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2), complex))
         table[:, 1:] = laws.pack_rows(self.p, own, state, *zero)
         view, O_rel = self._view(table, r, ref.r0[i], nbr, mask, phase, None)
         u0 = laws.agent_update(self.p, own, state, view, split)
         n = mask.sum(-1, keepdims=True)
         weight = np.where(mask, 1.0 / np.maximum(n, 1), 0.0)
         weight[:, :, 0] = 0.0  # the reference's derivatives are known, already in g
-        v_dot = coupling.solve_scalar(nbr, weight, u0.deriv.v_hat)
-        psi_dot = coupling.solve_scalar(nbr, weight, u0.deriv.psi_hat)
-        G_ddot = coupling.solve_matrix(nbr, weight, O_rel, u0.deriv.G_hat_dot)
+        v_dot = coupling.solve_coupled(nbr, weight, 1.0, u0.deriv.v_hat)
+        psi_dot = coupling.solve_coupled(nbr, weight, 1.0, u0.deriv.psi_hat)
+        G_ddot = np.stack(
+            (coupling.solve_coupled(nbr, weight, 1.0, u0.deriv.G_hat_dot[..., 0]),
+             coupling.solve_coupled(nbr, weight, np.exp(-2j * O_rel), u0.deriv.G_hat_dot[..., 1])), -1)
         if self.p.mode == "rotating":
             z_dot = u0.z_dot_used
         else:
             phi_kj = self.phi_law[:, :, None] - np.concatenate([np.zeros((S, 1)), self.phi_law], 1)[self.s_ix, nbr]
-            z_dot = coupling.solve_vector(nbr, weight, phi_kj - O_rel, u0.deriv.z_hat)
+            z_dot = coupling.solve_coupled(nbr, weight, np.exp(1j * (phi_kj - O_rel)), u0.deriv.z_hat)
         table[:, 1:] = laws.pack_rows(self.p, own, state, z_dot, v_dot, psi_dot, G_ddot)
         flow_table = np.zeros((S, N + 1, N + 1))
         flow_table[self.s_ix, self.k_ix, nbr] = np.where(phase, u0.flows_out, 0.0)
@@ -276,7 +281,7 @@ class Simulator:
 
         def f(s, rr, pp, j):
             u = self._exact_update(s, rr, pp, ref, ref_rows, j, nbr, mask, phase, split)
-            dr = u.v[..., None] * np.stack((np.cos(pp), np.sin(pp)), -1)
+            dr = u.v * np.exp(1j * pp)  # plant (3.1), world frame, complex
             return u, dr, u.omega
 
         def add(s, d: Derivatives, a):

@@ -1,0 +1,135 @@
+"""The ``swarm`` command line. Every subcommand exits with status 2 and a message naming the field on
+bad input (a :class:`swarm.errors.ConfigError`), never with a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from swarm.errors import ConfigError, SwarmError
+
+
+def _seeds(args: argparse.Namespace, default: int) -> list[int]:
+    if args.seeds:
+        lo, sep, hi = args.seeds.partition(":")
+        try:
+            if sep:
+                a, b = int(lo), int(hi)
+                if b <= a:
+                    raise ValueError
+                return list(range(a, b))
+            return [int(x) for x in args.seeds.split(",")]
+        except ValueError as exc:
+            raise ConfigError(f"--seeds takes A:B (B > A) or a comma list, got {args.seeds!r}", "--seeds") from exc
+    if args.sweep:
+        base = args.seed if args.seed is not None else default
+        return list(range(base, base + args.sweep))
+    return [args.seed if args.seed is not None else default]
+
+
+def _load(path: str, overrides: list[str]):
+    from swarm.config import load_scenario_with
+
+    return load_scenario_with(path, overrides)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from swarm.run import simulate, write_run_dir
+
+    sc, text = _load(args.config, args.set)
+    seeds = _seeds(args, sc.seed)
+    out = Path(args.out) if args.out else Path("runs") / sc.scenario
+    disc = "exact" if args.exact else None
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                  TimeElapsedColumn(), transient=True, disable=args.json, console=_stderr_console()) as bar:
+        task = bar.add_task(f"{sc.scenario} × {len(seeds)} seed(s)", total=1.0)
+        result = simulate(sc, seeds=seeds, duration_s=args.duration, discretisation=disc, frames=args.frames,
+                          progress=lambda f: bar.update(task, completed=f))
+    summary = write_run_dir(out, result, text, args.set, plots=not args.no_plots)
+    for w in result.bounds.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        _print_summary(summary, out)
+    return 0
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _print_summary(s: dict, out: Path) -> None:
+    def f(x: object, unit: str = "") -> str:
+        return "never" if x is None else (f"{x:.3g}{unit}" if isinstance(x, float) else str(x))
+
+    lines = [
+        f"{s['scenario']}: {s.get('title', '')}",
+        f"  settled below 0.5 m at {f(s['settle_time_0p5_s'], ' s')}, below 0.1 m at {f(s['settle_time_0p1_s'], ' s')}",
+        f"  final error {f(s['final_error_m'], ' m')}; |v| ≤ {f(s['max_abs_v_m_s'], ' m/s')} (bounds {s['v_bounds']}), "
+        f"|ω| ≤ {f(s['max_abs_omega_rad_s'], ' rad/s')} (bounds {s['omega_bounds']}), respected: {s['bounds_respected']}",
+    ]
+    if s.get("order") is not None:
+        lines.append(f"  order {s['order']} (want {s.get('desired_order')}): correct {s['order_correct']}")
+    if "converged_0p1" in s:
+        lines.append(f"  {s['converged_0p1']}/{len(s['seeds'])} seeds below 0.1 m")
+    lines.append(f"  wall {s['wall_time_s']:.2f} s; results in {out}/")
+    print("\n".join(lines))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="swarm", description="Distributed saturated formation control of unicycle rovers.")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("sim", help="run a scenario in-process (the embedded simulator)")
+    sim.add_argument("config", help="scenario TOML file (see docs/config.md)")
+    sim.add_argument("--out", help="run directory (default runs/<scenario>)")
+    sim.add_argument("--seed", type=int, help="redraw everything the file leaves random")
+    sim.add_argument("--seeds", help="a sweep: A:B (range) or a comma list of seeds, batched in one run")
+    sim.add_argument("--sweep", type=int, help="a sweep over N seeds starting at --seed (or the file's seed)")
+    sim.add_argument("--duration", type=float, help="override duration_s")
+    sim.add_argument("--exact", action="store_true", help="validation mode: joint RK4 with the exact neighbour-derivative solve")
+    sim.add_argument("--frames", choices=["random", "aligned"], help="override initial.frames (agents' frame orientations O_k)")
+    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
+    sim.add_argument("--json", action="store_true", help="print summary.json to stdout")
+    sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    sim.set_defaults(func=cmd_sim)
+
+    try:
+        from swarm import processes
+    except ImportError:  # pragma: no cover - the process swarm is optional at import time
+        processes = None
+    if processes is not None:
+        processes.add_subcommands(sub)
+    try:
+        from gateways.mavlink import cli as gw_cli
+    except ImportError:  # pragma: no cover
+        gw_cli = None
+    if gw_cli is not None:
+        gw_cli.add_subcommands(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except SwarmError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

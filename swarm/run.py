@@ -1,0 +1,196 @@
+"""Running a scenario and writing its run directory (shared by ``swarm sim`` and ``swarm run``).
+
+A run directory holds ``config.toml`` (the file as given), ``config.resolved.json`` (every value after
+defaults, overrides and derived saturation intervals), ``trajectories.npz``, ``summary.json`` and PNG
+plots. ``summary.json`` fields are documented in ``docs/results.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from swarm.config import Scenario, build_setup
+from swarm.core import metrics
+from swarm.core.bounds import DerivedBounds
+from swarm.sim.simulator import SimRecord, SimSetup, Simulator
+
+BOUND_TOLERANCE = 1e-9
+
+
+@dataclass
+class RunResult:
+    scenario: Scenario
+    setup: SimSetup
+    bounds: DerivedBounds
+    record: SimRecord
+    seeds: list[int]
+    wall_time_s: float
+    error: np.ndarray  # (T, S)
+    targets: np.ndarray  # (T, S, N, 2)
+    summaries: list[dict]
+
+
+def simulate(
+    sc: Scenario,
+    seeds: list[int] | None = None,
+    duration_s: float | None = None,
+    discretisation: str | None = None,
+    frames: str | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> RunResult:
+    """Run ``sc`` in-process for each seed (batched) and analyse the result."""
+    seeds = seeds if seeds is not None else [sc.seed]
+    setup, bounds = build_setup(sc, seeds=seeds, duration_s=duration_s, discretisation=discretisation, frames=frames)
+    t0 = time.perf_counter()
+    rec = Simulator(setup).run(progress)
+    wall = time.perf_counter() - t0
+    return analyse(sc, setup, bounds, rec, seeds, wall)
+
+
+def formation_error(sc: Scenario, setup: SimSetup, rec: SimRecord) -> tuple[np.ndarray, np.ndarray]:
+    """Error (T, S) and targets (T, S, N, 2): max_k |e_k| of (3.5) for tracking; for rotating the
+    distance to the best-fitting rotating target min_θ max_k |r0 + d*_k G0 u(θ + φ^r_k) − r_k| (4.2)."""
+    r = rec.r  # (T, S, N, 2)
+    r0 = rec.r0[:, None, :]
+    G0 = rec.G0[:, None]
+    if sc.mode == "tracking":
+        err = metrics.tracking_error(r, r0, G0, rec.psi_c[:, None], setup.d_star, setup.phi_law)
+        ang = rec.psi_c[:, None, None] + setup.phi_law
+    else:
+        err, theta = metrics.rotating_error(r, r0, G0, setup.d_star, setup.phi_r)
+        ang = theta[..., None] + setup.phi_r
+    c = np.stack((np.cos(ang), np.sin(ang)), -1)
+    targets = r0[:, :, None, :] + setup.d_star[:, None] * np.einsum("tsij,tsnj->tsni", np.broadcast_to(G0, (*r.shape[:2], 2, 2)), c)
+    return err, targets
+
+
+def analyse(sc: Scenario, setup: SimSetup, bounds: DerivedBounds, rec: SimRecord, seeds: list[int], wall: float) -> RunResult:
+    err, targets = formation_error(sc, setup, rec)
+    iv = bounds.intervals
+    summaries = []
+    for i, seed in enumerate(seeds):
+        v_lo, v_hi = float(rec.v_extreme[i, :, 0].min()), float(rec.v_extreme[i, :, 1].max())
+        w_lo, w_hi = float(rec.omega_extreme[i, :, 0].min()), float(rec.omega_extreme[i, :, 1].max())
+        respected = (v_lo >= iv.v_lo - BOUND_TOLERANCE and v_hi <= iv.v_hi + BOUND_TOLERANCE
+                     and w_lo >= iv.omega_lo - BOUND_TOLERANCE and w_hi <= iv.omega_hi + BOUND_TOLERANCE)
+        e = err[:, i]
+        summary: dict[str, object] = {
+            "scenario": sc.scenario,
+            "title": sc.title,
+            "mode": sc.mode,
+            "seed": seed,
+            "duration_s": setup.duration,
+            "dt_s": setup.dt,
+            "agents": int(setup.d_star.shape[0]),
+            "discretisation": setup.discretisation,
+            "controller": sc.baseline.controller,
+            "saturated": bool(sc.baseline.saturate and sc.baseline.controller == "thesis"),
+            "flow_exchange": bool(sc.baseline.flow_exchange),
+            "settle_time_0p5_s": metrics.settle_time(rec.t, e, 0.5),
+            "settle_time_0p1_s": metrics.settle_time(rec.t, e, 0.1),
+            "final_error_m": float(e[-1]),
+            "max_abs_v_m_s": max(abs(v_lo), abs(v_hi)),
+            "max_abs_omega_rad_s": max(abs(w_lo), abs(w_hi)),
+            "v_range_m_s": [v_lo, v_hi],
+            "omega_range_rad_s": [w_lo, w_hi],
+            "v_bounds": [iv.v_lo, iv.v_hi],
+            "omega_bounds": [iv.omega_lo, iv.omega_hi],
+            "bounds_respected": bool(respected),
+            "final_clamp_active_steps": int(rec.clamped_steps) if len(seeds) == 1 else None,
+            "hold_agent_records": int(rec.holding[:, i].sum()),
+            "order": None,
+            "desired_order": None,
+            "order_correct": None,
+            "intervals": bounds.as_dict(),
+            "warnings": list(bounds.warnings),
+            "wall_time_s": wall,
+            "sim_seconds_per_wall_second": setup.duration * len(seeds) / wall if wall > 0 else None,
+        }
+        if sc.mode == "rotating":
+            order = metrics.ccw_order(rec.r[-1, i], rec.r0[-1], rec.G0[-1])
+            want = metrics.desired_order(setup.phi_r)
+            summary.update(order=order, desired_order=want, order_correct=order == want, phi_r=list(map(float, setup.phi_r)))
+        summaries.append(summary)
+    return RunResult(sc, setup, bounds, rec, seeds, wall, err, targets, summaries)
+
+
+def aggregate(result: RunResult) -> dict[str, object]:
+    """One summary for a sweep over seeds: the first seed's fields plus per-seed lists and rates."""
+    s = result.summaries
+    out = dict(s[0])
+    out.pop("seed")
+    settle = [x["settle_time_0p1_s"] for x in s]
+    out.update(
+        seeds=result.seeds,
+        settle_time_0p1_s=_worst(settle),
+        settle_time_0p5_s=_worst([x["settle_time_0p5_s"] for x in s]),
+        final_error_m=max(float(x["final_error_m"]) for x in s),
+        max_abs_v_m_s=max(float(x["max_abs_v_m_s"]) for x in s),
+        max_abs_omega_rad_s=max(float(x["max_abs_omega_rad_s"]) for x in s),
+        bounds_respected=all(bool(x["bounds_respected"]) for x in s),
+        converged_0p1=sum(1 for v in settle if v is not None),
+        per_seed=[{k: x[k] for k in ("seed", "settle_time_0p1_s", "final_error_m", "bounds_respected", "order", "order_correct")} for x in s],
+    )
+    if result.scenario.mode == "rotating":
+        out["order_correct"] = all(bool(x["order_correct"]) for x in s)
+        out["order_correct_count"] = sum(1 for x in s if x["order_correct"])
+        out["order"] = s[0]["order"]
+    return out
+
+
+def _worst(values: list) -> float | None:
+    return None if any(v is None for v in values) else max(values)
+
+
+def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: list[str], extra: dict | None = None, plots: bool = True) -> dict:
+    """Write the run directory; return the summary written to ``summary.json``."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").write_text(config_text)
+    resolved = {
+        "scenario": msgspec.to_builtins(result.scenario),
+        "overrides": overrides,
+        "seeds": result.seeds,
+        "duration_s": result.setup.duration,
+        "discretisation": result.setup.discretisation,
+        "derived": result.bounds.as_dict(),
+        "frames_O_rad": result.setup.initial.O.tolist(),
+    }
+    (out / "config.resolved.json").write_text(json.dumps(resolved, indent=2))
+    rec = result.record
+    np.savez_compressed(
+        out / "trajectories.npz",
+        t=rec.t, r=rec.r, psi=rec.psi, v=rec.v, omega=rec.omega, r0=rec.r0, psi0=rec.psi0, G0=rec.G0,
+        targets=result.targets, error=result.error, theta_hat=rec.theta_hat, w=rec.w, n_neighbours=rec.n_neighbours,
+        holding=rec.holding, seeds=np.asarray(result.seeds),
+    )
+    summary = result.summaries[0] if len(result.summaries) == 1 else aggregate(result)
+    if extra:
+        summary.update(extra)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    if plots:
+        from swarm.plots import write_plots
+
+        data = {
+            "t": rec.t, "r": rec.r[:, 0], "psi": rec.psi[:, 0], "v": rec.v[:, 0], "omega": rec.omega[:, 0], "r0": rec.r0,
+            "G0": rec.G0, "targets": result.targets[:, 0], "error": result.error[:, 0], "n_neighbours": rec.n_neighbours[:, 0],
+        }
+        if result.scenario.mode == "rotating":
+            data["theta_hat"] = rec.theta_hat[:, 0]
+            data["w"] = rec.w[:, 0]
+        write_plots(out, data, result.summaries[0])
+    return summary
+
+
+def _json_default(x: object) -> object:
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"cannot serialise {type(x).__name__}")
