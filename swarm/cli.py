@@ -44,11 +44,24 @@ def cmd_sim(args: argparse.Namespace) -> int:
     seeds = _seeds(args, sc.seed)
     out = Path(args.out) if args.out else Path("runs") / sc.scenario
     disc = "exact" if args.exact else None
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
-                  TimeElapsedColumn(), transient=True, disable=args.json, console=_stderr_console()) as bar:
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>5.1f}%"),
+        TimeElapsedColumn(),
+        transient=True,
+        disable=args.json,
+        console=_stderr_console(),
+    ) as bar:
         task = bar.add_task(f"{sc.scenario} × {len(seeds)} seed(s)", total=1.0)
-        result = simulate(sc, seeds=seeds, duration_s=args.duration, discretisation=disc, frames=args.frames,
-                          progress=lambda f: bar.update(task, completed=f))
+        result = simulate(
+            sc,
+            seeds=seeds,
+            duration_s=args.duration,
+            discretisation=disc,
+            frames=args.frames,
+            progress=lambda f: bar.update(task, completed=f),
+        )
     summary = write_run_dir(out, result, text, args.set, plots=not args.no_plots)
     for w in result.bounds.warnings:
         print(f"warning: {w}", file=sys.stderr)

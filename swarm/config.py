@@ -115,7 +115,9 @@ class Graph(Base):
 
 class Initial(Base):
     positions: list[Vec2] | None = None
-    box_m: Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(default_factory=lambda: [-10.0, 10.0, -10.0, 10.0])
+    box_m: Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(
+        default_factory=lambda: [-10.0, 10.0, -10.0, 10.0]
+    )
     headings: list[float] | None = None
     frames: Literal["random", "aligned"] = "random"
     v_hat: list[float] | None = None
@@ -325,8 +327,15 @@ def reference_spec(sc: Scenario) -> ReferenceSpec:
         for rs in ref.reshape
     )
     return ReferenceSpec(
-        r0_0=(ref.r0[0], ref.r0[1]), psi0_0=ref.psi0, v0=v0, omega0=omega0, G0=G0, orientation=ref.orientation,
-        psi_c=psi_c, varpi0=ref.varpi0, reshapes=reshapes,
+        r0_0=(ref.r0[0], ref.r0[1]),
+        psi0_0=ref.psi0,
+        v0=v0,
+        omega0=omega0,
+        G0=G0,
+        orientation=ref.orientation,
+        psi_c=psi_c,
+        varpi0=ref.varpi0,
+        reshapes=reshapes,
     )
 
 
@@ -348,20 +357,50 @@ def derive_bounds(sc: Scenario, spec: ReferenceSpec | None = None, duration_s: f
     v_lo = lim.v_min_m_s if lim.v_min_m_s is not None else -lim.v_max_m_s
     om_lo = lim.omega_min_rad_s if lim.omega_min_rad_s is not None else -lim.omega_max_rad_s
     return derive_intervals(
-        ref, np.asarray(sc.pattern.d_star), law_phases(sc), sc.mode, v_lo, lim.v_max_m_s, om_lo, lim.omega_max_rad_s,
-        sc.gains.gamma1, varpi0=sc.reference.varpi0, W_override=tuple(lim.W_rad_s) if lim.W_rad_s else None,
-        vartheta_override=lim.vartheta_rad_s, W_margin=lim.W_margin,
+        ref,
+        np.asarray(sc.pattern.d_star),
+        law_phases(sc),
+        sc.mode,
+        v_lo,
+        lim.v_max_m_s,
+        om_lo,
+        lim.omega_max_rad_s,
+        sc.gains.gamma1,
+        varpi0=sc.reference.varpi0,
+        W_override=tuple(lim.W_rad_s) if lim.W_rad_s else None,
+        vartheta_override=lim.vartheta_rad_s,
+        W_margin=lim.W_margin,
     )
 
 
 def law_params(sc: Scenario, bounds: DerivedBounds) -> LawParams:
     g, b, o = sc.gains, sc.baseline, sc.order
     return LawParams(
-        mode=sc.mode, alpha1=g.alpha1, alpha2=g.alpha2, beta1=g.beta1, beta2=g.beta2, beta3=g.beta3, beta4=g.beta4,
-        beta5=g.beta5, gamma1=g.gamma1, gamma2=g.gamma2, gamma3=g.gamma3, c1=g.c1, c2=g.c2, delta=g.delta,
-        varpi0=sc.reference.varpi0, w_lower=o.w_lower, w_upper=o.w_upper, flow_exchange=b.flow_exchange,
-        saturate=b.saturate, controller=b.controller, k_integrator=b.k_integrator, k_heading=b.k_heading,
-        eps_velocity=g.eps_velocity_m_s, zeta_eps=o.zeta_eps, intervals=bounds.intervals,
+        mode=sc.mode,
+        alpha1=g.alpha1,
+        alpha2=g.alpha2,
+        beta1=g.beta1,
+        beta2=g.beta2,
+        beta3=g.beta3,
+        beta4=g.beta4,
+        beta5=g.beta5,
+        gamma1=g.gamma1,
+        gamma2=g.gamma2,
+        gamma3=g.gamma3,
+        c1=g.c1,
+        c2=g.c2,
+        delta=g.delta,
+        varpi0=sc.reference.varpi0,
+        w_lower=o.w_lower,
+        w_upper=o.w_upper,
+        flow_exchange=b.flow_exchange,
+        saturate=b.saturate,
+        controller=b.controller,
+        k_integrator=b.k_integrator,
+        k_heading=b.k_heading,
+        eps_velocity=g.eps_velocity_m_s,
+        zeta_eps=o.zeta_eps,
+        intervals=bounds.intervals,
     )
 
 
@@ -400,6 +439,7 @@ def initial_conditions(sc: Scenario, seeds: list[int]) -> InitialConditions:
     w = np.zeros((S, n))
     x0, x1, y0, y1 = ini.box_m
     for i, seed in enumerate(seeds):
+
         def rng(stream: int, seed: int = seed) -> np.random.Generator:
             return np.random.default_rng([seed, stream])
 
@@ -422,9 +462,16 @@ def initial_conditions(sc: Scenario, seeds: list[int]) -> InitialConditions:
     eye = np.zeros((S, n, 2), dtype=complex)
     eye[..., 0] = 1.0  # Ĝ(0) = I as an [α, β] pair
     state = EstimatorState(
-        c_hat=np.exp(1j * c_ang), z_hat=np.zeros((S, n), complex), v_hat=v_hat, psi_hat=psi_hat,
-        G_hat=eye, G_hat_dot=np.zeros((S, n, 2), complex), e_hat=np.zeros((S, n), complex), theta_hat=theta,
-        varpi_hat=varpi, w=w,
+        c_hat=np.exp(1j * c_ang),
+        z_hat=np.zeros((S, n), complex),
+        v_hat=v_hat,
+        psi_hat=psi_hat,
+        G_hat=eye,
+        G_hat_dot=np.zeros((S, n, 2), complex),
+        e_hat=np.zeros((S, n), complex),
+        theta_hat=theta,
+        varpi_hat=varpi,
+        w=w,
     )
     return InitialConditions(r=r, psi=psi, O=O, state_world=state)
 
@@ -445,20 +492,30 @@ def build_setup(
     bounds = derive_bounds(sc, spec, duration)
     params = law_params(sc, bounds)
     if sc.graph.kind == "switching":
-        graph: SwitchingGraphs | RangeGraph = switching_schedule(
-            msgspec.structs.replace(sc, duration_s=duration))
+        graph: SwitchingGraphs | RangeGraph = switching_schedule(msgspec.structs.replace(sc, duration_s=duration))
     else:
         g = sc.graph
         assert g.r_in_m is not None and g.r_out_m is not None
         graph = RangeGraph(len(sc.pattern.d_star), g.r_in_m, g.r_out_m, g.max_neighbours, list(g.pinned))
-    every = max(1, int(round(sc.graph.update_every_s / sc.dt_s))) if sc.graph.kind == "range" else 1
+    every = max(1, round(sc.graph.update_every_s / sc.dt_s)) if sc.graph.kind == "range" else 1
     setup = SimSetup(
-        params=params, reference=spec, d_star=np.asarray(sc.pattern.d_star, dtype=float), phi_law=law_phases(sc),
-        phi_r=np.asarray(sc.pattern.phi_r, dtype=float), graph=graph, dt=sc.dt_s, duration=duration,
-        initial=initial_conditions(sc, seeds), record_dt=sc.record_dt_s,
-        discretisation=discretisation or sc.discretisation, graph_update_every=every,
-        sensing_noise_pos_m=sc.sensing.noise_pos_m, sensing_noise_angle_rad=sc.sensing.noise_angle_rad,
-        rng_seed=seeds[0], flow_split=sc.order.flow_split,
+        params=params,
+        reference=spec,
+        d_star=np.asarray(sc.pattern.d_star, dtype=float),
+        phi_law=law_phases(sc),
+        phi_r=np.asarray(sc.pattern.phi_r, dtype=float),
+        graph=graph,
+        dt=sc.dt_s,
+        duration=duration,
+        initial=initial_conditions(sc, seeds),
+        record_dt=sc.record_dt_s,
+        discretisation=discretisation or sc.discretisation,
+        graph_update_every=every,
+        sensing_noise_pos_m=sc.sensing.noise_pos_m,
+        sensing_noise_angle_rad=sc.sensing.noise_angle_rad,
+        rng_seed=seeds[0],
+        flow_split=sc.order.flow_split,
+        seeds=list(seeds),
     )
     return setup, bounds
 

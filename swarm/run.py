@@ -67,7 +67,9 @@ def formation_error(sc: Scenario, setup: SimSetup, rec: SimRecord) -> tuple[np.n
         err, theta = metrics.rotating_error(r, r0, G0, setup.d_star, setup.phi_r)
         ang = theta[..., None] + setup.phi_r
     c = np.stack((np.cos(ang), np.sin(ang)), -1)
-    targets = r0[:, :, None, :] + setup.d_star[:, None] * np.einsum("tsij,tsnj->tsni", np.broadcast_to(G0, (*r.shape[:2], 2, 2)), c)
+    targets = r0[:, :, None, :] + setup.d_star[:, None] * np.einsum(
+        "tsij,tsnj->tsni", np.broadcast_to(G0, (*r.shape[:2], 2, 2)), c
+    )
     return err, targets
 
 
@@ -78,8 +80,12 @@ def analyse(sc: Scenario, setup: SimSetup, bounds: DerivedBounds, rec: SimRecord
     for i, seed in enumerate(seeds):
         v_lo, v_hi = float(rec.v_extreme[i, :, 0].min()), float(rec.v_extreme[i, :, 1].max())
         w_lo, w_hi = float(rec.omega_extreme[i, :, 0].min()), float(rec.omega_extreme[i, :, 1].max())
-        respected = (v_lo >= iv.v_lo - BOUND_TOLERANCE and v_hi <= iv.v_hi + BOUND_TOLERANCE
-                     and w_lo >= iv.omega_lo - BOUND_TOLERANCE and w_hi <= iv.omega_hi + BOUND_TOLERANCE)
+        respected = (
+            v_lo >= iv.v_lo - BOUND_TOLERANCE
+            and v_hi <= iv.v_hi + BOUND_TOLERANCE
+            and w_lo >= iv.omega_lo - BOUND_TOLERANCE
+            and w_hi <= iv.omega_hi + BOUND_TOLERANCE
+        )
         e = err[:, i]
         summary: dict[str, object] = {
             "scenario": sc.scenario,
@@ -136,7 +142,10 @@ def aggregate(result: RunResult) -> dict[str, object]:
         max_abs_omega_rad_s=max(float(x["max_abs_omega_rad_s"]) for x in s),
         bounds_respected=all(bool(x["bounds_respected"]) for x in s),
         converged_0p1=sum(1 for v in settle if v is not None),
-        per_seed=[{k: x[k] for k in ("seed", "settle_time_0p1_s", "final_error_m", "bounds_respected", "order", "order_correct")} for x in s],
+        per_seed=[
+            {k: x[k] for k in ("seed", "settle_time_0p1_s", "final_error_m", "bounds_respected", "order", "order_correct")}
+            for x in s
+        ],
     )
     if result.scenario.mode == "rotating":
         out["order_correct"] = all(bool(x["order_correct"]) for x in s)
@@ -149,7 +158,9 @@ def _worst(values: list) -> float | None:
     return None if any(v is None for v in values) else max(values)
 
 
-def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: list[str], extra: dict | None = None, plots: bool = True) -> dict:
+def write_run_dir(
+    out: Path, result: RunResult, config_text: str, overrides: list[str], extra: dict | None = None, plots: bool = True
+) -> dict:
     """Write the run directory; return the summary written to ``summary.json``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(config_text)
@@ -166,9 +177,21 @@ def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: lis
     rec = result.record
     np.savez_compressed(
         out / "trajectories.npz",
-        t=rec.t, r=rec.r, psi=rec.psi, v=rec.v, omega=rec.omega, r0=rec.r0, psi0=rec.psi0, G0=rec.G0,
-        targets=result.targets, error=result.error, theta_hat=rec.theta_hat, w=rec.w, n_neighbours=rec.n_neighbours,
-        holding=rec.holding, seeds=np.asarray(result.seeds),
+        t=rec.t,
+        r=rec.r,
+        psi=rec.psi,
+        v=rec.v,
+        omega=rec.omega,
+        r0=rec.r0,
+        psi0=rec.psi0,
+        G0=rec.G0,
+        targets=result.targets,
+        error=result.error,
+        theta_hat=rec.theta_hat,
+        w=rec.w,
+        n_neighbours=rec.n_neighbours,
+        holding=rec.holding,
+        seeds=np.asarray(result.seeds),
     )
     summary = result.summaries[0] if len(result.summaries) == 1 else aggregate(result)
     if extra:
@@ -178,8 +201,16 @@ def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: lis
         from swarm.plots import write_plots
 
         data = {
-            "t": rec.t, "r": rec.r[:, 0], "psi": rec.psi[:, 0], "v": rec.v[:, 0], "omega": rec.omega[:, 0], "r0": rec.r0,
-            "G0": rec.G0, "targets": result.targets[:, 0], "error": result.error[:, 0], "n_neighbours": rec.n_neighbours[:, 0],
+            "t": rec.t,
+            "r": rec.r[:, 0],
+            "psi": rec.psi[:, 0],
+            "v": rec.v[:, 0],
+            "omega": rec.omega[:, 0],
+            "r0": rec.r0,
+            "G0": rec.G0,
+            "targets": result.targets[:, 0],
+            "error": result.error[:, 0],
+            "n_neighbours": rec.n_neighbours[:, 0],
         }
         if result.scenario.mode == "rotating":
             data["theta_hat"] = rec.theta_hat[:, 0]

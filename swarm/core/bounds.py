@@ -161,11 +161,15 @@ def derive_intervals(
     if float(np.max(ref.v0)) >= v_hi or float(np.min(ref.v0)) <= v_lo:
         raise AssumptionError(
             f"Assumption 3.2 fails: v0 ranges over [{np.min(ref.v0):.4g}, {np.max(ref.v0):.4g}] m/s, which must lie "
-            f"strictly inside [v−, v+] = [{v_lo:.4g}, {v_hi:.4g}] m/s", f"{where}.v_max_m_s")
+            f"strictly inside [v−, v+] = [{v_lo:.4g}, {v_hi:.4g}] m/s",
+            f"{where}.v_max_m_s",
+        )
     if om0_hi >= omega_hi or om0_lo <= omega_lo:
         raise AssumptionError(
             f"Assumption 3.2 fails: ω0 ranges over [{om0_lo:.4g}, {om0_hi:.4g}] rad/s, which must lie strictly inside "
-            f"[ω−, ω+] = [{omega_lo:.4g}, {omega_hi:.4g}] rad/s", f"{where}.omega_max_rad_s")
+            f"[ω−, ω+] = [{omega_lo:.4g}, {omega_hi:.4g}] rad/s",
+            f"{where}.omega_max_rad_s",
+        )
 
     sG = _sigma_max_real(ref.G0)
     sGd = _sigma_max_real(ref.G0_dot)
@@ -191,7 +195,8 @@ def derive_intervals(
         raise AssumptionError(
             f"{label} fails: v+ = {v_hi:.4g} m/s and v− = {v_lo:.4g} m/s must lie beyond ±v̌⁺ = ±{v_check_hi:.4g} m/s "
             f"(v̌⁺ = sup[v_max + d*σ(Ġ0) + d*ω_max σ(G0)] over the horizon); short by {short:.4g} m/s",
-            f"{where}.v_max_m_s")
+            f"{where}.v_max_m_s",
+        )
 
     F_min, F_max = float(np.min(F)), float(np.max(F))
     if W_override is not None:
@@ -202,7 +207,8 @@ def derive_intervals(
             warnings.append(
                 f"practical W = [{W_lo:.3g}, {W_hi:.3g}] rad/s is narrower than the ω̌* range [{F_min:.3g}, {F_max:.3g}] rad/s "
                 f"of {label} (min desired speed {min_speed:.3g} m/s, agent {agent}, t = {t_min:.1f} s): "
-                "convergence is then outside the theorem's guarantee")
+                "convergence is then outside the theorem's guarantee"
+            )
         W_from_config = True
     else:
         if min_speed < VANISHING_SPEED_M_S:
@@ -210,7 +216,8 @@ def derive_intervals(
                 f"{label}: the desired velocity of agent {agent} nearly vanishes (min |ṙ*_k| = {min_speed:.3g} m/s at "
                 f"t = {t_min:.1f} s), so the a-priori ω̌ interval is effectively unbounded ([{F_min:.3g}, {F_max:.3g}] rad/s). "
                 "Give a practical interval in limits.W_rad_s (e.g. [-1, 1]); the run will warn that it is outside the theorem",
-                f"{where}.W_rad_s")
+                f"{where}.W_rad_s",
+            )
         W_lo = min(F_min, 0.0) * (1.0 + W_margin) - 1e-3
         W_hi = max(F_max, 0.0) * (1.0 + W_margin) + 1e-3
         W_from_config = False
@@ -224,20 +231,32 @@ def derive_intervals(
         if vartheta_hi > room:
             need_hi = W_hi + lateral + vartheta_hi
             raise AssumptionError(
-                f"the ω bound under Theorem 3.1 fails: ω+ ≥ W+ + 3v̌⁺/√(2γ1) + ϑ⁺ = {W_hi:.4g} + {lateral:.4g} + {vartheta_hi:.4g} "
+                "the ω bound under Theorem 3.1 fails: ω+ ≥ W+ + 3v̌⁺/√(2γ1) + ϑ⁺ = "
+                f"{W_hi:.4g} + {lateral:.4g} + {vartheta_hi:.4g} "
                 f"= {need_hi:.4g} rad/s (and symmetrically for ω−) needs {vartheta_hi - room:.4g} rad/s more than "
                 f"[ω−, ω+] = [{omega_lo:.4g}, {omega_hi:.4g}] allows; lower ϑ⁺, raise γ1 or widen the ω limits",
-                f"{where}.vartheta_rad_s")
+                f"{where}.vartheta_rad_s",
+            )
     else:
         if room <= 0.0:
             raise AssumptionError(
                 f"the ω bound under Theorem 3.1 fails: ω± must exceed W± ± 3v̌⁺/√(2γ1) (W = [{W_lo:.4g}, {W_hi:.4g}], "
                 f"3v̌⁺/√(2γ1) = {lateral:.4g}) leaving room for ϑ⁺ > 0, but [ω−, ω+] = [{omega_lo:.4g}, {omega_hi:.4g}] rad/s "
-                f"is short by {-room:.4g} rad/s; widen the ω limits, raise γ1 or narrow W", f"{where}.omega_max_rad_s")
+                f"is short by {-room:.4g} rad/s; widen the ω limits, raise γ1 or narrow W",
+                f"{where}.omega_max_rad_s",
+            )
         vartheta_hi = room
     v_gap = min(-v_check_hi - v_lo, v_hi - v_check_hi)
     iv = Intervals(
-        v_lo=v_lo, v_hi=v_hi, omega_lo=omega_lo, omega_hi=omega_hi, W_lo=W_lo, W_hi=W_hi,
-        V_lo=-v_check_hi, V_hi=v_check_hi, X_hi=v_gap, vartheta_hi=vartheta_hi,
+        v_lo=v_lo,
+        v_hi=v_hi,
+        omega_lo=omega_lo,
+        omega_hi=omega_hi,
+        W_lo=W_lo,
+        W_hi=W_hi,
+        V_lo=-v_check_hi,
+        V_hi=v_check_hi,
+        X_hi=v_gap,
+        vartheta_hi=vartheta_hi,
     )
     return DerivedBounds(iv, v_check_hi, F_min, F_max, min_speed, agent, t_min, W_from_config, warnings)

@@ -101,7 +101,14 @@ def constrained_control(
 
 
 def integrator_control(
-    w: np.ndarray, w_dot: np.ndarray, e_hat: np.ndarray, e_hat_dot_free: np.ndarray, psi: np.ndarray, k_p: float, k_psi: float, eps: float
+    w: np.ndarray,
+    w_dot: np.ndarray,
+    e_hat: np.ndarray,
+    e_hat_dot_free: np.ndarray,
+    psi: np.ndarray,
+    k_p: float,
+    k_psi: float,
+    eps: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Baseline of Sim VIII: the single-integrator design ṙ_k = μ_k = w_k + k_p ê_k of [16, 17],
     mapped to the unicycle by v_k = μ_k · u(ψ_k), ω_k = (μ_k × μ̇_k)/|μ_k|² + k_ψ sin(∠μ_k − ψ_k).

@@ -96,11 +96,28 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
     v_check, psi_check, omega_check = control.unicycle_form(w_vec, w_vec_dot, p.eps_velocity)
 
     e_dot_free = estimators.error_observer_rate(
-        s.e_hat, own.d_star, s.G_hat, s.G_hat_dot, c_used, z_used, s.v_hat, s.psi_hat,
-        zeros, own.psi, nbr.e_hat, nbr.r_rel, nbr.d_star, nbr.G_hat, nbr.c_hat, mask, p.beta5,
+        s.e_hat,
+        own.d_star,
+        s.G_hat,
+        s.G_hat_dot,
+        c_used,
+        z_used,
+        s.v_hat,
+        s.psi_hat,
+        zeros,
+        own.psi,
+        nbr.e_hat,
+        nbr.r_rel,
+        nbr.d_star,
+        nbr.G_hat,
+        nbr.c_hat,
+        mask,
+        p.beta5,
     )
     if p.controller == "integrator":
-        v, omega = control.integrator_control(w_vec, w_vec_dot, s.e_hat, e_dot_free, own.psi, p.k_integrator, p.k_heading, p.eps_velocity)
+        v, omega = control.integrator_control(
+            w_vec, w_vec_dot, s.e_hat, e_dot_free, own.psi, p.k_integrator, p.k_heading, p.eps_velocity
+        )
         clamped = np.zeros(np.shape(v), dtype=bool)
     else:
         x_t, y_t, psi_t = control.transformed_error(s.e_hat, own.psi, psi_check)
@@ -110,8 +127,16 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
     e_dot = e_dot_free - v * np.exp(1j * own.psi)
 
     deriv = Derivatives(
-        c_hat=c_dot, z_hat=z_dot_state, v_hat=v_hat_dot, psi_hat=psi_hat_dot, G_hat=s.G_hat_dot, G_hat_dot=G_hat_ddot,
-        e_hat=e_dot, theta_hat=theta_dot, varpi_hat=varpi_dot, w=w_dot,
+        c_hat=c_dot,
+        z_hat=z_dot_state,
+        v_hat=v_hat_dot,
+        psi_hat=psi_hat_dot,
+        G_hat=s.G_hat_dot,
+        G_hat_dot=G_hat_ddot,
+        e_hat=e_dot,
+        theta_hat=theta_dot,
+        varpi_hat=varpi_dot,
+        w=w_dot,
     )
     if np.any(holding):
         hold = holding
@@ -195,9 +220,23 @@ def unpack_neighbours(
     factor[..., 0, 1] = rot * rot
     mats = rows[..., MAT_BLOCK].view(complex).reshape(*O_rel.shape, len(MATRICES), 2) * factor
     return NeighbourView(
-        mask=mask, phase_mask=phase_mask, r_rel=r_rel, flow_in=flow_in,
-        d_star=rows[..., 0], phi_star=rows[..., 1], v_hat=rows[..., 2], v_hat_dot=rows[..., 3],
-        psi_hat=rows[..., 4] - O_rel, psi_hat_dot=rows[..., 5], theta_hat=rows[..., 6] - O_rel, w=rows[..., 7],
-        c_hat=vecs[..., 0], z_hat=vecs[..., 1], z_hat_dot=vecs[..., 2], e_hat=vecs[..., 3],
-        G_hat=mats[..., 0, :], G_hat_dot=mats[..., 1, :], G_hat_ddot=mats[..., 2, :],
+        mask=mask,
+        phase_mask=phase_mask,
+        r_rel=r_rel,
+        flow_in=flow_in,
+        d_star=rows[..., 0],
+        phi_star=rows[..., 1],
+        v_hat=rows[..., 2],
+        v_hat_dot=rows[..., 3],
+        psi_hat=rows[..., 4] - O_rel,
+        psi_hat_dot=rows[..., 5],
+        theta_hat=rows[..., 6] - O_rel,
+        w=rows[..., 7],
+        c_hat=vecs[..., 0],
+        z_hat=vecs[..., 1],
+        z_hat_dot=vecs[..., 2],
+        e_hat=vecs[..., 3],
+        G_hat=mats[..., 0, :],
+        G_hat_dot=mats[..., 1, :],
+        G_hat_ddot=mats[..., 2, :],
     )

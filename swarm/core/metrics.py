@@ -13,13 +13,14 @@ from __future__ import annotations
 import numpy as np
 
 
-
-def tracking_error(r: np.ndarray, r0: np.ndarray, G0: np.ndarray, psi_c: np.ndarray, d_star: np.ndarray, phi_star: np.ndarray) -> np.ndarray:
+def tracking_error(
+    r: np.ndarray, r0: np.ndarray, G0: np.ndarray, psi_c: np.ndarray, d_star: np.ndarray, phi_star: np.ndarray
+) -> np.ndarray:
     """max_k |e_k| with e_k from (3.5), c*_k = u(ψ_c + φ*_k). ``r`` (..., N, 2), ``r0`` (..., 2),
     ``G0`` (..., 2, 2), ``psi_c`` (...). Returns (...), m."""
     ang = psi_c[..., None] + phi_star
     c = np.stack((np.cos(ang), np.sin(ang)), -1)
-    target = r0[..., None, :] + d_star[..., None] * np.einsum('...ij,...j->...i', G0[..., None, :, :], c)
+    target = r0[..., None, :] + d_star[..., None] * np.einsum("...ij,...j->...i", G0[..., None, :, :], c)
     return np.sqrt(((target - r) ** 2).sum(-1)).max(-1)
 
 
@@ -27,10 +28,12 @@ def rotating_targets(r0: np.ndarray, G0: np.ndarray, theta: np.ndarray, d_star: 
     """r0 + d*_k G0 u(θ + φ^r_k) for common phases ``theta`` (..., K) → (..., K, N, 2)."""
     ang = theta[..., :, None] + phi_r
     c = np.stack((np.cos(ang), np.sin(ang)), -1)
-    return r0[..., None, None, :] + d_star[..., None] * np.einsum('...ij,...j->...i', G0[..., None, None, :, :], c)
+    return r0[..., None, None, :] + d_star[..., None] * np.einsum("...ij,...j->...i", G0[..., None, None, :, :], c)
 
 
-def rotating_error(r: np.ndarray, r0: np.ndarray, G0: np.ndarray, d_star: np.ndarray, phi_r: np.ndarray, grid: int = 180) -> tuple[np.ndarray, np.ndarray]:
+def rotating_error(
+    r: np.ndarray, r0: np.ndarray, G0: np.ndarray, d_star: np.ndarray, phi_r: np.ndarray, grid: int = 180
+) -> tuple[np.ndarray, np.ndarray]:
     """Distance to the best-fitting rotating target: min over θ of max_k |r0 + d*_k G0 u(θ + φ^r_k) − r_k|.
 
     A grid of ``grid`` phases followed by two refinements around the best one (the objective is

@@ -17,7 +17,6 @@ from __future__ import annotations
 import numpy as np
 
 
-
 def phase_errors(theta_hat: np.ndarray, phi_star: np.ndarray, nbr_theta_hat: np.ndarray, nbr_phi_star: np.ndarray) -> np.ndarray:
     """θ̃_kj = (θ̂_k − θ̂_j) − (φ*_k − φ*_j), shape (..., M), rad (unwrapped: used only through sin/cos)."""
     return (theta_hat[..., None] - nbr_theta_hat) - (phi_star[..., None] - nbr_phi_star)
@@ -28,7 +27,9 @@ def phase_penalty(theta_tilde: np.ndarray, phase_mask: np.ndarray) -> np.ndarray
     return np.where(phase_mask, 1.0 - np.cos(theta_tilde), 0.0).sum(axis=-1)
 
 
-def penalty_flow(w: np.ndarray, zeta: np.ndarray, w_lower: float, split: np.ndarray, phase_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def penalty_flow(
+    w: np.ndarray, zeta: np.ndarray, w_lower: float, split: np.ndarray, phase_mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Definition 4.2 and the exchange: Φ_k = (w_k − w̲) ζ_k, f_kj = Φ_k · split_kj.
 
     ``split`` (..., M): non-negative fractions; they are renormalised over N_k so Σ_j f_kj = Φ_k
@@ -41,7 +42,9 @@ def penalty_flow(w: np.ndarray, zeta: np.ndarray, w_lower: float, split: np.ndar
     return Phi, Phi[..., None] * frac
 
 
-def weight_rate(zeta: np.ndarray, Phi: np.ndarray, flow_in: np.ndarray, phase_mask: np.ndarray, delta: float, zeta_eps: float) -> np.ndarray:
+def weight_rate(
+    zeta: np.ndarray, Phi: np.ndarray, flow_in: np.ndarray, phase_mask: np.ndarray, delta: float, zeta_eps: float
+) -> np.ndarray:
     """Eq. (4.4): ẇ_k = (δ/ζ_k)(−Φ_k + Σ_{j∈N_k} f_jk) if ζ_k ≠ 0, else 0.
 
     The δ/ζ_k factor is stiff as ζ_k → 0 (THESIS-NOTES): ζ_k below ``zeta_eps`` counts as zero.
@@ -77,10 +80,53 @@ def order_rates(
     return varpi_hat, -c1 * (varpi_hat - varpi0) - c2 * coupling
 
 
-def center_from_phase(theta_hat: np.ndarray, varpi_hat: np.ndarray, varpi_hat_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def center_from_phase(
+    theta_hat: np.ndarray, varpi_hat: np.ndarray, varpi_hat_dot: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eq. (4.13): ĉ_k = u(θ̂_k); hence ẑ_k = ĉ̇_k = ϖ̂_k R(π/2) u(θ̂_k) and ẑ̇_k = ϖ̂̇_k R(π/2) u(θ̂_k) − ϖ̂_k² u(θ̂_k).
 
     Complex: ĉ = e^{iθ̂}, ẑ = iϖ̂ ĉ, ẑ̇ = (iϖ̂̇ − ϖ̂²) ĉ.
     """
     u = np.exp(1j * theta_hat)
     return u, 1j * varpi_hat * u, (1j * varpi_hat_dot - varpi_hat**2) * u
+
+
+_MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64 finaliser on uint64 arrays (wrapping arithmetic)."""
+    with np.errstate(over="ignore"):
+        z = x + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def uniform_draw(seed: int, stream: int, agent: np.ndarray, step: np.ndarray | int, other: np.ndarray | int = 0) -> np.ndarray:
+    """A reproducible uniform number in [0, 1) for (seed, stream, agent, step, other).
+
+    Counter-based, so a distributed agent and the in-process simulator draw the same random flow
+    partitions and weight resets whatever order they evaluate agents in (the lockstep equivalence
+    test relies on it). ``stream`` separates uses (1: flow split, 2: weight reset).
+    """
+    a = np.asarray(agent).astype(np.uint64)
+    s = np.asarray(step).astype(np.uint64)
+    o = np.asarray(other).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        h = _splitmix64(np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ (np.uint64(stream) << np.uint64(56)))
+        h = _splitmix64(h ^ a)
+        h = _splitmix64(h ^ s)
+        h = _splitmix64(h ^ o)
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def split_fractions(seed: int, agent: np.ndarray, step: int, neighbours: np.ndarray) -> np.ndarray:
+    """Random partition weights for Φ_k over neighbour ids ``neighbours`` (..., M) at tick ``step``
+    (sec. 4.4.1: "randomly partitioning"); renormalised over N_k by :func:`penalty_flow`."""
+    return uniform_draw(seed, 1, np.asarray(agent)[..., None], step, neighbours)
+
+
+def reset_draw(seed: int, agent: np.ndarray, step: int) -> np.ndarray:
+    """The draw in [0, 1) that places a reset w_k in [w̲, w̄) (sec. 4.4.2)."""
+    return uniform_draw(seed, 2, agent, step)

@@ -21,8 +21,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from swarm.core.expr import Signal
 from swarm.core import laws
+from swarm.core.expr import Signal
 from swarm.core.geometry import mat
 
 ORIENTATION_MODES = ("natural", "fixed", "predefined")
@@ -88,7 +88,9 @@ def _as_array(x: float | np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.broadcast_to(np.asarray(x, dtype=float), t.shape).astype(float)
 
 
-def integrate_reference(spec: ReferenceSpec, t: np.ndarray, r0_start: np.ndarray | None = None, psi0_start: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def integrate_reference(
+    spec: ReferenceSpec, t: np.ndarray, r0_start: np.ndarray | None = None, psi0_start: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """ψ0 and r0 on the grid ``t`` (T,), starting at t[0] from (``r0_start``, ``psi0_start``)
     (default: the spec's initial pose, which must then be at t[0] = 0).
 

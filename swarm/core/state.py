@@ -171,9 +171,16 @@ def zeros_state(shape: tuple[int, ...] = ()) -> EstimatorState:
     z = np.zeros(shape)
     zc = np.zeros(shape, dtype=complex)
     return EstimatorState(
-        c_hat=zc.copy(), z_hat=zc.copy(), v_hat=z.copy(), psi_hat=z.copy(), G_hat=eye,
-        G_hat_dot=np.zeros((*shape, 2), dtype=complex), e_hat=zc.copy(), theta_hat=z.copy(),
-        varpi_hat=z.copy(), w=np.ones(shape),
+        c_hat=zc.copy(),
+        z_hat=zc.copy(),
+        v_hat=z.copy(),
+        psi_hat=z.copy(),
+        G_hat=eye,
+        G_hat_dot=np.zeros((*shape, 2), dtype=complex),
+        e_hat=zc.copy(),
+        theta_hat=z.copy(),
+        varpi_hat=z.copy(),
+        w=np.ones(shape),
     )
 
 

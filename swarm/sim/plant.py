@@ -14,9 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def step_unicycle(
-    r: np.ndarray, psi: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float
-) -> tuple[np.ndarray, np.ndarray]:
+def step_unicycle(r: np.ndarray, psi: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Integrate (3.1) exactly over ``dt`` with (v, ω) held constant: the motion is an arc.
 
     ``r``: (..., 2) m; ``psi``, ``v``, ``omega``: (...) rad, m/s, rad/s. Returns (r', ψ') with ψ'
@@ -43,7 +41,9 @@ def step_unicycle_complex(
     e1 = np.exp(1j * psi1)
     small = np.abs(dpsi) < 1e-6
     # (e1 − e0)/(iΔ) → e^{i(ψ+Δ/2)}(1 − Δ²/24) as Δ → 0 (series of sin(Δ/2)/(Δ/2))
-    arc = np.where(small, np.exp(1j * (psi + 0.5 * dpsi)) * (1.0 - dpsi * dpsi / 24.0), (e1 - e0) / (1j * np.where(small, 1.0, dpsi)))
+    arc = np.where(
+        small, np.exp(1j * (psi + 0.5 * dpsi)) * (1.0 - dpsi * dpsi / 24.0), (e1 - e0) / (1j * np.where(small, 1.0, dpsi))
+    )
     return r + (v * dt) * arc, psi1
 
 

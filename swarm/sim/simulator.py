@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm.core import coupling, laws
+from swarm.core import coupling, laws, order
 from swarm.core.geometry import conjugate, rotate, vec
 from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
 from swarm.core.state import Derivatives, EstimatorState, LawParams, OwnData, euler_advance
@@ -58,6 +58,7 @@ class SimSetup:
     sensing_noise_angle_rad: float = 0.0
     rng_seed: int = 0
     flow_split: str = "random"
+    seeds: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -87,9 +88,16 @@ def state_to_local(s: EstimatorState, O: np.ndarray) -> EstimatorState:
     """World-frame estimates → each agent's frame (Remark 3.5 with the agent's O_k)."""
     neg = -O
     return EstimatorState(
-        c_hat=rotate(neg, s.c_hat), z_hat=rotate(neg, s.z_hat), v_hat=s.v_hat, psi_hat=s.psi_hat - O,
-        G_hat=conjugate(neg, s.G_hat), G_hat_dot=conjugate(neg, s.G_hat_dot), e_hat=rotate(neg, s.e_hat),
-        theta_hat=s.theta_hat - O, varpi_hat=s.varpi_hat, w=s.w,
+        c_hat=rotate(neg, s.c_hat),
+        z_hat=rotate(neg, s.z_hat),
+        v_hat=s.v_hat,
+        psi_hat=s.psi_hat - O,
+        G_hat=conjugate(neg, s.G_hat),
+        G_hat_dot=conjugate(neg, s.G_hat_dot),
+        e_hat=rotate(neg, s.e_hat),
+        theta_hat=s.theta_hat - O,
+        varpi_hat=s.varpi_hat,
+        w=s.w,
     )
 
 
@@ -101,8 +109,8 @@ class Simulator:
         ini = setup.initial
         self.S, self.N = ini.psi.shape
         self.p = setup.params
-        self.rng_split = np.random.default_rng([setup.rng_seed, 11])
-        self.rng_reset = np.random.default_rng([setup.rng_seed, 12])
+        self.agent_ids = np.broadcast_to(np.arange(1, self.N + 1), (self.S, self.N))
+        self.seeds = np.asarray(setup.seeds if setup.seeds else [setup.rng_seed] * self.S)
         self.rng_noise = np.random.default_rng([setup.rng_seed, 13])
         self.d_star = np.broadcast_to(setup.d_star, (self.S, self.N)).astype(float)
         self.phi_law = np.broadcast_to(setup.phi_law, (self.S, self.N)).astype(float)
@@ -133,12 +141,14 @@ class Simulator:
     def _own(self, psi):
         return OwnData(d_star=self.d_star, phi_star=self.phi_law, psi=psi - self.O)
 
-    def _split(self, shape):
-        if self.p.mode != "rotating" or not self.p.flow_exchange:
-            return np.ones(shape)
-        if self.setup.flow_split == "equal":
-            return np.ones(shape)
-        return self.rng_split.random(shape)
+    def _split(self, nbr, step):
+        """Flow partition weights (S, N, M) for tick ``step`` (counter-based, per seed/agent/neighbour)."""
+        if self.p.mode != "rotating" or not self.p.flow_exchange or self.setup.flow_split == "equal":
+            return np.ones(nbr.shape)
+        return np.stack([order.split_fractions(int(sd), self.agent_ids[i], step, nbr[i]) for i, sd in enumerate(self.seeds)])
+
+    def _reset(self, step):
+        return np.stack([order.reset_draw(int(sd), self.agent_ids[i], step) for i, sd in enumerate(self.seeds)])
 
     def _graph(self, t, r, step):
         g = self.setup.graph
@@ -151,8 +161,8 @@ class Simulator:
     # -- the run -------------------------------------------------------------------------------------
     def run(self, progress: Callable[[float], None] | None = None) -> SimRecord:
         st = self.setup
-        steps = int(round(st.duration / st.dt))
-        every = max(1, int(round(st.record_dt / st.dt)))
+        steps = round(st.duration / st.dt)
+        every = max(1, round(st.record_dt / st.dt))
         exact = st.discretisation == "exact"
         grid = np.arange(2 * steps + 1) * (st.dt / 2.0) if exact else np.arange(steps + 1) * st.dt
         ref = reference_on_grid(st.reference, grid)
@@ -202,14 +212,14 @@ class Simulator:
             if n == steps:
                 break
             if exact:
-                state, r, psi, u = self._rk4_step(state, r, psi, ref, ref_rows, n * 2, nbr, mask, phase, own_fn=self._own)
+                state, r, psi, u = self._rk4_step(state, r, psi, ref, ref_rows, n, nbr, mask, phase)
             else:
                 published[:, 0] = ref_rows[n]
                 own = self._own(psi)
                 view, _ = self._view(published, r, ref.r0[n], nbr, mask, phase, flow_table)
-                u = laws.agent_update(self.p, own, state, view, self._split(mask.shape))
+                u = laws.agent_update(self.p, own, state, view, self._split(nbr, n))
                 state = euler_advance(state, u.deriv, st.dt)
-                state = laws.finish_step(self.p, state, self.rng_reset.random((S, N)))
+                state = laws.finish_step(self.p, state, self._reset(n))
                 r, psi = step_unicycle_complex(r, psi, u.v, u.omega, st.dt)
                 published[:, 1:] = laws.pack_published(self.p, own, state, u)
                 if self.p.mode == "rotating" and self.p.flow_exchange:
@@ -239,11 +249,23 @@ class Simulator:
         idx = np.asarray(rec_ref_idx)
         del zeros_rows, n_rec, nn
         return SimRecord(
-            t=np.asarray(rec["t"]), r=np.asarray(rec["r"]), psi=np.asarray(rec["psi"]), v=np.asarray(rec["v"]),
-            omega=np.asarray(rec["omega"]), theta_hat=np.asarray(rec["theta"]), w=np.asarray(rec["w"]),
-            holding=np.asarray(rec["hold"]), clamped=np.asarray(rec["clamp"]), r0=ref.r0[idx], psi0=ref.psi0[idx],
-            psi_c=ref.psi_c[idx], G0=ref.G0[idx], n_neighbours=np.asarray(rec["nn"]),
-            v_extreme=np.stack([v_min, v_ext], -1), omega_extreme=np.stack([om_min, om_ext], -1), clamped_steps=clamped_steps,
+            t=np.asarray(rec["t"]),
+            r=np.asarray(rec["r"]),
+            psi=np.asarray(rec["psi"]),
+            v=np.asarray(rec["v"]),
+            omega=np.asarray(rec["omega"]),
+            theta_hat=np.asarray(rec["theta"]),
+            w=np.asarray(rec["w"]),
+            holding=np.asarray(rec["hold"]),
+            clamped=np.asarray(rec["clamp"]),
+            r0=ref.r0[idx],
+            psi0=ref.psi0[idx],
+            psi_c=ref.psi_c[idx],
+            G0=ref.G0[idx],
+            n_neighbours=np.asarray(rec["nn"]),
+            v_extreme=np.stack([v_min, v_ext], -1),
+            omega_extreme=np.stack([om_min, om_ext], -1),
+            clamped_steps=clamped_steps,
         )
 
     # -- exact validation path -------------------------------------------------------------------------
@@ -262,8 +284,12 @@ class Simulator:
         v_dot = coupling.solve_coupled(nbr, weight, 1.0, u0.deriv.v_hat)
         psi_dot = coupling.solve_coupled(nbr, weight, 1.0, u0.deriv.psi_hat)
         G_ddot = np.stack(
-            (coupling.solve_coupled(nbr, weight, 1.0, u0.deriv.G_hat_dot[..., 0]),
-             coupling.solve_coupled(nbr, weight, np.exp(-2j * O_rel), u0.deriv.G_hat_dot[..., 1])), -1)
+            (
+                coupling.solve_coupled(nbr, weight, 1.0, u0.deriv.G_hat_dot[..., 0]),
+                coupling.solve_coupled(nbr, weight, np.exp(-2j * O_rel), u0.deriv.G_hat_dot[..., 1]),
+            ),
+            -1,
+        )
         if self.p.mode == "rotating":
             z_dot = u0.z_dot_used
         else:
@@ -275,9 +301,10 @@ class Simulator:
         view, _ = self._view(table, r, ref.r0[i], nbr, mask, phase, flow_table)
         return laws.agent_update(self.p, own, state, view, split)
 
-    def _rk4_step(self, state, r, psi, ref, ref_rows, i, nbr, mask, phase, own_fn):
+    def _rk4_step(self, state, r, psi, ref, ref_rows, n, nbr, mask, phase):
         h = self.setup.dt
-        split = self._split(mask.shape)
+        i = 2 * n
+        split = self._split(nbr, n)
 
         def f(s, rr, pp, j):
             u = self._exact_update(s, rr, pp, ref, ref_rows, j, nbr, mask, phase, split)
@@ -291,9 +318,11 @@ class Simulator:
         u2, dr2, dp2 = f(add(state, u1.deriv, h / 2), r + h / 2 * dr1, psi + h / 2 * dp1, i + 1)
         u3, dr3, dp3 = f(add(state, u2.deriv, h / 2), r + h / 2 * dr2, psi + h / 2 * dp2, i + 1)
         u4, dr4, dp4 = f(add(state, u3.deriv, h), r + h * dr3, psi + h * dp3, i + 2)
-        combo = Derivatives(*((a + 2 * b + 2 * c + d) / 6.0 for a, b, c, d in zip(u1.deriv, u2.deriv, u3.deriv, u4.deriv, strict=True)))
+        combo = Derivatives(
+            *((a + 2 * b + 2 * c + d) / 6.0 for a, b, c, d in zip(u1.deriv, u2.deriv, u3.deriv, u4.deriv, strict=True))
+        )
         new_state = add(state, combo, h)
-        new_state = laws.finish_step(self.p, new_state, self.rng_reset.random(psi.shape))
+        new_state = laws.finish_step(self.p, new_state, self._reset(n))
         r_new = r + h / 6.0 * (dr1 + 2 * dr2 + 2 * dr3 + dr4)
         psi_new = psi + h / 6.0 * (dp1 + 2 * dp2 + 2 * dp3 + dp4)
         return new_state, r_new, psi_new, u1
