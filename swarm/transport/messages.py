@@ -1,0 +1,261 @@
+"""Wire messages: versioned msgspec Structs, msgpack-encoded, one tag namespace (field ``type``).
+
+| tag       | struct               | encoding | key                                    | rate      |
+|-----------|----------------------|----------|----------------------------------------|-----------|
+| state     | :class:`AgentState`  | array    | ``agent/<k>/state`` (or cell variant)  | tick rate |
+| reference | :class:`ReferenceState` | array | ``reference/state``                    | tick rate |
+| sensing   | :class:`Sensing`     | array    | ``agent/<k>/sensing``                  | tick rate |
+| command   | :class:`Command`     | array    | ``agent/<k>/cmd``                      | tick rate |
+| pose      | :class:`Pose`        | array    | ``agent/<k>/pose``                     | tick rate |
+| reshape   | :class:`Reshape`     | map      | ``reference/reshape``                  | rare      |
+| status    | :class:`Status`      | map      | ``agent/<k>/status``, ``proc/<p>/status`` | ~1 Hz  |
+
+Every struct starts with ``v``, the schema revision of that message type (1 today). Fields are only
+ever *appended*, each with a default, and ``v`` is bumped; a breaking change gets a new tag. The
+high-rate (array) structs accept trailing elements they do not know (a newer sender's appended
+fields) and fill missing trailing ones with defaults (an older sender); Reshape forbids unknown
+fields, since an operator command half understood is worse than one refused.
+
+msgspec cannot mix array-like and map-like structs in one ``Union``, so the codec keeps one decoder
+per encoding and picks it from the first msgpack byte (array or map); the tags stay unique across both.
+
+Magnitude limits live in the field types below (``Metres``, ``Speed``…); msgspec checks them while
+decoding, in C, and a NaN fails every bound, so a decoded message is finite and within its limits.
+
+Frames: AgentState and Sensing are in the *sender's own local frame* (agent k's frame, orientation
+O_k unknown to anyone else); ReferenceState, Pose and Reshape are in the world frame. Matrices are
+2×2 row-major ``(G11, G12, G21, G22)``; vectors ``(x, y)``; angles rad, counter-clockwise.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import msgspec
+from msgspec import Meta, Struct
+
+from swarm.transport.keys import MAX_AGENT_ID
+
+# ---- bounded scalar types: the magnitude table of docs/protocol.md ------------------------------------
+POSITION_LIMIT_M = 1e6
+SPEED_LIMIT = 1e3
+ACCEL_LIMIT = 1e4
+ANGLE_LIMIT_RAD = 1e6
+MATRIX_LIMIT = 1e4
+DIMENSIONLESS_LIMIT = 1e4
+TIME_LIMIT_S = 1e10
+STEP_LIMIT_S = 1e3
+MAX_SEQ = 2**63 - 1
+MAX_LIST = 1024
+MAX_COUNTERS = 256
+
+
+def _bounded(limit: float, description: str) -> Meta:
+    return Meta(ge=-limit, le=limit, description=description)
+
+
+Metres = Annotated[float, _bounded(POSITION_LIMIT_M, "position or length, m")]
+NonNegMetres = Annotated[float, Meta(ge=0.0, le=POSITION_LIMIT_M, description="distance, m")]
+Speed = Annotated[float, _bounded(SPEED_LIMIT, "linear speed m/s or angular rate rad/s")]
+Accel = Annotated[float, _bounded(ACCEL_LIMIT, "linear accel m/s² or angular accel rad/s²")]
+Radians = Annotated[float, _bounded(ANGLE_LIMIT_RAD, "angle, rad (may be unwrapped)")]
+MatrixEntry = Annotated[float, _bounded(MATRIX_LIMIT, "entry of a 2x2 shape matrix or its derivatives")]
+Dimensionless = Annotated[float, _bounded(DIMENSIONLESS_LIMIT, "unit vectors, weights, flows")]
+TimeS = Annotated[float, Meta(ge=0.0, le=TIME_LIMIT_S, description="clock time, s")]
+StepS = Annotated[float, Meta(ge=0.0, le=STEP_LIMIT_S, description="lockstep step length, s")]
+DurationS = Annotated[float, Meta(gt=0.0, le=TIME_LIMIT_S, description="duration, s, > 0")]
+
+AgentId = Annotated[int, Meta(ge=0, le=MAX_AGENT_ID)]
+Seq = Annotated[int, Meta(ge=0, le=MAX_SEQ)]
+Step = Annotated[int, Meta(ge=-1, le=MAX_SEQ, description="lockstep step index, -1 in real time")]
+Version = Annotated[int, Meta(ge=1, le=65535)]
+ShortStr = Annotated[str, Meta(max_length=64)]
+LongStr = Annotated[str, Meta(max_length=1024)]
+
+Vec2 = tuple[Metres, Metres]
+Vec2Speed = tuple[Speed, Speed]
+Vec2Dimensionless = tuple[Dimensionless, Dimensionless]
+Mat2 = tuple[MatrixEntry, MatrixEntry, MatrixEntry, MatrixEntry]
+Flow = tuple[AgentId, Dimensionless]
+Counters = Annotated[dict[ShortStr, Annotated[int, Meta(ge=0, le=MAX_SEQ)]], Meta(max_length=MAX_COUNTERS)]
+
+_FAST = {"array_like": True, "frozen": True, "gc": False, "kw_only": True, "tag_field": "type"}
+
+
+class Relative(Struct, array_like=True, frozen=True, gc=False):
+    """One sensed neighbour, in the sensing agent k's own frame.
+
+    ``id``: neighbour j (0 = the reference). ``r_rel``: (2,) r_j − r_k, m, agent k's frame.
+    ``O_rel``: relative orientation O_k − O_j, rad (rotate j's vectors by R(−O_kj), Remark 3.5).
+    ``range_m``: |r_rel| as measured, m.
+    """
+
+    id: AgentId
+    r_rel: Vec2
+    O_rel: Radians
+    range_m: NonNegMetres
+
+
+class AgentState(Struct, tag="state", **_FAST):
+    """Agent k's estimates for its neighbours, every vector/matrix/angle in agent k's OWN frame.
+
+    ``sender``: k. ``seq``: per-sender counter. ``t_s``: sender's clock (sim time in lockstep), s.
+    ``mode``: "tracking" or "rotating". ``holding``: k is holding still (e.g. waiting for data).
+    ``d_star`` m, ``phi_star`` rad: k's pattern slot. ``c_hat``: (2,) estimate of the orientation
+    signal c0 (unit-ish). ``z_hat`` (2,) m, ``z_hat_dot`` (2,) m/s. ``v_hat`` m/s, ``v_hat_dot`` m/s².
+    ``psi_hat`` rad, ``psi_hat_dot`` rad/s. ``G_hat``, ``G_hat_dot``, ``G_hat_ddot``: (4,) row-major
+    2×2 shape estimate and its first two derivatives (1, 1/s, 1/s²). ``e_hat``: (2,) m.
+    ``theta_hat`` rad, ``varpi_hat`` rad/s: order estimator (4.5). ``w``: phase weight.
+    ``flows``: (neighbour j, f_kj) phase-penalty flows k hands to each neighbour (4.4).
+    ``step``: lockstep step index, -1 in real time.
+    """
+
+    v: Version = 1
+    sender: AgentId
+    seq: Seq
+    t_s: TimeS
+    mode: Literal["tracking", "rotating"]
+    holding: bool
+    d_star: NonNegMetres
+    phi_star: Radians
+    c_hat: Vec2Dimensionless
+    z_hat: Vec2
+    z_hat_dot: Vec2Speed
+    v_hat: Speed
+    v_hat_dot: Accel
+    psi_hat: Radians
+    psi_hat_dot: Speed
+    G_hat: Mat2
+    G_hat_dot: Mat2
+    G_hat_ddot: Mat2
+    e_hat: Vec2
+    theta_hat: Radians
+    varpi_hat: Speed
+    w: Dimensionless
+    flows: Annotated[tuple[Flow, ...], Meta(max_length=MAX_LIST)] = ()
+    step: Step = -1
+
+
+class ReferenceState(Struct, tag="reference", **_FAST):
+    """Agent 0's signals for pinned agents, world frame (sec. 2.2-2.3, Remarks 3.2/3.4).
+
+    ``r0`` (2,) m; ``psi0`` rad; ``v0`` m/s, ``v0_dot`` m/s²; ``omega0`` rad/s, ``omega0_dot`` rad/s².
+    ``c0``: (2,) unit vector of the orientation signal, ``c0_dot`` (1/s), ``c0_ddot`` (1/s²) its exact
+    derivatives. ``G0``, ``G0_dot``, ``G0_ddot``: (4,) row-major shape matrix and derivatives.
+    ``varpi0``: reference rotation rate of the ordered-rotating mode, rad/s.
+    """
+
+    v: Version = 1
+    seq: Seq
+    t_s: TimeS
+    step: Step
+    r0: Vec2
+    psi0: Radians
+    v0: Speed
+    v0_dot: Accel
+    omega0: Speed
+    omega0_dot: Accel
+    c0: Vec2Dimensionless
+    c0_dot: Vec2Dimensionless
+    c0_ddot: Vec2Dimensionless
+    G0: Mat2
+    G0_dot: Mat2
+    G0_ddot: Mat2
+    varpi0: Speed
+
+
+class Sensing(Struct, tag="sensing", **_FAST):
+    """What the plant/gateway measured for agent k, in agent k's own frame.
+
+    ``psi``: own heading in own frame, rad. ``v_meas`` m/s, ``omega_meas`` rad/s: measured inputs.
+    ``neighbours``: agents within sensing range. ``reference``: agent 0 (id 0) when k is pinned,
+    else None. ``dt_s``: lockstep step length, 0 in real time.
+    """
+
+    v: Version = 1
+    agent: AgentId
+    seq: Seq
+    t_s: TimeS
+    step: Step
+    psi: Radians
+    v_meas: Speed
+    omega_meas: Speed
+    neighbours: Annotated[tuple[Relative, ...], Meta(max_length=MAX_LIST)] = ()
+    reference: Relative | None = None
+    dt_s: StepS = 0.0
+
+
+class Command(Struct, tag="command", **_FAST):
+    """Agent k's input to its plant or gateway: ``v_m_s`` m/s, ``omega_rad_s`` rad/s (already
+    saturated by the agent). ``holding``: k asks to hold still; ``reason`` says why (free text)."""
+
+    v: Version = 1
+    agent: AgentId
+    seq: Seq
+    t_s: TimeS
+    step: Step
+    v_m_s: Speed
+    omega_rad_s: Speed
+    holding: bool = False
+    reason: ShortStr = ""
+
+
+class Pose(Struct, tag="pose", **_FAST):
+    """Ground truth (simulator) or GNSS + heading (rover) of agent k, world frame.
+
+    For recording, plotting and choosing spatial cells only: control uses :class:`Sensing`.
+    ``r_world_m`` (2,) m, ``psi_world_rad`` rad, ``v_m_s`` m/s, ``omega_rad_s`` rad/s.
+    """
+
+    v: Version = 1
+    agent: AgentId
+    seq: Seq
+    t_s: TimeS
+    step: Step
+    r_world_m: Vec2
+    psi_world_rad: Radians
+    v_m_s: Speed = 0.0
+    omega_rad_s: Speed = 0.0
+
+
+class Reshape(Struct, tag="reshape", kw_only=True, frozen=True, tag_field="type", forbid_unknown_fields=True):
+    """Operator command: blend G0 to ``G_target`` (4,) row-major, world frame, over ``over_s`` s (> 0).
+
+    ``issued_by`` names the operator or tool (also the key of its sequence tracker).
+    """
+
+    v: Version = 1
+    seq: Seq
+    t_s: TimeS
+    G_target: Mat2
+    over_s: DurationS
+    issued_by: ShortStr
+
+
+class Status(Struct, tag="status", kw_only=True, frozen=True, tag_field="type"):
+    """Health of one process for the launcher/recorder. ``who``: "agent/<k>" for agents, else the
+    process name of its ``proc/<who>/status`` key. ``state``: e.g. "starting", "running",
+    "stopping". ``counters``: e.g. reject counts per reason."""
+
+    v: Version = 1
+    who: ShortStr
+    seq: Seq
+    t_s: TimeS
+    state: ShortStr
+    detail: LongStr = ""
+    counters: Counters = msgspec.field(default_factory=dict)
+
+
+ArrayMessage = AgentState | ReferenceState | Sensing | Command | Pose
+MapMessage = Reshape | Status
+Message = ArrayMessage | MapMessage
+"""Every wire message (one tag namespace across both encodings)."""
+
+ARRAY_MESSAGES: tuple[type, ...] = (AgentState, ReferenceState, Sensing, Command, Pose)
+MAP_MESSAGES: tuple[type, ...] = (Reshape, Status)
+ALL_MESSAGES: tuple[type, ...] = ARRAY_MESSAGES + MAP_MESSAGES
+
+
+def agent_who(k: int) -> str:
+    """The ``Status.who`` of agent k's process: ``"agent/<k>"``."""
+    return f"agent/{k}"

@@ -1,0 +1,474 @@
+"""Zenoh configs built in one place, sessions as context managers, and :class:`Bus`.
+
+Topology (measured best on these machines, ``/work/shared/ARCHITECTURE.md``): the launcher opens a
+session in ``mode: "router"`` listening on ``tcp/127.0.0.1:PORT`` (:func:`router_config`) and every
+other process connects to it as a client (:func:`client_config`). Multicast scouting is off and
+every endpoint explicit; a config always sets ``listen/endpoints``, so nothing ever binds Zenoh's
+default ``tcp/[::]:7447`` (router) or ``tcp/[::]:0`` (peer) on every interface.
+
+Threads: zenoh-python has no asyncio API. Its callbacks run on Zenoh's threads (by default each
+subscriber's callback on a Python thread of its own). :class:`Bus` callbacks do only this: turn the
+sample into ``(key: str, payload: bytes)`` and append it to the subscription's inbox, a bounded
+deque. The first item that finds the inbox idle schedules one drain with
+``loop.call_soon_threadsafe``; the drain runs on the event loop and hands up to ``batch_max`` items
+to the handler, then yields (``loop.call_soon``) so timers and tasks run between batches.
+
+Overload policy: when an inbox holds ``capacity`` items, the *oldest* is dropped to make room and
+counted in :attr:`Subscription.dropped` (state messages supersede each other, so the freshest
+matter most). Liveliness subscriptions are unbounded: presence changes are rare and must not be
+lost. Zenoh itself, over TCP, does not drop under overload; it delivers late.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from typing import Any, Literal
+
+import zenoh
+
+from swarm.errors import ConfigError, SwarmError
+from swarm.transport.codec import ENCODER
+from swarm.transport.messages import Message
+
+Mode = Literal["peer", "client", "router"]
+_MODES = ("peer", "client", "router")
+
+DEFAULT_INBOX_CAPACITY = 1024
+DEFAULT_BATCH_MAX = 256
+
+
+class TransportError(SwarmError, ConnectionError):
+    """A Zenoh session could not be opened or an operation on it failed (``operation`` names it)."""
+
+    def __init__(self, message: str, operation: str | None = None) -> None:
+        self.operation = operation
+        super().__init__(f"{operation}: {message}" if operation else message)
+
+
+# ---- configs -------------------------------------------------------------------------------------------
+def tcp_endpoint(host: str, port: int) -> str:
+    """``tcp/<host>:<port>`` (IPv6 hosts bracketed)."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ConfigError(f"port {port!r} must be an int in 0..65535", field="port")
+    return f"tcp/[{host}]:{port}" if ":" in host else f"tcp/{host}:{port}"
+
+
+def _insert(config: zenoh.Config, path: str, value: Any, field: str) -> None:
+    try:
+        config.insert_json5(path, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh refused {path} = {value!r}: {exc}", field=field) from exc
+
+
+def config_for(
+    mode: Mode,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    multicast_scouting: bool = False,
+    gossip: bool | None = None,
+    autoconnect_strategy: str | None = None,
+    scouting_delay_ms: int | None = None,
+    connect_timeout_ms: int | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """A zenoh.Config for one process.
+
+    ``listen``/``connect``: endpoints such as ``"tcp/127.0.0.1:7447"`` (always written, so an empty
+    ``listen`` means "listen nowhere", not Zenoh's default of every interface). ``gossip``: peers
+    that should mesh through a hub need True (with multicast off they hear nothing from each other
+    otherwise); None leaves Zenoh's default. ``autoconnect_strategy``: e.g. ``"greater-zid"`` (halves
+    the links of a gossip mesh). ``scouting_delay_ms``: how long :func:`zenoh.open` waits for
+    scouting before returning; None means 0 with multicast off (Zenoh's default costs a router
+    500 ms at open for nothing) and Zenoh's default otherwise. ``connect_timeout_ms``: how long a
+    process retries its ``connect`` endpoints at open (Zenoh's client default: one attempt, then
+    fail). ``extra``: any further ``{path: value}`` (e.g. TLS under ``transport/link/tls``).
+
+    Raises ConfigError for an unknown mode, endpoints Zenoh cannot parse, or a combination that
+    cannot work (a client listening or with nothing to connect to).
+    """
+    if mode not in _MODES:
+        raise ConfigError(f"mode {mode!r} must be one of {', '.join(_MODES)}", field="mode")
+    listen = _endpoints(listen, "listen")
+    connect = _endpoints(connect, "connect")
+    if mode == "client":
+        if listen:
+            raise ConfigError("a client does not listen; connect it to a router or peer", field="listen")
+        if not connect and not multicast_scouting:
+            raise ConfigError("a client without multicast scouting needs a connect endpoint", field="connect")
+    elif not listen and not connect and not multicast_scouting:
+        raise ConfigError(f"a {mode} without multicast scouting needs listen or connect endpoints", field="listen")
+
+    config = zenoh.Config()
+    _insert(config, "mode", mode, "mode")
+    _insert(config, "listen/endpoints", listen, "listen")
+    _insert(config, "connect/endpoints", connect, "connect")
+    _insert(config, "scouting/multicast/enabled", bool(multicast_scouting), "multicast_scouting")
+    if gossip is not None:
+        _insert(config, "scouting/gossip/enabled", bool(gossip), "gossip")
+    if autoconnect_strategy is not None:
+        _insert(config, "scouting/gossip/autoconnect_strategy", autoconnect_strategy, "autoconnect_strategy")
+    if scouting_delay_ms is None and not multicast_scouting:
+        scouting_delay_ms = 0
+    if scouting_delay_ms is not None:
+        _insert(config, "scouting/delay", int(scouting_delay_ms), "scouting_delay_ms")
+    if connect_timeout_ms is not None:
+        _insert(config, "connect/timeout_ms", int(connect_timeout_ms), "connect_timeout_ms")
+    for path, value in (extra or {}).items():
+        _insert(config, path, value, f"extra.{path}")
+    return config
+
+
+def _endpoints(endpoints: Sequence[str], field: str) -> list[str]:
+    if isinstance(endpoints, str) or not all(isinstance(e, str) for e in endpoints):
+        raise ConfigError(f"{field} must be a list of endpoint strings, got {endpoints!r}", field=field)
+    return list(endpoints)
+
+
+def router_config(port: int, host: str = "127.0.0.1") -> zenoh.Config:
+    """The hub: a router session listening on ``tcp/<host>:<port>``, multicast off."""
+    return config_for("router", listen=[tcp_endpoint(host, port)])
+
+
+def client_config(port: int, host: str = "127.0.0.1", *, connect_timeout_ms: int | None = None) -> zenoh.Config:
+    """A client of the hub at ``tcp/<host>:<port>``, multicast off."""
+    return config_for("client", connect=[tcp_endpoint(host, port)], connect_timeout_ms=connect_timeout_ms)
+
+
+def _open(config: zenoh.Config) -> zenoh.Session:
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise TransportError(str(exc), "zenoh.open()") from exc
+
+
+@contextmanager
+def open_session(config: zenoh.Config) -> Iterator[zenoh.Session]:
+    """``with open_session(config) as session:`` — opened, and closed on exit whatever happens.
+
+    Raises TransportError if Zenoh cannot open it (e.g. a client whose router is not up).
+    """
+    session = _open(config)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+# ---- Zenoh threads → asyncio -----------------------------------------------------------------------------
+class _Inbox:
+    """Items from Zenoh's threads, drained in batches on one event loop (see the module docstring)."""
+
+    __slots__ = (
+        "_batch_max",
+        "_capacity",
+        "_handler",
+        "_items",
+        "_lock",
+        "_loop",
+        "_scheduled",
+        "arrived",
+        "closed",
+        "delivered",
+        "dropped",
+        "handler_errors",
+        "name",
+    )
+
+    def __init__(
+        self,
+        name: str,
+        loop: asyncio.AbstractEventLoop,
+        handler: Callable[..., object],
+        capacity: int | None,
+        batch_max: int,
+    ) -> None:
+        self.name = name
+        self._loop = loop
+        self._handler = handler
+        self._capacity = capacity
+        self._batch_max = batch_max
+        self._items: deque[tuple[Any, ...]] = deque()
+        self._lock = threading.Lock()
+        self._scheduled = False
+        self.closed = False
+        self.arrived = 0
+        self.delivered = 0
+        self.dropped = 0
+        self.handler_errors = 0
+
+    def push(self, item: tuple[Any, ...]) -> None:
+        """Called on a Zenoh thread."""
+        with self._lock:
+            if self.closed:
+                return
+            self.arrived += 1
+            if self._capacity is not None and len(self._items) >= self._capacity:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            if self._scheduled:
+                return
+            self._scheduled = True
+        try:
+            self._loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed: nobody will ever drain this inbox
+            with self._lock:
+                self.dropped += len(self._items)
+                self._items.clear()
+                self._scheduled = False
+                self.closed = True
+
+    def _drain(self) -> None:
+        """Called on the event loop."""
+        with self._lock:
+            n = min(len(self._items), self._batch_max)
+            batch = [self._items.popleft() for _ in range(n)]
+            more = bool(self._items)
+            if not more:
+                self._scheduled = False
+        try:
+            for item in batch:
+                if self.closed:
+                    return
+                self.delivered += 1
+                try:
+                    self._handler(*item)
+                except Exception as exc:  # a handler bug must not stall the inbox; report it to the loop
+                    self.handler_errors += 1
+                    self._loop.call_exception_handler(
+                        {"message": f"handler of subscription {self.name!r} raised", "exception": exc}
+                    )
+        finally:
+            if more and not self.closed:
+                self._loop.call_soon(self._drain)
+
+    @property
+    def pending(self) -> int:
+        return len(self._items)
+
+
+class Subscription:
+    """One subscriber declared by :class:`Bus`, with its inbox counters.
+
+    ``arrived``: samples Zenoh handed over; ``delivered``: handed to the handler; ``dropped``: lost
+    to the overload policy; ``pending``: waiting for the loop. Once idle,
+    ``arrived == delivered + dropped``.
+    """
+
+    __slots__ = ("_inbox", "_subscriber", "key_expr")
+
+    def __init__(self, key_expr: str, inbox: _Inbox, subscriber: Any) -> None:
+        self.key_expr = key_expr
+        self._inbox = inbox
+        self._subscriber = subscriber
+
+    arrived = property(lambda self: self._inbox.arrived)
+    delivered = property(lambda self: self._inbox.delivered)
+    dropped = property(lambda self: self._inbox.dropped)
+    handler_errors = property(lambda self: self._inbox.handler_errors)
+    pending = property(lambda self: self._inbox.pending)
+
+    def undeclare(self) -> None:
+        """Stop delivering (idempotent). Items still in the inbox are discarded."""
+        self._inbox.closed = True
+        if self._subscriber is not None:
+            self._subscriber.undeclare()
+            self._subscriber = None
+
+    def __repr__(self) -> str:
+        return f"Subscription({self.key_expr!r}, arrived={self.arrived}, delivered={self.delivered}, dropped={self.dropped})"
+
+
+class Bus:
+    """A thin owner of one Zenoh session: publish messages, subscribe into an asyncio loop, liveliness.
+
+    ``with Bus(client_config(port)) as bus:`` opens the session (TransportError if it cannot) and
+    closes it, with everything declared on it, on exit. ``loop``: the event loop handlers run on
+    (default: the running loop at :meth:`subscribe` time). ``inbox_capacity``: default bound of a
+    subscription's inbox; ``batch_max``: items handled per loop callback. ``direct_callbacks``: run
+    the (tiny, non-blocking) sample callbacks on Zenoh's network thread instead of one Python
+    thread per subscriber (zenoh-python's default; ``Callback(indirect=False)`` is marked unstable
+    there). Worth it for processes with many subscribers, e.g. one per spatial cell.
+    """
+
+    def __init__(
+        self,
+        config: zenoh.Config,
+        *,
+        loop: asyncio.AbstractEventLoop | None = None,
+        inbox_capacity: int = DEFAULT_INBOX_CAPACITY,
+        batch_max: int = DEFAULT_BATCH_MAX,
+        direct_callbacks: bool = False,
+    ) -> None:
+        if inbox_capacity < 1 or batch_max < 1:
+            raise ConfigError("inbox_capacity and batch_max must be >= 1", field="inbox_capacity")
+        self._loop = loop
+        self._inbox_capacity = inbox_capacity
+        self._batch_max = batch_max
+        self._direct_callbacks = direct_callbacks
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscriptions: list[Subscription] = []
+        self._tokens: list[zenoh.LivelinessToken] = []
+        self._closed = False
+        self.session = _open(config)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        for subscription in self._subscriptions:
+            subscription.undeclare()
+        for token in self._tokens:
+            token.undeclare()
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._subscriptions.clear()
+        self._tokens.clear()
+        self._publishers.clear()
+        self.session.close()
+
+    # ---- publishing ----------------------------------------------------------------------------------------
+    def publisher(
+        self,
+        key: str,
+        *,
+        priority: zenoh.Priority | None = None,
+        congestion_control: zenoh.CongestionControl | None = None,
+        express: bool | None = None,
+    ) -> zenoh.Publisher:
+        """The publisher of ``key``, declared on first use (options apply only then)."""
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            try:
+                publisher = self.session.declare_publisher(
+                    key, priority=priority, congestion_control=congestion_control, express=express
+                )
+            except zenoh.ZError as exc:
+                raise TransportError(str(exc), f"declare_publisher({key!r})") from exc
+            self._publishers[key] = publisher
+        return publisher
+
+    def publish(self, key: str, message: Message) -> None:
+        """Encode ``message`` (msgpack) and put it on ``key``."""
+        self.put(key, ENCODER.encode(message))
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Put raw bytes on ``key`` (through its cached publisher)."""
+        try:
+            self.publisher(key).put(payload)
+        except zenoh.ZError as exc:
+            raise TransportError(str(exc), f"put({key!r})") from exc
+
+    def matching(self, key: str) -> bool:
+        """Whether some subscriber matches the publisher of ``key`` right now."""
+        status = self.publisher(key).matching_status
+        # zenoh 1.10 returns a MatchingStatus (its .pyi says bool): accept either.
+        return bool(getattr(status, "matching", status))
+
+    # ---- subscribing ---------------------------------------------------------------------------------------
+    def subscribe(
+        self,
+        key_expr: str,
+        handler: Callable[[str, bytes], object],
+        *,
+        capacity: int | None = None,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> Subscription:
+        """Call ``handler(key, payload)`` on the event loop for every sample matching ``key_expr``.
+
+        ``capacity``: inbox bound (the oldest item is dropped beyond it), by default the Bus's
+        ``inbox_capacity``. Delete samples are ignored.
+        """
+        inbox = self._inbox(key_expr, handler, self._inbox_capacity if capacity is None else capacity, loop)
+        push = inbox.push
+        delete = zenoh.SampleKind.DELETE
+
+        def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread
+            if sample.kind != delete:
+                push((str(sample.key_expr), sample.payload.to_bytes()))
+
+        session = self.session
+        return self._declare(key_expr, inbox, lambda cb: session.declare_subscriber(key_expr, cb), on_sample)
+
+    def declare_token(self, key: str) -> zenoh.LivelinessToken:
+        """Declare a liveliness token on ``key``; it lives until undeclared or the session ends."""
+        try:
+            token = self.session.liveliness().declare_token(key)
+        except zenoh.ZError as exc:
+            raise TransportError(str(exc), f"declare_token({key!r})") from exc
+        self._tokens.append(token)
+        return token
+
+    def subscribe_liveliness(
+        self,
+        key_expr: str,
+        handler: Callable[[str, bool], object],
+        *,
+        history: bool = True,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> Subscription:
+        """Call ``handler(key, alive)`` on the event loop when a token matching ``key_expr`` appears
+        (True) or disappears (False: undeclared, session closed, or its process died). ``history``:
+        also report tokens already alive. Unbounded: presence events are never dropped."""
+        inbox = self._inbox(key_expr, handler, None, loop)
+        push = inbox.push
+        put = zenoh.SampleKind.PUT
+
+        def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread
+            push((str(sample.key_expr), sample.kind == put))
+
+        liveliness = self.session.liveliness()
+
+        def declare(callback: Any) -> Any:
+            return liveliness.declare_subscriber(key_expr, callback, history=history)
+
+        return self._declare(key_expr, inbox, declare, on_sample)
+
+    def _inbox(
+        self,
+        key_expr: str,
+        handler: Callable[..., object],
+        capacity: int | None,
+        loop: asyncio.AbstractEventLoop | None,
+    ) -> _Inbox:
+        if self._closed:
+            raise TransportError("the bus is closed", f"subscribe({key_expr!r})")
+        if capacity is not None and capacity < 1:
+            raise ConfigError(f"inbox capacity {capacity!r} must be >= 1 or None", field="capacity")
+        loop = loop or self._loop or asyncio.get_running_loop()
+        return _Inbox(key_expr, loop, handler, capacity, self._batch_max)
+
+    def _declare(
+        self,
+        key_expr: str,
+        inbox: _Inbox,
+        declare: Callable[[Any], Any],
+        on_sample: Callable[[zenoh.Sample], None],
+    ) -> Subscription:
+        callback: Any = on_sample
+        if self._direct_callbacks:
+            callback = zenoh.handlers.Callback(on_sample, indirect=False)
+        try:
+            subscriber = declare(callback)
+        except zenoh.ZError as exc:
+            raise TransportError(str(exc), f"declare_subscriber({key_expr!r})") from exc
+        subscription = Subscription(key_expr, inbox, subscriber)
+        self._subscriptions.append(subscription)
+        return subscription

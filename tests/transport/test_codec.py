@@ -1,0 +1,328 @@
+"""Decode + validate: every reject reason from a real crafted payload, counted; sequence rules; cost."""
+
+from __future__ import annotations
+
+import math
+import timeit
+
+import msgspec
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from transport_helpers import agent_state
+
+from swarm.errors import MessageError
+from swarm.transport import codec
+from swarm.transport.codec import RejectCounter, SequenceTracker, Validator
+from swarm.transport.keys import Kind, SwarmKeys
+from swarm.transport.messages import (
+    AgentState,
+    Command,
+    ReferenceState,
+    Relative,
+    Reshape,
+    Sensing,
+    Status,
+)
+
+KEYS = SwarmKeys("demo")
+
+
+def reject_reason(payload: bytes, expected: type = AgentState, key_sender: int | None = 3, **kw: object) -> str:
+    """Decode ``payload``; it must be rejected and counted exactly once under the returned reason."""
+    counter = RejectCounter()
+    with pytest.raises(MessageError) as info:
+        codec.decode(payload, expected, key_sender, counter=counter, **kw)
+    assert counter == {info.value.reason: 1}
+    assert str(info.value).startswith(info.value.reason)
+    return info.value.reason
+
+
+def reference_state(**changes: object) -> ReferenceState:
+    fields: dict[str, object] = {
+        "seq": 1,
+        "t_s": 0.5,
+        "step": 10,
+        "r0": (1.0, 2.0),
+        "psi0": 0.1,
+        "v0": 1.0,
+        "v0_dot": 0.0,
+        "omega0": 0.05,
+        "omega0_dot": 0.0,
+        "c0": (1.0, 0.0),
+        "c0_dot": (0.0, 0.05),
+        "c0_ddot": (-0.0025, 0.0),
+        "G0": (1.0, 0.0, 0.0, 1.0),
+        "G0_dot": (0.0,) * 4,
+        "G0_ddot": (0.0,) * 4,
+        "varpi0": 0.0,
+    }
+    fields.update(changes)
+    return ReferenceState(**fields)
+
+
+# ---- decode --------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\xc1",  # a msgpack opcode that is never used
+        b"\x93\x01",  # truncated array
+        b"hello world",
+        b"\xff" * 40,
+        b"\x00" * (codec.MAX_PAYLOAD_BYTES + 1),
+    ],
+)
+def test_garbage_bytes_are_decode_errors(payload: bytes) -> None:
+    assert reject_reason(payload) == "decode"
+
+
+@settings(max_examples=500)
+@given(payload=st.binary(max_size=400))
+def test_random_bytes_only_ever_raise_message_error(payload: bytes) -> None:
+    try:
+        codec.decode(payload, AgentState, 3)
+    except MessageError as error:
+        assert error.reason in codec.REASONS
+
+
+@pytest.mark.parametrize(
+    "document",
+    [
+        [1, 2, 3],
+        ["state", 1],  # a state missing nearly everything
+        ["nonesuch", 1, 2],  # unknown tag
+        {"type": "state", "v": 1},  # a map where the state is an array
+        {"hello": "world"},
+        ["state", 1, 3, 0, 0.0, "walking"] + [0.0] * 20,  # mode not in the Literal
+        ["state", "one", 3],
+    ],
+)
+def test_wrong_schema_is_a_decode_error(document: object) -> None:
+    assert reject_reason(msgspec.msgpack.encode(document)) == "decode"
+
+
+def test_wrong_vector_length_is_a_decode_error() -> None:
+    raw = msgspec.msgpack.decode(codec.encode(agent_state()))
+    g_index = AgentState.__struct_fields__.index("G_hat") + 1  # + 1 for the tag
+    raw[g_index] = [1.0, 0.0, 0.0]
+    assert reject_reason(msgspec.msgpack.encode(raw)) == "decode"
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize(
+    "changes",
+    [
+        lambda x: {"v_hat": x},
+        lambda x: {"t_s": x},
+        lambda x: {"G_hat_ddot": (0.0, 0.0, x, 0.0)},
+        lambda x: {"z_hat": (x, 1.0)},
+        lambda x: {"flows": ((2, 0.1), (4, x))},
+    ],
+    ids=["scalar", "time", "matrix", "vector", "flows"],
+)
+def test_non_finite_anywhere_in_agent_state(bad: float, changes) -> None:
+    assert reject_reason(codec.encode(agent_state(**changes(bad)))) == "non_finite"
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_in_nested_structs_and_map_messages(bad: float) -> None:
+    sensing = Sensing(
+        agent=3,
+        seq=0,
+        t_s=0.0,
+        step=0,
+        psi=0.0,
+        v_meas=0.0,
+        omega_meas=0.0,
+        neighbours=(Relative(id=2, r_rel=(1.0, bad), O_rel=0.0, range_m=1.0),),
+    )
+    assert reject_reason(codec.encode(sensing), Sensing) == "non_finite"
+    reference = Relative(id=0, r_rel=(1.0, 0.0), O_rel=bad, range_m=1.0)
+    sensing = msgspec.structs.replace(sensing, neighbours=(), reference=reference)
+    assert reject_reason(codec.encode(sensing), Sensing) == "non_finite"
+    reshape = Reshape(seq=1, t_s=0.0, G_target=(1.0, 0.0, 0.0, 1.0), over_s=bad, issued_by="op")
+    assert reject_reason(codec.encode(reshape), Reshape, None) == "non_finite"
+
+
+@pytest.mark.parametrize(
+    ("expected", "message"),
+    [
+        (AgentState, agent_state(z_hat=(2e6, 0.0))),  # a position beyond 1e6 m
+        (AgentState, agent_state(v_hat=-1.5e3)),  # a speed beyond 1e3 m/s
+        (AgentState, agent_state(psi_hat=2e6)),  # an angle beyond 1e6 rad
+        (AgentState, agent_state(G_hat=(1.0, 2e4, 0.0, 1.0))),  # a matrix entry beyond 1e4
+        (AgentState, agent_state(d_star=-1.0)),  # a negative distance
+        (AgentState, agent_state(t_s=-5.0)),  # a negative clock
+        (AgentState, agent_state(seq=-1)),  # a negative sequence number
+        (AgentState, agent_state(sender=200_000)),  # an id beyond 100000
+        (AgentState, agent_state(step=-2)),
+        (AgentState, agent_state(flows=((2, 5e4),))),
+        (Reshape, Reshape(seq=1, t_s=0.0, G_target=(1.0, 0.0, 0.0, 1.0), over_s=0.0, issued_by="op")),
+        (ReferenceState, reference_state(r0=(0.0, -3e6))),
+        (ReferenceState, reference_state(omega0_dot=1e5)),
+    ],
+)
+def test_absurd_magnitudes(expected: type, message: msgspec.Struct) -> None:
+    key_sender = None if expected in (Reshape, ReferenceState) else 3
+    assert reject_reason(codec.encode(message), expected, key_sender) == "magnitude"
+
+
+def test_too_many_neighbours_is_a_decode_error() -> None:
+    many = tuple(Relative(id=1, r_rel=(1.0, 0.0), O_rel=0.0, range_m=1.0) for _ in range(1025))
+    sensing = Sensing(agent=3, seq=0, t_s=0.0, step=0, psi=0.0, v_meas=0.0, omega_meas=0.0, neighbours=many)
+    assert reject_reason(codec.encode(sensing), Sensing) == "decode"
+
+
+# ---- key agreement -------------------------------------------------------------------------------
+def test_valid_message_of_the_wrong_type_for_the_key() -> None:
+    command = Command(agent=3, seq=0, t_s=0.0, step=0, v_m_s=0.1, omega_rad_s=0.0)
+    assert reject_reason(codec.encode(command), AgentState) == "type"
+    assert reject_reason(codec.encode(agent_state()), Command) == "type"
+    status = Status(who="agent/3", seq=0, t_s=0.0, state="running")
+    assert reject_reason(codec.encode(status), AgentState) == "type"
+
+
+def test_sender_disagreeing_with_the_key() -> None:
+    assert reject_reason(codec.encode(agent_state(sender=4)), AgentState, 3) == "sender"
+    command = Command(agent=5, seq=0, t_s=0.0, step=0, v_m_s=0.1, omega_rad_s=0.0)
+    assert reject_reason(codec.encode(command), Command, 3) == "sender"
+    status = Status(who="agent/4", seq=0, t_s=0.0, state="running")
+    assert reject_reason(codec.encode(status), Status, 3) == "sender"
+    assert codec.decode(codec.encode(msgspec.structs.replace(status, who="agent/3")), Status, 3).who == "agent/3"
+
+
+def test_stale_is_optional_and_uses_the_senders_clock() -> None:
+    payload = codec.encode(agent_state(t_s=10.0))
+    assert codec.decode(payload, AgentState, 3, now_s=100.0).t_s == 10.0  # no max_age_s: no check
+    assert codec.decode(payload, AgentState, 3, now_s=10.4, max_age_s=0.5).t_s == 10.0
+    assert reject_reason(payload, now_s=10.6, max_age_s=0.5) == "stale"
+
+
+# ---- sequence numbers ----------------------------------------------------------------------------
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_replayed_and_out_of_order_seq_are_rejected() -> None:
+    tracker = SequenceTracker()
+    counter = RejectCounter()
+    for seq in (0, 1, 5):
+        codec.decode(codec.encode(agent_state(seq=seq)), AgentState, 3, tracker=tracker, counter=counter)
+    for seq, what in ((5, "replayed"), (4, "out of order"), (0, "out of order")):
+        with pytest.raises(MessageError, match=what) as info:
+            codec.decode(codec.encode(agent_state(seq=seq)), AgentState, 3, tracker=tracker, counter=counter)
+        assert info.value.reason == "seq"
+    assert counter == {"seq": 3}
+    assert tracker.last(3) == 5
+    # Another sender has its own sequence.
+    codec.decode(codec.encode(agent_state(sender=4, seq=0)), AgentState, 4, tracker=tracker)
+
+
+def test_a_rejected_message_does_not_advance_the_tracker() -> None:
+    tracker = SequenceTracker()
+    codec.decode(codec.encode(agent_state(seq=1)), AgentState, 3, tracker=tracker)
+    with pytest.raises(MessageError, match="sender"):
+        codec.decode(codec.encode(agent_state(sender=4, seq=100)), AgentState, 3, tracker=tracker)
+    assert tracker.last(3) == 1 and tracker.last(4) is None
+
+
+def test_restart_after_liveliness_reappeared() -> None:
+    clock = FakeClock()
+    tracker = SequenceTracker(restart_below=16, silence_s=2.0, clock=clock)
+    for seq in range(100, 110):
+        tracker.check(3, seq)
+    with pytest.raises(MessageError):
+        tracker.check(3, 0)  # no token event, no silence: a replay of an old message
+    tracker.note_restart(3)
+    tracker.check(3, 110)  # a late message of the old incarnation is still accepted as newer
+    tracker.check(3, 0)  # the new incarnation counting from 0
+    assert tracker.restarts == 1 and tracker.last(3) == 0
+    tracker.check(3, 1)
+    with pytest.raises(MessageError):
+        tracker.check(3, 0)  # the restart rule is spent
+
+
+def test_restart_after_long_silence() -> None:
+    clock = FakeClock()
+    tracker = SequenceTracker(restart_below=16, silence_s=2.0, clock=clock)
+    tracker.check(7, 5000)
+    clock.now += 1.0
+    with pytest.raises(MessageError):
+        tracker.check(7, 3)
+    clock.now += 1.5  # 2.5 s since the last accepted message
+    tracker.check(7, 3)
+    assert tracker.restarts == 1
+    tracker.check(7, 6000)
+    clock.now += 10.0
+    with pytest.raises(MessageError):
+        tracker.check(7, 16)  # silence alone does not excuse a seq that is not 0-ish
+
+
+def test_note_restart_of_an_unknown_sender_is_harmless() -> None:
+    tracker = SequenceTracker()
+    tracker.note_restart(9)
+    tracker.check(9, 42)
+    tracker.forget(9)
+    tracker.check(9, 1)
+
+
+# ---- Validator -----------------------------------------------------------------------------------
+def test_validator_checks_key_type_sender_and_seq() -> None:
+    validator = Validator(KEYS)
+    parsed, message = validator(KEYS.state(3), codec.encode(agent_state(seq=1)))
+    assert parsed.kind is Kind.STATE and message.seq == 1
+    parsed, message = validator(KEYS.cell_state(3, (1, -1)), codec.encode(agent_state(seq=2)))
+    assert parsed.cell == (1, -1) and message.seq == 2
+    cases = [
+        (KEYS.state(3), codec.encode(agent_state(seq=2)), "seq"),
+        (KEYS.state(4), codec.encode(agent_state(seq=3)), "sender"),
+        (KEYS.cmd(3), codec.encode(agent_state(seq=3)), "type"),
+        ("swarm/demo/agent/3/odometry", codec.encode(agent_state(seq=3)), "key"),
+        (KEYS.alive(3), codec.encode(agent_state(seq=3)), "key"),
+        (KEYS.proc_status("world"), codec.encode(Status(who="launcher", seq=0, t_s=0, state="up")), "sender"),
+        (KEYS.state(3), b"\x00junk", "decode"),
+    ]
+    for key, payload, reason in cases:
+        with pytest.raises(MessageError) as info:
+            validator(key, payload)
+        assert info.value.reason == reason, key
+    assert validator.counter == {"seq": 1, "sender": 2, "type": 1, "key": 2, "decode": 1}
+    assert validator.counter.as_status_counters()["reject_key"] == 2
+    parsed, message = validator(KEYS.proc_status("world"), codec.encode(Status(who="world", seq=0, t_s=0, state="up")))
+    assert parsed.name == "world"
+
+
+def test_validator_liveliness_arms_the_restart_rule() -> None:
+    validator = Validator(KEYS)
+    validator(KEYS.state(3), codec.encode(agent_state(seq=500)))
+    validator(KEYS.status(3), codec.encode(Status(who="agent/3", seq=40, t_s=0.0, state="running")))
+    with pytest.raises(MessageError, match="seq"):
+        validator(KEYS.state(3), codec.encode(agent_state(seq=0)))
+    validator.note_alive(KEYS.alive(3), alive=False)  # gone: nothing to do yet
+    validator.note_alive(KEYS.alive(3), alive=True)  # back: it may count from 0 again
+    validator(KEYS.state(3), codec.encode(agent_state(seq=0)))
+    validator(KEYS.status(3), codec.encode(Status(who="agent/3", seq=0, t_s=0.0, state="starting")))
+
+
+# ---- cost ----------------------------------------------------------------------------------------
+def test_decode_and_validate_cost_a_few_microseconds() -> None:
+    """Recorded in docs/protocol.md; the bound here is loose so that a busy machine does not fail it."""
+    message = agent_state(flows=((2, 0.1), (4, 0.2), (5, 0.3)))
+    payload = codec.encode(message)
+    tracker = SequenceTracker()
+    n = 20_000
+
+    def decode_checked() -> None:
+        tracker.forget(3)
+        codec.decode(payload, AgentState, 3, tracker=tracker)
+
+    encode_us = min(timeit.repeat(lambda: codec.encode(message), number=n, repeat=3)) / n * 1e6
+    decode_us = min(timeit.repeat(decode_checked, number=n, repeat=3)) / n * 1e6
+    print(f"\nAgentState ({len(payload)} B): encode {encode_us:.2f} µs, decode+validate+seq {decode_us:.2f} µs")
+    assert encode_us < 10.0
+    assert decode_us < 20.0

@@ -1,0 +1,179 @@
+"""Message schemas: random valid messages round-trip; every float is bounded; schema evolution."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from msgspec import inspect as mi
+from transport_helpers import agent_state
+
+from swarm.errors import MessageError
+from swarm.transport import codec
+from swarm.transport.messages import (
+    ALL_MESSAGES,
+    ARRAY_MESSAGES,
+    MAP_MESSAGES,
+    AgentState,
+    Command,
+    Relative,
+    Reshape,
+    Sensing,
+    Status,
+)
+
+
+def strategy_for(info: mi.Type) -> st.SearchStrategy:
+    """Values valid for a msgspec type, derived from its constraints (so the tests follow the schema)."""
+    match info:
+        case mi.Metadata():
+            return strategy_for(info.type)
+        case mi.FloatType():
+            lo = info.ge if info.ge is not None else info.gt
+            hi = info.le if info.le is not None else info.lt
+            return st.floats(
+                lo,
+                hi,
+                allow_nan=False,
+                allow_infinity=False,
+                exclude_min=info.gt is not None,
+                exclude_max=info.lt is not None,
+            )
+        case mi.BoolType():
+            return st.booleans()
+        case mi.IntType():
+            return st.integers(info.ge, info.le)
+        case mi.StrType():
+            return st.text(max_size=min(info.max_length or 64, 16))
+        case mi.LiteralType():
+            return st.sampled_from(info.values)
+        case mi.NoneType():
+            return st.none()
+        case mi.TupleType():
+            return st.tuples(*map(strategy_for, info.item_types))
+        case mi.VarTupleType():
+            return st.lists(strategy_for(info.item_type), max_size=min(info.max_length or 8, 8)).map(tuple)
+        case mi.DictType():
+            return st.dictionaries(strategy_for(info.key_type), strategy_for(info.value_type), max_size=4)
+        case mi.UnionType():
+            return st.one_of(*map(strategy_for, info.types))
+        case mi.StructType():
+            return st.builds(info.cls, **{f.name: strategy_for(f.type) for f in info.fields})
+    raise TypeError(f"no strategy for {info!r}")
+
+
+any_message = st.one_of(*(strategy_for(mi.type_info(t)) for t in ALL_MESSAGES))
+
+
+@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
+@given(message=any_message)
+def test_random_valid_messages_round_trip(message: msgspec.Struct) -> None:
+    payload = codec.encode(message)
+    assert codec.decode_any(payload) == message
+    decoded = codec.decode(payload, type(message), None)
+    assert decoded == message and type(decoded) is type(message)
+
+
+@settings(max_examples=100)
+@given(message=strategy_for(mi.type_info(AgentState)))
+def test_agent_state_round_trips_with_its_key_sender(message: AgentState) -> None:
+    assert codec.decode(codec.encode(message), AgentState, message.sender) == message
+
+
+def _float_types(info: mi.Type, path: str) -> list[tuple[str, mi.FloatType]]:
+    match info:
+        case mi.Metadata():
+            return _float_types(info.type, path)
+        case mi.FloatType():
+            return [(path, info)]
+        case mi.TupleType():
+            return [x for i, t in enumerate(info.item_types) for x in _float_types(t, f"{path}[{i}]")]
+        case mi.VarTupleType() | mi.ListType():
+            return _float_types(info.item_type, f"{path}[]")
+        case mi.DictType():
+            return _float_types(info.value_type, f"{path}{{}}")
+        case mi.UnionType():
+            return [x for t in info.types for x in _float_types(t, path)]
+        case mi.StructType():
+            return [x for f in info.fields for x in _float_types(f.type, f"{path}.{f.name}")]
+    return []
+
+
+@pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
+def test_every_float_is_bounded_on_both_sides(cls: type) -> None:
+    """msgspec's bounds reject NaN and ±inf, so a float without both bounds would let them through."""
+    floats = _float_types(mi.type_info(cls), cls.__name__)
+    assert floats
+    for path, info in floats:
+        low = info.ge if info.ge is not None else info.gt
+        high = info.le if info.le is not None else info.lt
+        assert low is not None and high is not None, f"{path} is unbounded"
+        assert math.isfinite(low) and math.isfinite(high), path
+
+
+@pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
+def test_version_comes_first_and_defaults_to_1(cls: type) -> None:
+    first = mi.type_info(cls).fields[0]
+    assert first.name == "v" and first.default == 1
+
+
+def test_tags_are_unique_across_both_encodings() -> None:
+    tags = [mi.type_info(cls).tag for cls in ALL_MESSAGES]
+    assert len(set(tags)) == len(tags)
+    assert all(mi.type_info(cls).tag_field == "type" for cls in ALL_MESSAGES)
+    assert all(mi.type_info(cls).array_like for cls in ARRAY_MESSAGES)
+    assert not any(mi.type_info(cls).array_like for cls in MAP_MESSAGES)
+
+
+def test_array_messages_encode_as_arrays_with_the_tag_first() -> None:
+    raw = msgspec.msgpack.decode(codec.encode(agent_state()))
+    assert isinstance(raw, list) and raw[:3] == ["state", 1, 3]
+    raw = msgspec.msgpack.decode(codec.encode(Status(who="world", seq=1, t_s=2.0, state="running")))
+    assert raw["type"] == "status" and raw["v"] == 1
+
+
+def test_a_newer_senders_appended_fields_are_ignored() -> None:
+    """Forward compatibility: v2 of AgentState appends fields; a v1 receiver still decodes it."""
+    raw = msgspec.msgpack.decode(codec.encode(agent_state()))
+    raw[1] = 2
+    raw += [1.5, "new-field"]
+    message = codec.decode(msgspec.msgpack.encode(raw), AgentState, 3)
+    assert message.v == 2 and message.sender == 3
+
+
+def test_an_older_senders_missing_trailing_fields_take_defaults() -> None:
+    """Backward compatibility: fields with defaults at the end may be absent."""
+    raw = msgspec.msgpack.decode(codec.encode(Command(agent=2, seq=1, t_s=0.5, step=3, v_m_s=0.4, omega_rad_s=0.1)))
+    message = codec.decode(msgspec.msgpack.encode(raw[:-2]), Command, 2)
+    assert message.holding is False and message.reason == ""
+    raw = msgspec.msgpack.decode(codec.encode(agent_state()))
+    assert codec.decode(msgspec.msgpack.encode(raw[:-2]), AgentState, 3).flows == ()
+
+
+def test_reshape_refuses_fields_it_does_not_know() -> None:
+    reshape = Reshape(seq=1, t_s=3.0, G_target=(2.0, 0.0, 0.0, 1.0), over_s=5.0, issued_by="console")
+    raw = msgspec.msgpack.decode(codec.encode(reshape))
+    assert codec.decode(msgspec.msgpack.encode(raw), Reshape, None) == reshape
+    raw["shear_rate"] = 0.1
+    with pytest.raises(MessageError) as info:
+        codec.decode(msgspec.msgpack.encode(raw), Reshape, None)
+    assert info.value.reason == "decode"
+
+
+def test_sensing_with_reference_round_trips() -> None:
+    sensing = Sensing(
+        agent=4,
+        seq=9,
+        t_s=1.25,
+        step=25,
+        psi=0.3,
+        v_meas=0.5,
+        omega_meas=-0.1,
+        neighbours=(Relative(id=2, r_rel=(1.0, -2.0), O_rel=0.4, range_m=math.hypot(1.0, 2.0)),),
+        reference=Relative(id=0, r_rel=(5.0, 0.0), O_rel=-0.2, range_m=5.0),
+        dt_s=0.05,
+    )
+    assert codec.decode(codec.encode(sensing), Sensing, 4) == sensing
