@@ -203,7 +203,7 @@ def derive_intervals(
         W_lo, W_hi = float(W_override[0]), float(W_override[1])
         if not W_lo < W_hi:
             raise AssumptionError(f"W must be an interval lo < hi, got [{W_lo}, {W_hi}]", f"{where}.W_rad_s")
-        if F_min < W_lo or F_max > W_hi:
+        if F_min < W_lo or F_max > W_hi or min_speed < VANISHING_SPEED_M_S:
             warnings.append(
                 f"practical W = [{W_lo:.3g}, {W_hi:.3g}] rad/s is narrower than the ω̌* range [{F_min:.3g}, {F_max:.3g}] rad/s "
                 f"of {label} (min desired speed {min_speed:.3g} m/s, agent {agent}, t = {t_min:.1f} s): "

@@ -36,15 +36,15 @@ def rotating_error(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Distance to the best-fitting rotating target: min over θ of max_k |r0 + d*_k G0 u(θ + φ^r_k) − r_k|.
 
-    A grid of ``grid`` phases followed by two refinements around the best one (the objective is
-    Lipschitz in θ with constant max d*_k σ(G0), so the refined minimum is within 1e-6 m of exact
-    for the thesis's patterns). Returns (error (...), best θ (...)).
+    A grid of ``grid`` phases followed by four refinements around the best one, each 20 times finer
+    (the objective is Lipschitz in θ with constant max d*_k σ(G0), so the refined minimum is within
+    about 1e-6 m of exact for the thesis's patterns). Returns (error (...), best θ (...)).
     """
     theta = np.linspace(0.0, 2.0 * np.pi, grid, endpoint=False)
     lead = r.shape[:-2]
     theta = np.broadcast_to(theta, (*lead, grid))
     step = 2.0 * np.pi / grid
-    for _ in range(3):
+    for _ in range(5):
         tgt = rotating_targets(r0, G0, theta, d_star, phi_r)
         err = np.sqrt(((tgt - r[..., None, :, :]) ** 2).sum(-1)).max(-1)
         best = np.take_along_axis(theta, err.argmin(-1)[..., None], -1)

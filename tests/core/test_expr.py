@@ -213,9 +213,7 @@ def _rk4_heading(rate, psi_init: float, t_end: float, dt: float) -> tuple[np.nda
     return ts, psi
 
 
-@pytest.mark.parametrize(
-    "rate_text", [OMEGA0, "0.015 + 0.3*cos(psi0) - t/4000"], ids=["omega0(t)", "rate(t,psi0)"]
-)
+@pytest.mark.parametrize("rate_text", [OMEGA0, "0.015 + 0.3*cos(psi0) - t/4000"], ids=["omega0(t)", "rate(t,psi0)"])
 def test_sim1_psi0_dependent_entry_along_integrated_heading(rate_text):
     rate = parse(rate_text, V)
     s = Signal.from_text(G0_ENTRY, V, rates={"psi0": rate}, field="$.reference.G0[0][0]")
@@ -502,9 +500,7 @@ def test_evaluate_broadcasts():
     assert out.shape == (3, 1)
 
 
-@pytest.mark.parametrize(
-    "text", [V0, OMEGA0, G0_ENTRY, "abs(t - 0.3)*sign(psi0) + tan(t)**3 / sqrt(2 + t**2)"]
-)
+@pytest.mark.parametrize("text", [V0, OMEGA0, G0_ENTRY, "abs(t - 0.3)*sign(psi0) + tan(t)**3 / sqrt(2 + t**2)"])
 def test_compile_agrees_with_evaluate_for_every_input_kind(text):
     e = parse(text, V)
     rates = {"psi0": parse(OMEGA0, V)}

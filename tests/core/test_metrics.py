@@ -1,0 +1,49 @@
+"""Evaluation metrics: tracking error (3.5), best-fit rotating error (4.2), counter-clockwise order."""
+
+import numpy as np
+import pytest
+
+from swarm.core import metrics
+
+
+def pentagon(r0, theta, d=5.0, G=None, order=(0, 1, 2, 3, 4)):
+    G = np.eye(2) if G is None else G
+    phi = np.array(order) * 2 * np.pi / 5
+    return r0 + d * (G @ np.stack((np.cos(theta + phi), np.sin(theta + phi)))).T, phi
+
+
+def test_tracking_error_is_zero_on_target_and_the_distance_otherwise():
+    d, phi = np.array([5.6, 4.1]), np.array([0.0, 1.0])
+    r0, G, psi_c = np.array([1.0, 2.0]), np.diag([1.2, 0.8]), np.array(0.4)
+    target = r0 + d[:, None] * (G @ np.stack((np.cos(psi_c + phi), np.sin(psi_c + phi)))).T
+    assert metrics.tracking_error(target, r0, G, psi_c, d, phi) == pytest.approx(0.0, abs=1e-12)
+    moved = target + np.array([[0.0, 0.0], [0.3, 0.4]])
+    assert metrics.tracking_error(moved, r0, G, psi_c, d, phi) == pytest.approx(0.5)
+
+
+def test_rotating_error_finds_the_common_phase():
+    r0 = np.array([3.0, -1.0])
+    r, phi = pentagon(r0, 1.234, G=np.array([[1.2, 0.3], [0.0, 0.9]]))
+    err, theta = metrics.rotating_error(r, r0, np.array([[1.2, 0.3], [0.0, 0.9]]), np.full(5, 5.0), phi)
+    assert err == pytest.approx(0.0, abs=1e-5)
+    assert np.mod(theta - 1.234 + np.pi, 2 * np.pi) - np.pi == pytest.approx(0.0, abs=1e-5)
+
+
+def test_order_detects_the_figure_4_3_arrangement():
+    r0 = np.zeros(2)
+    good, phi = pentagon(r0, 0.5)
+    assert metrics.ccw_order(good, r0, np.eye(2)) == [1, 2, 3, 4, 5] == metrics.desired_order(phi)
+    # positions of 1-4-2-5-3: agent k at angle θ_k with θ = 0, 4π/5, 8π/5, 2π/5, 6π/5
+    th = np.array([0, 4, 8, 2, 6]) * np.pi / 5
+    bad = 5 * np.stack((np.cos(th), np.sin(th)), -1)
+    assert metrics.ccw_order(bad, r0, np.eye(2)) == [1, 4, 2, 5, 3]
+    err, _ = metrics.rotating_error(bad, r0, np.eye(2), np.full(5, 5.0), phi)
+    assert err > 3.0
+
+
+def test_settle_time():
+    t = np.arange(10.0)
+    e = np.array([5, 3, 0.4, 0.2, 0.6, 0.3, 0.05, 0.04, 0.03, 0.02])
+    assert metrics.settle_time(t, e, 0.5) == 5.0
+    assert metrics.settle_time(t, e, 0.1) == 6.0
+    assert metrics.settle_time(t, e, 0.01) is None
