@@ -146,7 +146,7 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
     return Update(deriv, v, omega, c_used, z_used, z_dot, flows_out, holding, clamped, v_check, omega_check, zeta)
 
 
-def finish_step(p: LawParams, s: EstimatorState, w_reset_draw: np.ndarray) -> EstimatorState:
+def finish_step(p: LawParams, s: EstimatorState, w_reset_draw: np.ndarray | None) -> EstimatorState:
     """After integrating: the weight reset of sec. 4.4.2 (rotating with flow exchange), else unchanged."""
     if p.mode == "rotating" and p.flow_exchange:
         return s._replace(w=order.reset_weights(s.w, p.w_lower, p.w_upper, w_reset_draw))

@@ -148,6 +148,8 @@ class Simulator:
         return np.stack([order.split_fractions(int(sd), self.agent_ids[i], step, nbr[i]) for i, sd in enumerate(self.seeds)])
 
     def _reset(self, step):
+        if self.p.mode != "rotating" or not self.p.flow_exchange:
+            return None
         return np.stack([order.reset_draw(int(sd), self.agent_ids[i], step) for i, sd in enumerate(self.seeds)])
 
     def _graph(self, t, r, step):
