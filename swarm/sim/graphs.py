@@ -97,9 +97,10 @@ class SwitchingGraphs:
 
 class RangeGraph:
     """Neighbours by range with hysteresis: j joins N_k within ``r_in_m`` and leaves beyond ``r_out_m``
-    (Lemma 3.5 needs a dwell time between switches; hysteresis provides it). At most ``max_neighbours``
-    nearest are kept. Links are symmetric (a distance is the same both ways), as chapter 4 assumes.
-    Pinned agents always have the reference slot."""
+    (Lemma 3.5 needs a dwell time between switches; hysteresis provides it). Of the eligible ones the
+    ``max_neighbours`` nearest are kept, and hysteresis applies to the links kept. Without truncation
+    links are symmetric (a distance is the same both ways), as chapter 4 assumes; truncation can break
+    that in dense crowds. Pinned agents always have the reference slot."""
 
     def __init__(self, n_agents: int, r_in_m: float, r_out_m: float, max_neighbours: int, pinned: list[int]) -> None:
         self.n = n_agents
@@ -108,7 +109,9 @@ class RangeGraph:
         self.m = max(1, min(max_neighbours, n_agents - 1))
         self.pinned = np.zeros(n_agents, dtype=bool)
         self.pinned[np.asarray(pinned, dtype=int) - 1] = True
-        self._prev: np.ndarray | None = None  # (S, N, N) bool adjacency
+        self.dense_limit = 256  # above this many agents a k-d tree replaces the N×N distance matrix
+        self._prev: np.ndarray | None = None  # (S, N, N) bool adjacency (small swarms)
+        self._prev_idx: tuple[np.ndarray, np.ndarray] | None = None  # (S, N, m) indices and validity (large swarms)
 
     @property
     def max_slots(self) -> int:
@@ -117,7 +120,7 @@ class RangeGraph:
     def update(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Neighbour arrays for agent positions ``r`` (S, N, 2), world frame, m."""
         S, N, _ = r.shape
-        if N > 256:
+        if self.dense_limit < N:
             return self._update_tree(r)
         diff = r[:, None, :, :] - r[:, :, None, :]
         dist = np.sqrt((diff**2).sum(-1))
@@ -125,37 +128,39 @@ class RangeGraph:
         adj = dist < self.r_in
         if self._prev is not None:
             adj |= self._prev & (dist < self.r_out)
-        self._prev = adj
-        # keep the m nearest of the adjacent ones
+        # keep the m nearest of the eligible ones; hysteresis applies to the links kept
         d_adj = np.where(adj, dist, np.inf)
-        order = np.argsort(d_adj, axis=-1)[..., : self.m]
-        d_sel = np.take_along_axis(d_adj, order, -1)
-        valid = np.isfinite(d_sel)
+        order = np.argsort(d_adj, axis=-1, kind="stable")[..., : self.m]
+        valid = np.isfinite(np.take_along_axis(d_adj, order, -1))
+        kept = np.zeros_like(adj)
+        np.put_along_axis(kept, order, valid, -1)
+        self._prev = kept
         return self._assemble(S, N, order + 1, valid)
 
     def _update_tree(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Large swarms: a k-d tree finds the m nearest within r_out in O(N log N) (no N×N distances)."""
         from scipy.spatial import cKDTree
 
         S, N, _ = r.shape
         idx_all = np.zeros((S, N, self.m), dtype=np.int64)
         valid_all = np.zeros((S, N, self.m), dtype=bool)
-        prev = getattr(self, "_prev_sets", None)
-        new_sets = []
+        prev = self._prev_idx
+        k_query = min(N, 4 * self.m + 1)
         for s in range(S):
-            tree = cKDTree(r[s])
-            d, idx = tree.query(r[s], k=self.m + 1, distance_upper_bound=self.r_out)
+            d, idx = cKDTree(r[s]).query(r[s], k=k_query, distance_upper_bound=self.r_out)
             d, idx = d[:, 1:], idx[:, 1:]
             ok = np.isfinite(d) & (idx < N)
             keep = ok & (d < self.r_in)
             if prev is not None:
-                was = np.zeros_like(keep)
-                for k in range(N):
-                    was[k] = np.isin(idx[k], prev[s][k])
+                was = (idx[:, :, None] == np.where(prev[1][s], prev[0][s], -1)[:, None, :]).any(-1)
                 keep |= ok & was
-            idx_all[s] = np.where(keep, idx, 0)
-            valid_all[s] = keep
-            new_sets.append([idx[k][keep[k]] for k in range(N)])
-        self._prev_sets = new_sets
+            # the m nearest eligible (query results are sorted by distance)
+            rank = np.cumsum(keep, axis=1)
+            keep &= rank <= self.m
+            pos = np.argsort(~keep, axis=1, kind="stable")[:, : self.m]
+            idx_all[s] = np.take_along_axis(np.where(keep, idx, 0), pos, 1)
+            valid_all[s] = np.take_along_axis(keep, pos, 1)
+        self._prev_idx = (idx_all, valid_all)
         return self._assemble(S, N, idx_all + 1, valid_all)
 
     def _assemble(self, S: int, N: int, idx: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
