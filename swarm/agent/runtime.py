@@ -1,0 +1,385 @@
+"""One agent's process: subscriptions, the tick loop (lockstep or real time), publishing.
+
+Per tick (the ``distributed`` branch of :meth:`swarm.sim.simulator.Simulator.run`, for one agent):
+sensing at t_n, the reference row at t_n, each neighbour's row published for t_n (its state at t_n
+with the derivatives of its tick n−1) → :func:`swarm.core.laws.agent_update` → forward Euler by dt →
+:func:`swarm.core.laws.finish_step` with :func:`swarm.core.order.reset_draw` → publish the
+Command (v, ω) and the new AgentState (state at t_{n+1}, this tick's derivatives, flows f_kj).
+
+Zenoh callbacks only queue payloads (:class:`swarm.transport.session.Bus`); decoding, validation
+and every computation run on the event loop. Protocol, deadlines and failure handling:
+``docs/runtime.md``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarm.agent.table import NeighbourTable
+from swarm.core import laws, order
+from swarm.core.state import OwnData, euler_advance
+from swarm.errors import MessageError
+from swarm.proc.common import Lifecycle, Loaded, Samples, row_from_reference, state_message, swarm_name
+from swarm.sim.graphs import RangeGraph
+from swarm.sim.simulator import state_to_local
+from swarm.transport.codec import Validator
+from swarm.transport.keys import Kind, SwarmKeys
+from swarm.transport.messages import Command, ReferenceState, Sensing, Status, agent_who
+from swarm.transport.session import Bus
+
+DT_MAX_FACTOR = 5.0
+"""Real time: a tick integrates at most DT_MAX_FACTOR / rate_hz seconds (a stalled loop must not jump)."""
+
+
+_TRACE = bool(os.environ.get("SWARM_TRACE"))
+
+
+@dataclass
+class AgentOptions:
+    k: int
+    clock: str = "lockstep"
+    rate_hz: float = 20.0
+    deadline_s: float = 2.0
+    stale_s: float = 0.5
+    sensing_timeout_s: float = 0.5
+    status_period_s: float = 1.0
+    epoch: float | None = None
+    name: str | None = None
+
+
+class AgentProcess:
+    """Agent ``k`` of a scenario; :meth:`run` until the lifecycle's stop event."""
+
+    def __init__(self, loaded: Loaded, opts: AgentOptions, bus: Bus, life: Lifecycle) -> None:
+        st = loaded.setup
+        n_agents = st.d_star.shape[0]
+        if not 1 <= opts.k <= n_agents:
+            from swarm.errors import ConfigError
+
+            raise ConfigError(f"agent id {opts.k} is not in 1..{n_agents} of this scenario", "--id")
+        self.k = k = opts.k
+        self.opts = opts
+        self.bus = bus
+        self.life = life
+        self.p = st.params
+        self.dt = st.dt
+        self.seed = int(st.seeds[0]) if st.seeds else int(st.rng_seed)
+        self.keys = SwarmKeys(opts.name or swarm_name(loaded.scenario))
+        self.epoch = opts.epoch if opts.epoch is not None else time.time()
+        i = slice(k - 1, k)
+        world = st.initial.state_world
+        # initial estimates are given in the world frame; the agent starts from them in its own frame
+        local = state_to_local(type(world)(*(x[0] for x in world)), st.initial.O[0])
+        self.state = type(local)(*(np.array(x[i]) for x in local))
+        self.d_star = st.d_star[i].astype(float)
+        self.phi = st.phi_law[i].astype(float)
+        self.flow_random = self.p.mode == "rotating" and self.p.flow_exchange and st.flow_split != "equal"
+        g = st.graph
+        if isinstance(g, RangeGraph):
+            self.table = NeighbourTable(k, r_in_m=g.r_in, r_out_m=g.r_out, max_neighbours=g.m,
+                                        update_every=st.graph_update_every, stale_s=opts.stale_s)
+            self.possible_neighbours: set[int] | None = None
+        else:
+            self.table = NeighbourTable(k, stale_s=opts.stale_s)
+            self.possible_neighbours = {j for graph in g.graphs for j in graph[k - 1] if j >= 1 and j != k}
+        self.validator = Validator(self.keys, silence_s=2.0)
+        own0 = OwnData(self.d_star, self.phi, np.zeros(1))
+        z = np.zeros(1)
+        self.row = laws.pack_rows(self.p, own0, self.state, np.zeros(1, complex), z, z, np.zeros((1, 2), complex))[0]
+        self.flows: tuple[tuple[int, float], ...] = ()
+        self.holding = False
+        self.published_step = -1
+        self.seq = {"state": 0, "cmd": 0, "status": 0}
+        self.sensing: Sensing | None = None
+        self.sensing_at = 0.0
+        self.ref_by_step: dict[int, ReferenceState] = {}
+        self.ref_latest: ReferenceState | None = None
+        self.ref_at = 0.0
+        self.arrived = asyncio.Event()
+        self.counters: dict[str, int] = {"ticks": 0, "missed_ticks": 0, "holding_ticks": 0, "clamped_ticks": 0,
+                                         "nonfinite_guard": 0}
+        self.ages = Samples()
+        self.dts = Samples()
+        self.lateness = Samples()
+        self.last_reason = ""
+        self.subs = []
+        iv = self.p.intervals
+        self.v_lim = (iv.v_lo, iv.v_hi)
+        self.om_lim = (iv.omega_lo, iv.omega_hi)
+
+    # ---- inputs (on the event loop, via the Bus inboxes) -----------------------------------------------------
+    def _validated(self, key: str, payload: bytes):
+        try:
+            return self.validator(key, payload)
+        except MessageError:
+            return None  # counted by the validator, dropped
+
+    def on_sensing(self, key: str, payload: bytes) -> None:
+        got = self._validated(key, payload)
+        if got is None:
+            return
+        msg = got[1]
+        if self.sensing is not None and self.opts.clock == "lockstep" and 0 <= msg.step < self.sensing.step:
+            self.validator.counter["late_step"] += 1  # an older step's sensing arriving late: never step back
+            return
+        self.sensing, self.sensing_at = msg, time.monotonic()
+        if _TRACE and msg.step % 50 == 0:
+            print(f"agent {self.k} sensing {msg.step} at {time.time() % 100:.4f}", file=sys.stderr)
+        self.arrived.set()
+
+    def on_reference(self, key: str, payload: bytes) -> None:
+        got = self._validated(key, payload)
+        if got is None:
+            return
+        msg = got[1]
+        self.ref_latest, self.ref_at = msg, time.monotonic()
+        if msg.step >= 0:
+            self.ref_by_step[msg.step] = msg
+            if len(self.ref_by_step) > 8:
+                del self.ref_by_step[min(self.ref_by_step)]
+        self.arrived.set()
+
+    def on_state(self, key: str, payload: bytes) -> None:
+        if key == self.keys.state(self.k):
+            return  # our own publication
+        got = self._validated(key, payload)
+        if got is None:
+            return
+        msg = got[1]
+        if msg.mode != self.p.mode:
+            self.validator.counter["mode"] += 1
+            return
+        self.table.update(msg, time.monotonic())
+        self.arrived.set()
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        try:
+            parsed = self.keys.parse(key)
+            self.validator.note_alive(key, alive)
+        except MessageError:
+            self.validator.counter["key"] += 1
+            return
+        if parsed.kind is Kind.ALIVE and parsed.agent not in (0, self.k):
+            self.table.set_alive(parsed.agent, alive)
+            self.arrived.set()
+
+    # ---- one tick ------------------------------------------------------------------------------------------------
+    def tick(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int, dt: float) -> None:
+        """Agent k's update for the sensing ``s``; publishes Command and AgentState."""
+        now = time.monotonic()
+        rels = self.table.select(s.neighbours, step)
+        used = []
+        for rel in rels:
+            e = self.table.use(rel.id, step, self.dt, now)
+            if e is not None:
+                used.append((rel, e))
+                self.ages.add(now - e.received_s)
+        M = 1 + len(used)
+        rows = np.zeros((1, M, laws.WIDTH))
+        O_rel = np.zeros((1, M))
+        r_rel = np.zeros((1, M), complex)
+        mask = np.zeros((1, M), bool)
+        ids = np.zeros((1, M), np.int64)
+        flow_in = np.zeros((1, M))
+        if s.reference is not None and ref is not None:
+            rows[0, 0] = row_from_reference(ref)
+            O_rel[0, 0] = s.reference.O_rel
+            r_rel[0, 0] = complex(*s.reference.r_rel)
+            mask[0, 0] = True
+        for i, (rel, e) in enumerate(used, start=1):
+            rows[0, i] = e.row
+            O_rel[0, i] = rel.O_rel
+            r_rel[0, i] = complex(*rel.r_rel)
+            mask[0, i] = True
+            ids[0, i] = rel.id
+            flow_in[0, i] = next((f for j, f in e.message.flows if j == self.k), 0.0)
+        phase = mask.copy()
+        phase[0, 0] = False
+        view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in)
+        own = OwnData(self.d_star, self.phi, np.array([s.psi]))
+        split = order.split_fractions(self.seed, np.array([self.k]), draw_step, ids) if self.flow_random else np.ones((1, M))
+        u = laws.agent_update(self.p, own, self.state, view, split)
+        new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt), order.reset_draw(self.seed, np.array([self.k]), draw_step))
+        v, om = float(u.v[0]), float(u.omega[0])
+        ok = math.isfinite(v) and math.isfinite(om) and all(np.all(np.isfinite(x)) for x in new_state)
+        holding = bool(u.holding[0])
+        if not ok:  # never reached in tests: a guard so a bug cannot become a command
+            self.counters["nonfinite_guard"] += 1
+            v = om = 0.0
+            holding = True
+            reason = "non-finite update, state kept"
+        else:
+            self.state = new_state
+            self.row = laws.pack_published(self.p, own, new_state, u)[0]
+            self.flows = tuple((int(ids[0, i]), float(u.flows_out[0, i])) for i in range(1, M) if phase[0, i])
+            reason = ("no neighbours sensed" if not rels and s.reference is None else "neighbour data stale or missing") if holding else ""
+        v = min(max(v, self.v_lim[0]), self.v_lim[1])
+        om = min(max(om, self.om_lim[0]), self.om_lim[1])
+        self.holding = holding
+        self.last_reason = reason
+        self.counters["ticks"] += 1
+        self.counters["holding_ticks"] += int(holding)
+        self.counters["clamped_ticks"] += int(bool(u.clamped[0]))
+        self.counters["neighbours"] = int(mask.sum())
+        if step >= 0:
+            t_cmd, t_next, next_step = step * self.dt, (step + 1) * self.dt, step + 1
+        else:
+            t_cmd = t_next = time.time() - self.epoch
+            next_step = -1
+        self.publish_state(next_step, t_next)
+        self.bus.publish(self.keys.cmd(self.k), Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t_cmd), step=step,
+                                                        v_m_s=v, omega_rad_s=om, holding=holding, reason=reason[:64]))
+
+    def publish_state(self, step: int, t_s: float) -> None:
+        self.bus.publish(self.keys.state(self.k), state_message(
+            self.k, self._seq("state"), t_s, step, self.p.mode, self.row, float(self.state.varpi_hat[0]), self.flows, self.holding))
+        self.published_step = max(self.published_step, step)
+
+    def hold(self, step: int, reason: str) -> None:
+        """Publish a holding command without running the laws (no sensing at all)."""
+        self.holding = True
+        self.last_reason = reason
+        self.counters["holding_ticks"] += 1
+        t = step * self.dt if step >= 0 else time.time() - self.epoch
+        self.bus.publish(self.keys.cmd(self.k), Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t), step=step,
+                                                        v_m_s=0.0, omega_rad_s=0.0, holding=True, reason=reason[:64]))
+
+    def _seq(self, stream: str) -> int:
+        self.seq[stream] += 1
+        return self.seq[stream] - 1
+
+    # ---- loops -------------------------------------------------------------------------------------------------
+    async def _wait(self, timeout: float) -> None:
+        self.arrived.clear()
+        stop = asyncio.ensure_future(self.life.stop.wait())
+        got = asyncio.ensure_future(self.arrived.wait())
+        try:
+            await asyncio.wait({stop, got}, timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+            got.cancel()
+
+    async def lockstep(self) -> None:
+        last = -1
+        while not self.life.stop.is_set():
+            s = self.sensing
+            if s is None or s.step <= last:
+                await self._wait(1.0)
+                continue
+            n = s.step
+            if self.published_step < n:  # first step we take part in (start, or a restarted process)
+                self.publish_state(n, n * self.dt)
+            t_wait0 = time.monotonic()
+            self.counters["sensing_lag_us"] = self.counters.get("sensing_lag_us", 0) + int(1e6 * (t_wait0 - self.sensing_at))
+            deadline = t_wait0 + self.opts.deadline_s
+            while not self.life.stop.is_set():
+                s = self.sensing if self.sensing.step == n else s
+                missing = [r.id for r in s.neighbours if r.id not in (0, self.k) and self.table.alive(r.id)
+                           and not self.table.has_step(r.id, n)]
+                ref_missing = s.reference is not None and n not in self.ref_by_step
+                if not missing and not ref_missing:
+                    break
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    self.counters["missed_ticks"] += 1
+                    break
+                await self._wait(remaining)
+            if self.life.stop.is_set():
+                return
+            self.counters["data_wait_us"] = self.counters.get("data_wait_us", 0) + int(1e6 * (time.monotonic() - t_wait0))
+            ref = self.ref_by_step.get(n)
+            if ref is None and self.ref_latest is not None and (n - self.ref_latest.step) * self.dt <= self.opts.stale_s:
+                ref = self.ref_latest
+            t_tick0 = time.monotonic()
+            self.tick(s, ref, n, n, s.dt_s if s.dt_s > 0 else self.dt)
+            self.counters["tick_us"] = self.counters.get("tick_us", 0) + int(1e6 * (time.monotonic() - t_tick0))
+            if _TRACE and n % 50 == 0:
+                t_done = time.monotonic()
+                print(f"agent {self.k} tick {n} waited {1e3 * (t_tick0 - t_wait0):.2f} ms, computed {1e3 * (t_done - t_tick0):.2f} ms, "
+                      f"done at {time.time() % 100:.4f}", file=sys.stderr)
+            last = n
+
+    async def realtime(self) -> None:
+        period = 1.0 / self.opts.rate_hz
+        next_t = time.monotonic()
+        last_tick = None
+        count = 0
+        while not self.life.stop.is_set():
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # fell behind by more than a tick: count it and re-anchor
+                self.counters["missed_ticks"] += int(-delay / period)
+                next_t = time.monotonic()
+                delay = 0.0
+            try:
+                await asyncio.wait_for(self.life.stop.wait(), max(0.0, delay))
+                return
+            except TimeoutError:
+                pass
+            now = time.monotonic()
+            self.lateness.add(now - next_t)
+            dt = period if last_tick is None else min(now - last_tick, DT_MAX_FACTOR * period)
+            last_tick = now
+            self.dts.add(dt)
+            s = self.sensing
+            if s is None or now - self.sensing_at > self.opts.sensing_timeout_s:
+                self.hold(-1, "no sensing")
+                self.publish_state(-1, time.time() - self.epoch)
+                continue
+            ref = self.ref_latest if self.ref_latest is not None and now - self.ref_at <= self.opts.stale_s else None
+            self.tick(s, ref, -1, count, dt)
+            count += 1
+
+    def status(self, state: str = "running") -> None:
+        c = dict(self.counters)
+        c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
+        c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
+        c["inbox_dropped"] = sum(sub.dropped for sub in self.subs)
+        c["received"] = sum(sub.delivered for sub in self.subs)
+        c["stale_uses"] = self.table.stale_uses
+        c["age_p50_us"] = int(1e6 * self.ages.percentile(50))
+        c["age_p99_us"] = int(1e6 * self.ages.percentile(99))
+        c["age_samples"] = self.ages.count
+        if self.dts.count:
+            c["dt_p50_us"] = int(1e6 * self.dts.percentile(50))
+            c["dt_p99_us"] = int(1e6 * self.dts.percentile(99))
+            c["late_p99_us"] = int(1e6 * max(0.0, self.lateness.percentile(99)))
+        c = {k: max(0, int(v)) for k, v in c.items()}
+        self.bus.publish(self.keys.status(self.k), Status(who=agent_who(self.k), seq=self._seq("status"),
+                                                          t_s=max(0.0, time.time() - self.epoch), state=state,
+                                                          detail=self.last_reason[:1024], counters=c))
+
+    async def status_loop(self) -> None:
+        while not self.life.stop.is_set():
+            self.status()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.life.stop.wait(), self.opts.status_period_s)
+
+    async def run(self) -> None:
+        keys, bus = self.keys, self.bus
+        self.subs = [
+            bus.subscribe(keys.sensing(self.k), self.on_sensing),
+            bus.subscribe(keys.reference_state(), self.on_reference),
+            bus.subscribe_liveliness(keys.all_alive(), self.on_alive),
+        ]
+        if self.possible_neighbours is None:
+            self.subs.append(bus.subscribe(keys.all_states(), self.on_state))
+        else:  # only the agents the scenario's graphs can make neighbours (each delivery costs ~0.1 ms of CPU)
+            self.subs += [bus.subscribe(keys.state(j), self.on_state) for j in sorted(self.possible_neighbours)]
+        for key in (keys.state(self.k), keys.cmd(self.k)):
+            bus.publisher(key)  # no batching delay on the lockstep critical path
+        bus.declare_token(keys.alive(self.k))
+        loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(loop, name=f"agent{self.k}-ticks")
+            tg.create_task(self.status_loop(), name=f"agent{self.k}-status")
+            tg.create_task(self.life.watchdog(), name=f"agent{self.k}-watchdog")
+        self.status("stopped")

@@ -1,0 +1,136 @@
+"""Agent k's table of neighbour data: what each neighbour last published, when it arrived, and
+which sensed neighbours count (range filter with hysteresis, ARCHITECTURE §4; staleness).
+
+Shapes are per neighbour; rows are the packed layout of :mod:`swarm.core.laws` in the *sender's*
+frame (they are rotated by :func:`swarm.core.laws.unpack_neighbours` with the sensed O_kj).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm.proc.common import row_from_state
+from swarm.transport.messages import AgentState, Relative
+
+KEEP_STEPS = 6
+"""Lockstep: messages kept per neighbour (a neighbour may already have published later steps)."""
+
+
+@dataclass
+class Entry:
+    """One accepted AgentState: its packed row, the flows it hands out, arrival time (monotonic s)."""
+
+    message: AgentState
+    row: np.ndarray
+    received_s: float
+
+
+@dataclass
+class Neighbour:
+    entries: list[Entry] = field(default_factory=list)  # oldest first, at most KEEP_STEPS
+    alive: bool | None = None  # from liveliness: None = not heard of yet
+    in_range: bool = False  # hysteresis state of the range filter
+
+
+class NeighbourTable:
+    """Neighbour data of agent ``k``.
+
+    Range filter (``r_in_m``/``r_out_m`` finite, i.e. a range-graph scenario): a sensed neighbour
+    joins when its sensed range is below ``r_in_m`` and leaves beyond ``r_out_m``; the
+    ``max_neighbours`` nearest of those in range are used, re-evaluated every ``update_every``
+    steps (as :class:`swarm.sim.graphs.RangeGraph` does). With infinite radii every sensed
+    neighbour counts (a switching-graph scenario: the plant senses the scheduled neighbours).
+
+    Staleness: data older than ``stale_s`` (lockstep: in simulated time, ``(n − step)·dt``;
+    real time: since arrival) is not used; a neighbour without usable data is left out of N̄_k.
+    """
+
+    def __init__(self, k: int, *, r_in_m: float = math.inf, r_out_m: float = math.inf, max_neighbours: int = 1 << 30,
+                 update_every: int = 1, stale_s: float = 0.5) -> None:
+        self.k = k
+        self.r_in = r_in_m
+        self.r_out = r_out_m
+        self.max_neighbours = max_neighbours
+        self.update_every = max(1, update_every)
+        self.stale_s = stale_s
+        self.nbrs: dict[int, Neighbour] = {}
+        self._selected: list[int] | None = None
+        self.stale_uses = 0
+
+    def _get(self, j: int) -> Neighbour:
+        n = self.nbrs.get(j)
+        if n is None:
+            n = self.nbrs[j] = Neighbour()
+        return n
+
+    # ---- inputs ------------------------------------------------------------------------------------------
+    def update(self, message: AgentState, now_s: float) -> None:
+        """Store an accepted AgentState of neighbour ``message.sender``."""
+        n = self._get(message.sender)
+        entry = Entry(message, row_from_state(message), now_s)
+        if message.step >= 0:
+            n.entries = [e for e in n.entries if e.message.step != message.step]
+        n.entries.append(entry)
+        n.entries.sort(key=lambda e: (e.message.step, e.message.seq))
+        del n.entries[:-KEEP_STEPS]
+
+    def set_alive(self, j: int, alive: bool) -> None:
+        n = self._get(j)
+        n.alive = alive
+        if alive:
+            n.entries.clear()  # a restarted process: its old data is another life's
+
+    def alive(self, j: int) -> bool:
+        """Whether neighbour ``j`` is worth waiting for: not known to be gone."""
+        n = self.nbrs.get(j)
+        return n is None or n.alive is not False
+
+    # ---- the range filter ----------------------------------------------------------------------------------
+    def select(self, sensed: tuple[Relative, ...], step: int) -> list[Relative]:
+        """The sensed neighbours that count, nearest first for a range filter, sensing order otherwise."""
+        if math.isinf(self.r_in) and math.isinf(self.r_out):
+            return [r for r in sensed if r.id != self.k and r.id != 0]
+        by_id = {r.id: r for r in sensed if r.id != self.k and r.id != 0}
+        if self._selected is None or step < 0 or step % self.update_every == 0:
+            for j, n in self.nbrs.items():
+                if j not in by_id:
+                    n.in_range = False
+            for j, r in by_id.items():
+                n = self._get(j)
+                n.in_range = r.range_m < self.r_in or (n.in_range and r.range_m < self.r_out)
+            ranked = sorted((by_id[j].range_m, j) for j in by_id if self.nbrs[j].in_range)
+            self._selected = [j for _, j in ranked[: self.max_neighbours]]
+        return [by_id[j] for j in self._selected if j in by_id]
+
+    # ---- use -----------------------------------------------------------------------------------------------
+    def has_step(self, j: int, step: int) -> bool:
+        n = self.nbrs.get(j)
+        return n is not None and any(e.message.step == step for e in n.entries)
+
+    def use(self, j: int, step: int, dt_s: float, now_s: float) -> Entry | None:
+        """The data of ``j`` to use at lockstep step ``step`` (``step`` < 0: real time, the latest).
+
+        Lockstep: the entry published for ``step`` if present, else the latest one before it,
+        unless older than ``stale_s`` of simulated time. Real time: the latest, unless it arrived
+        more than ``stale_s`` ago. None if nothing usable (j is then left out).
+        """
+        n = self.nbrs.get(j)
+        if n is None or not n.entries:
+            return None
+        if step >= 0:
+            usable = [e for e in n.entries if 0 <= e.message.step <= step]
+            if not usable:
+                return None
+            e = usable[-1]
+            if (step - e.message.step) * dt_s > self.stale_s + 1e-12:
+                self.stale_uses += 1
+                return None
+            return e
+        e = n.entries[-1]
+        if now_s - e.received_s > self.stale_s:
+            self.stale_uses += 1
+            return None
+        return e

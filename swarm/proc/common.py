@@ -1,0 +1,203 @@
+"""What every process of the swarm shares: scenario loading, lifecycle, and rows ↔ wire messages.
+
+| function                 | what                                                                      |
+|--------------------------|---------------------------------------------------------------------------|
+| :func:`load`             | scenario + :class:`SimSetup` exactly as ``swarm sim`` builds it (seed, duration) |
+| :func:`swarm_name`       | the key prefix name of a scenario (``swarm/<name>/…``)                     |
+| :func:`state_message`    | a packed row of :mod:`swarm.core.laws` → :class:`AgentState` (sender's frame) |
+| :func:`row_from_state`   | :class:`AgentState` → packed row (still in the sender's frame)            |
+| :func:`reference_message`| reference samples at one time → :class:`ReferenceState` (world frame)     |
+| :func:`row_from_reference`| :class:`ReferenceState` → the reference row of :func:`pack_reference`     |
+| :class:`Lifecycle`       | SIGTERM/SIGINT → a stop event; parent watchdog; PR_SET_PDEATHSIG          |
+| :class:`Samples`         | bounded samples of ages for p50/p99                                       |
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import os
+import re
+import signal
+import sys
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarm.config import Scenario, build_setup, load_scenario_with
+from swarm.core import laws
+from swarm.core.bounds import DerivedBounds
+from swarm.core.geometry import mat, real_mat
+from swarm.sim.simulator import SimSetup
+from swarm.transport.messages import AgentState, ReferenceState
+
+DEFAULT_PORT = 7447
+DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+PR_SET_PDEATHSIG = 1
+
+
+@dataclass
+class Loaded:
+    scenario: Scenario
+    text: str
+    setup: SimSetup
+    bounds: DerivedBounds
+    seed: int
+
+
+def load(config: str, seed: int | None = None, duration_s: float | None = None, overrides: list[str] | None = None) -> Loaded:
+    """The scenario and its setup for one seed, built exactly as ``swarm sim --seed`` builds it."""
+    sc, text = load_scenario_with(config, overrides or [])
+    s = sc.seed if seed is None else seed
+    setup, bounds = build_setup(sc, seeds=[s], duration_s=duration_s)
+    return Loaded(sc, text, setup, bounds, s)
+
+
+def swarm_name(sc: Scenario) -> str:
+    """``runtime.name`` of the scenario if given, else its ``scenario`` id made key-safe."""
+    name = str(sc.runtime.get("name", sc.scenario))
+    name = re.sub(r"[^A-Za-z0-9_-]", "_", name).lstrip("_-") or "swarm"
+    return name[:64]
+
+
+def router_endpoint(text: str | None) -> tuple[str, int]:
+    """``tcp/HOST:PORT`` → (host, port); None → the default loopback router."""
+    text = text or DEFAULT_ROUTER
+    m = re.fullmatch(r"tcp/(\[[^\]]+\]|[^:]+):(\d+)", text.strip())
+    if m is None:
+        from swarm.errors import ConfigError
+
+        raise ConfigError(f"router endpoint {text!r} must look like tcp/127.0.0.1:7447", "--router")
+    return m.group(1).strip("[]"), int(m.group(2))
+
+
+# ---- rows ↔ wire -----------------------------------------------------------------------------------------
+def _pair(z: complex) -> tuple[float, float]:
+    return (float(z.real), float(z.imag))
+
+
+def _mat4(P: np.ndarray) -> tuple[float, float, float, float]:
+    m = real_mat(P)
+    return (float(m[0, 0]), float(m[0, 1]), float(m[1, 0]), float(m[1, 1]))
+
+
+def state_message(
+    k: int, seq: int, t_s: float, step: int, mode: str, row: np.ndarray, varpi_hat: float,
+    flows: tuple[tuple[int, float], ...], holding: bool,
+) -> AgentState:
+    """Agent k's packed row (WIDTH,) → AgentState; every vector/matrix/angle stays in k's frame."""
+    vecs = row[laws.VEC_BLOCK].view(complex)
+    mats = row[laws.MAT_BLOCK].view(complex).reshape(len(laws.MATRICES), 2)
+    return AgentState(
+        sender=k, seq=seq, t_s=max(0.0, float(t_s)), mode=mode, holding=bool(holding),
+        d_star=float(row[0]), phi_star=float(row[1]), v_hat=float(row[2]), v_hat_dot=float(row[3]),
+        psi_hat=float(row[4]), psi_hat_dot=float(row[5]), theta_hat=float(row[6]), w=float(row[7]),
+        c_hat=_pair(vecs[0]), z_hat=_pair(vecs[1]), z_hat_dot=_pair(vecs[2]), e_hat=_pair(vecs[3]),
+        G_hat=_mat4(mats[0]), G_hat_dot=_mat4(mats[1]), G_hat_ddot=_mat4(mats[2]),
+        varpi_hat=float(varpi_hat), flows=flows, step=step,
+    )
+
+
+def _m(G: tuple[float, float, float, float]) -> np.ndarray:
+    return mat(np.asarray(G, dtype=float).reshape(2, 2))
+
+
+def row_from_state(m: AgentState) -> np.ndarray:
+    """AgentState → packed row (WIDTH,), in the sender's frame (rotate with unpack_neighbours)."""
+    row = np.empty(laws.WIDTH)
+    row[:8] = (m.d_star, m.phi_star, m.v_hat, m.v_hat_dot, m.psi_hat, m.psi_hat_dot, m.theta_hat, m.w)
+    vecs = row[laws.VEC_BLOCK].view(complex)
+    for i, x in enumerate((m.c_hat, m.z_hat, m.z_hat_dot, m.e_hat)):
+        vecs[i] = complex(x[0], x[1])
+    mats = row[laws.MAT_BLOCK].view(complex)
+    for i, G in enumerate((m.G_hat, m.G_hat_dot, m.G_hat_ddot)):
+        mats[2 * i : 2 * i + 2] = _m(G)
+    return row
+
+
+def reference_message(ref, i: int, seq: int, t_s: float, step: int, varpi0: float) -> ReferenceState:
+    """Sample ``i`` of :class:`swarm.core.reference.ReferenceSamples` → ReferenceState (world frame)."""
+
+    def v2(a: np.ndarray) -> tuple[float, float]:
+        return (float(a[0]), float(a[1]))
+
+    def m4(a: np.ndarray) -> tuple[float, float, float, float]:
+        return (float(a[0, 0]), float(a[0, 1]), float(a[1, 0]), float(a[1, 1]))
+
+    return ReferenceState(
+        seq=seq, t_s=max(0.0, float(t_s)), step=step, r0=v2(ref.r0[i]), psi0=float(ref.psi0[i]),
+        v0=float(ref.v0[i]), v0_dot=float(ref.v0_dot[i]), omega0=float(ref.omega0[i]), omega0_dot=float(ref.omega0_dot[i]),
+        c0=v2(ref.c0[i]), c0_dot=v2(ref.c0_dot[i]), c0_ddot=v2(ref.c0_ddot[i]),
+        G0=m4(ref.G0[i]), G0_dot=m4(ref.G0_dot[i]), G0_ddot=m4(ref.G0_ddot[i]), varpi0=float(varpi0),
+    )
+
+
+def row_from_reference(m: ReferenceState) -> np.ndarray:
+    """ReferenceState → the reference row of :func:`swarm.core.reference.pack_reference` (world frame)."""
+    row = np.zeros(laws.WIDTH)
+    row[2], row[3], row[4], row[5] = m.v0, m.v0_dot, m.psi0, m.omega0
+    vecs = row[laws.VEC_BLOCK].view(complex)
+    vecs[0] = complex(*m.c0)
+    vecs[1] = complex(*m.c0_dot)
+    vecs[2] = complex(*m.c0_ddot)
+    mats = row[laws.MAT_BLOCK].view(complex)
+    mats[0:2] = _m(m.G0)
+    mats[2:4] = _m(m.G0_dot)
+    mats[4:6] = _m(m.G0_ddot)
+    return row
+
+
+# ---- statistics ------------------------------------------------------------------------------------------
+class Samples:
+    """The last ``maxlen`` samples of a quantity (e.g. ages at use, s) for percentiles."""
+
+    def __init__(self, maxlen: int = 20000) -> None:
+        self._d: deque[float] = deque(maxlen=maxlen)
+        self.count = 0
+
+    def add(self, x: float) -> None:
+        self._d.append(x)
+        self.count += 1
+
+    def percentile(self, q: float) -> float:
+        return float(np.percentile(np.fromiter(self._d, float), q)) if self._d else 0.0
+
+
+# ---- lifecycle -------------------------------------------------------------------------------------------
+def die_with_parent() -> None:
+    """``preexec_fn`` of every child: SIGTERM when the launcher dies (Linux PR_SET_PDEATHSIG)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError):  # non-glibc systems: the parent watchdog still works
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+
+class Lifecycle:
+    """A stop event set by SIGTERM/SIGINT, or by the parent watchdog when ``parent_pid`` is gone."""
+
+    def __init__(self, parent_pid: int | None = None) -> None:
+        self.stop = asyncio.Event()
+        self.parent_pid = parent_pid
+        self.reason = ""
+
+    def install(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self.request, sig.name)
+
+    def request(self, reason: str) -> None:
+        if not self.stop.is_set():
+            self.reason = reason
+            self.stop.set()
+
+    async def watchdog(self, period_s: float = 0.5) -> None:
+        """Stop when the launcher that started this process is gone (its pid is no longer our parent)."""
+        if self.parent_pid is None:
+            return
+        while not self.stop.is_set():
+            if os.getppid() != self.parent_pid:
+                self.request("launcher gone")
+                return
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop.wait(), period_s)

@@ -1,0 +1,173 @@
+"""``swarm reference``: agent 0. Integrates r0, ψ0 (:func:`swarm.core.reference.integrate_reference`),
+samples every signal with exact derivatives (:func:`swarm.core.reference.sample_signals`) and
+publishes :class:`ReferenceState`; applies operator :class:`Reshape` messages online as
+:class:`ReshapeEvent` blends starting at the current time (C², so Ġ0 and G̈0 stay bounded).
+
+Lockstep: the world's tick for step n (its Sensing on ``agent/0/sensing``) makes the reference
+publish step n (if not yet) and step n + 1, exactly on the grid t = n·dt, so the values are the
+simulator's and the world never waits for step n + 1. Real time: published at ``rate_hz`` with
+t = wall-clock time since the run's epoch.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from swarm.core.reference import ReshapeEvent, integrate_reference, sample_signals
+from swarm.errors import MessageError
+from swarm.proc.common import Lifecycle, Loaded, reference_message, swarm_name
+from swarm.transport.codec import Validator
+from swarm.transport.keys import SwarmKeys
+from swarm.transport.messages import Status
+from swarm.transport.session import Bus
+
+
+class ReferenceProcess:
+    def __init__(self, loaded: Loaded, bus: Bus, life: Lifecycle, *, clock: str = "lockstep", rate_hz: float = 50.0,
+                 epoch: float | None = None, name: str | None = None) -> None:
+        self.spec = loaded.setup.reference
+        self.dt = loaded.setup.dt
+        self.bus, self.life, self.clock, self.rate_hz = bus, life, clock, rate_hz
+        self.epoch = epoch if epoch is not None else time.time()
+        self.keys = SwarmKeys(name or swarm_name(loaded.scenario))
+        self.validator = Validator(self.keys)
+        self.r0 = np.asarray(self.spec.r0_0, dtype=float)
+        self.psi0 = float(self.spec.psi0_0)
+        self.t = 0.0
+        self.step = -1  # last published lockstep step
+        self.seq = 0
+        self.status_seq = 0
+        self.reshapes_applied = 0
+        self.ticked = asyncio.Event()
+        self.tick_step = -1
+
+    # ---- inputs ----------------------------------------------------------------------------------------
+    def on_tick(self, key: str, payload: bytes) -> None:
+        try:
+            _, msg = self.validator(key, payload)
+        except MessageError:
+            return
+        if msg.step > self.tick_step:
+            self.tick_step = msg.step
+            self.ticked.set()
+
+    def on_reshape(self, key: str, payload: bytes) -> None:
+        try:
+            _, msg = self.validator(key, payload)
+        except MessageError:
+            return
+        a, b, c, d = msg.G_target
+        if abs(a * d - b * c) < 1e-9:
+            self.validator.counter["singular"] += 1
+            return
+        start = (self.step + 1) * self.dt if self.clock == "lockstep" else max(self.t, time.time() - self.epoch)
+        ev = ReshapeEvent(start, float(msg.over_s), (a, b, c, d))
+        self.spec = dataclasses.replace(self.spec, reshapes=(*self.spec.reshapes, ev))
+        self.reshapes_applied += 1
+
+    # ---- output ----------------------------------------------------------------------------------------
+    def advance_to(self, t: float) -> None:
+        if t > self.t:
+            r, p = integrate_reference(self.spec, np.array([self.t, t]), self.r0, self.psi0)
+            self.r0, self.psi0, self.t = r[-1], float(p[-1]), t
+
+    def publish(self, step: int) -> None:
+        ref = sample_signals(self.spec, np.array([self.t]), self.r0[None, :], np.array([self.psi0]))
+        msg = reference_message(ref, 0, self.seq, self.t, step, self.spec.varpi0)
+        self.seq += 1
+        self.bus.publish(self.keys.reference_state(), msg)
+
+    def publish_step(self, n: int) -> None:
+        while self.step < n:
+            m = self.step + 1
+            self.advance_to(m * self.dt)
+            self.publish(m)
+            self.step = m
+
+    def status(self, state: str = "running") -> None:
+        c = {"published": self.seq, "reshapes_applied": self.reshapes_applied, "step": max(self.step, 0)}
+        c.update(self.validator.counter.as_status_counters())
+        self.bus.publish(self.keys.proc_status("reference"), Status(
+            who="reference", seq=self.status_seq, t_s=max(0.0, time.time() - self.epoch), state=state, counters=c))
+        self.status_seq += 1
+
+    async def lockstep(self) -> None:
+        while not self.life.stop.is_set():
+            if self.tick_step >= 0 and self.tick_step + 1 > self.step:
+                self.publish_step(self.tick_step + 1)
+            self.ticked.clear()
+            await _either(self.ticked, self.life.stop, 1.0)
+
+    async def realtime(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not self.life.stop.is_set():
+            self.advance_to(max(0.0, time.time() - self.epoch))
+            self.publish(-1)
+            next_t += period
+            next_t = max(next_t, time.monotonic() - period)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.life.stop.wait(), max(0.0, next_t - time.monotonic()))
+
+    async def status_loop(self) -> None:
+        while not self.life.stop.is_set():
+            self.status()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.life.stop.wait(), 1.0)
+
+    async def run(self) -> None:
+        self.bus.subscribe(self.keys.sensing(0), self.on_tick)
+        self.bus.subscribe(self.keys.reshape(), self.on_reshape)
+        self.bus.publisher(self.keys.reference_state())
+        self.bus.declare_token(self.keys.alive(0))
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self.lockstep() if self.clock == "lockstep" else self.realtime(), name="reference-loop")
+            tg.create_task(self.status_loop(), name="reference-status")
+            tg.create_task(self.life.watchdog(), name="reference-watchdog")
+        self.status("stopped")
+
+
+async def _either(a: asyncio.Event, b: asyncio.Event, timeout: float) -> None:
+    fa = asyncio.ensure_future(a.wait())
+    fb = asyncio.ensure_future(b.wait())
+    try:
+        await asyncio.wait({fa, fb}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        fa.cancel()
+        fb.cancel()
+
+
+def check_reshape(scale: float | None, matrix: str | None, over: float) -> tuple[float, float, float, float]:
+    """Validate ``swarm reshape`` inputs → the target multiplier (row-major); ConfigError on bad input."""
+    from swarm.errors import ConfigError
+
+    if (scale is None) == (matrix is None):
+        raise ConfigError("give exactly one of --scale S or --matrix a,b,c,d", "--scale/--matrix")
+    if not (isinstance(over, float | int) and math.isfinite(over) and over > 0):
+        raise ConfigError(f"--over must be a finite number of seconds > 0, got {over!r}", "--over")
+    if scale is not None:
+        if not math.isfinite(scale) or scale == 0.0:
+            raise ConfigError(f"--scale must be finite and non-zero, got {scale!r}", "--scale")
+        target = (scale, 0.0, 0.0, scale)
+    else:
+        try:
+            vals = tuple(float(x) for x in matrix.split(","))
+        except ValueError as exc:
+            raise ConfigError(f"--matrix takes four numbers a,b,c,d, got {matrix!r}", "--matrix") from exc
+        if len(vals) != 4:
+            raise ConfigError(f"--matrix takes four numbers a,b,c,d, got {len(vals)}", "--matrix")
+        if not all(math.isfinite(v) for v in vals):
+            raise ConfigError(f"--matrix entries must be finite, got {matrix!r}", "--matrix")
+        a, b, c, d = vals
+        if abs(a * d - b * c) < 1e-9:
+            raise ConfigError(f"--matrix {matrix!r} is singular (det = {a * d - b * c:g})", "--matrix")
+        target = vals
+    if max(abs(x) for x in target) > 1e4:
+        raise ConfigError("reshape entries must be within ±1e4", "--scale/--matrix")
+    return target

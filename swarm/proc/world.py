@@ -1,0 +1,316 @@
+"""``swarm world``: the embedded plant of a process run.
+
+Integrates every unicycle exactly over each step with the (v, ω) its agent commanded
+(:func:`swarm.sim.plant.step_unicycle_complex`), and publishes:
+
+- each agent's :class:`Sensing` in that agent's own frame: neighbours from the scenario's graph
+  (switching schedule; or, for a range graph, every agent within the sensing range ``r_out_m``, the
+  agent applies the hysteresis itself), r_jk^k = R(−O_k)(r_j − r_k), O_kj = O_k − O_j, range; and
+  the reference relative to it (from r0 in the ReferenceState) when it is pinned;
+- a world-frame :class:`Pose` per agent (recording only);
+- in lockstep, the step tick: a Sensing addressed to agent 0 (the reference) carrying step n.
+
+Lockstep: step n = tick → (ReferenceState n) → Pose n, Sensing n → wait for every live agent's
+Command n (deadline) → integrate. An agent whose liveliness token is gone is excluded (its vehicle
+holds) and reported. Real time: physics at ``physics_hz`` with wall-clock dt, sensing at
+``rate_hz``; a command older than ``cmd_timeout_s`` counts as zero.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import sys
+import time
+
+import numpy as np
+
+from swarm.errors import MessageError
+from swarm.proc.common import Lifecycle, Loaded, swarm_name
+from swarm.sim.graphs import RangeGraph, SwitchingGraphs
+from swarm.sim.plant import step_unicycle_complex
+from swarm.transport.codec import Validator
+from swarm.transport.keys import Kind, SwarmKeys
+from swarm.transport.messages import Command, Pose, ReferenceState, Relative, Sensing, Status
+from swarm.transport.session import Bus
+
+_TRACE = bool(os.environ.get("SWARM_TRACE"))
+
+
+class WorldProcess:
+    def __init__(self, loaded: Loaded, bus: Bus, life: Lifecycle, *, clock: str = "lockstep", rate_hz: float = 20.0,
+                 physics_hz: float = 50.0, epoch: float | None = None, name: str | None = None, deadline_s: float = 2.0,
+                 startup_timeout_s: float = 60.0, cmd_timeout_s: float = 0.5) -> None:
+        st = loaded.setup
+        self.st = st
+        self.bus, self.life, self.clock = bus, life, clock
+        self.rate_hz, self.physics_hz = rate_hz, physics_hz
+        self.deadline_s, self.startup_timeout_s, self.cmd_timeout_s = deadline_s, startup_timeout_s, cmd_timeout_s
+        self.epoch = epoch if epoch is not None else time.time()
+        self.keys = SwarmKeys(name or swarm_name(loaded.scenario))
+        self.validator = Validator(self.keys)
+        ini = st.initial
+        self.N = ini.psi.shape[1]
+        self.r = ini.r[0, :, 0] + 1j * ini.r[0, :, 1]
+        self.psi = ini.psi[0].astype(float).copy()
+        self.O = ini.O[0].astype(float)
+        self.v = np.zeros(self.N)
+        self.om = np.zeros(self.N)
+        self.cmds: dict[int, Command] = {}
+        self.cmd_at: dict[int, float] = {}
+        self.alive: dict[int, bool] = {}
+        self.ref_by_step: dict[int, ReferenceState] = {}
+        self.ref_latest: ReferenceState | None = None
+        self.arrived = asyncio.Event()
+        self.rng = np.random.default_rng([loaded.seed, 17])
+        self.seq = {"sensing": 0, "pose": 0, "status": 0}
+        self.counters = {"steps": 0, "missed_commands": 0, "held_vehicles": 0, "ref_missed": 0, "cmd_wait_us": 0, "ref_wait_us": 0}
+        self.excluded: set[int] = set()
+        self.events: list[str] = []
+        self.step = 0
+        self.done = False
+        self.record_every = max(1, round(st.record_dt / st.dt))
+        self.t_start = 0.0  # real time: when everyone was up (t since the epoch)
+
+    # ---- inputs -------------------------------------------------------------------------------------------
+    def on_cmd(self, key: str, payload: bytes) -> None:
+        try:
+            _, msg = self.validator(key, payload)
+        except MessageError:
+            return
+        if 1 <= msg.agent <= self.N:
+            if _TRACE and msg.step % 50 == 0:
+                print(f"cmd {msg.agent} step {msg.step} +{1e3 * (time.monotonic() - self._t_pub):.2f} ms", file=sys.stderr)
+            self.cmds[msg.agent] = msg
+            self.cmd_at[msg.agent] = time.monotonic()
+            self.arrived.set()
+
+    def on_reference(self, key: str, payload: bytes) -> None:
+        try:
+            _, msg = self.validator(key, payload)
+        except MessageError:
+            return
+        self.ref_latest = msg
+        if msg.step >= 0:
+            self.ref_by_step[msg.step] = msg
+            if len(self.ref_by_step) > 8:
+                del self.ref_by_step[min(self.ref_by_step)]
+        self.arrived.set()
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        try:
+            parsed = self.keys.parse(key)
+            self.validator.note_alive(key, alive)
+        except MessageError:
+            return
+        if parsed.kind is Kind.ALIVE and parsed.agent is not None:
+            k = parsed.agent
+            before = self.alive.get(k)
+            self.alive[k] = alive
+            if 1 <= k <= self.N and before is not None and before != alive:
+                t = self.step * self.st.dt if self.clock == "lockstep" else time.time() - self.epoch
+                what = "rejoined" if alive else "lost (liveliness token gone): excluded, vehicle holds"
+                self.events.append(f"t={t:.2f}s agent {k} {what}")
+                if alive:
+                    self.excluded.discard(k)
+                else:
+                    self.excluded.add(k)
+            self.arrived.set()
+
+    def live(self) -> list[int]:
+        return [k for k in range(1, self.N + 1) if self.alive.get(k)]
+
+    # ---- sensing ------------------------------------------------------------------------------------------
+    def neighbour_sets(self, t: float, step: int) -> tuple[list[list[int]], list[bool]]:
+        """Agent ids each agent senses (0 excluded) and whether it hears the reference."""
+        g = self.st.graph
+        if isinstance(g, SwitchingGraphs):
+            nbr, mask, _ = g.at(t, 1)
+            sets = [[int(j) for j, m in zip(nbr[0, k, 1:], mask[0, k, 1:], strict=True) if m] for k in range(self.N)]
+            return sets, [bool(mask[0, k, 0]) for k in range(self.N)]
+        assert isinstance(g, RangeGraph)
+        d = np.abs(self.r[None, :] - self.r[:, None])
+        sets = [[j + 1 for j in np.argsort(d[k]) if j != k and d[k, j] < g.r_out] for k in range(self.N)]
+        return sets, [bool(x) for x in g.pinned]
+
+    def sensing_for(self, k: int, nbrs: list[int], pinned: bool, r0: complex | None, t: float, step: int, dt: float) -> Sensing:
+        i = k - 1
+        rot = np.exp(-1j * self.O[i])
+        sig_p, sig_a = self.st.sensing_noise_pos_m, self.st.sensing_noise_angle_rad
+
+        def rel(j: int, pos: complex, O_j: float) -> Relative:
+            w = pos - self.r[i]
+            O_rel = self.O[i] - O_j
+            if sig_p > 0:
+                n = self.rng.normal(0.0, sig_p, 2)
+                w = w + complex(n[0], n[1])
+            if sig_a > 0:
+                O_rel = O_rel + float(self.rng.normal(0.0, sig_a))
+            x = rot * w
+            return Relative(id=j, r_rel=(float(x.real), float(x.imag)), O_rel=float(O_rel), range_m=float(abs(w)))
+
+        others = tuple(rel(j, self.r[j - 1], self.O[j - 1]) for j in nbrs)
+        reference = rel(0, r0, 0.0) if pinned and r0 is not None else None
+        msg = Sensing(agent=k, seq=self.seq["sensing"], t_s=max(0.0, t), step=step, psi=float(self.psi[i] - self.O[i]),
+                      v_meas=float(self.v[i]), omega_meas=float(self.om[i]), neighbours=others, reference=reference, dt_s=dt)
+        self.seq["sensing"] += 1
+        return msg
+
+    def publish_sensing(self, t: float, step: int, dt: float, r0: complex | None, only: list[int]) -> None:
+        sets, pinned = self.neighbour_sets(t, step)
+        for k in only:
+            self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt))
+
+    def publish_poses(self, t: float, step: int) -> None:
+        for k in range(1, self.N + 1):
+            i = k - 1
+            self.bus.publish(self.keys.pose(k), Pose(agent=k, seq=self.seq["pose"], t_s=max(0.0, t), step=step,
+                                                     r_world_m=(float(self.r[i].real), float(self.r[i].imag)),
+                                                     psi_world_rad=float(self.psi[i]), v_m_s=float(self.v[i]),
+                                                     omega_rad_s=float(self.om[i])))
+        self.seq["pose"] += 1
+
+    def status(self, state: str = "running", detail: str = "") -> None:
+        c = dict(self.counters)
+        c["step"] = self.step
+        c["live_agents"] = len(self.live())
+        c.update(self.validator.counter.as_status_counters())
+        self.bus.publish(self.keys.proc_status("world"), Status(
+            who="world", seq=self.seq["status"], t_s=max(0.0, time.time() - self.epoch), state=state,
+            detail=(detail or "; ".join(self.events[-8:]))[:1024], counters=c))
+        self.seq["status"] += 1
+
+    async def _wait(self, timeout: float) -> None:
+        self.arrived.clear()
+        a = asyncio.ensure_future(self.arrived.wait())
+        b = asyncio.ensure_future(self.life.stop.wait())
+        try:
+            await asyncio.wait({a, b}, timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            a.cancel()
+            b.cancel()
+
+    # ---- clocks -------------------------------------------------------------------------------------------
+    async def wait_for_everyone(self) -> None:
+        deadline = time.monotonic() + self.startup_timeout_s
+        while not self.life.stop.is_set() and time.monotonic() < deadline:
+            if len(self.live()) == self.N and self.alive.get(0):
+                return
+            await self._wait(deadline - time.monotonic())
+        missing = [k for k in range(0, self.N + 1) if not self.alive.get(k)]
+        if missing:
+            self.events.append(f"started without {missing} (not alive after {self.startup_timeout_s:.0f} s)")
+
+    async def lockstep(self) -> None:
+        dt = self.st.dt
+        steps = round(self.st.duration / dt)
+        await self.wait_for_everyone()
+        for n in range(steps + 1):
+            if self.life.stop.is_set():
+                return
+            self.step = n
+            t = n * dt
+            self.bus.publish(self.keys.sensing(0), Sensing(agent=0, seq=self.seq["sensing"], t_s=t, step=n, psi=0.0,
+                                                           v_meas=0.0, omega_meas=0.0, dt_s=dt))
+            self.seq["sensing"] += 1
+            t_ref0 = time.monotonic()
+            deadline = t_ref0 + self.deadline_s
+            while n not in self.ref_by_step and not self.life.stop.is_set() and time.monotonic() < deadline:
+                await self._wait(deadline - time.monotonic())
+            self.counters["ref_wait_us"] += int(1e6 * (time.monotonic() - t_ref0))
+            ref = self.ref_by_step.get(n)
+            if ref is None:
+                self.counters["ref_missed"] += 1
+                ref = self.ref_latest
+            r0 = complex(*ref.r0) if ref is not None else None
+            if n % self.record_every == 0 or n == steps:
+                self.publish_poses(t, n)
+            live = self.live()
+            self.publish_sensing(t, n, dt, r0, live)
+            if _TRACE and n % 50 == 0:
+                print(f"step {n} sensing published at {time.time() % 100:.4f}", file=sys.stderr)
+            self._t_pub = time.monotonic()
+            if n == steps:
+                break
+            t_cmd0 = time.monotonic()
+            deadline = t_cmd0 + self.deadline_s
+            while not self.life.stop.is_set():
+                waiting = [k for k in self.live() if not (k in self.cmds and self.cmds[k].step == n)]
+                if not waiting or time.monotonic() >= deadline:
+                    self.counters["missed_commands"] += len(waiting)
+                    break
+                await self._wait(deadline - time.monotonic())
+            self.counters["cmd_wait_us"] += int(1e6 * (time.monotonic() - t_cmd0))
+            self.apply_commands(lambda k, n=n: k in self.cmds and self.cmds[k].step == n and self.alive.get(k, False))
+            self.r, self.psi = step_unicycle_complex(self.r, self.psi, self.v, self.om, dt)
+            self.counters["steps"] += 1
+        self.done = True
+        self.status("done")
+
+    def apply_commands(self, fresh) -> None:
+        for k in range(1, self.N + 1):
+            c = self.cmds.get(k)
+            if c is not None and fresh(k):
+                self.v[k - 1], self.om[k - 1] = c.v_m_s, c.omega_rad_s
+            else:
+                self.v[k - 1] = self.om[k - 1] = 0.0
+                self.counters["held_vehicles"] += 1
+
+    async def realtime(self) -> None:
+        await self.wait_for_everyone()
+        period = 1.0 / self.physics_hz
+        sense_every = max(1, round(self.physics_hz / self.rate_hz))
+        pose_every = max(1, round(self.physics_hz * self.st.record_dt))
+        self.t_start = time.time() - self.epoch
+        next_t = time.monotonic()
+        last = time.monotonic()
+        i = 0
+        while not self.life.stop.is_set():
+            now_mono = time.monotonic()
+            dt = now_mono - last
+            last = now_mono
+            if i > 0:
+                self.apply_commands(lambda k, now=now_mono: self.alive.get(k, False) and now - self.cmd_at.get(k, -1e9) <= self.cmd_timeout_s)
+                self.r, self.psi = step_unicycle_complex(self.r, self.psi, self.v, self.om, dt)
+                self.counters["steps"] += 1
+            t = time.time() - self.epoch
+            if i % sense_every == 0:
+                ref = self.ref_latest
+                r0 = None
+                if ref is not None:
+                    lag = max(0.0, t - ref.t_s)  # extrapolate r0 along ṙ0 = v0 u(ψ0) to now
+                    r0 = complex(*ref.r0) + lag * ref.v0 * np.exp(1j * ref.psi0)
+                self.publish_sensing(t, -1, 0.0, r0, self.live())
+            if i % pose_every == 0:
+                self.publish_poses(t, -1)
+            if t - self.t_start >= self.st.duration:
+                self.done = True
+                self.status("done")
+                return
+            i += 1
+            next_t += period
+            next_t = max(next_t, time.monotonic() - period)
+            try:
+                await asyncio.wait_for(self.life.stop.wait(), max(0.0, next_t - time.monotonic()))
+                return
+            except TimeoutError:
+                pass
+
+    async def status_loop(self) -> None:
+        while not self.life.stop.is_set():
+            self.status("done" if self.done else "running")
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.life.stop.wait(), 1.0)
+
+    async def run(self) -> None:
+        self.bus.subscribe(self.keys.all_of_kind(Kind.CMD), self.on_cmd)
+        self.bus.subscribe(self.keys.reference_state(), self.on_reference)
+        self.bus.subscribe_liveliness(self.keys.all_alive(), self.on_alive)
+        for k in range(0, self.N + 1):  # no batching delay on the lockstep critical path
+            self.bus.publisher(self.keys.sensing(k))
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self.lockstep() if self.clock == "lockstep" else self.realtime(), name="world-clock")
+            tg.create_task(self.status_loop(), name="world-status")
+            tg.create_task(self.life.watchdog(), name="world-watchdog")
+        self.status("stopped")

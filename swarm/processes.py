@@ -1,0 +1,219 @@
+"""Subcommands of the process swarm (added to ``swarm`` by :mod:`swarm.cli`).
+
+| command           | process                                                                 |
+|-------------------|-------------------------------------------------------------------------|
+| ``swarm run``     | launcher: router + world + reference + N agents, recorder, run directory |
+| ``swarm agent``   | one agent (:mod:`swarm.agent.runtime`)                                    |
+| ``swarm reference`` | agent 0 (:mod:`swarm.proc.reference`)                                  |
+| ``swarm world``   | the embedded plant and lockstep clock (:mod:`swarm.proc.world`)          |
+| ``swarm reshape`` | publish an operator Reshape to a running swarm                           |
+
+Protocol, deadlines and failure handling: ``docs/runtime.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import sys
+import time
+from pathlib import Path
+
+from swarm.errors import ConfigError
+
+SWITCH_INTERVAL_S = 0.0002
+"""GIL switch interval of the swarm processes: Zenoh delivers on its own threads, and Python's default
+(5 ms) would let a busy event loop hold a delivery back that long."""
+
+
+def _positive(name: str):
+    def parse(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from exc
+        if not math.isfinite(x) or x <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be finite and > 0, got {text!r}")
+        return x
+
+    return parse
+
+
+def _common(p: argparse.ArgumentParser, *, config_flag: bool = True) -> None:
+    if config_flag:
+        p.add_argument("--config", required=True, help="scenario TOML file")
+    p.add_argument("--router", help="Zenoh router endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--seed", type=int, help="the seed swarm sim would use (default: the file's)")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--duration", type=_positive("--duration"), help="override duration_s")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
+    p.add_argument("--name", help="swarm name in the keys (default: runtime.name or the scenario id)")
+    p.add_argument("--epoch", type=float, help="wall-clock time (Unix s) of t = 0 in real time (default: start)")
+    p.add_argument("--parent-pid", type=int, help="exit when this process is no longer our parent (the launcher)")
+
+
+def _bus(args: argparse.Namespace):
+    from swarm.proc.common import router_endpoint
+    from swarm.transport.session import Bus, client_config
+
+    host, port = router_endpoint(args.router)
+    return Bus(client_config(port, host, connect_timeout_ms=10000), direct_callbacks=True)
+
+
+def _serve(args: argparse.Namespace, make) -> int:
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    from swarm.proc.common import Lifecycle, load
+
+    loaded = load(args.config, args.seed, args.duration, args.set)
+    n_agents = loaded.setup.d_star.shape[0]
+    if getattr(args, "id", None) is not None and not 1 <= args.id <= n_agents:
+        raise ConfigError(f"agent id {args.id} is not in 1..{n_agents} of this scenario", "--id")
+
+    async def main() -> None:
+        life = Lifecycle(args.parent_pid)
+        life.install()
+        with _bus(args) as bus:
+            await make(loaded, bus, life).run()
+
+    asyncio.run(main())
+    return 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from swarm.agent.runtime import AgentOptions, AgentProcess
+
+    opts = AgentOptions(k=args.id, clock=args.clock, rate_hz=args.rate_hz, deadline_s=args.deadline, stale_s=args.stale,
+                        epoch=args.epoch, name=args.name)
+    return _serve(args, lambda loaded, bus, life: AgentProcess(loaded, opts, bus, life))
+
+
+def cmd_reference(args: argparse.Namespace) -> int:
+    from swarm.proc.reference import ReferenceProcess
+
+    return _serve(args, lambda loaded, bus, life: ReferenceProcess(loaded, bus, life, clock=args.clock, rate_hz=args.rate_hz,
+                                                                  epoch=args.epoch, name=args.name))
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    from swarm.proc.world import WorldProcess
+
+    return _serve(args, lambda loaded, bus, life: WorldProcess(loaded, bus, life, clock=args.clock, rate_hz=args.rate_hz,
+                                                              physics_hz=args.physics_hz, epoch=args.epoch, name=args.name,
+                                                              deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import json
+
+    from swarm.cli import _print_summary
+    from swarm.proc.common import load
+    from swarm.proc.launcher import Launcher
+
+    loaded = load(args.config, args.seed, args.duration, args.set)
+    out = Path(args.out) if args.out else Path("runs") / f"{loaded.scenario.scenario}-{args.clock}"
+    launcher = Launcher(loaded, args.config, args.set, out, clock=args.clock, duration=args.duration,
+                        progress=not args.json, rate_hz=args.rate_hz, deadline_s=args.deadline)
+    summary = asyncio.run(launcher.run())
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        _print_summary(summary, out)
+        pr = summary["process_run"]
+        tot = summary["messages"]["total"]
+        print(f"  processes: {pr['clock']}, {pr['sim_seconds_per_wall_second']:.2f} sim s per wall s; "
+              f"rejects {tot['rejects'] or 0}; missed ticks {tot['missed_ticks']}; "
+              f"age at use p99 ≤ {tot['age_at_use_p99_ms_max_over_agents']:.2f} ms")
+        for e in pr["events"]:
+            print(f"  event: {e}")
+    return 130 if summary["process_run"]["interrupted"] else 0
+
+
+def cmd_reshape(args: argparse.Namespace) -> int:
+    from swarm.proc.common import router_endpoint
+    from swarm.proc.reference import check_reshape
+    from swarm.transport.keys import SwarmKeys
+    from swarm.transport.messages import Reshape
+    from swarm.transport.session import Bus, client_config
+
+    target = check_reshape(args.scale, args.matrix, args.over)
+    endpoint = args.router
+    name = args.name
+    if args.run_dir:
+        rd = Path(args.run_dir)
+        try:
+            endpoint = endpoint or (rd / "router.txt").read_text().strip()
+        except OSError as exc:
+            raise ConfigError(f"no router.txt in {rd} (is it a running swarm's run directory?)", "--run-dir") from exc
+        if name is None:
+            import json
+
+            try:
+                resolved = json.loads((rd / "config.resolved.json").read_text()) if (rd / "config.resolved.json").exists() else None
+            except (OSError, ValueError):
+                resolved = None
+            name = (resolved or {}).get("swarm_name")
+            if name is None and (rd / "swarm_name.txt").exists():
+                name = (rd / "swarm_name.txt").read_text().strip()
+    if name is None:
+        raise ConfigError("give --name (the swarm name) or a --run-dir of a running swarm", "--name")
+    host, port = router_endpoint(endpoint)
+    keys = SwarmKeys(name)
+    msg = Reshape(seq=time.time_ns() // 1000, t_s=time.time(), G_target=target, over_s=float(args.over), issued_by=args.issued_by)
+    with Bus(client_config(port, host, connect_timeout_ms=3000)) as bus:
+        pub = bus.publisher(keys.reshape())
+        deadline = time.monotonic() + 3.0
+        while not bus.matching(keys.reshape()) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if not bus.matching(keys.reshape()):
+            print("error: no reference process is listening for reshapes on this router", file=sys.stderr)
+            return 1
+        pub.put(__import__("swarm.transport.codec", fromlist=["encode"]).encode(msg))
+        time.sleep(0.2)  # let Zenoh flush before the session closes
+    print(f"reshape to {list(target)} over {args.over} s sent to swarm {name!r} at {endpoint}")
+    return 0
+
+
+def add_subcommands(sub) -> None:
+    run = sub.add_parser("run", help="run a scenario as a swarm of processes over Zenoh (router, world, reference, agents)")
+    run.add_argument("config", help="scenario TOML file")
+    run.add_argument("--out", help="run directory (default runs/<scenario>-<clock>)")
+    run.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    run.add_argument("--seed", type=int)
+    run.add_argument("--duration", type=_positive("--duration"))
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    run.add_argument("--rate-hz", type=_positive("--rate-hz"), default=20.0, help="real time: agent tick rate")
+    run.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: per-step wait deadline, s")
+    run.add_argument("--json", action="store_true")
+    run.set_defaults(func=cmd_run)
+
+    ag = sub.add_parser("agent", help="one agent process")
+    ag.add_argument("--id", type=int, required=True)
+    _common(ag)
+    ag.add_argument("--rate-hz", type=_positive("--rate-hz"), default=20.0)
+    ag.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
+    ag.add_argument("--stale", type=_positive("--stale"), default=0.5, help="neighbour data older than this is not used, s")
+    ag.set_defaults(func=cmd_agent)
+
+    rf = sub.add_parser("reference", help="agent 0: the reference signals")
+    _common(rf)
+    rf.add_argument("--rate-hz", type=_positive("--rate-hz"), default=50.0)
+    rf.set_defaults(func=cmd_reference)
+
+    wd = sub.add_parser("world", help="the embedded plant: unicycles, sensing, poses, lockstep clock")
+    _common(wd)
+    wd.add_argument("--rate-hz", type=_positive("--rate-hz"), default=20.0, help="real time: sensing rate")
+    wd.add_argument("--physics-hz", type=_positive("--physics-hz"), default=50.0)
+    wd.add_argument("--deadline", type=_positive("--deadline"), default=2.0)
+    wd.add_argument("--cmd-timeout", type=_positive("--cmd-timeout"), default=0.5)
+    wd.set_defaults(func=cmd_world)
+
+    rs = sub.add_parser("reshape", help="publish a Reshape (G0 multiplier blend) to a running swarm")
+    rs.add_argument("--scale", type=float)
+    rs.add_argument("--matrix", help="a,b,c,d row-major")
+    rs.add_argument("--over", type=float, default=10.0, help="blend duration, s (> 0)")
+    rs.add_argument("--router")
+    rs.add_argument("--run-dir")
+    rs.add_argument("--name")
+    rs.add_argument("--issued-by", default="cli")
+    rs.set_defaults(func=cmd_reshape)

@@ -1,0 +1,38 @@
+"""`swarm run --clock lockstep` reproduces `swarm sim` (same config, same seed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from process_helpers import CONFIGS, run_ok, summary, swarm, trajectories
+
+pytestmark = pytest.mark.processes
+
+# (config, duration_s): Sim I settles at ~128 s (0.5 m) / ~137 s (0.1 m), so it needs 150 s to compare
+# settling times; Sim VI settles at ~32 s. Lockstep runs ~1-1.5 simulated s per wall s on 2 cores.
+CASES = [("sim1_natural_tracking.toml", 150.0), ("sim6_ordered_rotating.toml", 45.0)]
+
+
+@pytest.mark.parametrize(("config", "duration"), CASES, ids=["sim1", "sim6"])
+def test_lockstep_run_matches_simulator(tmp_path, config, duration):
+    cfg = str(CONFIGS / config)
+    sim_out, run_out = tmp_path / "sim", tmp_path / "run"
+    run_ok(swarm("sim", cfg, "--duration", str(duration), "--out", str(sim_out), "--no-plots"), 120)
+    run_ok(swarm("run", cfg, "--clock", "lockstep", "--duration", str(duration), "--out", str(run_out), "--json"), 900)
+    a, b = trajectories(run_out), trajectories(sim_out)
+    assert a["r"].shape == b["r"].shape
+    final_gap = np.abs(a["r"][-1] - b["r"][-1]).max()
+    # every agent ends within 0.05 m of where the simulator puts it
+    assert np.linalg.norm(a["r"][-1] - b["r"][-1], axis=-1).max() < 0.05, final_gap
+    s_run, s_sim = summary(run_out), summary(sim_out)
+    for key in ("settle_time_0p5_s", "settle_time_0p1_s"):
+        assert s_sim[key] is not None, f"the simulator does not settle ({key}) within {duration} s"
+        assert s_run[key] is not None
+        assert abs(s_run[key] - s_sim[key]) <= 0.05 * s_sim[key], (key, s_run[key], s_sim[key])
+    assert s_run["bounds_respected"]
+    msgs = s_run["messages"]["total"]
+    assert msgs["missed_ticks"] == 0
+    assert not msgs["rejects"]
+    assert s_run["process_run"]["sim_seconds_per_wall_second"] > 0.3
+    if s_sim.get("order") is not None:
+        assert s_run["order"] == s_sim["order"]
