@@ -1,0 +1,473 @@
+"""The Zenoh side of the gateway (gateways/mavlink/bridge.py) with real processes and real bytes.
+
+Each test runs: a Zenoh router session in this process (``tcp/127.0.0.1:<free port>``), stand-in rovers
+(``python -m gateways.mavlink.standin``, real MAVLink over TCP), and ``swarm gateway mavlink`` processes
+between them; the test publishes and subscribes like an agent would. What the *vehicle* received is
+read from the stand-in's debug NAMED_VALUE_FLOATs through a second MAVLink connection (Observer).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from conftest import REPO_ROOT, Observer, Standin, free_port, wait_until
+
+from gateways.mavlink import convert
+from gateways.mavlink.bridge import dead_reckon, home_of, parse_gateway_table, relative, resolve
+from swarm.config import load_scenario
+from swarm.errors import ConfigError
+from swarm.transport.codec import decode_any, encode
+from swarm.transport.keys import SwarmKeys
+from swarm.transport.messages import Command, Pose, ReferenceState, Sensing, Status
+from swarm.transport.session import Bus, client_config, router_config
+
+CONFIG = REPO_ROOT / "configs" / "rovers5.toml"
+KEYS = SwarmKeys("rovers5")
+START_TIMEOUT_S = 20.0
+TEST_TIMEOUT_S = 45.0
+
+
+# --- processes -------------------------------------------------------------------------------------------
+def start_standin(tmp_path: Path, *, sysid: int, home: tuple[float, float, float, float], name: str) -> Standin:
+    """conftest.start_standin, but with ``--home=…``: argparse reads ``--home -35.36,…`` (a southern
+    latitude, like SITL's default home) as an unknown option."""
+    args = [sys.executable, "-m", "gateways.mavlink.standin", "--tcp", "127.0.0.1:0", "--sysid", str(sysid),
+            "--home=" + ",".join(f"{x:.8f}" for x in home), "--debug-telemetry"]
+    log_path = tmp_path / f"{name}-{time.monotonic_ns()}.log"
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    with log_path.open("w") as log_file:
+        process = subprocess.Popen(args, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=log_file)
+    assert process.stdout is not None
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0 or process.poll() is not None:
+            process.kill()
+            process.wait()
+            raise AssertionError(f"stand-in did not start: {log_path.read_text()}")
+        ready, _, _ = select.select([process.stdout], [], [], remaining)
+        if ready and (line := process.stdout.readline()):
+            announced = json.loads(line)
+            return Standin(process, int(announced["port"]), log_path, args, announced)
+
+
+class GatewayProc:
+    """A ``swarm gateway mavlink`` process; its JSON stdout lines are read on a thread."""
+
+    def __init__(self, k: int, vehicle_port: int, router_port: int, log_dir: Path, *extra: str) -> None:
+        self.k = k
+        args = [sys.executable, "-m", "swarm", "gateway", "mavlink", "--id", str(k), "--config", str(CONFIG),
+                "--connect", f"tcp:127.0.0.1:{vehicle_port}", "--router", f"tcp/127.0.0.1:{router_port}", *extra]
+        self.log_path = log_dir / f"gateway-{k}-{time.monotonic_ns()}.log"
+        env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        with self.log_path.open("w") as log_file:
+            self.process = subprocess.Popen(args, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=log_file, text=True)
+        self.lines: list[dict] = []
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        assert self.process.stdout is not None
+        for line in self.process.stdout:
+            try:
+                item = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            with self._lock:
+                self.lines.append(item)
+
+    def event(self, name: str) -> dict | None:
+        with self._lock:
+            return next((x for x in self.lines if x.get("event") == name), None)
+
+    def wait_event(self, name: str, timeout_s: float = START_TIMEOUT_S) -> dict:
+        got = wait_until(lambda: self.event(name) or self.process.poll() is not None, timeout_s)
+        item = self.event(name)
+        if item is None:
+            raise AssertionError(f"gateway {self.k}: no {name!r} line ({got}); log:\n{self.log_path.read_text()}")
+        return item
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(timeout_s)
+        self._thread.join(2.0)
+        return self.process.returncode
+
+
+class Rig:
+    """Router + stand-ins + gateways + observers of one test, all stopped by :meth:`close`."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.tmp_path = tmp_path
+        self.router_port = free_port()
+        self.router = Bus(router_config(self.router_port))
+        self.table = parse_gateway_table(dict(load_scenario(CONFIG).gateway), 5)
+        self.standins: dict[int, object] = {}
+        self.gateways: dict[int, GatewayProc] = {}
+        self.observers: dict[int, Observer] = {}
+
+    def home(self, k: int):
+        return home_of(self.table, next(r for r in self.table.rovers if r.id == k))
+
+    def rover(self, k: int, *gateway_args: str, observe: bool = False) -> GatewayProc:
+        h = self.home(k)
+        s = start_standin(self.tmp_path, sysid=k, home=(h.lat_deg, h.lon_deg, h.alt_m, h.heading_compass_deg), name=f"standin-{k}")
+        self.standins[k] = s
+        if observe:
+            obs = Observer(s.port)
+            obs.client.target_system = k
+            self.observers[k] = obs
+        g = GatewayProc(k, s.port, self.router_port, self.tmp_path, *gateway_args)
+        self.gateways[k] = g
+        return g
+
+    def close(self) -> dict[int, int | None]:
+        codes = {k: g.stop() for k, g in self.gateways.items()}
+        for o in self.observers.values():
+            o.close()
+        for s in self.standins.values():
+            s.stop()
+        self.router.close()
+        return codes
+
+
+@pytest.fixture
+def rig(tmp_path: Path):
+    r = Rig(tmp_path)
+    yield r
+    codes = r.close()
+    assert all(c == 0 for c in codes.values()), f"gateway exit codes {codes}"
+
+
+class Client:
+    """The test's own Zenoh client: records what it subscribed to, publishes commands."""
+
+    def __init__(self, router_port: int) -> None:
+        self.bus = Bus(client_config(router_port))
+        self.got: dict[str, list[tuple[float, object]]] = {}
+
+    def record(self, key: str) -> None:
+        def handler(k: str, payload: bytes) -> None:
+            self.got.setdefault(key, []).append((time.monotonic(), decode_any(payload)))
+
+        self.bus.subscribe(key, handler)
+
+    def latest(self, key: str):
+        items = self.got.get(key)
+        return items[-1][1] if items else None
+
+    def since(self, key: str, t0: float) -> list:
+        return [m for t, m in self.got.get(key, []) if t >= t0]
+
+
+async def until(predicate: Callable[[], object], timeout_s: float, what: str) -> object:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(0.02)  # a polling interval against the deadline above, not a synchronisation
+
+
+class Commander:
+    """Publishes agent k's Command at ``rate_hz`` like an agent would (seq increasing) until stopped."""
+
+    def __init__(self, client: Client, k: int, v_m_s: float, omega_rad_s: float, rate_hz: float = 20.0) -> None:
+        self.client, self.k, self.v, self.omega, self.period = client, k, v_m_s, omega_rad_s, 1.0 / rate_hz
+        self.seq = 0
+        self.last_sent_s = 0.0
+        self.task: asyncio.Task | None = None
+
+    def send_one(self, **fields: object) -> None:
+        msg = Command(agent=self.k, seq=self.seq, t_s=1.0 + self.seq * self.period, step=-1,
+                      v_m_s=self.v, omega_rad_s=self.omega, **fields)
+        self.seq += 1
+        self.client.bus.put(KEYS.cmd(self.k), encode(msg))
+        self.last_sent_s = time.monotonic()
+
+    async def _run(self) -> None:
+        while True:
+            self.send_one()
+            await asyncio.sleep(self.period)  # the command cadence itself
+
+    def start(self) -> Commander:
+        self.task = asyncio.get_running_loop().create_task(self._run())
+        return self
+
+    async def stop(self) -> None:
+        assert self.task is not None
+        self.task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self.task
+
+
+def run(coro) -> object:
+    async def bounded():
+        async with asyncio.timeout(TEST_TIMEOUT_S):
+            return await coro
+
+    return asyncio.run(bounded())
+
+
+def status_of(client: Client, k: int) -> Status | None:
+    return client.latest(KEYS.proc_status(f"gateway-{k}"))
+
+
+# --- pure parts ------------------------------------------------------------------------------------------
+def test_relative_rotates_into_agent_frame_and_dead_reckoning_follows_the_unicycle():
+    rel = relative(2, complex(3.0, 4.0), 0j, math.pi / 2, 0.25)
+    assert rel.r_rel == pytest.approx((4.0, -3.0))  # R(−π/2)(3, 4)
+    assert rel.O_rel == pytest.approx(math.pi / 2 - 0.25)
+    assert rel.range_m == pytest.approx(5.0)
+    # a quarter circle of radius 1 at ω = 1: from (0, 0) heading east to (1, 1)
+    p = dead_reckon(0j, 0.0, 1.0, 1.0, 0.4)
+    assert p == pytest.approx(complex(math.sin(0.4), 1.0 - math.cos(0.4)))
+    assert dead_reckon(0j, 0.0, 1.0, 0.0, 10.0) == pytest.approx(0.5)  # clipped to MAX_EXTRAPOLATION_S
+
+
+def test_rovers5_homes_are_the_initial_positions_and_8_to_15_m_apart():
+    sc = load_scenario(CONFIG)
+    table = parse_gateway_table(dict(sc.gateway), 5)
+    homes = [home_of(table, r) for r in table.rovers]
+    assert [r.id for r in table.rovers] == [1, 2, 3, 4, 5]
+    for h, p, psi in zip(homes, sc.initial.positions, sc.initial.headings, strict=True):
+        assert (h.east_m, h.north_m) == pytest.approx(tuple(p), abs=1e-6)
+        assert math.radians(90.0 - h.heading_compass_deg) == pytest.approx(psi, abs=1e-3)
+        back = convert.geodetic_to_enu(h.lat_deg, h.lon_deg, h.alt_m, table.anchor_lat_deg, table.anchor_lon_deg, table.anchor_alt_m)
+        assert back[:2] == pytest.approx(tuple(p), abs=1e-3)
+    nearest = [min(math.dist((a.east_m, a.north_m), (b.east_m, b.north_m)) for b in homes if b is not a) for a in homes]
+    assert all(8.0 <= d <= 15.0 for d in nearest), nearest
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ("gateway.anchor_lat_deg=95.0", "$.gateway.anchor_lat_deg"),
+        ("gateway.stale_after_s=5.0", "$.gateway.stale_after_s"),
+        ("gateway.setpoint_rate_hz=2.0", "$.gateway.setpoint_rate_hz"),
+        ("gateway.limit_policy=\"maybe\"", "$.gateway.limit_policy"),
+        ("gateway.sensing_rang_m=3.0", "$.gateway"),
+        ("runtime.clock=\"sundial\"", "$.runtime.clock"),
+    ],
+)
+def test_bad_gateway_tables_name_the_field(override, field):
+    with pytest.raises(ConfigError) as info:
+        resolve(CONFIG, 1, connect="tcp:127.0.0.1:5760", overrides=[override])
+    assert info.value.field is not None and info.value.field.startswith(field), str(info.value)
+
+
+def test_cli_bad_input_exits_2_naming_the_field():
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    cases = [
+        (["--id", "1", "--connect", "tcp:127.0.0.1:notaport"], "--connect"),
+        (["--id", "7", "--connect", "tcp:127.0.0.1:5760"], "--id"),
+        (["--id", "1", "--connect", "tcp:127.0.0.1:5760", "--router", "udp/1.2.3.4"], "--router"),
+        (["--id", "1", "--connect", "tcp:127.0.0.1:5760", "--zenoh-config", "/nonexistent.json5"], "--zenoh-config"),
+    ]
+    for extra, field in cases:
+        p = subprocess.run([sys.executable, "-m", "swarm", "gateway", "mavlink", "--config", str(CONFIG), *extra],
+                           cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=30)
+        assert p.returncode == 2, (extra, p.stderr)
+        assert field in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+# --- with processes --------------------------------------------------------------------------------------
+@pytest.mark.processes
+def test_a_command_moves_the_rover_ccw_and_sensing_carries_the_own_heading(rig):
+    gw = rig.rover(1, "--take-control", observe=True)
+    gw.wait_event("controlling")
+    obs = rig.observers[1]
+
+    async def scenario():
+        client = Client(rig.router_port)
+        for key in (KEYS.pose(1), KEYS.sensing(1), KEYS.proc_status("gateway-1")):
+            client.record(key)
+        await until(lambda: client.latest(KEYS.sensing(1)) and client.latest(KEYS.pose(1)), 10.0, "agent 1's sensing and pose")
+        first: Pose = client.latest(KEYS.pose(1))
+        cmd = Commander(client, 1, 0.5, 0.3).start()
+        await until(lambda: (p := client.latest(KEYS.pose(1))) and p.v_m_s > 0.45, 10.0, "cruising at 0.5 m/s")
+        t_turn = time.monotonic()
+        start: Pose = client.latest(KEYS.pose(1))
+        await until(lambda: time.monotonic() - t_turn > 2.0, 5.0, "two seconds of driving")
+        end: Pose = client.latest(KEYS.pose(1))
+        sensing: Sensing = client.latest(KEYS.sensing(1))
+        await until(lambda: (s := status_of(client, 1)) and s.counters.get("latency_samples", 0) > 20, 5.0, "a status")
+        status = status_of(client, 1)
+        await cmd.stop()
+        # the vehicle received a clockwise-NED (negative) yaw rate for a counter-clockwise ω
+        assert obs.latest("SP_YAWR")[1] == pytest.approx(-0.3, abs=1e-3)
+        assert obs.latest("SP_SPD")[1] == pytest.approx(0.5, abs=1e-3)
+        turn = math.remainder(end.psi_world_rad - start.psi_world_rad, 2 * math.pi)
+        assert turn / (end.t_s - start.t_s) == pytest.approx(0.3, abs=0.05)  # ψ increases: CCW
+        assert end.omega_rad_s == pytest.approx(0.3, abs=0.05)
+        moved = math.dist(end.r_world_m, first.r_world_m)
+        assert moved > 1.0
+        # own heading in agent 1's (ENU-aligned) frame, and the measured inputs
+        assert math.remainder(sensing.psi - end.psi_world_rad, 2 * math.pi) == pytest.approx(0.0, abs=0.1)
+        assert sensing.v_meas == pytest.approx(0.5, abs=0.05)
+        assert sensing.omega_meas == pytest.approx(0.3, abs=0.05)
+        c = status.counters
+        print(f"\nbridge: setpoint rate {c['setpoint_rate_mhz'] / 1000:.1f} Hz, command→bytes latency p50 "
+              f"{c['latency_p50_us'] / 1000:.2f} ms, p95 {c['latency_p95_us'] / 1000:.2f} ms, max "
+              f"{c['latency_max_us'] / 1000:.2f} ms over {c['latency_samples']} commands; link drops {c['link_drops']}")
+        assert c["setpoint_rate_mhz"] >= 18_000
+        assert c["latency_p95_us"] < 20_000
+        assert c["link_drops"] == 0 and c["commands_rejected"] == 0
+        client.bus.close()
+
+    run(scenario())
+
+
+@pytest.mark.processes
+def test_two_rovers_sense_each_other_at_the_geodetic_difference(rig):
+    g1 = rig.rover(1)
+    g2 = rig.rover(2)
+    g1.wait_event("preflight")
+    g2.wait_event("preflight")
+    h1, h2 = rig.home(1), rig.home(2)
+    # independent of the ECEF path in the bridge: an equirectangular difference with WGS-84 radii
+    a, e2 = 6378137.0, 6.69437999014e-3
+    lat = math.radians((h1.lat_deg + h2.lat_deg) / 2)
+    m_radius = a * (1 - e2) / (1 - e2 * math.sin(lat) ** 2) ** 1.5
+    n_radius = a / math.sqrt(1 - e2 * math.sin(lat) ** 2)
+    expected = (math.radians(h2.lon_deg - h1.lon_deg) * n_radius * math.cos(lat), math.radians(h2.lat_deg - h1.lat_deg) * m_radius)
+    r0 = (1.0, -4.0)
+
+    async def scenario():
+        client = Client(rig.router_port)
+        client.record(KEYS.sensing(1))
+        client.record(KEYS.sensing(2))
+        ref_seq = 0
+
+        def neighbour(k: int, j: int):
+            s = client.latest(KEYS.sensing(k))
+            return next((r for r in s.neighbours if r.id == j), None) if s else None
+
+        deadline = time.monotonic() + 15.0
+        while not (neighbour(1, 2) and (s := client.latest(KEYS.sensing(1))) and s.reference is not None):
+            assert time.monotonic() < deadline, "agent 1 never sensed rover 2 and the reference"
+            client.bus.put(KEYS.reference_state(), encode(ReferenceState(
+                seq=ref_seq, t_s=0.0, step=-1, r0=r0, psi0=0.0, v0=0.0, v0_dot=0.0, omega0=0.0, omega0_dot=0.0,
+                c0=(1.0, 0.0), c0_dot=(0.0, 0.0), c0_ddot=(0.0, 0.0), G0=(1.0, 0.0, 0.0, 1.0),
+                G0_dot=(0.0,) * 4, G0_ddot=(0.0,) * 4, varpi0=0.0)))
+            ref_seq += 1
+            await asyncio.sleep(0.05)  # the reference's publishing cadence
+        rel12, rel21 = neighbour(1, 2), await until(lambda: neighbour(2, 1), 5.0, "agent 2 senses rover 1")
+        s1: Sensing = client.latest(KEYS.sensing(1))
+        s2: Sensing = client.latest(KEYS.sensing(2))
+        assert rel12.r_rel == pytest.approx(expected, abs=0.1)
+        assert rel21.r_rel == pytest.approx((-expected[0], -expected[1]), abs=0.1)
+        assert rel12.range_m == pytest.approx(math.hypot(*expected), abs=0.1)
+        assert rel12.O_rel == 0.0 and rel21.O_rel == 0.0  # ENU-aligned frames
+        # both heading north at home: ψ = π/2 in the math convention
+        assert s1.psi == pytest.approx(math.pi / 2, abs=0.02) and s2.psi == pytest.approx(math.pi / 2, abs=0.02)
+        # agent 1 is pinned (graph.pinned = [1, 3]): it senses the reference at r0 − p1; agent 2 does not
+        assert s1.reference.r_rel == pytest.approx((r0[0] - h1.east_m, r0[1] - h1.north_m), abs=0.1)
+        assert s2.reference is None
+        client.bus.close()
+
+    run(scenario())
+
+
+@pytest.mark.processes
+def test_invalid_commands_are_counted_and_never_change_the_setpoint(rig):
+    gw = rig.rover(1, "--take-control", observe=True)
+    gw.wait_event("controlling")
+    obs = rig.observers[1]
+
+    async def scenario():
+        client = Client(rig.router_port)
+        client.record(KEYS.proc_status("gateway-1"))
+        cmd = Commander(client, 1, 0.4, 0.2).start()
+        await until(lambda: (x := obs.latest("SP_SPD")) and x[1] == pytest.approx(0.4), 5.0, "the valid setpoint")
+        t_bad = time.monotonic()
+        key = KEYS.cmd(1)
+        bad = 0
+        for i in range(10):
+            nan = Command(agent=1, seq=10_000 + i, t_s=1.0, step=-1, v_m_s=math.nan, omega_rad_s=0.0)
+            wrong_sender = Command(agent=2, seq=20_000 + i, t_s=1.0, step=-1, v_m_s=0.9, omega_rad_s=-0.9)
+            huge = Command(agent=1, seq=30_000 + i, t_s=1.0, step=-1, v_m_s=1e9, omega_rad_s=0.0)
+            for payload in (encode(nan), encode(wrong_sender), encode(huge), os.urandom(40), b"\x93\x01\x02"):
+                client.bus.put(key, payload)
+                bad += 1
+            await asyncio.sleep(0.03)  # interleave with the valid stream
+        await until(lambda: (s := status_of(client, 1)) and s.counters.get("commands_rejected", 0) >= bad, 5.0,
+                    f"{bad} rejects counted")
+        await until(lambda: obs.series("SP_SPD") and obs.series("SP_SPD")[-1][0] > t_bad + 1.0, 5.0, "a second of setpoints")
+        await cmd.stop()
+        c = status_of(client, 1).counters
+        assert c["reject_non_finite"] >= 10 and c["reject_sender"] >= 10 and c["reject_magnitude"] >= 10
+        assert c["reject_decode"] >= 10
+        assert c["commands_rejected"] == bad
+        after = [v for t, v in obs.series("SP_SPD") if t >= t_bad]
+        yaw = [v for t, v in obs.series("SP_YAWR") if t >= t_bad]
+        assert after and all(v == pytest.approx(0.4) for v in after), after
+        assert yaw and all(v == pytest.approx(-0.2) for v in yaw), yaw
+        client.bus.close()
+
+    run(scenario())
+
+
+@pytest.mark.processes
+def test_when_commands_stop_the_rover_is_stopped_within_stale_after(rig):
+    stale_after_s = rig.table.stale_after_s
+    margin_s = 0.3  # 20 Hz stream (50 ms) + the stand-in's 10 Hz debug report (100 ms) + scheduling
+    gw = rig.rover(1, "--take-control", observe=True)
+    gw.wait_event("controlling")
+    obs = rig.observers[1]
+
+    async def scenario():
+        client = Client(rig.router_port)
+        client.record(KEYS.proc_status("gateway-1"))
+        cmd = Commander(client, 1, 0.6, 0.0).start()
+        await until(lambda: (x := obs.latest("SP_SPD")) and x[1] == pytest.approx(0.6), 5.0, "driving")
+        await cmd.stop()
+        t_last = cmd.last_sent_s
+        stopped = await until(lambda: next((t for t, v in obs.series("SP_SPD") if t > t_last and v == 0.0), None),
+                              stale_after_s + 2.0, "a stop setpoint")
+        delay = stopped - t_last
+        print(f"\nlast command → stop setpoint seen at the vehicle: {delay * 1000:.0f} ms (stale_after_s {stale_after_s} s)")
+        assert delay <= stale_after_s + margin_s
+        # then the agent's silence is declared a lost link (agent_lost_after_s) and counted
+        await until(lambda: (s := status_of(client, 1)) and s.counters.get("agent_lost", 0) >= 1, 5.0, "agent lost")
+        # a new command resumes motion; the agent's liveliness token vanishing stops it at once
+        agent_session = Bus(client_config(rig.router_port))  # the "agent process": its token lives with its session
+        agent_session.declare_token(KEYS.alive(1))
+        cmd2 = Commander(client, 1, 0.6, 0.0).start()
+        await until(lambda: (x := obs.latest("SP_SPD")) and x[1] == pytest.approx(0.6) and x[0] > t_last + 1.0, 5.0, "driving again")
+        agent_session.close()
+        t_gone = time.monotonic()
+        await until(lambda: (s := status_of(client, 1)) and s.counters.get("agent_token_lost", 0) >= 1, 5.0, "token lost")
+        stopped = await until(lambda: next((t for t, v in obs.series("SP_SPD") if t > t_gone and v == 0.0), None),
+                              3.0, "a stop after the token vanished")
+        await until(lambda: (s := status_of(client, 1)) and s.counters.get("commands_while_agent_absent", 0) >= 5, 3.0,
+                    "commands refused while the token is gone")
+        still = [v for t, v in obs.series("SP_SPD") if t > stopped]
+        await cmd2.stop()  # commands kept flowing: only the vanished token stopped the rover
+        assert stopped - t_gone < 1.0
+        assert still and all(v == 0.0 for v in still)
+        client.bus.close()
+
+    run(scenario())
+
