@@ -476,6 +476,33 @@ def initial_conditions(sc: Scenario, seeds: list[int]) -> InitialConditions:
     return InitialConditions(r=r, psi=psi, O=O, state_world=state)
 
 
+def check_tick_stability(sc: Scenario, dt_s: float, field: str = "$.dt_s") -> None:
+    """Refuse a tick at which the distributed Jacobi step diverges on a scheduled graph (swarm.core.stability).
+
+    Range graphs are not known in advance and are not checked here (docs/runtime.md explains the limit).
+    """
+    from swarm.core.stability import max_stable_dt, tick_map_radius
+
+    if sc.graph.kind != "switching":
+        return
+    g = sc.gains
+    gains = dict(beta1=g.beta1, beta2=g.beta2, beta3=g.beta3, beta4=g.beta4)
+    if sc.mode == "tracking":
+        gains.update(alpha1=g.alpha1, alpha2=g.alpha2)
+    used = sorted(set(sc.graph.sequence or [1]))
+    for gi in used:
+        graph = sc.graph.graphs[gi - 1]
+        rho = tick_map_radius(graph, dt_s, **gains)
+        if rho >= 1.0:
+            best = max_stable_dt(graph, gains)
+            raise ConfigError(
+                f"the distributed Jacobi step (neighbour derivatives one tick late, forward Euler) is unstable at a tick of "
+                f"{dt_s:g} s on graph {gi}: its tick map has spectral radius {rho:.4f} ≥ 1. The largest stable tick for this "
+                f"graph and these gains is about {best:g} s ({1.0 / best:.0f} Hz); use a smaller step or a higher rate",
+                field,
+            )
+
+
 def build_setup(
     sc: Scenario,
     seeds: list[int] | None = None,
@@ -488,6 +515,8 @@ def build_setup(
     if frames is not None:
         sc = msgspec.structs.replace(sc, initial=msgspec.structs.replace(sc.initial, frames=frames))
     duration = duration_s if duration_s is not None else sc.duration_s
+    if (discretisation or sc.discretisation) == "distributed":
+        check_tick_stability(sc, sc.dt_s)
     spec = reference_spec(sc)
     bounds = derive_bounds(sc, spec, duration)
     params = law_params(sc, bounds)

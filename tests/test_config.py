@@ -276,3 +276,18 @@ def test_overrides_are_validated() -> None:
         parse_scenario(SIM1, overrides=["mode.x=1"])
     with pytest.raises(AssumptionError, match=r"Assumption 3\.5 fails"):
         resolve(SIM1, "limits.v_max_m_s=0.7")
+
+
+def test_a_tick_at_which_the_jacobi_step_diverges_is_refused():
+    from swarm.config import build_setup
+
+    sc = load_scenario_with_overrides("configs/sim1_natural_tracking.toml", ["dt_s=0.05"])
+    with pytest.raises(ConfigError, match=r"unstable at a tick of 0.05 s on graph 1.*spectral radius 1.01\d+.*about 0.046 s") as exc:
+        build_setup(sc)
+    assert exc.value.field == "$.dt_s"
+
+
+def load_scenario_with_overrides(path, overrides):
+    from swarm.config import load_scenario_with
+
+    return load_scenario_with(path, overrides)[0]
