@@ -4,6 +4,7 @@
 |-------------------|-------------------------------------------------------------------------|
 | ``swarm run``     | launcher: router + world + reference + N agents, recorder, run directory |
 | ``swarm agent``   | one agent (:mod:`swarm.agent.runtime`)                                    |
+| ``swarm agents``  | many agents in one process on one session (:mod:`swarm.agent.host`)      |
 | ``swarm reference`` | agent 0 (:mod:`swarm.proc.reference`)                                  |
 | ``swarm world``   | the embedded plant and lockstep clock (:mod:`swarm.proc.world`)          |
 | ``swarm reshape`` | publish an operator Reshape to a running swarm                           |
@@ -80,12 +81,44 @@ def _serve(args: argparse.Namespace, make) -> int:
     return 0
 
 
+def tick_rate(args: argparse.Namespace, scenario) -> float:
+    """The real-time tick rate: ``--rate-hz`` or 1/dt_s of the scenario; refused where the Jacobi step diverges.
+
+    swarm.core.stability: with neighbour derivatives one tick late, the tick map of the consensus laws
+    is unstable above a graph-dependent tick (Simulation I's path graph: 0.016 s for the chapter-5 gains).
+    """
+    from swarm.config import check_tick_stability
+
+    rate = args.rate_hz if args.rate_hz is not None else 1.0 / scenario.dt_s
+    if getattr(args, "clock", "realtime") == "realtime":
+        check_tick_stability(scenario, 1.0 / rate, field="--rate-hz")
+    return rate
+
+
+def _scenario_of(args: argparse.Namespace):
+    from swarm.config import load_scenario_with
+
+    return load_scenario_with(args.config, args.set)[0]
+
+
 def cmd_agent(args: argparse.Namespace) -> int:
     from swarm.agent.runtime import AgentOptions, AgentProcess
 
+    args.rate_hz = tick_rate(args, _scenario_of(args))
     opts = AgentOptions(k=args.id, clock=args.clock, rate_hz=args.rate_hz, deadline_s=args.deadline, stale_s=args.stale,
                         epoch=args.epoch, name=args.name)
     return _serve(args, lambda loaded, bus, life: AgentProcess(loaded, opts, bus, life))
+
+
+def cmd_agents(args: argparse.Namespace) -> int:
+    from swarm.agent.host import AgentHost, parse_ids
+    from swarm.agent.runtime import AgentOptions
+
+    ids = parse_ids(args.ids)
+    args.rate_hz = tick_rate(args, _scenario_of(args))
+    opts = AgentOptions(k=ids[0], clock=args.clock, rate_hz=args.rate_hz, deadline_s=args.deadline, stale_s=args.stale,
+                        epoch=args.epoch, name=args.name)
+    return _serve(args, lambda loaded, bus, life: AgentHost(loaded, ids, opts, bus, life))
 
 
 def cmd_reference(args: argparse.Namespace) -> int:
@@ -98,6 +131,8 @@ def cmd_reference(args: argparse.Namespace) -> int:
 def cmd_world(args: argparse.Namespace) -> int:
     from swarm.proc.world import WorldProcess
 
+    if args.rate_hz is None:
+        args.rate_hz = 1.0 / _scenario_of(args).dt_s
     return _serve(args, lambda loaded, bus, life: WorldProcess(loaded, bus, life, clock=args.clock, rate_hz=args.rate_hz,
                                                               physics_hz=args.physics_hz, epoch=args.epoch, name=args.name,
                                                               deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout))
@@ -111,9 +146,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.proc.launcher import Launcher
 
     loaded = load(args.config, args.seed, args.duration, args.set)
+    args.rate_hz = tick_rate(args, loaded.scenario)
     out = Path(args.out) if args.out else Path("runs") / f"{loaded.scenario.scenario}-{args.clock}"
     launcher = Launcher(loaded, args.config, args.set, out, clock=args.clock, duration=args.duration,
-                        progress=not args.json, rate_hz=args.rate_hz, deadline_s=args.deadline)
+                        progress=not args.json, rate_hz=args.rate_hz, deadline_s=args.deadline, hosts=args.hosts)
     summary = asyncio.run(launcher.run())
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
@@ -182,18 +218,29 @@ def add_subcommands(sub) -> None:
     run.add_argument("--seed", type=int)
     run.add_argument("--duration", type=_positive("--duration"))
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    run.add_argument("--rate-hz", type=_positive("--rate-hz"), default=20.0, help="real time: agent tick rate")
+    run.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None,
+                     help="real time: agent tick and sensing rate (default 1/dt_s of the scenario)")
     run.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: per-step wait deadline, s")
+    run.add_argument("--hosts", type=int, default=0, metavar="K",
+                     help="spread the agents over K `swarm agents` host processes (default 0: one process per agent)")
     run.add_argument("--json", action="store_true")
     run.set_defaults(func=cmd_run)
 
     ag = sub.add_parser("agent", help="one agent process")
     ag.add_argument("--id", type=int, required=True)
     _common(ag)
-    ag.add_argument("--rate-hz", type=_positive("--rate-hz"), default=20.0)
+    ag.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
     ag.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
     ag.add_argument("--stale", type=_positive("--stale"), default=0.5, help="neighbour data older than this is not used, s")
     ag.set_defaults(func=cmd_agent)
+
+    ags = sub.add_parser("agents", help="many agents in one process on one shared Zenoh session")
+    ags.add_argument("--ids", required=True, help="agent ids, e.g. 1-200 or 1,3,5-9")
+    _common(ags)
+    ags.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
+    ags.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
+    ags.add_argument("--stale", type=_positive("--stale"), default=0.5, help="neighbour data older than this is not used, s")
+    ags.set_defaults(func=cmd_agents)
 
     rf = sub.add_parser("reference", help="agent 0: the reference signals")
     _common(rf)
@@ -202,7 +249,7 @@ def add_subcommands(sub) -> None:
 
     wd = sub.add_parser("world", help="the embedded plant: unicycles, sensing, poses, lockstep clock")
     _common(wd)
-    wd.add_argument("--rate-hz", type=_positive("--rate-hz"), default=20.0, help="real time: sensing rate")
+    wd.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None, help="real time: sensing rate (default 1/dt_s)")
     wd.add_argument("--physics-hz", type=_positive("--physics-hz"), default=50.0)
     wd.add_argument("--deadline", type=_positive("--deadline"), default=2.0)
     wd.add_argument("--cmd-timeout", type=_positive("--cmd-timeout"), default=0.5)
