@@ -118,7 +118,7 @@ def cmd_agents(args: argparse.Namespace) -> int:
     args.rate_hz = tick_rate(args, _scenario_of(args))
     opts = AgentOptions(k=ids[0], clock=args.clock, rate_hz=args.rate_hz, deadline_s=args.deadline, stale_s=args.stale,
                         epoch=args.epoch, name=args.name)
-    return _serve(args, lambda loaded, bus, life: AgentHost(loaded, ids, opts, bus, life))
+    return _serve(args, lambda loaded, bus, life: AgentHost(loaded, ids, opts, bus, life, batch=args.batch))
 
 
 def cmd_reference(args: argparse.Namespace) -> int:
@@ -240,6 +240,8 @@ def add_subcommands(sub) -> None:
     ags.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
     ags.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
     ags.add_argument("--stale", type=_positive("--stale"), default=0.5, help="neighbour data older than this is not used, s")
+    ags.add_argument("--batch", type=int, default=64,
+                     help="real time: agents whose laws run in one vectorised call (1: each agent's own tick)")
     ags.set_defaults(func=cmd_agents)
 
     rf = sub.add_parser("reference", help="agent 0: the reference signals")

@@ -20,6 +20,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,12 +33,15 @@ from swarm.sim.graphs import RangeGraph
 from swarm.sim.simulator import state_to_local
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
-from swarm.transport.messages import Command, ReferenceState, Sensing, Status, agent_who
+from swarm.transport.messages import AgentState, Command, ReferenceState, Sensing, Status, agent_who
 from swarm.transport.session import Bus
 
 DT_MAX_FACTOR = 5.0
 """Real time: a tick integrates at most DT_MAX_FACTOR / rate_hz seconds (a stalled loop must not jump)."""
 
+
+RECENT_SAMPLES = 1000
+"""Status ``age_p99_recent_us``: p99 over the most recent ages at use only (a window past start-up)."""
 
 _TRACE = bool(os.environ.get("SWARM_TRACE"))
 
@@ -53,6 +57,22 @@ class AgentOptions:
     status_period_s: float = 1.0
     epoch: float | None = None
     name: str | None = None
+
+
+class TickInputs(NamedTuple):
+    """What :meth:`AgentProcess.prepare` hands the laws (arrays with leading axis 1, M slots)."""
+
+    sensing: Sensing
+    any_selected: bool
+    rows: np.ndarray
+    O_rel: np.ndarray
+    r_rel: np.ndarray
+    mask: np.ndarray
+    phase: np.ndarray
+    ids: np.ndarray
+    flow_in: np.ndarray
+    own: OwnData
+    split: np.ndarray
 
 
 class AgentProcess:
@@ -124,9 +144,11 @@ class AgentProcess:
 
     def on_sensing(self, key: str, payload: bytes) -> None:
         got = self._validated(key, payload)
-        if got is None:
-            return
-        msg = got[1]
+        if got is not None:
+            self.accept_sensing(got[1])
+
+    def accept_sensing(self, msg: Sensing) -> None:
+        """A validated Sensing for this agent (also fed directly by :mod:`swarm.agent.host`)."""
         if self.sensing is not None and self.opts.clock == "lockstep" and 0 <= msg.step < self.sensing.step:
             self.validator.counter["late_step"] += 1  # an older step's sensing arriving late: never step back
             return
@@ -137,9 +159,11 @@ class AgentProcess:
 
     def on_reference(self, key: str, payload: bytes) -> None:
         got = self._validated(key, payload)
-        if got is None:
-            return
-        msg = got[1]
+        if got is not None:
+            self.accept_reference(got[1])
+
+    def accept_reference(self, msg: ReferenceState) -> None:
+        """A validated ReferenceState (also fed directly by :mod:`swarm.agent.host`)."""
         self.ref_latest, self.ref_at = msg, time.monotonic()
         if msg.step >= 0:
             self.ref_by_step[msg.step] = msg
@@ -151,13 +175,15 @@ class AgentProcess:
         if key == self.keys.state(self.k):
             return  # our own publication
         got = self._validated(key, payload)
-        if got is None:
-            return
-        msg = got[1]
+        if got is not None:
+            self.accept_state(got[1])
+
+    def accept_state(self, msg: AgentState, row: np.ndarray | None = None, now_s: float | None = None) -> None:
+        """A validated neighbour AgentState (``row``: its packed row if already computed, shared by a host)."""
         if msg.mode != self.p.mode:
             self.validator.counter["mode"] += 1
             return
-        self.table.update(msg, time.monotonic())
+        self.table.update(msg, time.monotonic() if now_s is None else now_s, row)
         self.arrived.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
@@ -174,6 +200,16 @@ class AgentProcess:
     # ---- one tick ------------------------------------------------------------------------------------------------
     def tick(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int, dt: float) -> None:
         """Agent k's update for the sensing ``s``; publishes Command and AgentState."""
+        cpu0 = time.thread_time()
+        tin = self.prepare(s, ref, step, draw_step)
+        view = laws.unpack_neighbours(tin.rows, tin.O_rel, tin.r_rel, tin.mask, tin.phase, tin.flow_in)
+        u = laws.agent_update(self.p, tin.own, self.state, view, tin.split)
+        new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt), order.reset_draw(self.seed, np.array([self.k]), draw_step))
+        self.complete(tin, u, new_state, step)
+        self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
+
+    def prepare(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int) -> TickInputs:
+        """The law inputs of one tick (leading axis 1): neighbours selected and used, rows, masks."""
         now = time.monotonic()
         rels = self.table.select(s.neighbours, step)
         used = []
@@ -203,13 +239,21 @@ class AgentProcess:
             flow_in[0, i] = next((f for j, f in e.message.flows if j == self.k), 0.0)
         phase = mask.copy()
         phase[0, 0] = False
-        view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in)
         own = OwnData(self.d_star, self.phi, np.array([s.psi]))
         split = order.split_fractions(self.seed, np.array([self.k]), draw_step, ids) if self.flow_random else np.ones((1, M))
-        u = laws.agent_update(self.p, own, self.state, view, split)
-        new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt), order.reset_draw(self.seed, np.array([self.k]), draw_step))
+        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, phase, ids, flow_in, own, split)
+
+    def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, finite: bool | None = None,
+                 row: np.ndarray | None = None) -> None:
+        """Accept the laws' result of :meth:`prepare`'s inputs (leading axis 1): state, counters, publications.
+        A caller that ran many agents at once may pass ``finite`` (every field of ``new_state`` is finite)
+        and ``row`` (:func:`laws.pack_published` of this agent); ``u`` then needs only v, omega,
+        holding, clamped and flows_out."""
+        s, M, ids, phase = tin.sensing, tin.rows.shape[1], tin.ids, tin.phase
         v, om = float(u.v[0]), float(u.omega[0])
-        ok = math.isfinite(v) and math.isfinite(om) and all(np.all(np.isfinite(x)) for x in new_state)
+        if finite is None:
+            finite = all(np.all(np.isfinite(x)) for x in new_state)
+        ok = math.isfinite(v) and math.isfinite(om) and finite
         holding = bool(u.holding[0])
         if not ok:  # never reached in tests: a guard so a bug cannot become a command
             self.counters["nonfinite_guard"] += 1
@@ -218,9 +262,11 @@ class AgentProcess:
             reason = "non-finite update, state kept"
         else:
             self.state = new_state
-            self.row = laws.pack_published(self.p, own, new_state, u)[0]
+            self.row = laws.pack_published(self.p, tin.own, new_state, u)[0] if row is None else row
             self.flows = tuple((int(ids[0, i]), float(u.flows_out[0, i])) for i in range(1, M) if phase[0, i])
-            reason = ("no neighbours sensed" if not rels and s.reference is None else "neighbour data stale or missing") if holding else ""
+            reason = ""
+            if holding:
+                reason = "no neighbours sensed" if not tin.any_selected and s.reference is None else "neighbour data stale or missing"
         v = min(max(v, self.v_lim[0]), self.v_lim[1])
         om = min(max(om, self.om_lim[0]), self.om_lim[1])
         self.holding = holding
@@ -228,7 +274,7 @@ class AgentProcess:
         self.counters["ticks"] += 1
         self.counters["holding_ticks"] += int(holding)
         self.counters["clamped_ticks"] += int(bool(u.clamped[0]))
-        self.counters["neighbours"] = int(mask.sum())
+        self.counters["neighbours"] = int(tin.mask.sum())
         if step >= 0:
             t_cmd, t_next, next_step = step * self.dt, (step + 1) * self.dt, step + 1
         else:
@@ -328,15 +374,19 @@ class AgentProcess:
             self.lateness.add(now - next_t)
             dt = period if last_tick is None else min(now - last_tick, DT_MAX_FACTOR * period)
             last_tick = now
-            self.dts.add(dt)
-            s = self.sensing
-            if s is None or now - self.sensing_at > self.opts.sensing_timeout_s:
-                self.hold(-1, "no sensing")
-                self.publish_state(-1, time.time() - self.epoch)
-                continue
-            ref = self.ref_latest if self.ref_latest is not None and now - self.ref_at <= self.opts.stale_s else None
-            self.tick(s, ref, -1, count, dt)
-            count += 1
+            count += self.realtime_step(now, dt, count)
+
+    def realtime_step(self, now: float, dt: float, count: int) -> int:
+        """One real-time tick at monotonic ``now`` integrating ``dt``; 1 if the laws ran (``count`` = draw step), else 0."""
+        self.dts.add(dt)
+        s = self.sensing
+        if s is None or now - self.sensing_at > self.opts.sensing_timeout_s:
+            self.hold(-1, "no sensing")
+            self.publish_state(-1, time.time() - self.epoch)
+            return 0
+        ref = self.ref_latest if self.ref_latest is not None and now - self.ref_at <= self.opts.stale_s else None
+        self.tick(s, ref, -1, count, dt)
+        return 1
 
     def status(self, state: str = "running") -> None:
         c = dict(self.counters)
@@ -347,6 +397,7 @@ class AgentProcess:
         c["stale_uses"] = self.table.stale_uses
         c["age_p50_us"] = int(1e6 * self.ages.percentile(50))
         c["age_p99_us"] = int(1e6 * self.ages.percentile(99))
+        c["age_p99_recent_us"] = int(1e6 * self.ages.percentile(99, last=RECENT_SAMPLES))
         c["age_samples"] = self.ages.count
         if self.dts.count:
             c["dt_p50_us"] = int(1e6 * self.dts.percentile(50))

@@ -67,10 +67,11 @@ class NeighbourTable:
         return n
 
     # ---- inputs ------------------------------------------------------------------------------------------
-    def update(self, message: AgentState, now_s: float) -> None:
-        """Store an accepted AgentState of neighbour ``message.sender``."""
+    def update(self, message: AgentState, now_s: float, row: np.ndarray | None = None) -> None:
+        """Store an accepted AgentState of neighbour ``message.sender`` (``row``: its packed row, if
+        already computed; read-only, it may be shared between tables)."""
         n = self._get(message.sender)
-        entry = Entry(message, row_from_state(message), now_s)
+        entry = Entry(message, row_from_state(message) if row is None else row, now_s)
         if message.step >= 0:
             n.entries = [e for e in n.entries if e.message.step != message.step]
         n.entries.append(entry)

@@ -29,7 +29,6 @@ import numpy as np
 from swarm.config import Scenario, build_setup, load_scenario_with
 from swarm.core import laws
 from swarm.core.bounds import DerivedBounds
-from swarm.core.geometry import mat, real_mat
 from swarm.sim.simulator import SimSetup
 from swarm.transport.messages import AgentState, ReferenceState
 
@@ -79,8 +78,10 @@ def _pair(z: complex) -> tuple[float, float]:
 
 
 def _mat4(P: np.ndarray) -> tuple[float, float, float, float]:
-    m = real_mat(P)
-    return (float(m[0, 0]), float(m[0, 1]), float(m[1, 0]), float(m[1, 1]))
+    """Pair [α, β] → row-major (G11, G12, G21, G22): :func:`swarm.core.geometry.real_mat` for one
+    matrix in scalar Python (a numpy call per message dominated a hosted agent's tick)."""
+    al, be = complex(P[0]), complex(P[1])
+    return (al.real + be.real, be.imag - al.imag, al.imag + be.imag, al.real - be.real)
 
 
 def state_message(
@@ -101,7 +102,9 @@ def state_message(
 
 
 def _m(G: tuple[float, float, float, float]) -> np.ndarray:
-    return mat(np.asarray(G, dtype=float).reshape(2, 2))
+    """Row-major (a, b, c, d) → pair [α, β]: :func:`swarm.core.geometry.mat` for one matrix."""
+    a, b, c, d = G
+    return np.array((0.5 * complex(a + d, c - b), 0.5 * complex(a - d, c + b)))
 
 
 def row_from_state(m: AgentState) -> np.ndarray:
@@ -161,8 +164,12 @@ class Samples:
         self._d.append(x)
         self.count += 1
 
-    def percentile(self, q: float) -> float:
-        return float(np.percentile(np.fromiter(self._d, float), q)) if self._d else 0.0
+    def percentile(self, q: float, last: int | None = None) -> float:
+        """The q-th percentile of the kept samples, or of the ``last`` most recent ones."""
+        if not self._d:
+            return 0.0
+        x = np.fromiter(self._d, float)
+        return float(np.percentile(x[-last:] if last else x, q))
 
 
 # ---- lifecycle -------------------------------------------------------------------------------------------

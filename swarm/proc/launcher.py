@@ -302,7 +302,7 @@ class Recorder:
 
 class Launcher:
     def __init__(self, loaded: Loaded, config_path: str, overrides: list[str], out: Path, *, clock: str, duration: float | None,
-                 progress: bool = True, rate_hz: float = 20.0, deadline_s: float = 2.0) -> None:
+                 progress: bool = True, rate_hz: float = 20.0, deadline_s: float = 2.0, hosts: int = 0) -> None:
         self.loaded = loaded
         self.config_path = str(Path(config_path).resolve())
         self.overrides = overrides
@@ -312,6 +312,7 @@ class Launcher:
         self.show_progress = progress
         self.rate_hz = rate_hz
         self.deadline_s = deadline_s
+        self.hosts = hosts  # 0: one process per agent; K > 0: the agents spread over K `swarm agents` hosts
         self.name = swarm_name(loaded.scenario)
         self.keys = SwarmKeys(self.name)
         self.children: dict[str, subprocess.Popen] = {}
@@ -359,8 +360,15 @@ class Launcher:
             rec.subscribe(bus)
             self._spawn("world", ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)], endpoint)
             self._spawn("reference", ["reference"], endpoint)
-            for k in range(1, N + 1):
-                self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s)], endpoint)
+            if self.hosts > 0:
+                K = min(self.hosts, N)
+                for h in range(K):
+                    lo, hi = h * N // K + 1, (h + 1) * N // K
+                    self._spawn(f"host{h}", ["agents", "--ids", f"{lo}-{hi}", "--rate-hz", str(self.rate_hz),
+                                             "--deadline", str(self.deadline_s)], endpoint)
+            else:
+                for k in range(1, N + 1):
+                    self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s)], endpoint)
             (self.out / "pids.json").write_text(json.dumps({"launcher": os.getpid(), **{n: p.pid for n, p in self.children.items()}}, indent=2))
             t_start = time.perf_counter()
             interrupted = await self._watch(rec)

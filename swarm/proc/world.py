@@ -131,7 +131,7 @@ class WorldProcess:
             return sets, [bool(mask[0, k, 0]) for k in range(self.N)]
         assert isinstance(g, RangeGraph)
         d = np.abs(self.r[None, :] - self.r[:, None])
-        sets = [[j + 1 for j in np.argsort(d[k]) if j != k and d[k, j] < g.r_out] for k in range(self.N)]
+        sets = [[int(j) + 1 for j in np.argsort(d[k]) if j != k and d[k, j] < g.r_out] for k in range(self.N)]
         return sets, [bool(x) for x in g.pinned]
 
     def sensing_for(self, k: int, nbrs: list[int], pinned: bool, r0: complex | None, t: float, step: int, dt: float) -> Sensing:

@@ -1,0 +1,505 @@
+"""Benchmarks of the process swarm (docs/performance.md, "Process swarm").
+
+    .venv/bin/python benchmarks/processes.py [--quick] [--n 5,10,20,40] [--seconds 20] [--only swarm,bare,host,cells,lockstep]
+
+Writes ``benchmarks/results_processes.json``. Parts (run one after another, never two at once):
+
+- ``swarm``: ``swarm run <synthetic config> --clock realtime`` (router + world + reference + N
+  ``swarm agent`` processes) for each N. Synthetic config: N agents on a circle (4 m apart),
+  tracking a reference at 0.3 m/s, range graph r_in 12.8 m / r_out 14.8 m, ≤ 6 neighbours each.
+  After every agent ticks, a warm-up, then a window of ``--seconds``: per agent process CPU from
+  /proc/<pid>/stat, tick CPU (``tick_cpu_us``, thread time inside ``tick()``), missed ticks and
+  p99 age of the neighbour data at use (Status counters, ``age_p99_recent_us``: last 1000 uses).
+- ``bare``: the same topology with no control: N processes publishing an AgentState (same size,
+  msgspec msgpack) and a Command at 20 Hz, each subscribed to ``agent/*/state`` (what a
+  range-graph agent subscribes to) and to its sensing, decoding everything; one bare world
+  publishing N Sensing (6 neighbours each) at 20 Hz. Per process CPU per tick, p99 latency.
+- ``host``: 200 agents in ONE ``swarm agents`` process (``swarm run --hosts 1``), same measures,
+  and the bare equivalent (one process, one session, one wildcard subscriber, 200 publishers).
+- ``cells``: 200 agents on a large circle (8 m apart, R ≈ 255 m), hosted in 4 processes by
+  contiguous arcs: subscribe ``agent/*/state`` and filter by range afterwards, vs publish on
+  ``cell/<cx>/<cy>/agent/<k>/state`` and subscribe the cells within range (cell = 15 m). Received
+  and decoded per process and per agent per second, CPU, p99 latency. Bare messaging, static positions.
+- ``lockstep``: ``swarm run configs/sim1_natural_tracking.toml --clock lockstep --duration 30``
+  (one process per agent, and ``--hosts 1``): simulated s per wall s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from swarm.transport import codec  # noqa: E402
+from swarm.transport.keys import Kind, SwarmKeys, cell_of, cells_within  # noqa: E402
+from swarm.transport.messages import AgentState, Command, Relative, Sensing, Status  # noqa: E402
+from swarm.transport.session import Bus, client_config, router_config, tcp_endpoint  # noqa: E402
+
+PY = sys.executable
+RATE = 20.0
+CLK = os.sysconf("SC_CLK_TCK")
+
+
+def load_avg() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def proc_cpu(pid: int) -> float:
+    """utime + stime of a process, s (0 if gone)."""
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(f[11]) + int(f[12])) / CLK
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pct(x, q) -> float:
+    return float(np.percentile(np.asarray(x, float), q)) if len(x) else 0.0
+
+
+# ---- synthetic scenario ------------------------------------------------------------------------------------------
+def circle_positions(n: int, spacing: float) -> list[tuple[float, float]]:
+    R = max(8.0, spacing * n / (2 * math.pi))
+    return [(R * math.cos(2 * math.pi * i / n), R * math.sin(2 * math.pi * i / n)) for i in range(n)]
+
+
+def circle_config(n: int, path: Path, duration: float) -> Path:
+    spacing = 4.0
+    pos = circle_positions(n, spacing)
+    R = math.hypot(*pos[0])
+    phis = [2 * math.pi * i / n for i in range(n)]
+    pinned = sorted({1 + i * 5 for i in range(max(1, n // 5))})
+    path.write_text(f'''scenario = "bench{n}"
+title = "benchmark: {n} agents on a circle of radius {R:.1f} m, range graph"
+mode = "tracking"
+duration_s = {duration}
+dt_s = {1 / RATE}
+record_dt_s = 0.5
+seed = 1
+
+[pattern]
+d_star = {[round(R, 3)] * n}
+phi_r = {[round(p, 4) for p in phis]}
+phi_star = {[round(math.atan2(math.sin(p), math.cos(p)), 4) for p in phis]}
+
+[reference]
+r0 = [0.0, 0.0]
+psi0 = 0.0
+v0 = "0.3"
+omega0 = "0.0"
+orientation = "natural"
+G0_scale = "1"
+
+[limits]
+v_max_m_s = 2.0
+omega_max_rad_s = 2.0
+
+[graph]
+kind = "range"
+r_in_m = {3.2 * spacing}
+r_out_m = {3.7 * spacing}
+max_neighbours = 6
+pinned = {pinned}
+
+[initial]
+positions = {[[round(x, 3), round(y, 3)] for x, y in pos]}
+headings = {[0.0] * n}
+frames = "aligned"
+
+[runtime]
+name = "bench{n}"
+''')
+    return path
+
+
+# ---- a status probe on the launcher's router ------------------------------------------------------------------
+class Probe:
+    def __init__(self, endpoint: str, name: str) -> None:
+        host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+        self.keys = SwarmKeys(name)
+        self.status: dict[str, Status] = {}
+        self.bus = Bus(client_config(int(port), host, connect_timeout_ms=10000), loop=asyncio.get_running_loop())
+        self.bus.subscribe(f"swarm/{name}/agent/*/status", self.on)
+        self.bus.subscribe(f"swarm/{name}/proc/*/status", self.on)
+
+    def on(self, key: str, payload: bytes) -> None:
+        try:
+            m = codec.decode_any(payload)
+        except Exception:
+            return
+        self.status[m.who] = m
+
+    def agents(self) -> dict[str, dict]:
+        return {w: dict(s.counters) for w, s in self.status.items() if w.startswith("agent/")}
+
+
+async def wait_for(cond, timeout: float, what: str) -> None:
+    t = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > t:
+            raise TimeoutError(what)
+        await asyncio.sleep(0.2)
+
+
+async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: int = 0, warm: float = 3.0) -> dict:
+    out = Path(tempfile.mkdtemp(prefix=f"bench-{name}-"))
+    cmd = [PY, "-m", "swarm", "run", str(cfg), "--clock", "realtime", "--duration", str(seconds + 600), "--out", str(out), "--json"]
+    if hosts:
+        cmd += ["--hosts", str(hosts)]
+    log = open(out.parent / f"{out.name}.log", "wb")  # noqa: SIM115
+    launcher = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    try:
+        await wait_for(lambda: (out / "pids.json").exists(), 60, "pids.json")
+        pids = json.loads((out / "pids.json").read_text())
+        probe = Probe((out / "router.txt").read_text().strip(), name)
+        t0 = time.monotonic()
+        await wait_for(lambda: len(probe.agents()) == n and all(c.get("ticks", 0) > 0 for c in probe.agents().values()),
+                       180, "every agent ticking")
+        startup = time.monotonic() - t0
+        await asyncio.sleep(warm)
+        a0, cpu0, w0 = probe.agents(), {k: proc_cpu(p) for k, p in pids.items()}, time.monotonic()
+        load0 = load_avg()
+        await asyncio.sleep(seconds)
+        await asyncio.sleep(1.1)  # one more status period so the last counters cover the window
+        a1, cpu1, w1 = probe.agents(), {k: proc_cpu(p) for k, p in pids.items()}, time.monotonic()
+        load1 = load_avg()
+        procs = {k: (cpu1[k] - cpu0[k]) / (w1 - w0) for k in pids}
+        agent_procs = [v for k, v in procs.items() if k.startswith("agent") or k.startswith("host")]
+        d = {w: {c: a1[w].get(c, 0) - a0[w].get(c, 0) for c in ("ticks", "missed_ticks", "tick_cpu_us", "holding_ticks")}
+             for w in a1 if w in a0}
+        ticks = sum(x["ticks"] for x in d.values())
+        ages = [a1[w].get("age_p99_recent_us", 0) / 1e3 for w in a1]
+        agent_cpu_total = sum(agent_procs)
+        res = {
+            "n": n, "hosts": hosts, "seconds": w1 - w0, "startup_s": startup, "load_before": load0, "load_after": load1,
+            "ticks_per_agent_per_s": ticks / len(d) / (w1 - w0) if d else 0.0,
+            "missed_ticks_total": sum(x["missed_ticks"] for x in d.values()),
+            "holding_ticks_total": sum(x["holding_ticks"] for x in d.values()),
+            "tick_cpu_us_per_agent_tick": sum(x["tick_cpu_us"] for x in d.values()) / ticks if ticks else None,
+            "process_cpu_us_per_agent_tick": 1e6 * agent_cpu_total * (w1 - w0) / ticks if ticks else None,
+            "agents_cpu_percent_total": 100 * agent_cpu_total,
+            "world_cpu_percent": 100 * procs.get("world", 0.0),
+            "reference_cpu_percent": 100 * procs.get("reference", 0.0),
+            "launcher_router_recorder_cpu_percent": 100 * procs.get("launcher", 0.0),
+            "age_p99_ms_median_over_agents": pct(ages, 50),
+            "age_p99_ms_max_over_agents": max(ages) if ages else None,
+        }
+        probe.bus.close()
+        return res
+    finally:
+        launcher.send_signal(signal.SIGINT)
+        try:
+            launcher.wait(60)
+        except subprocess.TimeoutExpired:
+            launcher.kill()
+            launcher.wait()
+        log.close()
+
+
+# ---- bare transport ---------------------------------------------------------------------------------------------
+def sample_state(k: int) -> AgentState:
+    """An AgentState of realistic size (floats with full mantissas, 6 flows)."""
+    r = np.random.default_rng(k).uniform(-1, 1, 40)
+    f = [float(x) for x in r]
+    return AgentState(sender=k, seq=0, t_s=time.time(), mode="tracking", holding=False, d_star=abs(f[0]) * 20, phi_star=f[1],
+                      c_hat=(f[2], f[3]), z_hat=(f[4], f[5]), z_hat_dot=(f[6], f[7]), v_hat=f[8], v_hat_dot=f[9], psi_hat=f[10],
+                      psi_hat_dot=f[11], G_hat=tuple(f[12:16]), G_hat_dot=tuple(f[16:20]), G_hat_ddot=tuple(f[20:24]),
+                      e_hat=(f[24], f[25]), theta_hat=f[26], varpi_hat=f[27], w=f[28], flows=(), step=-1)
+
+
+async def bare_child(a: argparse.Namespace) -> None:
+    """One bare process: agents ``a.ids`` (or the bare world), publish at 20 Hz, decode everything received."""
+    import msgspec
+
+    keys = SwarmKeys(a.name)
+    host, port = a.endpoint.removeprefix("tcp/").rsplit(":", 1)
+    ids = [int(x) for x in a.ids.split(",")] if a.ids else []
+    pos = circle_positions(a.n, a.spacing)
+    lat: list[float] = []
+    stats = {"received": 0, "used": 0, "ticks": 0, "missed": 0}
+    state = {"on": False}
+    dec = msgspec.msgpack.Decoder()
+    with Bus(client_config(int(port), host, connect_timeout_ms=10000), direct_callbacks=True) as bus:
+
+        def on_state(key: str, payload: bytes) -> None:
+            m = codec.decode_any(payload)
+            if not state["on"]:
+                return
+            stats["received"] += 1
+            lat.append(time.time() - m.t_s)
+            if a.filter:  # which hosted agents this sender is within range of (range filter after receipt)
+                pj = pos[m.sender - 1]
+                for k in ids:
+                    if k != m.sender:
+                        pk = pos[k - 1]
+                        if (pk[0] - pj[0]) ** 2 + (pk[1] - pj[1]) ** 2 < a.range_m ** 2:
+                            stats["used"] += 1
+
+        def on_any(key: str, payload: bytes) -> None:
+            dec.decode(payload)
+            if state["on"]:
+                stats["received"] += 1
+
+        if a.world:
+            bus.subscribe(keys.all_of_kind(Kind.CMD), on_any)
+        else:
+            if a.cells:
+                cells = sorted({c for k in ids for c in cells_within(*pos[k - 1], a.range_m, a.cell_m)})
+                for c in cells:
+                    bus.subscribe(keys.cell_states(c), on_state)
+            else:
+                bus.subscribe(keys.all_states(), on_state)
+            if len(ids) == 1:
+                bus.subscribe(keys.sensing(ids[0]), on_any)
+            else:
+                bus.subscribe(keys.all_of_kind(Kind.SENSING), on_any)
+        tmpl = {k: sample_state(k) for k in ids}
+        pubs = {k: bus.publisher(keys.cell_state(k, cell_of(*pos[k - 1], a.cell_m)) if a.cells else keys.state(k)) for k in ids}
+        cmd_pubs = {k: bus.publisher(keys.cmd(k)) for k in ids}
+        sens_pubs = {k: bus.publisher(keys.sensing(k)) for k in range(1, a.n + 1)} if a.world else {}
+        rel = tuple(Relative(id=j, r_rel=(1.234567, -2.345678), O_rel=0.1234567, range_m=2.6789) for j in range(2, 8))
+        period = 1 / RATE
+        await asyncio.sleep(a.settle)
+        t_on = time.monotonic() + a.warm
+        t_end = t_on + a.seconds
+        next_t = time.monotonic()
+        seq = 0
+        cpu0 = None
+        while True:
+            now = time.monotonic()
+            if not state["on"] and now >= t_on:
+                state["on"], cpu0, w0 = True, time.process_time(), now
+            if now >= t_end:
+                break
+            if a.world:
+                for k, p in sens_pubs.items():
+                    p.put(codec.encode(Sensing(agent=k, seq=seq, t_s=time.time(), step=-1, psi=0.1, v_meas=0.3, omega_meas=0.01,
+                                               neighbours=rel)))
+            else:
+                for k in ids:
+                    m = tmpl[k]
+                    pubs[k].put(codec.encode(msgspec.structs.replace(m, seq=seq, t_s=time.time())))
+                    cmd_pubs[k].put(codec.encode(Command(agent=k, seq=seq, t_s=time.time(), step=-1, v_m_s=0.3, omega_rad_s=0.01)))
+            seq += 1
+            if state["on"]:
+                stats["ticks"] += 1
+            next_t += period
+            d = next_t - time.monotonic()
+            if d < -period:
+                stats["missed"] += int(-d / period)
+                next_t = time.monotonic()
+                d = 0
+            await asyncio.sleep(max(0.0, d))
+        cpu = time.process_time() - cpu0
+        wall = time.monotonic() - w0
+    print(json.dumps({"ids": len(ids), "cpu_s": cpu, "wall_s": wall, **stats, "lat_p50_ms": 1e3 * pct(lat, 50),
+                      "lat_p99_ms": 1e3 * pct(lat, 99)}))
+
+
+def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = True, cells: bool = False, filt: bool = False,
+             spacing: float = 4.0, range_m: float = 14.8, cell_m: float = 15.0, warm: float = 3.0) -> dict:
+    """Router in this process; one bare child per group of agent ids (+ one bare world)."""
+    port = free_port()
+    endpoint = tcp_endpoint("127.0.0.1", port)
+    name = f"bare{n}"
+    base = [PY, __file__, "--child", "--endpoint", endpoint, "--name", name, "--n", str(n), "--seconds", str(seconds),
+            "--warm", str(warm), "--spacing", str(spacing), "--range-m", str(range_m), "--cell-m", str(cell_m)]
+    with Bus(router_config(port)):
+        settle = 2.0 + 0.15 * len(groups)
+        procs = []
+        if world:
+            procs.append(("world", subprocess.Popen([*base, "--world", "--settle", str(settle)], stdout=subprocess.PIPE, cwd=ROOT)))
+        for g in groups:
+            extra = (["--cells"] if cells else []) + (["--filter"] if filt else [])
+            procs.append(("agents", subprocess.Popen([*base, "--ids", ",".join(map(str, g)), "--settle", str(settle), *extra],
+                                                     stdout=subprocess.PIPE, cwd=ROOT)))
+        time.sleep(settle + warm)
+        load0 = load_avg()
+        outs = [(what, json.loads(p.communicate(timeout=seconds + 120)[0].decode().strip().splitlines()[-1])) for what, p in procs]
+        load1 = load_avg()
+    ag = [o for w, o in outs if w == "agents"]
+    n_ag = sum(o["ids"] for o in ag)
+    ticks = sum(o["ticks"] * o["ids"] for o in ag)
+    cpu = sum(o["cpu_s"] for o in ag)
+    wall = max(o["wall_s"] for o in ag)
+    res = {
+        "n": n, "processes": len(groups), "seconds": wall, "load_before": load0, "load_after": load1, "cells": cells,
+        "agents_cpu_percent_total": 100 * cpu / wall,
+        "process_cpu_us_per_agent_tick": 1e6 * cpu / ticks if ticks else None,
+        "received_per_process_per_s": pct([o["received"] / o["wall_s"] for o in ag], 50),
+        "received_per_agent_per_s": sum(o["received"] for o in ag) / n_ag / wall,
+        "in_range_per_agent_per_s": sum(o["used"] for o in ag) / n_ag / wall if filt else None,
+        "lat_p99_ms_median_over_processes": pct([o["lat_p99_ms"] for o in ag], 50),
+        "lat_p99_ms_max_over_processes": max(o["lat_p99_ms"] for o in ag),
+        "missed_ticks_total": sum(o["missed"] for o in ag),
+    }
+    if world:
+        w = next(o for x, o in outs if x == "world")
+        res["world_cpu_percent"] = 100 * w["cpu_s"] / w["wall_s"]
+    return res
+
+
+def lockstep(hosts: int) -> dict:
+    out = Path(tempfile.mkdtemp(prefix="bench-lockstep-"))
+    cmd = [PY, "-m", "swarm", "run", "configs/sim1_natural_tracking.toml", "--clock", "lockstep", "--duration", "30",
+           "--out", str(out), "--json"] + (["--hosts", str(hosts)] if hosts else [])
+    load0 = load_avg()
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    s = json.loads(p.stdout)
+    pr = s["process_run"]
+    return {"hosts": hosts, "load_before": load0, "load_after": load_avg(), "wall_s": pr["wall_time_s"],
+            "sim_seconds_per_wall_second": pr["sim_seconds_per_wall_second"],
+            "missed_ticks": s["messages"]["total"]["missed_ticks"], "final_error_m": s.get("final_error_m", s.get("errors"))}
+
+
+def laws_cost(cfg: Path, ns: tuple[int, ...] = (1, 200), m: int = 7, repeat: int = 200) -> dict:
+    """CPU of one law step (unpack_neighbours → agent_update → euler → finish_step → pack_published)
+    for n agents at once with m rows each (the reference + 6 neighbours): what a host that batched
+    its agents over the leading axis would pay per round, against n single-agent calls."""
+    from swarm.core import laws, order
+    from swarm.core.state import OwnData, euler_advance
+    from swarm.proc.common import load
+    from swarm.sim.simulator import state_to_local
+
+    loaded = load(str(cfg))
+    st = loaded.setup
+    p = st.params
+    world = st.initial.state_world
+    local = state_to_local(type(world)(*(x[0] for x in world)), st.initial.O[0])
+    out = {}
+    for n in ns:
+        state = type(local)(*(np.array(x[:n]) for x in local))
+        own = OwnData(st.d_star[:n].astype(float), st.phi_law[:n].astype(float), np.zeros(n))
+        row = laws.pack_rows(p, own, state, np.zeros(n, complex), np.zeros(n), np.zeros(n), np.zeros((n, 2), complex))
+        rows = np.repeat(row[:, None, :], m, axis=1)
+        rng = np.random.default_rng(0)
+        r_rel = rng.normal(0, 5, (n, m)) + 1j * rng.normal(0, 5, (n, m))
+        O_rel = np.zeros((n, m))
+        mask = np.ones((n, m), bool)
+        phase = mask.copy()
+        phase[:, 0] = False
+        ks = np.arange(1, n + 1)
+
+        def step(own=own, state=state, rows=rows, O_rel=O_rel, r_rel=r_rel, mask=mask, phase=phase, ks=ks, n=n) -> None:
+            view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, np.zeros((n, m)))
+            u = laws.agent_update(p, own, state, view, np.ones((n, m)))
+            s2 = laws.finish_step(p, euler_advance(state, u.deriv, 0.05), order.reset_draw(1, ks, 0))
+            laws.pack_published(p, own, s2, u)
+
+        step()
+        t0 = time.thread_time()
+        for _ in range(repeat):
+            step()
+        per = (time.thread_time() - t0) / repeat
+        out[str(n)] = {"us_per_step": 1e6 * per, "us_per_agent": 1e6 * per / n}
+    out["load"] = load_avg()
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--n", default="5,10,20,40")
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--only", default="swarm,bare,host,cells,lockstep,laws")
+    ap.add_argument("--host-n", type=int, default=200)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results_processes.json"))
+    # bare child
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--world", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--cells", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--filter", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--endpoint", help=argparse.SUPPRESS)
+    ap.add_argument("--name", help=argparse.SUPPRESS)
+    ap.add_argument("--ids", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--warm", type=float, default=3.0, help=argparse.SUPPRESS)
+    ap.add_argument("--settle", type=float, default=2.0, help=argparse.SUPPRESS)
+    ap.add_argument("--spacing", type=float, default=4.0, help=argparse.SUPPRESS)
+    ap.add_argument("--range-m", type=float, default=14.8, help=argparse.SUPPRESS)
+    ap.add_argument("--cell-m", type=float, default=15.0, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        a.n = int(a.n)
+        sys.setswitchinterval(0.0002)
+        asyncio.run(bare_child(a))
+        return
+    ns = [int(x) for x in a.n.split(",")]
+    seconds = a.seconds
+    if a.quick:
+        ns, seconds = [5, 10], min(seconds, 5.0)
+    only = set(a.only.split(","))
+    out = Path(a.out)
+    results = json.loads(out.read_text()) if out.exists() else {}
+    results["machine"] = {"cores": os.cpu_count(), "python": sys.version.split()[0]}
+    tmp = Path(tempfile.mkdtemp(prefix="bench-cfg-"))
+
+    def save() -> None:
+        out.write_text(json.dumps(results, indent=2) + "\n")
+
+    for n in ns:
+        if "swarm" in only:
+            r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds))
+            print("swarm", json.dumps(r), flush=True)
+            results.setdefault("swarm", {})[str(n)] = r
+            save()
+        if "bare" in only:
+            r = bare_run(n, [[k] for k in range(1, n + 1)], seconds)
+            print("bare", json.dumps(r), flush=True)
+            results.setdefault("bare", {})[str(n)] = r
+            save()
+    if "host" in only:
+        n = 20 if a.quick else a.host_n
+        r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=1))
+        print("host", json.dumps(r), flush=True)
+        results["host"] = r
+        r = bare_run(n, [list(range(1, n + 1))], seconds)
+        print("host bare", json.dumps(r), flush=True)
+        results["host_bare"] = r
+        save()
+        r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=2))
+        print("host2", json.dumps(r), flush=True)
+        results["host2"] = r
+        save()
+    if "cells" in only:
+        n = 40 if a.quick else 200
+        groups = [list(range(1 + h * n // 4, 1 + (h + 1) * n // 4)) for h in range(4)]
+        for mode in (False, True):
+            r = bare_run(n, groups, seconds, world=False, cells=mode, filt=True, spacing=8.0, range_m=15.0, cell_m=15.0)
+            print("cells" if mode else "all", json.dumps(r), flush=True)
+            results.setdefault("cells", {})["cell_keys" if mode else "subscribe_all"] = r
+            save()
+    if "laws" in only:
+        r = laws_cost(circle_config(200, tmp / "c200.toml", 600))
+        print("laws", json.dumps(r), flush=True)
+        results["laws_batched_vs_single"] = r
+        save()
+    if "lockstep" in only:
+        for hosts in (0, 1):
+            r = lockstep(hosts)
+            print("lockstep", json.dumps(r), flush=True)
+            results.setdefault("lockstep", {})[f"hosts{hosts}"] = r
+            save()
+
+
+if __name__ == "__main__":
+    main()

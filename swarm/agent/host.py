@@ -1,0 +1,332 @@
+"""Many agents in one process: ``swarm agents --ids 1-200`` (large simulated swarms).
+
+Every hosted agent is a :class:`swarm.agent.runtime.AgentProcess` (same tick, laws, table, status
+and publications as ``swarm agent``); only the inputs are shared. The host holds ONE Zenoh session
+and ONE wildcard subscriber per message kind (sensing, agent states, reference, liveliness), as
+ARCHITECTURE measured (one subscriber per agent in one session costs 13x more):
+
+- sensing ``agent/*/sensing``: validated by the addressed agent, which then "watches" the
+  neighbours it senses;
+- states ``agent/*/state``: decoded and validated ONCE, packed into a row once, and handed only to
+  the hosted agents that currently sense the sender (the range filter applied before the table,
+  so an agent's table sees what a per-agent subscription to its sensed neighbours would see).
+  The last few states of every sender are kept, so an agent that starts sensing ``j`` gets j's
+  recent data at once (in lockstep it would otherwise wait for a step it can no longer receive);
+- reference: decoded once, handed to every hosted agent.
+
+Real time: one loop ticks all hosted agents each period, yielding to the event loop between
+chunks so deliveries are not held back. Lockstep: each agent runs its own
+:meth:`~swarm.agent.runtime.AgentProcess.lockstep` task.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import time
+from collections import deque
+from typing import NamedTuple
+
+import numpy as np
+
+from swarm.agent.runtime import DT_MAX_FACTOR, AgentOptions, AgentProcess
+from swarm.agent.table import KEEP_STEPS
+from swarm.core import laws, order
+from swarm.core.state import OwnData
+from swarm.errors import ConfigError, MessageError
+from swarm.proc.common import Lifecycle, Loaded, Samples, row_from_state, swarm_name
+from swarm.transport.codec import Validator
+from swarm.transport.keys import Kind, SwarmKeys
+from swarm.transport.messages import Status
+from swarm.transport.session import Bus
+
+CHUNK = 16
+"""Real time: agents ticked (or Statuses published) between two yields to the event loop."""
+
+HOST_SAMPLES = 2000
+"""Samples kept per hosted agent for its age/dt percentiles (a single agent process keeps 20000)."""
+
+
+class _Few(NamedTuple):
+    """The fields of :class:`swarm.core.laws.Update` that :meth:`AgentProcess.complete` reads when given a row."""
+
+    v: np.ndarray
+    omega: np.ndarray
+    holding: np.ndarray
+    clamped: np.ndarray
+    flows_out: np.ndarray
+
+
+def _take(x, i: int):
+    """Row ``i`` (kept as a leading axis of 1) of an array or of a NamedTuple of them, recursively."""
+    if isinstance(x, tuple):
+        return type(x)(*(_take(f, i) for f in x))
+    if isinstance(x, np.ndarray) and x.ndim:
+        return x[i:i + 1]
+    return x
+
+
+def parse_ids(text: str) -> list[int]:
+    """``"1-200"``, ``"1,3,7-9"`` → sorted unique ids."""
+    ids: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if b < a:
+                    raise ValueError
+                ids.update(range(a, b + 1))
+            else:
+                ids.add(int(part))
+        except ValueError:
+            raise ConfigError(f"agent ids {text!r} must look like 1-200 or 1,3,5-9", "--ids") from None
+    if not ids:
+        raise ConfigError("no agent ids given", "--ids")
+    return sorted(ids)
+
+
+class AgentHost:
+    """The agents ``ids`` of one scenario on one shared :class:`Bus`; :meth:`run` until stopped."""
+
+    def __init__(self, loaded: Loaded, ids: list[int], opts: AgentOptions, bus: Bus, life: Lifecycle, *, batch: int = 64) -> None:
+        self.opts = opts
+        self.batch = max(1, batch)  # real time: agents whose laws run in one call (1: each agent's own tick())
+        self.bus = bus
+        self.life = life
+        self.agents = {k: AgentProcess(loaded, dataclasses.replace(opts, k=k), bus, life) for k in ids}
+        for a in self.agents.values():  # smaller sample windows: an agent's Status computes percentiles every second
+            a.ages, a.dts, a.lateness = Samples(HOST_SAMPLES), Samples(HOST_SAMPLES), Samples(HOST_SAMPLES)
+        self.keys = SwarmKeys(opts.name or swarm_name(loaded.scenario))
+        self.name = f"host-{ids[0]}-{ids[-1]}"
+        self.validator = Validator(self.keys, silence_s=2.0)
+        self.watchers: dict[int, set[int]] = {}  # sender j → hosted agents that sense j
+        self.sensed: dict[int, frozenset[int]] = {k: frozenset() for k in ids}
+        self.recent: dict[int, deque] = {}  # sender j → its last states (message, row, received_s)
+        for k, a in self.agents.items():
+            if a.possible_neighbours is not None:  # switching graphs: the scenario says who may be a neighbour
+                for j in a.possible_neighbours:
+                    self.watchers.setdefault(j, set()).add(k)
+        self.counters = {"sensing": 0, "states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0, "missed_rounds": 0}
+        self.round_s = Samples()
+        self.subs = []
+        self.status_seq = 0
+
+    # ---- inputs ------------------------------------------------------------------------------------------
+    def on_sensing(self, key: str, payload: bytes) -> None:
+        self.counters["sensing"] += 1
+        try:
+            k = self.keys.parse(key).agent
+        except MessageError:
+            self.validator.counter["key"] += 1
+            return
+        a = self.agents.get(k)
+        if a is None:
+            return  # another host's agent
+        before = a.sensing
+        a.on_sensing(key, payload)
+        s = a.sensing
+        if s is None or s is before or a.possible_neighbours is not None:
+            return
+        now_set = frozenset(r.id for r in s.neighbours)
+        old = self.sensed[k]
+        if now_set == old:
+            return
+        self.sensed[k] = now_set
+        for j in old - now_set:
+            w = self.watchers.get(j)
+            if w is not None:
+                w.discard(k)
+        for j in now_set - old:
+            self.watchers.setdefault(j, set()).add(k)
+            for msg, row, at in self.recent.get(j, ()):
+                a.accept_state(msg, row, at)
+
+    def on_state(self, key: str, payload: bytes) -> None:
+        self.counters["states"] += 1
+        try:
+            msg = self.validator(key, payload)[1]
+        except MessageError:
+            return
+        j = msg.sender
+        now = time.monotonic()
+        row = row_from_state(msg)
+        row.setflags(write=False)
+        q = self.recent.get(j)
+        if q is None:
+            q = self.recent[j] = deque(maxlen=KEEP_STEPS)
+        q.append((msg, row, now))
+        for k in self.watchers.get(j, ()):
+            if k != j:
+                a = self.agents[k]
+                a.accept_state(msg, row, now)
+                a.counters["delivered"] = a.counters.get("delivered", 0) + 1
+                self.counters["state_deliveries"] += 1
+
+    def on_reference(self, key: str, payload: bytes) -> None:
+        self.counters["reference"] += 1
+        try:
+            msg = self.validator(key, payload)[1]
+        except MessageError:
+            return
+        for a in self.agents.values():
+            a.accept_reference(msg)
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        try:
+            parsed = self.keys.parse(key)
+            self.validator.note_alive(key, alive)
+        except MessageError:
+            self.validator.counter["key"] += 1
+            return
+        if parsed.kind is Kind.ALIVE and alive and parsed.agent in self.recent:
+            self.recent[parsed.agent].clear()  # a restarted agent: its old data is another life's
+        for a in self.agents.values():
+            a.on_alive(key, alive)
+
+    # ---- loops -------------------------------------------------------------------------------------------
+    async def realtime(self) -> None:
+        period = 1.0 / self.opts.rate_hz
+        agents = list(self.agents.values())
+        last: dict[int, float] = {}
+        counts = dict.fromkeys(self.agents, 0)
+        next_t = time.monotonic()
+        while not self.life.stop.is_set():
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # the whole round fell behind by more than a tick
+                missed = int(-delay / period)
+                self.counters["missed_rounds"] += missed
+                for a in agents:
+                    a.counters["missed_ticks"] += missed
+                next_t = time.monotonic()
+                delay = 0.0
+            try:
+                await asyncio.wait_for(self.life.stop.wait(), max(0.0, delay))
+                return
+            except TimeoutError:
+                pass
+            t0 = time.monotonic()
+            for lo in range(0, len(agents), self.batch):
+                if lo:
+                    await asyncio.sleep(0)  # let the inboxes drain between batches
+                self.round(agents[lo:lo + self.batch], next_t, period, last, counts)
+            self.counters["ticks"] += 1
+            self.round_s.add(time.monotonic() - t0)
+
+    def round(self, agents: list[AgentProcess], due: float, period: float, last: dict[int, float], counts: dict[int, int]) -> None:
+        """One real-time tick of ``agents``: their laws in ONE call over the leading agent axis."""
+        cpu0 = time.thread_time()
+        todo = []
+        for a in agents:
+            now = time.monotonic()
+            a.lateness.add(now - due)
+            prev = last.get(a.k)
+            dt = period if prev is None else min(now - prev, DT_MAX_FACTOR * period)
+            last[a.k] = now
+            if self.batch <= 1:
+                counts[a.k] += a.realtime_step(now, dt, counts[a.k])
+                continue
+            a.dts.add(dt)
+            s = a.sensing
+            if s is None or now - a.sensing_at > a.opts.sensing_timeout_s:
+                a.hold(-1, "no sensing")
+                a.publish_state(-1, time.time() - a.epoch)
+                continue
+            ref = a.ref_latest if a.ref_latest is not None and now - a.ref_at <= a.opts.stale_s else None
+            todo.append((a, a.prepare(s, ref, -1, counts[a.k]), dt, counts[a.k]))
+            counts[a.k] += 1
+        if not todo:
+            return
+        n = len(todo)
+        width = max(t.rows.shape[1] for _, t, _, _ in todo)
+        rows = np.zeros((n, width, laws.WIDTH))
+        O_rel = np.zeros((n, width))
+        r_rel = np.zeros((n, width), complex)
+        mask = np.zeros((n, width), bool)
+        phase = np.zeros((n, width), bool)
+        flow_in = np.zeros((n, width))
+        split = np.ones((n, width))
+        for i, (_, t, _, _) in enumerate(todo):
+            m = t.rows.shape[1]
+            rows[i, :m], O_rel[i, :m], r_rel[i, :m] = t.rows[0], t.O_rel[0], t.r_rel[0]
+            mask[i, :m], phase[i, :m], flow_in[i, :m], split[i, :m] = t.mask[0], t.phase[0], t.flow_in[0], t.split[0]
+        first = todo[0][0]
+        state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
+        own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))
+        view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in)
+        u = laws.agent_update(first.p, own, state, view, split)
+        dt = np.array([d for _, _, d, _ in todo])
+        moved = type(state)(*(x + dt.reshape((-1,) + (1,) * (x.ndim - 1)) * d for x, d in zip(state, u.deriv, strict=True)))
+        ks = np.array([a.k for a, _, _, _ in todo])
+        draws = np.array([c for _, _, _, c in todo])
+        new = laws.finish_step(first.p, moved, order.reset_draw(first.seed, ks, draws))
+        finite = np.ones(n, bool)
+        for x in new:
+            finite &= np.isfinite(x.reshape(n, -1)).all(axis=1)
+        published = laws.pack_published(first.p, own, new, u)
+        few = _Few(u.v, u.omega, u.holding, u.clamped, u.flows_out)
+        share = int(1e6 * (time.thread_time() - cpu0) / n)
+        for i, (a, t, _, _) in enumerate(todo):
+            c0 = time.thread_time()
+            a.complete(t, _take(few, i), _take(new, i), -1, bool(finite[i]), published[i].copy())
+            a.counters["tick_cpu_us"] = a.counters.get("tick_cpu_us", 0) + share + int(1e6 * (time.thread_time() - c0))
+        self.counters["batched_ticks"] = self.counters.get("batched_ticks", 0) + n
+
+    async def lockstep(self) -> None:
+        async with asyncio.TaskGroup() as tg:
+            for a in self.agents.values():
+                tg.create_task(a.lockstep(), name=f"agent{a.k}-ticks")
+
+    def status(self, state: str = "running") -> None:
+        """The host's own Status (``proc/host-<first>-<last>/status``); agents' Statuses: :meth:`status_loop`."""
+        c = dict(self.counters)
+        c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
+        c["agents"] = len(self.agents)
+        c["inbox_dropped"] = sum(s.dropped for s in self.subs)
+        c["received"] = sum(s.delivered for s in self.subs)
+        c["cpu_us"] = int(1e6 * time.process_time())
+        if self.round_s.count:
+            c["round_p50_us"] = int(1e6 * self.round_s.percentile(50))
+            c["round_p99_us"] = int(1e6 * self.round_s.percentile(99))
+        self.status_seq += 1
+        epoch = next(iter(self.agents.values())).epoch
+        self.bus.publish(self.keys.proc_status(self.name), Status(
+            who=self.name, seq=self.status_seq, t_s=max(0.0, time.time() - epoch), state=state,
+            counters={k: max(0, int(v)) for k, v in c.items()}))
+
+    async def status_loop(self) -> None:
+        """Every agent's Status once per period, in chunks between yields (percentiles are not free)."""
+        while not self.life.stop.is_set():
+            t0 = time.monotonic()
+            for i, a in enumerate(self.agents.values()):
+                if i and i % CHUNK == 0:
+                    await asyncio.sleep(0)
+                a.status()
+            self.status()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.life.stop.wait(), max(0.0, self.opts.status_period_s - (time.monotonic() - t0)))
+        for a in self.agents.values():
+            a.status("stopped")
+
+    async def run(self) -> None:
+        keys, bus = self.keys, self.bus
+        self.subs = [
+            bus.subscribe(keys.all_of_kind(Kind.SENSING), self.on_sensing),
+            bus.subscribe(keys.reference_state(), self.on_reference),
+            bus.subscribe(keys.all_states(), self.on_state),
+            bus.subscribe_liveliness(keys.all_alive(), self.on_alive),
+        ]
+        for k in self.agents:
+            bus.publisher(keys.state(k))
+            bus.publisher(keys.cmd(k))
+            bus.declare_token(keys.alive(k))
+        loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(loop, name=f"{self.name}-ticks")
+            tg.create_task(self.status_loop(), name=f"{self.name}-status")
+            tg.create_task(self.life.watchdog(), name=f"{self.name}-watchdog")
+        self.status("stopped")

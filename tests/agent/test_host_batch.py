@@ -1,0 +1,71 @@
+"""The host's batched tick (all hosted agents' laws in one call over the agent axis) publishes what
+each agent's own ``tick()`` publishes, given the same inputs (no Zenoh: a recording bus)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from swarm.agent.host import AgentHost, parse_ids
+from swarm.agent.runtime import AgentOptions, AgentProcess
+from swarm.proc.common import Lifecycle, load
+from swarm.transport.messages import AgentState, Command, Relative, Sensing
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "rovers5.toml"
+
+
+class RecordingBus:
+    def __init__(self) -> None:
+        self.out: dict[str, object] = {}
+
+    def publish(self, key: str, message: object) -> None:
+        self.out[key] = message
+
+    def publisher(self, key: str) -> None:
+        return None
+
+
+def _feed(agents: dict[int, AgentProcess], positions: np.ndarray, states: dict[int, AgentState]) -> None:
+    now = time.monotonic()
+    for k, a in agents.items():
+        rels = tuple(Relative(id=j, r_rel=tuple(map(float, positions[j - 1] - positions[k - 1])), O_rel=0.0,
+                              range_m=float(np.linalg.norm(positions[j - 1] - positions[k - 1]))) for j in agents if j != k)
+        a.accept_sensing(Sensing(agent=k, seq=0, t_s=0.0, step=-1, psi=1.5708, v_meas=0.0, omega_meas=0.0, neighbours=rels))
+        for j, m in states.items():
+            if j != k:
+                a.accept_state(m, now_s=now)
+
+
+def test_batched_round_matches_single_ticks():
+    loaded = load(str(CONFIG))
+    ids = list(range(1, 6))
+    positions = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])  # rovers5 homes
+    single_bus, host_bus = RecordingBus(), RecordingBus()
+    singles = {k: AgentProcess(loaded, AgentOptions(k=k, clock="realtime", epoch=0.0), single_bus, Lifecycle()) for k in ids}
+    host = AgentHost(loaded, ids, AgentOptions(k=1, clock="realtime", epoch=0.0), host_bus, Lifecycle())
+    for a in singles.values():
+        a.publish_state(-1, 0.0)
+    states = {k: single_bus.out[singles[k].keys.state(k)] for k in ids}
+    _feed(singles, positions, states)
+    _feed(host.agents, positions, states)
+    now = time.monotonic()
+    for a in singles.values():
+        assert a.realtime_step(now, 0.05, 0) == 1
+    host.round(list(host.agents.values()), now, 0.05, {}, dict.fromkeys(ids, 0))
+    assert host.counters["batched_ticks"] == 5
+    for k in ids:
+        for key in (singles[k].keys.state(k), singles[k].keys.cmd(k)):
+            a, b = single_bus.out[key], host_bus.out[key]
+            assert type(a) is type(b) and isinstance(a, AgentState | Command)
+            fa = [f for f in a.__struct_fields__ if f not in ("t_s", "seq")]
+            for f in fa:
+                np.testing.assert_allclose(np.asarray(getattr(a, f), dtype=object).astype(float) if f not in ("mode", "reason") else 0,
+                                           np.asarray(getattr(b, f), dtype=object).astype(float) if f not in ("mode", "reason") else 0,
+                                           rtol=1e-12, atol=1e-12, err_msg=f"agent {k} {key} {f}")
+        assert singles[k].counters["neighbours"] == host.agents[k].counters["neighbours"] >= 2
+
+
+def test_parse_ids():
+    assert parse_ids("1-3,7,5-6") == [1, 2, 3, 5, 6, 7]
