@@ -145,17 +145,20 @@ def bench_scaling(sizes: list[int], duration: float, update_every_s: float, repe
 
 
 def linear_verdict(rows: list[dict]) -> dict:
-    """Cost linear in agents × neighbours ⇔ agent-neighbour-steps/s roughly flat in N (from 50 agents
-    on, where fixed per-step overheads no longer dominate)."""
+    """Cost at most linear in agents × neighbours ⇔ the cost of one agent-neighbour-step does not grow
+    with N: from 50 agents on (where fixed per-step overheads no longer dominate), no size is more than
+    1.5× slower per agent-neighbour-step than the best smaller size. Faster at larger N (overheads
+    amortised) is fine."""
     big = [r for r in rows if r["agents"] >= 50 and "failed" not in r]
     rates = [r["agent_neighbour_steps_per_s"] for r in big]
-    spread = max(rates) / min(rates) if rates else float("nan")
+    worst_slowdown = max((max(rates[: i + 1]) / rates[i] for i in range(len(rates))), default=float("nan"))
     failed = [r["agents"] for r in rows if "failed" in r]
     return {
         "agents_considered": [r["agents"] for r in big],
         "agents_failed": failed,
-        "max_over_min_rate": spread,
-        "linear": bool(spread <= 2.0) if len(big) >= 2 else None,
+        "max_over_min_rate": max(rates) / min(rates) if rates else float("nan"),
+        "worst_slowdown_vs_smaller_n": worst_slowdown,
+        "linear": bool(worst_slowdown <= 1.5) if len(big) >= 2 else None,
     }
 
 
@@ -209,8 +212,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         v = out[verdict]
         print(
-            f"  linear in agents x neighbours (rate within 2x over N = {v['agents_considered']}): {v['linear']} "
-            f"(max/min {v['max_over_min_rate']:.2f}); failed sizes: {v['agents_failed']}"
+            f"  at most linear in agents x neighbours (no size > 1.5x slower per agent-neighbour-step than a smaller one, "
+            f"N = {v['agents_considered']}): {v['linear']} (worst slowdown {v['worst_slowdown_vs_smaller_n']:.2f}); "
+            f"failed sizes: {v['agents_failed']}"
         )
     print(f"\nwrote {args.out}")
     return 0

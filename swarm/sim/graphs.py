@@ -109,7 +109,7 @@ class RangeGraph:
         self.m = max(1, min(max_neighbours, n_agents - 1))
         self.pinned = np.zeros(n_agents, dtype=bool)
         self.pinned[np.asarray(pinned, dtype=int) - 1] = True
-        self.dense_limit = 256  # above this many agents a k-d tree replaces the N×N distance matrix
+        self.dense_limit = 128  # above this many agents a k-d tree replaces the N×N distance matrix (measured break-even)
         self._prev: np.ndarray | None = None  # (S, N, N) bool adjacency (small swarms)
         self._prev_idx: tuple[np.ndarray, np.ndarray] | None = None  # (S, N, m) indices and validity (large swarms)
 
