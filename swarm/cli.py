@@ -5,10 +5,26 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 from swarm.errors import ConfigError, SwarmError
+
+
+def positive_number(name: str):
+    """An argparse type: a finite number > 0, with a message naming the option."""
+
+    def parse(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from exc
+        if not math.isfinite(x) or x <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be finite and > 0, got {text!r}")
+        return x
+
+    return parse
 
 
 def _seeds(args: argparse.Namespace, default: int) -> list[int]:

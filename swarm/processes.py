@@ -16,29 +16,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import math
 import sys
 import time
 from pathlib import Path
 
+from swarm.cli import positive_number
 from swarm.errors import ConfigError
 
 SWITCH_INTERVAL_S = 0.0002
 """GIL switch interval of the swarm processes: Zenoh delivers on its own threads, and Python's default
 (5 ms) would let a busy event loop hold a delivery back that long."""
-
-
-def _positive(name: str):
-    def parse(text: str) -> float:
-        try:
-            x = float(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from exc
-        if not math.isfinite(x) or x <= 0:
-            raise argparse.ArgumentTypeError(f"{name} must be finite and > 0, got {text!r}")
-        return x
-
-    return parse
 
 
 def _common(p: argparse.ArgumentParser, *, config_flag: bool = True) -> None:
@@ -47,7 +34,7 @@ def _common(p: argparse.ArgumentParser, *, config_flag: bool = True) -> None:
     p.add_argument("--router", help="Zenoh router endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--seed", type=int, help="the seed swarm sim would use (default: the file's)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--duration", type=_positive("--duration"), help="override duration_s")
+    p.add_argument("--duration", type=positive_number("--duration"), help="override duration_s")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
     p.add_argument("--name", help="swarm name in the keys (default: runtime.name or the scenario id)")
     p.add_argument("--epoch", type=float, help="wall-clock time (Unix s) of t = 0 in real time (default: start)")
@@ -216,11 +203,11 @@ def add_subcommands(sub) -> None:
     run.add_argument("--out", help="run directory (default runs/<scenario>-<clock>)")
     run.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     run.add_argument("--seed", type=int)
-    run.add_argument("--duration", type=_positive("--duration"))
+    run.add_argument("--duration", type=positive_number("--duration"))
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    run.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None,
+    run.add_argument("--rate-hz", type=positive_number("--rate-hz"), default=None,
                      help="real time: agent tick and sensing rate (default 1/dt_s of the scenario)")
-    run.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: per-step wait deadline, s")
+    run.add_argument("--deadline", type=positive_number("--deadline"), default=2.0, help="lockstep: per-step wait deadline, s")
     run.add_argument("--hosts", type=int, default=0, metavar="K",
                      help="spread the agents over K `swarm agents` host processes (default 0: one process per agent)")
     run.add_argument("--json", action="store_true")
@@ -229,32 +216,32 @@ def add_subcommands(sub) -> None:
     ag = sub.add_parser("agent", help="one agent process")
     ag.add_argument("--id", type=int, required=True)
     _common(ag)
-    ag.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
-    ag.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
-    ag.add_argument("--stale", type=_positive("--stale"), default=0.5, help="neighbour data older than this is not used, s")
+    ag.add_argument("--rate-hz", type=positive_number("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
+    ag.add_argument("--deadline", type=positive_number("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
+    ag.add_argument("--stale", type=positive_number("--stale"), default=0.5, help="neighbour data older than this is not used, s")
     ag.set_defaults(func=cmd_agent)
 
     ags = sub.add_parser("agents", help="many agents in one process on one shared Zenoh session")
     ags.add_argument("--ids", required=True, help="agent ids, e.g. 1-200 or 1,3,5-9")
     _common(ags)
-    ags.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
-    ags.add_argument("--deadline", type=_positive("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
-    ags.add_argument("--stale", type=_positive("--stale"), default=0.5, help="neighbour data older than this is not used, s")
+    ags.add_argument("--rate-hz", type=positive_number("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
+    ags.add_argument("--deadline", type=positive_number("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
+    ags.add_argument("--stale", type=positive_number("--stale"), default=0.5, help="neighbour data older than this is not used, s")
     ags.add_argument("--batch", type=int, default=64,
                      help="real time: agents whose laws run in one vectorised call (1: each agent's own tick)")
     ags.set_defaults(func=cmd_agents)
 
     rf = sub.add_parser("reference", help="agent 0: the reference signals")
     _common(rf)
-    rf.add_argument("--rate-hz", type=_positive("--rate-hz"), default=50.0)
+    rf.add_argument("--rate-hz", type=positive_number("--rate-hz"), default=50.0)
     rf.set_defaults(func=cmd_reference)
 
     wd = sub.add_parser("world", help="the embedded plant: unicycles, sensing, poses, lockstep clock")
     _common(wd)
-    wd.add_argument("--rate-hz", type=_positive("--rate-hz"), default=None, help="real time: sensing rate (default 1/dt_s)")
-    wd.add_argument("--physics-hz", type=_positive("--physics-hz"), default=50.0)
-    wd.add_argument("--deadline", type=_positive("--deadline"), default=2.0)
-    wd.add_argument("--cmd-timeout", type=_positive("--cmd-timeout"), default=0.5)
+    wd.add_argument("--rate-hz", type=positive_number("--rate-hz"), default=None, help="real time: sensing rate (default 1/dt_s)")
+    wd.add_argument("--physics-hz", type=positive_number("--physics-hz"), default=50.0)
+    wd.add_argument("--deadline", type=positive_number("--deadline"), default=2.0)
+    wd.add_argument("--cmd-timeout", type=positive_number("--cmd-timeout"), default=0.5)
     wd.set_defaults(func=cmd_world)
 
     rs = sub.add_parser("reshape", help="publish a Reshape (G0 multiplier blend) to a running swarm")

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import msgspec
 
+from swarm.cli import positive_number
 from swarm.errors import ConfigError, GatewayError
 
 LAUNCHER = Path(__file__).resolve().parents[2] / "deploy" / "sitl" / "launch.py"
@@ -165,19 +166,6 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     return int(load_launcher().run_from_args(args))
 
 
-def _finite_positive(name: str):
-    def parse(text: str) -> float:
-        try:
-            x = float(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from exc
-        if not math.isfinite(x) or x <= 0:
-            raise argparse.ArgumentTypeError(f"{name} must be finite and > 0, got {text!r}")
-        return x
-
-    return parse
-
-
 def add_subcommands(sub) -> None:
     """Register ``gateway mavlink`` and ``sitl up|down`` on the ``swarm`` parser's subparsers."""
     gw = sub.add_parser("gateway", help="vehicle gateways (MAVLink to ArduPilot Rover)")
@@ -206,20 +194,20 @@ def add_subcommands(sub) -> None:
     vehicle.add_argument("--standin", action="store_true", help="the MAVLink stand-in instead of SITL")
     up.add_argument("--count", type=int, help="rovers to start (default: every [[gateway.rovers]] entry)")
     up.add_argument("--run-dir", help="logs and pids.json (default runs/sitl-<scenario>-<time>)")
-    up.add_argument("--duration", type=_finite_positive("--duration"), help="stop after this many seconds of control "
+    up.add_argument("--duration", type=positive_number("--duration"), help="stop after this many seconds of control "
                                                                           "(default: the scenario's duration_s)")
     up.add_argument("--router-port", type=int, default=0, help="Zenoh router port on 127.0.0.1 (0 = free port)")
     up.add_argument("--base-port", type=int, default=5760, help="stand-in i listens on base + 10·i (0: free ports; SITL always uses 5760 + 10·i)")
     up.add_argument("--model", default="rover-skid", help="SITL --model (default rover-skid)")
     up.add_argument("--defaults", help="SITL --defaults parameter file(s), comma separated "
                                        "(e.g. Tools/autotest/default_params/rover.parm,…/rover-skid.parm)")
-    up.add_argument("--speedup", type=_finite_positive("--speedup"), default=1.0, help="SITL --speedup (keep 1: agents run in real time)")
-    up.add_argument("--ready-timeout", type=_finite_positive("--ready-timeout"), default=None,
+    up.add_argument("--speedup", type=positive_number("--speedup"), default=1.0, help="SITL --speedup (keep 1: agents run in real time)")
+    up.add_argument("--ready-timeout", type=positive_number("--ready-timeout"), default=None,
                     help="seconds for every gateway to take control (default 30 stand-in, 180 SITL)")
-    up.add_argument("--lead", type=_finite_positive("--lead"), default=20.0,
+    up.add_argument("--lead", type=positive_number("--lead"), default=20.0,
                     help="seconds between starting the agents/reference and t = 0 (they must be alive by then)")
     up.add_argument("--limits", choices=["refuse", "lower"])
-    up.add_argument("--rate-hz", type=_finite_positive("--rate-hz"), help="agent tick rate (default runtime.rate_hz)")
+    up.add_argument("--rate-hz", type=positive_number("--rate-hz"), help="agent tick rate (default runtime.rate_hz)")
     up.add_argument("--json", action="store_true", help="print the run summary as JSON")
     up.set_defaults(func=cmd_sitl)
     down = sitl_sub.add_parser("down", help="stop a running `swarm sitl up` (SIGTERM to its launcher by PID)")
