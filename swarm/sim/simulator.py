@@ -177,9 +177,7 @@ class Simulator:
         psi = ini.psi.astype(float).copy()
         S, N = self.S, self.N
         self._last_graph = None
-        zeros_rows = None
 
-        n_rec = steps // every + 1
         rec = {name: [] for name in ("t", "r", "psi", "v", "omega", "theta", "w", "hold", "clamp", "nn")}
         rec_ref_idx = []
         v_ext = np.zeros((S, N))
@@ -198,7 +196,6 @@ class Simulator:
         last_om = np.zeros((S, N))
         last_hold = np.zeros((S, N), dtype=bool)
         last_clamp = np.zeros((S, N), dtype=bool)
-        nn = np.zeros((S, N), dtype=int)
         report_every = max(1, steps // 200)
         for n in range(steps + 1):
             t = n * st.dt
@@ -249,7 +246,6 @@ class Simulator:
         if progress is not None:
             progress(1.0)
         idx = np.asarray(rec_ref_idx)
-        del zeros_rows, n_rec, nn
         return SimRecord(
             t=np.asarray(rec["t"]),
             r=np.asarray(rec["r"]),
