@@ -35,7 +35,7 @@ from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, order
 from swarm.core.state import OwnData
 from swarm.errors import ConfigError, MessageError
-from swarm.proc.common import Lifecycle, Loaded, Samples, row_from_state, swarm_name
+from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_state, swarm_name
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import Status
@@ -193,27 +193,20 @@ class AgentHost:
         agents = list(self.agents.values())
         last: dict[int, float] = {}
         counts = dict.fromkeys(self.agents, 0)
-        next_t = time.monotonic()
+        pacer = Pacer(period, self.life.stop)
         while not self.life.stop.is_set():
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -period:  # the whole round fell behind by more than a tick
-                missed = int(-delay / period)
+            missed = await pacer.wait()
+            if missed is None:
+                return
+            if missed:  # the whole round fell behind by more than a tick
                 self.counters["missed_rounds"] += missed
                 for a in agents:
                     a.counters["missed_ticks"] += missed
-                next_t = time.monotonic()
-                delay = 0.0
-            try:
-                await asyncio.wait_for(self.life.stop.wait(), max(0.0, delay))
-                return
-            except TimeoutError:
-                pass
             t0 = time.monotonic()
             for lo in range(0, len(agents), self.batch):
                 if lo:
                     await asyncio.sleep(0)  # let the inboxes drain between batches
-                self.round(agents[lo:lo + self.batch], next_t, period, last, counts)
+                self.round(agents[lo:lo + self.batch], pacer.deadline, period, last, counts)
             self.counters["ticks"] += 1
             self.round_s.add(time.monotonic() - t0)
 

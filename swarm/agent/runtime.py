@@ -28,7 +28,7 @@ from swarm.agent.table import NeighbourTable
 from swarm.core import laws, order
 from swarm.core.state import OwnData, euler_advance
 from swarm.errors import MessageError
-from swarm.proc.common import Lifecycle, Loaded, Samples, row_from_reference, state_message, swarm_name
+from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_reference, state_message, swarm_name
 from swarm.sim.graphs import RangeGraph
 from swarm.sim.simulator import state_to_local
 from swarm.transport.codec import Validator
@@ -355,23 +355,16 @@ class AgentProcess:
 
     async def realtime(self) -> None:
         period = 1.0 / self.opts.rate_hz
-        next_t = time.monotonic()
+        pacer = Pacer(period, self.life.stop)
         last_tick = None
         count = 0
         while not self.life.stop.is_set():
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -period:  # fell behind by more than a tick: count it and re-anchor
-                self.counters["missed_ticks"] += int(-delay / period)
-                next_t = time.monotonic()
-                delay = 0.0
-            try:
-                await asyncio.wait_for(self.life.stop.wait(), max(0.0, delay))
+            missed = await pacer.wait()
+            if missed is None:
                 return
-            except TimeoutError:
-                pass
+            self.counters["missed_ticks"] += missed
             now = time.monotonic()
-            self.lateness.add(now - next_t)
+            self.lateness.add(now - pacer.deadline)
             dt = period if last_tick is None else min(now - last_tick, DT_MAX_FACTOR * period)
             last_tick = now
             count += self.realtime_step(now, dt, count)

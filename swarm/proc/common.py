@@ -21,6 +21,7 @@ import os
 import re
 import signal
 import sys
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -208,3 +209,32 @@ class Lifecycle:
                 return
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop.wait(), period_s)
+
+
+class Pacer:
+    """Fixed-rate deadlines on the monotonic clock for the real-time loops of agents and hosts.
+
+    When a wait finds the loop more than one period behind, the missed periods are counted and the
+    schedule re-anchors at now, so a stalled loop does not fire a burst of catch-up ticks.
+    """
+
+    def __init__(self, period_s: float, stop: asyncio.Event) -> None:
+        self.period = period_s
+        self.stop = stop
+        self.deadline = time.monotonic()
+
+    async def wait(self) -> int | None:
+        """Sleep until the next deadline; return the periods missed (normally 0), or None once ``stop`` is set."""
+        self.deadline += self.period
+        delay = self.deadline - time.monotonic()
+        missed = 0
+        if delay < -self.period:
+            missed = int(-delay / self.period)
+            self.deadline = time.monotonic()
+            delay = 0.0
+        try:
+            await asyncio.wait_for(self.stop.wait(), max(0.0, delay))
+            return None
+        except TimeoutError:
+            return missed
+
