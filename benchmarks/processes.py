@@ -203,6 +203,9 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
             "launcher_router_recorder_cpu_percent": 100 * procs.get("launcher", 0.0),
             "age_p99_ms_median_over_agents": pct(ages, 50),
             "age_p99_ms_max_over_agents": max(ages) if ages else None,
+            "age_p50_ms_median_over_agents": pct([a1[w].get("age_p50_us", 0) / 1e3 for w in a1], 50),
+            "late_p99_ms_max_over_agents": max((a1[w].get("late_p99_us", 0) / 1e3 for w in a1), default=None),
+            "received_per_agent_per_s": sum(a1[w].get("received", 0) - a0.get(w, {}).get("received", 0) for w in a1) / max(1, len(a1)) / (w1 - w0),
         }
         probe.bus.close()
         return res

@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from swarm.agent.runtime import DT_MAX_FACTOR, AgentOptions, AgentProcess
+from swarm.agent.runtime import DT_MAX_FACTOR, LINGER_S, AgentOptions, AgentProcess
 from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, order
 from swarm.core.state import OwnData
@@ -38,8 +38,8 @@ from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_state, swarm_name
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
-from swarm.transport.messages import Status
-from swarm.transport.session import Bus
+from swarm.transport.messages import AgentState, Status
+from swarm.transport.session import Bus, Subscription
 
 CHUNK = 16
 """Real time: agents ticked (or Statuses published) between two yields to the event loop."""
@@ -110,13 +110,20 @@ class AgentHost:
             if a.possible_neighbours is not None:  # switching graphs: the scenario says who may be a neighbour
                 for j in a.possible_neighbours:
                     self.watchers.setdefault(j, set()).add(k)
-        self.counters = {"sensing": 0, "states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0, "missed_rounds": 0}
+        self.counters = {"sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
+                         "missed_rounds": 0}
+        # real time: inputs drained at each round; hosted agents' states delivered in-process; remote
+        # senders followed one key each while a hosted agent senses them (range-filtered on the wire)
+        self.realtime_inputs = opts.clock == "realtime"
+        self.remote_subs: dict[int, Subscription] = {}
+        self.unwatched_at: dict[int, float] = {}
+        self.retired = [0, 0]  # delivered, dropped of undeclared remote subscriptions
         self.round_s = Samples()
         self.subs = []
         self.status_seq = 0
 
     # ---- inputs ------------------------------------------------------------------------------------------
-    def on_sensing(self, key: str, payload: bytes) -> None:
+    def on_sensing(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         self.counters["sensing"] += 1
         try:
             k = self.keys.parse(key).agent
@@ -127,7 +134,7 @@ class AgentHost:
         if a is None:
             return  # another host's agent
         before = a.sensing
-        a.on_sensing(key, payload)
+        a.on_sensing(key, payload, arrived_s)
         s = a.sensing
         if s is None or s is before or a.possible_neighbours is not None:
             return
@@ -140,21 +147,46 @@ class AgentHost:
             w = self.watchers.get(j)
             if w is not None:
                 w.discard(k)
+                if not w:
+                    self.unwatched_at[j] = a.sensing_at
         for j in now_set - old:
             self.watchers.setdefault(j, set()).add(k)
+            self.unwatched_at.pop(j, None)
+            if self.realtime_inputs and j not in self.agents and j not in self.remote_subs:
+                self.remote_subs[j] = self.bus.subscribe(self.keys.state(j), self.on_state, wake=False)
             for msg, row, at in self.recent.get(j, ()):
                 a.accept_state(msg, row, at)
 
-    def on_state(self, key: str, payload: bytes) -> None:
+    def prune_remote(self, now: float) -> None:
+        """Real time: drop the state subscription of a remote sender no hosted agent has sensed for LINGER_S."""
+        for j in [j for j, at in self.unwatched_at.items() if now - at > LINGER_S]:
+            del self.unwatched_at[j]
+            sub = self.remote_subs.pop(j, None)
+            if sub is not None:
+                self.retired[0] += sub.delivered
+                self.retired[1] += sub.dropped
+                sub.undeclare()
+
+    def on_state(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         self.counters["states"] += 1
         try:
             msg = self.validator(key, payload)[1]
         except MessageError:
             return
-        j = msg.sender
-        now = time.monotonic()
         row = row_from_state(msg)
         row.setflags(write=False)
+        self.fan_out(msg, row, time.monotonic() if arrived_s is None else arrived_s)
+
+    def on_local_state(self, msg: AgentState) -> None:
+        """Real time: a hosted agent's publication, handed to the hosted agents that sense it without
+        the round trip through the router (it is published on Zenoh as well, for everyone else)."""
+        row = self.agents[msg.sender].row
+        row.setflags(write=False)
+        self.counters["local_states"] += 1
+        self.fan_out(msg, row, time.monotonic())
+
+    def fan_out(self, msg: AgentState, row: np.ndarray, now: float) -> None:
+        j = msg.sender
         q = self.recent.get(j)
         if q is None:
             q = self.recent[j] = deque(maxlen=KEEP_STEPS)
@@ -166,14 +198,14 @@ class AgentHost:
                 a.counters["delivered"] = a.counters.get("delivered", 0) + 1
                 self.counters["state_deliveries"] += 1
 
-    def on_reference(self, key: str, payload: bytes) -> None:
+    def on_reference(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         self.counters["reference"] += 1
         try:
             msg = self.validator(key, payload)[1]
         except MessageError:
             return
         for a in self.agents.values():
-            a.accept_reference(msg)
+            a.accept_reference(msg, arrived_s)
 
     def on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -198,6 +230,7 @@ class AgentHost:
             missed = await pacer.wait()
             if missed is None:
                 return
+            self.drain_inputs()
             if missed:  # the whole round fell behind by more than a tick
                 self.counters["missed_rounds"] += missed
                 for a in agents:
@@ -209,6 +242,12 @@ class AgentHost:
                 self.round(agents[lo:lo + self.batch], pacer.deadline, period, last, counts)
             self.counters["ticks"] += 1
             self.round_s.add(time.monotonic() - t0)
+
+    def drain_inputs(self) -> None:
+        """Real time: what arrived since the last round, remote states first, sensing last."""
+        for sub in [*self.remote_subs.values(), *self.subs[::-1]]:
+            sub.drain()
+        self.prune_remote(time.monotonic())
 
     def round(self, agents: list[AgentProcess], due: float, period: float, last: dict[int, float], counts: dict[int, int]) -> None:
         """One real-time tick of ``agents``: their laws in ONE call over the leading agent axis."""
@@ -279,8 +318,10 @@ class AgentHost:
         c = dict(self.counters)
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["agents"] = len(self.agents)
-        c["inbox_dropped"] = sum(s.dropped for s in self.subs)
-        c["received"] = sum(s.delivered for s in self.subs)
+        subs = [*self.subs, *self.remote_subs.values()]
+        c["inbox_dropped"] = sum(s.dropped for s in subs) + self.retired[1]
+        c["received"] = sum(s.delivered for s in subs) + self.retired[0]
+        c["remote_state_subscriptions"] = len(self.remote_subs)
         c["cpu_us"] = int(1e6 * time.process_time())
         if self.round_s.count:
             c["round_p50_us"] = int(1e6 * self.round_s.percentile(50))
@@ -307,12 +348,19 @@ class AgentHost:
 
     async def run(self) -> None:
         keys, bus = self.keys, self.bus
+        wake = not self.realtime_inputs
         self.subs = [
-            bus.subscribe(keys.all_of_kind(Kind.SENSING), self.on_sensing),
-            bus.subscribe(keys.reference_state(), self.on_reference),
-            bus.subscribe(keys.all_states(), self.on_state),
+            bus.subscribe(keys.all_of_kind(Kind.SENSING), self.on_sensing, wake=wake),
+            bus.subscribe(keys.reference_state(), self.on_reference, wake=wake),
             bus.subscribe_liveliness(keys.all_alive(), self.on_alive),
         ]
+        if self.realtime_inputs:
+            for j in {j for j in self.watchers if j not in self.agents}:  # switching graphs: the possible remote neighbours
+                self.remote_subs[j] = bus.subscribe(keys.state(j), self.on_state, wake=False)
+            for a in self.agents.values():
+                a.on_published = self.on_local_state
+        else:  # lockstep: every state (a step published before a new subscription took effect would be waited for)
+            self.subs.insert(2, bus.subscribe(keys.all_states(), self.on_state))
         for k in self.agents:
             bus.publisher(keys.state(k))
             bus.publisher(keys.cmd(k))

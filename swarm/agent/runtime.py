@@ -19,6 +19,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -34,11 +35,14 @@ from swarm.sim.simulator import state_to_local
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import AgentState, Command, ReferenceState, Sensing, Status, agent_who
-from swarm.transport.session import Bus
+from swarm.transport.session import Bus, Subscription
 
 DT_MAX_FACTOR = 5.0
 """Real time: a tick integrates at most DT_MAX_FACTOR / rate_hz seconds (a stalled loop must not jump)."""
 
+
+LINGER_S = 2.0
+"""Real time, range graph: a neighbour's state subscription outlives its last sensing by this long."""
 
 RECENT_SAMPLES = 1000
 """Status ``age_p99_recent_us``: p99 over the most recent ages at use only (a window past start-up)."""
@@ -131,6 +135,16 @@ class AgentProcess:
         self.lateness = Samples()
         self.last_reason = ""
         self.subs = []
+        # real time: the reference once pinned, and for a range graph one subscription per sensed
+        # neighbour (range-filtered on the wire); see _follow
+        self.sensed_subs: dict[int, Subscription] = {}
+        self.sensed_at: dict[int, float] = {}
+        self.ref_sub: Subscription | None = None
+        self.follow_sensed = False
+        self.on_published: Callable[[AgentState], None] | None = None  # a host's in-process delivery
+        self._pruned_at = 0.0
+        self._retired_received = 0
+        self._retired_dropped = 0
         iv = self.p.intervals
         self.v_lim = (iv.v_lo, iv.v_hi)
         self.om_lim = (iv.omega_lo, iv.omega_hi)
@@ -142,41 +156,69 @@ class AgentProcess:
         except MessageError:
             return None  # counted by the validator, dropped
 
-    def on_sensing(self, key: str, payload: bytes) -> None:
+    def on_sensing(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         got = self._validated(key, payload)
         if got is not None:
-            self.accept_sensing(got[1])
+            self.accept_sensing(got[1], arrived_s)
 
-    def accept_sensing(self, msg: Sensing) -> None:
+    def accept_sensing(self, msg: Sensing, arrived_s: float | None = None) -> None:
         """A validated Sensing for this agent (also fed directly by :mod:`swarm.agent.host`)."""
         if self.sensing is not None and self.opts.clock == "lockstep" and 0 <= msg.step < self.sensing.step:
             self.validator.counter["late_step"] += 1  # an older step's sensing arriving late: never step back
             return
-        self.sensing, self.sensing_at = msg, time.monotonic()
+        self.sensing, self.sensing_at = msg, time.monotonic() if arrived_s is None else arrived_s
+        if self.follow_sensed:
+            self._follow(msg)
         if _TRACE and msg.step % 50 == 0:
             print(f"agent {self.k} sensing {msg.step} at {time.time() % 100:.4f}", file=sys.stderr)
         self.arrived.set()
 
-    def on_reference(self, key: str, payload: bytes) -> None:
+    def _follow(self, msg: Sensing) -> None:
+        """Real time: subscribe to the reference once this agent is pinned (kept from then on) and,
+        for a range graph, to the state key of every agent this sensing lists (all within sensing
+        range, a superset of the hysteresis filter's r_in); drop those not sensed for LINGER_S."""
+        if msg.reference is not None and self.ref_sub is None:
+            self.ref_sub = self.bus.subscribe(self.keys.reference_state(), self.on_reference, wake=False)
+            self.subs.append(self.ref_sub)
+        if self.possible_neighbours is not None:
+            return
+        now = self.sensing_at
+        for rel in msg.neighbours:
+            j = rel.id
+            if j == self.k or j == 0:
+                continue
+            self.sensed_at[j] = now
+            if j not in self.sensed_subs:
+                self.sensed_subs[j] = self.bus.subscribe(self.keys.state(j), self.on_state, wake=False)
+        if now - self._pruned_at >= 1.0:
+            self._pruned_at = now
+            for j in [j for j, at in self.sensed_at.items() if now - at > LINGER_S]:
+                del self.sensed_at[j]
+                sub = self.sensed_subs.pop(j)
+                self._retired_received += sub.delivered
+                self._retired_dropped += sub.dropped
+                sub.undeclare()
+
+    def on_reference(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         got = self._validated(key, payload)
         if got is not None:
-            self.accept_reference(got[1])
+            self.accept_reference(got[1], arrived_s)
 
-    def accept_reference(self, msg: ReferenceState) -> None:
+    def accept_reference(self, msg: ReferenceState, arrived_s: float | None = None) -> None:
         """A validated ReferenceState (also fed directly by :mod:`swarm.agent.host`)."""
-        self.ref_latest, self.ref_at = msg, time.monotonic()
+        self.ref_latest, self.ref_at = msg, time.monotonic() if arrived_s is None else arrived_s
         if msg.step >= 0:
             self.ref_by_step[msg.step] = msg
             if len(self.ref_by_step) > 8:
                 del self.ref_by_step[min(self.ref_by_step)]
         self.arrived.set()
 
-    def on_state(self, key: str, payload: bytes) -> None:
+    def on_state(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         if key == self.keys.state(self.k):
             return  # our own publication
         got = self._validated(key, payload)
         if got is not None:
-            self.accept_state(got[1])
+            self.accept_state(got[1], now_s=arrived_s)
 
     def accept_state(self, msg: AgentState, row: np.ndarray | None = None, now_s: float | None = None) -> None:
         """A validated neighbour AgentState (``row``: its packed row if already computed, shared by a host)."""
@@ -285,9 +327,12 @@ class AgentProcess:
                                                         v_m_s=v, omega_rad_s=om, holding=holding, reason=reason[:64]))
 
     def publish_state(self, step: int, t_s: float) -> None:
-        self.bus.publish(self.keys.state(self.k), state_message(
-            self.k, self._seq("state"), t_s, step, self.p.mode, self.row, float(self.state.varpi_hat[0]), self.flows, self.holding))
+        msg = state_message(self.k, self._seq("state"), t_s, step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
+                            self.flows, self.holding)
+        self.bus.publish(self.keys.state(self.k), msg)
         self.published_step = max(self.published_step, step)
+        if self.on_published is not None:
+            self.on_published(msg)
 
     def hold(self, step: int, reason: str) -> None:
         """Publish a holding command without running the laws (no sensing at all)."""
@@ -363,11 +408,17 @@ class AgentProcess:
             if missed is None:
                 return
             self.counters["missed_ticks"] += missed
+            self.drain_inputs()
             now = time.monotonic()
             self.lateness.add(now - pacer.deadline)
             dt = period if last_tick is None else min(now - last_tick, DT_MAX_FACTOR * period)
             last_tick = now
             count += self.realtime_step(now, dt, count)
+
+    def drain_inputs(self) -> None:
+        """Real time: hand what arrived since the last tick to the handlers (states first, sensing last)."""
+        for sub in [*self.sensed_subs.values(), *self.subs[::-1]]:
+            sub.drain()
 
     def realtime_step(self, now: float, dt: float, count: int) -> int:
         """One real-time tick at monotonic ``now`` integrating ``dt``; 1 if the laws ran (``count`` = draw step), else 0."""
@@ -385,16 +436,20 @@ class AgentProcess:
         c = dict(self.counters)
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
-        c["inbox_dropped"] = sum(sub.dropped for sub in self.subs)
-        c["received"] = sum(sub.delivered for sub in self.subs)
+        subs = [*self.subs, *self.sensed_subs.values()]
+        c["inbox_dropped"] = sum(sub.dropped for sub in subs) + self._retired_dropped
+        c["received"] = sum(sub.delivered for sub in subs) + self._retired_received
+        c["state_subscriptions"] = len(self.sensed_subs)
         c["stale_uses"] = self.table.stale_uses
-        c["age_p50_us"] = int(1e6 * self.ages.percentile(50))
-        c["age_p99_us"] = int(1e6 * self.ages.percentile(99))
+        age_p50, age_p99 = self.ages.percentiles((50, 99))
+        c["age_p50_us"] = int(1e6 * age_p50)
+        c["age_p99_us"] = int(1e6 * age_p99)
         c["age_p99_recent_us"] = int(1e6 * self.ages.percentile(99, last=RECENT_SAMPLES))
         c["age_samples"] = self.ages.count
         if self.dts.count:
-            c["dt_p50_us"] = int(1e6 * self.dts.percentile(50))
-            c["dt_p99_us"] = int(1e6 * self.dts.percentile(99))
+            dt_p50, dt_p99 = self.dts.percentiles((50, 99))
+            c["dt_p50_us"] = int(1e6 * dt_p50)
+            c["dt_p99_us"] = int(1e6 * dt_p99)
             c["late_p99_us"] = int(1e6 * max(0.0, self.lateness.percentile(99)))
         c = {k: max(0, int(v)) for k, v in c.items()}
         self.bus.publish(self.keys.status(self.k), Status(who=agent_who(self.k), seq=self._seq("status"),
@@ -409,15 +464,26 @@ class AgentProcess:
 
     async def run(self) -> None:
         keys, bus = self.keys, self.bus
+        # Real time reads its inputs on its own clock: samples wait in their inboxes (no event-loop
+        # wake-up per sample) and are drained at each tick (drain_inputs). Lockstep waits for
+        # arrivals, so its subscriptions wake the loop.
+        realtime = self.opts.clock == "realtime"
+        wake = not realtime
         self.subs = [
-            bus.subscribe(keys.sensing(self.k), self.on_sensing),
-            bus.subscribe(keys.reference_state(), self.on_reference),
+            bus.subscribe(keys.sensing(self.k), self.on_sensing, wake=wake),
             bus.subscribe_liveliness(keys.all_alive(), self.on_alive),
         ]
-        if self.possible_neighbours is None:
+        if realtime:
+            self.follow_sensed = True  # reference and (range graph) neighbour states: see _follow
+        else:
+            self.subs.append(bus.subscribe(keys.reference_state(), self.on_reference))
+        if self.possible_neighbours is not None:
+            # only the agents the scenario's graphs can make neighbours (each delivery costs ~0.1 ms of CPU)
+            self.subs += [bus.subscribe(keys.state(j), self.on_state, wake=wake) for j in sorted(self.possible_neighbours)]
+        elif not realtime:
+            # lockstep, range graph: every state. Subscribing per sensed agent would make a step that
+            # was published before the new subscription took effect wait out the deadline.
             self.subs.append(bus.subscribe(keys.all_states(), self.on_state))
-        else:  # only the agents the scenario's graphs can make neighbours (each delivery costs ~0.1 ms of CPU)
-            self.subs += [bus.subscribe(keys.state(j), self.on_state) for j in sorted(self.possible_neighbours)]
         for key in (keys.state(self.k), keys.cmd(self.k)):
             bus.publisher(key)  # no batching delay on the lockstep critical path
         bus.declare_token(keys.alive(self.k))

@@ -58,6 +58,7 @@ class NeighbourTable:
         self.stale_s = stale_s
         self.nbrs: dict[int, Neighbour] = {}
         self._selected: list[int] | None = None
+        self._in_range: set[int] = set()  # ids whose hysteresis state is in range (a table may know every agent)
         self.stale_uses = 0
 
     def _get(self, j: int) -> Neighbour:
@@ -96,13 +97,17 @@ class NeighbourTable:
             return [r for r in sensed if r.id != self.k and r.id != 0]
         by_id = {r.id: r for r in sensed if r.id != self.k and r.id != 0}
         if self._selected is None or step < 0 or step % self.update_every == 0:
-            for j, n in self.nbrs.items():
-                if j not in by_id:
-                    n.in_range = False
+            for j in [j for j in self._in_range if j not in by_id]:  # no longer sensed: out of range
+                self.nbrs[j].in_range = False
+                self._in_range.discard(j)
             for j, r in by_id.items():
                 n = self._get(j)
                 n.in_range = r.range_m < self.r_in or (n.in_range and r.range_m < self.r_out)
-            ranked = sorted((by_id[j].range_m, j) for j in by_id if self.nbrs[j].in_range)
+                if n.in_range:
+                    self._in_range.add(j)
+                else:
+                    self._in_range.discard(j)
+            ranked = sorted((by_id[j].range_m, j) for j in self._in_range)
             self._selected = [j for _, j in ranked[: self.max_neighbours]]
         return [by_id[j] for j in self._selected if j in by_id]
 

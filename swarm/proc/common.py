@@ -22,7 +22,6 @@ import re
 import signal
 import sys
 import time
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -155,22 +154,35 @@ def row_from_reference(m: ReferenceState) -> np.ndarray:
 
 # ---- statistics ------------------------------------------------------------------------------------------
 class Samples:
-    """The last ``maxlen`` samples of a quantity (e.g. ages at use, s) for percentiles."""
+    """The last ``maxlen`` samples of a quantity (e.g. ages at use, s) for percentiles.
+
+    A numpy ring buffer: :meth:`add` is one store, :meth:`percentiles` one ``np.percentile`` call for
+    several q (a host publishes the Status of hundreds of agents every second)."""
 
     def __init__(self, maxlen: int = 20000) -> None:
-        self._d: deque[float] = deque(maxlen=maxlen)
+        self._buf = np.zeros(maxlen)
+        self._max = maxlen
         self.count = 0
 
     def add(self, x: float) -> None:
-        self._d.append(x)
+        self._buf[self.count % self._max] = x
         self.count += 1
 
+    def _kept(self, last: int | None = None) -> np.ndarray:
+        n = min(self.count, self._max, last or self._max)
+        end = self.count % self._max
+        if n <= end:
+            return self._buf[end - n:end]
+        return np.concatenate((self._buf[self._max - (n - end):], self._buf[:end]))
+
     def percentile(self, q: float, last: int | None = None) -> float:
-        """The q-th percentile of the kept samples, or of the ``last`` most recent ones."""
-        if not self._d:
-            return 0.0
-        x = np.fromiter(self._d, float)
-        return float(np.percentile(x[-last:] if last else x, q))
+        """The q-th percentile of the kept samples, or of the ``last`` most recent ones (0 if none)."""
+        return self.percentiles((q,), last)[0]
+
+    def percentiles(self, qs: tuple[float, ...], last: int | None = None) -> list[float]:
+        if not self.count:
+            return [0.0] * len(qs)
+        return [float(x) for x in np.percentile(self._kept(last), qs)]
 
 
 # ---- lifecycle -------------------------------------------------------------------------------------------

@@ -72,9 +72,10 @@ class WorldProcess:
         self.done = False
         self.record_every = max(1, round(st.record_dt / st.dt))
         self.t_start = 0.0  # real time: when everyone was up (t since the epoch)
+        self.subs = []
 
     # ---- inputs -------------------------------------------------------------------------------------------
-    def on_cmd(self, key: str, payload: bytes) -> None:
+    def on_cmd(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         try:
             _, msg = self.validator(key, payload)
         except MessageError:
@@ -83,10 +84,10 @@ class WorldProcess:
             if _TRACE and msg.step % 50 == 0:
                 print(f"cmd {msg.agent} step {msg.step} +{1e3 * (time.monotonic() - self._t_pub):.2f} ms", file=sys.stderr)
             self.cmds[msg.agent] = msg
-            self.cmd_at[msg.agent] = time.monotonic()
+            self.cmd_at[msg.agent] = time.monotonic() if arrived_s is None else arrived_s
             self.arrived.set()
 
-    def on_reference(self, key: str, payload: bytes) -> None:
+    def on_reference(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         try:
             _, msg = self.validator(key, payload)
         except MessageError:
@@ -267,6 +268,8 @@ class WorldProcess:
         last = time.monotonic()
         i = 0
         while not self.life.stop.is_set():
+            for sub in self.subs:
+                sub.drain()
             now_mono = time.monotonic()
             dt = now_mono - last
             last = now_mono
@@ -304,8 +307,9 @@ class WorldProcess:
                 await asyncio.wait_for(self.life.stop.wait(), 1.0)
 
     async def run(self) -> None:
-        self.bus.subscribe(self.keys.all_of_kind(Kind.CMD), self.on_cmd)
-        self.bus.subscribe(self.keys.reference_state(), self.on_reference)
+        wake = self.clock != "realtime"  # real time drains its inputs at each physics step instead
+        self.subs = [self.bus.subscribe(self.keys.all_of_kind(Kind.CMD), self.on_cmd, wake=wake),
+                     self.bus.subscribe(self.keys.reference_state(), self.on_reference, wake=wake)]
         self.bus.subscribe_liveliness(self.keys.all_alive(), self.on_alive)
         for k in range(0, self.N + 1):  # no batching delay on the lockstep critical path
             self.bus.publisher(self.keys.sensing(k))

@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -172,6 +173,7 @@ class _Inbox:
         "_lock",
         "_loop",
         "_scheduled",
+        "_wake",
         "arrived",
         "closed",
         "delivered",
@@ -187,8 +189,10 @@ class _Inbox:
         handler: Callable[..., object],
         capacity: int | None,
         batch_max: int,
+        wake: bool = True,
     ) -> None:
         self.name = name
+        self._wake = wake
         self._loop = loop
         self._handler = handler
         self._capacity = capacity
@@ -212,7 +216,7 @@ class _Inbox:
                 self._items.popleft()
                 self.dropped += 1
             self._items.append(item)
-            if self._scheduled:
+            if self._scheduled or not self._wake:
                 return
             self._scheduled = True
         try:
@@ -233,20 +237,29 @@ class _Inbox:
             if not more:
                 self._scheduled = False
         try:
-            for item in batch:
-                if self.closed:
-                    return
-                self.delivered += 1
-                try:
-                    self._handler(*item)
-                except Exception as exc:  # a handler bug must not stall the inbox; report it to the loop
-                    self.handler_errors += 1
-                    self._loop.call_exception_handler(
-                        {"message": f"handler of subscription {self.name!r} raised", "exception": exc}
-                    )
+            self._deliver(batch)
         finally:
             if more and not self.closed:
                 self._loop.call_soon(self._drain)
+
+    def drain_now(self) -> int:
+        """Hand every waiting item to the handler now, on the calling (event-loop) thread; the count."""
+        with self._lock:
+            batch = list(self._items)
+            self._items.clear()
+        self._deliver(batch)
+        return len(batch)
+
+    def _deliver(self, batch: list[tuple[Any, ...]]) -> None:
+        for item in batch:
+            if self.closed:
+                return
+            self.delivered += 1
+            try:
+                self._handler(*item)
+            except Exception as exc:  # a handler bug must not stall the inbox; report it to the loop
+                self.handler_errors += 1
+                self._loop.call_exception_handler({"message": f"handler of subscription {self.name!r} raised", "exception": exc})
 
     @property
     def pending(self) -> int:
@@ -273,6 +286,10 @@ class Subscription:
     dropped = property(lambda self: self._inbox.dropped)
     handler_errors = property(lambda self: self._inbox.handler_errors)
     pending = property(lambda self: self._inbox.pending)
+
+    def drain(self) -> int:
+        """Deliver the waiting items now (a ``wake=False`` subscription's only way to deliver); the count."""
+        return self._inbox.drain_now()
 
     def undeclare(self) -> None:
         """Stop delivering (idempotent). Items still in the inbox are discarded."""
@@ -390,19 +407,33 @@ class Bus:
         *,
         capacity: int | None = None,
         loop: asyncio.AbstractEventLoop | None = None,
+        wake: bool = True,
     ) -> Subscription:
         """Call ``handler(key, payload)`` on the event loop for every sample matching ``key_expr``.
 
         ``capacity``: inbox bound (the oldest item is dropped beyond it), by default the Bus's
-        ``inbox_capacity``. Delete samples are ignored.
+        ``inbox_capacity``. ``wake=False``: samples wait in the inbox until :meth:`Subscription.drain`
+        (a consumer that reads on its own clock, e.g. a real-time tick, saves one event-loop wake-up
+        and one self-pipe write per sample), and the handler is called as
+        ``handler(key, payload, arrived_s)`` with the ``time.monotonic()`` of the sample's arrival on
+        Zenoh's thread, so ages are not hidden by the wait. Delete samples are ignored.
         """
-        inbox = self._inbox(key_expr, handler, self._inbox_capacity if capacity is None else capacity, loop)
+        inbox = self._inbox(key_expr, handler, self._inbox_capacity if capacity is None else capacity, loop, wake)
         push = inbox.push
         delete = zenoh.SampleKind.DELETE
 
-        def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread
-            if sample.kind != delete:
-                push((str(sample.key_expr), sample.payload.to_bytes()))
+        if wake:
+
+            def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread
+                if sample.kind != delete:
+                    push((str(sample.key_expr), sample.payload.to_bytes()))
+
+        else:
+            monotonic = time.monotonic
+
+            def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread
+                if sample.kind != delete:
+                    push((str(sample.key_expr), sample.payload.to_bytes(), monotonic()))
 
         session = self.session
         return self._declare(key_expr, inbox, lambda cb: session.declare_subscriber(key_expr, cb), on_sample)
@@ -447,13 +478,14 @@ class Bus:
         handler: Callable[..., object],
         capacity: int | None,
         loop: asyncio.AbstractEventLoop | None,
+        wake: bool = True,
     ) -> _Inbox:
         if self._closed:
             raise TransportError("the bus is closed", f"subscribe({key_expr!r})")
         if capacity is not None and capacity < 1:
             raise ConfigError(f"inbox capacity {capacity!r} must be >= 1 or None", field="capacity")
         loop = loop or self._loop or asyncio.get_running_loop()
-        return _Inbox(key_expr, loop, handler, capacity, self._batch_max)
+        return _Inbox(key_expr, loop, handler, capacity, self._batch_max, wake)
 
     def _declare(
         self,

@@ -150,7 +150,8 @@ def test_an_older_senders_missing_trailing_fields_take_defaults() -> None:
     message = codec.decode(msgspec.msgpack.encode(raw[:-2]), Command, 2)
     assert message.holding is False and message.reason == ""
     raw = msgspec.msgpack.decode(codec.encode(agent_state()))
-    assert codec.decode(msgspec.msgpack.encode(raw[:-2]), AgentState, 3).flows == ()
+    older = codec.decode(msgspec.msgpack.encode(raw[:-2]), AgentState, 3)  # without flows and step
+    assert older.flows == () and older.step == -1
 
 
 def test_reshape_refuses_fields_it_does_not_know() -> None:

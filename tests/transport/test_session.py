@@ -160,6 +160,37 @@ def test_a_saturated_loop_drops_the_oldest_and_counts_them(router_port: int) -> 
     asyncio.run(main())
 
 
+@pytest.mark.parametrize("direct_callbacks", [False, True], ids=["python-thread", "zenoh-thread"])
+def test_a_no_wake_subscription_waits_for_drain_and_stamps_arrival(router_port: int, direct_callbacks: bool) -> None:
+    """wake=False: samples stay in the inbox (the loop is free to run) until drain(); each carries
+    the monotonic time it arrived on Zenoh's thread, not the time it was drained."""
+
+    async def main() -> None:
+        got: list[tuple[int, float]] = []
+        with Bus(client_config(router_port), direct_callbacks=direct_callbacks) as listener, Bus(client_config(router_port)) as talker:
+            subscription = listener.subscribe(
+                KEYS.all_states(), lambda _k, p, at: got.append((codec.decode(p, AgentState, 3).seq, at)), wake=False
+            )
+            await wait_until(lambda: talker.matching(KEYS.state(3)), 5.0, "the subscriber to match")
+            t_sent = time.monotonic()
+            for seq in range(5):
+                talker.publish(KEYS.state(3), agent_state(seq=seq))
+            await wait_until(lambda: subscription.arrived == 5, 5.0, "5 samples to arrive")
+            await asyncio.sleep(0)  # the loop ran, and nothing was handed over
+            assert got == [] and subscription.pending == 5
+            time.sleep(0.05)
+            t_drain = time.monotonic()
+            assert subscription.drain() == 5
+            assert subscription.drain() == 0
+        assert [seq for seq, _ in got] == list(range(5))
+        stamps = [at for _, at in got]
+        assert stamps == sorted(stamps)
+        assert t_sent <= stamps[0] and stamps[-1] <= t_drain - 0.04  # arrival, not drain, time
+        assert subscription.delivered == 5 and subscription.pending == 0
+
+    asyncio.run(main())
+
+
 def test_a_closed_bus_refuses_new_work(router_port: int) -> None:
     bus = Bus(client_config(router_port))
     bus.close()
