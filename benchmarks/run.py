@@ -1,10 +1,13 @@
-"""In-process simulator benchmarks: ``python benchmarks/run.py [--quick]``.
+"""In-process simulator benchmarks: ``python benchmarks/run.py [--quick] [--only first_call,sim1,sweep,scaling]``.
 
-Prints a table and writes ``benchmarks/results.json``:
+Prints a table and writes ``benchmarks/results.json`` (with the load average before each part):
 
-* Sim I (5 agents, 200 s, one seed, distributed mode), 3 runs: simulated seconds per wall second.
-* A 50-seed sweep of Sim I: one batched :func:`swarm.run.simulate` call, and the CLI equivalent
-  ``swarm sim configs/sim1_natural_tracking.toml --seeds 0:50 --no-plots``.
+* The compiled engine's one-off costs, each in a fresh process: compiling the kernel into an empty
+  numba cache, and loading it from the cache (the first run of every later process).
+* Sim I (5 agents, 200 s, one seed, distributed mode), 3 warm runs each with the default engine
+  (``auto``: the compiled kernel for Sim I) and with the numpy engine: simulated seconds per wall second.
+* A 50-seed sweep of Sim I: one batched :func:`swarm.run.simulate` call (default engine, and numpy for
+  comparison), and the CLI equivalent ``swarm sim configs/sim1_natural_tracking.toml --seeds 0:50 --no-plots``.
 * Agent-steps per second for 5, 50, 500 and 1000 agents on a range graph (a synthetic circle pattern,
   ~4-8 neighbours each, max_neighbours 8, agent 1 pinned): is the cost linear in agents × neighbours?
 """
@@ -64,15 +67,54 @@ def circle_scenario(n: int, duration_s: float, update_every_s: float, spacing_m:
     return msgspec.convert(doc, type=Scenario, strict=True)
 
 
-def bench_sim1(duration: float, repeats: int) -> dict:
+# Run in a fresh interpreter: import time, then two 1-s Sim I runs on the compiled engine. The first
+# run compiles the kernel (or loads it from numba's cache), the second is warm; their difference is the one-off cost.
+_FIRST_CALL_PROBE = """
+import json, sys, time
+t0 = time.perf_counter()
+from swarm.config import build_setup, load_scenario
+from swarm.sim import kernel  # noqa: F401 (imports numba)
+from swarm.sim.simulator import Simulator
+t1 = time.perf_counter()
+sc = load_scenario(sys.argv[1])
+walls = []
+for _ in range(2):
+    sim = Simulator(build_setup(sc, duration_s=1.0, engine="compiled")[0])
+    t = time.perf_counter()
+    sim.run()
+    walls.append(time.perf_counter() - t)
+print(json.dumps({"import_s": t1 - t0, "first_run_s": walls[0], "warm_run_s": walls[1]}))
+"""
+
+
+def bench_first_call() -> dict:
+    """Compile time (empty numba cache) and cache-load time of the kernel, each in a fresh process."""
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for key in ("empty_cache", "cached"):
+            proc = subprocess.run([sys.executable, "-c", _FIRST_CALL_PROBE, str(SIM1)], env=env, cwd=ROOT, capture_output=True, text=True, check=True)
+            probe = json.loads(proc.stdout)
+            probe["one_off_s"] = probe["first_run_s"] - probe["warm_run_s"]
+            out[key] = probe
+    out["compile_s"] = out["empty_cache"]["one_off_s"]
+    out["cache_load_s"] = out["cached"]["one_off_s"]
+    return out
+
+
+def bench_sim1(duration: float, repeats: int, engine: str | None = None) -> dict:
     sc = load_scenario(SIM1)
-    simulate(sc, duration_s=5.0)  # warm-up (imports, compiled formulas)
+    simulate(sc, duration_s=5.0, engine=engine)  # warm-up (imports, compiled formulas, the kernel compiled or loaded)
     walls = []
+    used = None
     for _ in range(repeats):
-        res = simulate(sc, duration_s=duration)
+        res = simulate(sc, duration_s=duration, engine=engine)
         walls.append(res.wall_time_s)
+        used = res.summaries[0]["engine"]
     rates = [duration / w for w in walls]
     return {
+        "engine_requested": engine or sc.engine,
+        "engine": used,
         "duration_s": duration,
         "repeats": repeats,
         "wall_s": walls,
@@ -89,6 +131,9 @@ def bench_sweep(seeds: int, duration: float | None) -> dict:
     res = simulate(sc, seeds=list(range(seeds)), duration_s=duration)
     api_wall = time.perf_counter() - t0
     settled = sum(1 for s in res.summaries if s["settle_time_0p1_s"] is not None)
+    t0 = time.perf_counter()
+    simulate(sc, seeds=list(range(seeds)), duration_s=duration, engine="numpy")
+    numpy_wall = time.perf_counter() - t0
     exe = Path(sys.executable).parent / "swarm"
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [str(exe), "sim", str(SIM1), "--seeds", f"0:{seeds}", "--no-plots", "--out", tmp]
@@ -100,9 +145,11 @@ def bench_sweep(seeds: int, duration: float | None) -> dict:
     shown = f"swarm sim configs/sim1_natural_tracking.toml --seeds 0:{seeds} --no-plots"
     return {
         "seeds": seeds,
+        "engine": res.summaries[0]["engine"],
         "duration_s": res.setup.duration,
         "api_wall_s": api_wall,
         "api_simulator_wall_s": res.wall_time_s,
+        "api_numpy_engine_wall_s": numpy_wall,
         "cli_wall_s": cli_wall,
         "cli_command": shown + (f" --duration {duration}" if duration is not None else ""),
         "settled_below_0p1": settled,
@@ -162,45 +209,92 @@ def linear_verdict(rows: list[dict]) -> dict:
     }
 
 
+PARTS = ("first_call", "sim1", "sweep", "scaling")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short runs (a smoke test of the benchmark itself)")
     ap.add_argument("--out", default=str(RESULTS), help="where to write the JSON results")
+    ap.add_argument("--only", default=",".join(PARTS), help=f"comma list of parts to run (default all: {','.join(PARTS)})")
     args = ap.parse_args(argv)
     quick = args.quick
+    parts = [x.strip() for x in args.only.split(",") if x.strip()]
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown:
+        ap.error(f"--only: unknown part(s) {', '.join(unknown)}; choose from {', '.join(PARTS)}")
     out: dict = {
         "quick": quick,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "load_average_at_start": os.getloadavg(),
     }
-    print("Sim I single seed ...", flush=True)
-    out["sim1"] = bench_sim1(20.0 if quick else 200.0, 1 if quick else 3)
-    print("Sim I 50-seed sweep ...", flush=True)
-    out["sweep"] = bench_sweep(5 if quick else 50, 20.0 if quick else None)
-    print("range-graph scaling ...", flush=True)
-    sizes = [5, 50, 100, 250, 500, 1000]
+    loads: dict[str, list[float]] = {}
     dur = 1.0 if quick else 5.0
     reps = 1 if quick else 3
-    out["scaling_every_step"] = bench_scaling(sizes, dur, 0.0, reps)
-    out["scaling_update_0p1s"] = bench_scaling(sizes, dur, 0.1, reps)
-    out["linear_every_step"] = linear_verdict(out["scaling_every_step"])
-    out["linear_update_0p1s"] = linear_verdict(out["scaling_update_0p1s"])
+    if "first_call" in parts:
+        print("compiled kernel: compile and cache load, in fresh processes ...", flush=True)
+        loads["first_call"] = list(os.getloadavg())
+        out["first_call"] = bench_first_call()
+    if "sim1" in parts:
+        print("Sim I single seed ...", flush=True)
+        loads["sim1"] = list(os.getloadavg())
+        out["sim1"] = bench_sim1(20.0 if quick else 200.0, 1 if quick else 3)
+        loads["sim1_numpy"] = list(os.getloadavg())
+        out["sim1_numpy"] = bench_sim1(20.0 if quick else 200.0, 1 if quick else 3, engine="numpy")
+    if "sweep" in parts:
+        print("Sim I 50-seed sweep ...", flush=True)
+        loads["sweep"] = list(os.getloadavg())
+        out["sweep"] = bench_sweep(5 if quick else 50, 20.0 if quick else None)
+    if "scaling" in parts:
+        print("range-graph scaling ...", flush=True)
+        sizes = [5, 50, 100, 250, 500, 1000]
+        loads["scaling_every_step"] = list(os.getloadavg())
+        out["scaling_every_step"] = bench_scaling(sizes, dur, 0.0, reps)
+        loads["scaling_update_0p1s"] = list(os.getloadavg())
+        out["scaling_update_0p1s"] = bench_scaling(sizes, dur, 0.1, reps)
+        out["linear_every_step"] = linear_verdict(out["scaling_every_step"])
+        out["linear_update_0p1s"] = linear_verdict(out["scaling_update_0p1s"])
+    out["load_average_before_part"] = loads
     out["load_average_at_end"] = os.getloadavg()
     Path(args.out).write_text(json.dumps(out, indent=2))
 
-    s1, sw = out["sim1"], out["sweep"]
+    def load(key: str) -> str:
+        return load_str(loads[key])
+
     print()
-    print(
-        f"Sim I, {s1['duration_s']:.0f} s, 1 seed, distributed: best {s1['sim_s_per_wall_s_best']:.1f}x, "
-        f"median {s1['sim_s_per_wall_s_median']:.1f}x real time (walls {', '.join(f'{w:.2f}' for w in s1['wall_s'])} s)"
-        f"  target >= 100x: {'met' if s1['met'] else 'NOT met'}"
-    )
-    print(
-        f"Sim I sweep of {sw['seeds']} seeds ({sw['duration_s']:.0f} s): API {sw['api_wall_s']:.1f} s, CLI {sw['cli_wall_s']:.1f} s"
-        f"  target < 60 s: {'met' if sw['met'] else 'NOT met'}; {sw['settled_below_0p1']}/{sw['seeds']} settled below 0.1 m"
-    )
+    print(f"load average at start {load_str(out['load_average_at_start'])}, at end {load_str(out['load_average_at_end'])}")
+    if "first_call" in out:
+        fc = out["first_call"]
+        print(
+            f"compiled kernel, once per process: compile into an empty cache {fc['compile_s']:.2f} s, "
+            f"load from the cache {fc['cache_load_s']:.2f} s (importing swarm + numba {fc['cached']['import_s']:.2f} s)"
+            f"  [load {load('first_call')}]"
+        )
+    for key in ("sim1", "sim1_numpy"):
+        if key not in out:
+            continue
+        s = out[key]
+        print(
+            f"Sim I, {s['duration_s']:.0f} s, 1 seed, distributed, engine {s['engine_requested']} ({s['engine']}): "
+            f"best {s['sim_s_per_wall_s_best']:.1f}x, median {s['sim_s_per_wall_s_median']:.1f}x real time "
+            f"(walls {', '.join(f'{w:.3f}' for w in s['wall_s'])} s)  target >= 100x: {'met' if s['met'] else 'NOT met'}"
+            f"  [load {load(key)}]"
+        )
+    if "sweep" in out:
+        sw = out["sweep"]
+        print(
+            f"Sim I sweep of {sw['seeds']} seeds ({sw['duration_s']:.0f} s), engine {sw['engine']}: API {sw['api_wall_s']:.1f} s, "
+            f"CLI {sw['cli_wall_s']:.1f} s (numpy engine, API: {sw['api_numpy_engine_wall_s']:.1f} s)"
+            f"  target < 60 s: {'met' if sw['met'] else 'NOT met'}; {sw['settled_below_0p1']}/{sw['seeds']} settled below 0.1 m"
+            f"  [load {load('sweep')}]"
+        )
     for key, verdict in (("scaling_every_step", "linear_every_step"), ("scaling_update_0p1s", "linear_update_0p1s")):
-        print(f"\nrange graph, graph update every {out[key][0]['graph_update_every_s']} s (0 = every step), {dur} s simulated, best of {reps}:")
+        if key not in out:
+            continue
+        print(
+            f"\nrange graph, graph update every {out[key][0]['graph_update_every_s']} s (0 = every step), {dur} s simulated, "
+            f"best of {reps}  [load {load(key)}]:"
+        )
         print(f"{'agents':>7} {'wall s':>8} {'agent-steps/s':>14} {'mean nbrs':>10} {'agent·nbr-steps/s':>18}")
         for r in out[key]:
             if "failed" in r:
@@ -218,6 +312,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(f"\nwrote {args.out}")
     return 0
+
+
+def load_str(avg: tuple[float, ...] | list[float]) -> str:
+    return " ".join(f"{x:.2f}" for x in avg)
 
 
 if __name__ == "__main__":

@@ -77,6 +77,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             discretisation=disc,
             frames=args.frames,
             progress=lambda f: bar.update(task, completed=f),
+            engine=args.engine,
         )
     summary = write_run_dir(out, result, text, args.set, plots=not args.no_plots)
     for w in result.bounds.warnings:
@@ -108,7 +109,8 @@ def _print_summary(s: dict, out: Path) -> None:
         lines.append(f"  order {s['order']} (want {s.get('desired_order')}): correct {s['order_correct']}")
     if "converged_0p1" in s:
         lines.append(f"  {s['converged_0p1']}/{len(s['seeds'])} seeds below 0.1 m")
-    lines.append(f"  wall {s['wall_time_s']:.2f} s; results in {out}/")
+    engine = f" ({s['engine']} engine)" if s.get("engine") else ""
+    lines.append(f"  wall {s['wall_time_s']:.2f} s{engine}; results in {out}/")
     print("\n".join(lines))
 
 
@@ -125,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, help="override duration_s")
     sim.add_argument("--exact", action="store_true", help="validation mode: joint RK4 with the exact neighbour-derivative solve")
     sim.add_argument("--frames", choices=["random", "aligned"], help="override initial.frames (agents' frame orientations O_k)")
+    sim.add_argument(
+        "--engine",
+        choices=["auto", "numpy", "compiled"],
+        help="override engine: the compiled per-tick kernel (tracking, distributed, no sensing noise), numpy, or auto (default)",
+    )
     sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
     sim.add_argument("--json", action="store_true", help="print summary.json to stdout")
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")

@@ -115,9 +115,7 @@ class Graph(Base):
 
 class Initial(Base):
     positions: list[Vec2] | None = None
-    box_m: Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(
-        default_factory=lambda: [-10.0, 10.0, -10.0, 10.0]
-    )
+    box_m: Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(default_factory=lambda: [-10.0, 10.0, -10.0, 10.0])
     headings: list[float] | None = None
     frames: Literal["random", "aligned"] = "random"
     v_hat: list[float] | None = None
@@ -146,6 +144,7 @@ class Scenario(Base):
     seed: int = 0
     record_dt_s: Pos = 0.1
     discretisation: Literal["distributed", "exact"] = "distributed"
+    engine: Literal["auto", "numpy", "compiled"] = "auto"
     gains: Gains = msgspec.field(default_factory=Gains)
     baseline: Baseline = msgspec.field(default_factory=Baseline)
     order: Order = msgspec.field(default_factory=Order)
@@ -323,8 +322,7 @@ def reference_spec(sc: Scenario) -> ReferenceSpec:
     if ref.orientation == "fixed" and psi_c is not None and not psi_c.expr.is_constant():
         raise ConfigError("orientation 'fixed' needs a constant psi_c; use 'predefined' for a signal", "$.reference.psi_c")
     reshapes = tuple(
-        ReshapeEvent(rs.at_s, rs.over_s, tuple(rs.matrix) if rs.matrix is not None else (rs.scale, 0.0, 0.0, rs.scale))
-        for rs in ref.reshape
+        ReshapeEvent(rs.at_s, rs.over_s, tuple(rs.matrix) if rs.matrix is not None else (rs.scale, 0.0, 0.0, rs.scale)) for rs in ref.reshape
     )
     return ReferenceSpec(
         r0_0=(ref.r0[0], ref.r0[1]),
@@ -509,8 +507,10 @@ def build_setup(
     duration_s: float | None = None,
     discretisation: str | None = None,
     frames: str | None = None,
+    engine: str | None = None,
 ) -> tuple[SimSetup, DerivedBounds]:
-    """Resolve a scenario into a runnable :class:`SimSetup` (plus the derived saturation bounds)."""
+    """Resolve a scenario into a runnable :class:`SimSetup` (plus the derived saturation bounds).
+    ``engine`` overrides the scenario's ``engine`` (``swarm sim --engine``)."""
     seeds = seeds if seeds is not None else [sc.seed]
     if frames is not None:
         sc = msgspec.structs.replace(sc, initial=msgspec.structs.replace(sc.initial, frames=frames))
@@ -545,6 +545,7 @@ def build_setup(
         rng_seed=seeds[0],
         flow_split=sc.order.flow_split,
         seeds=list(seeds),
+        engine=engine or sc.engine,
     )
     return setup, bounds
 

@@ -44,14 +44,17 @@ def simulate(
     discretisation: str | None = None,
     frames: str | None = None,
     progress: Callable[[float], None] | None = None,
+    engine: str | None = None,
 ) -> RunResult:
-    """Run ``sc`` in-process for each seed (batched) and analyse the result."""
+    """Run ``sc`` in-process for each seed (batched) and analyse the result. ``engine`` overrides
+    the scenario's (``auto``, ``numpy`` or ``compiled``; see :mod:`swarm.sim.simulator`)."""
     seeds = seeds if seeds is not None else [sc.seed]
-    setup, bounds = build_setup(sc, seeds=seeds, duration_s=duration_s, discretisation=discretisation, frames=frames)
+    setup, bounds = build_setup(sc, seeds=seeds, duration_s=duration_s, discretisation=discretisation, frames=frames, engine=engine)
+    sim = Simulator(setup)
     t0 = time.perf_counter()
-    rec = Simulator(setup).run(progress)
+    rec = sim.run(progress)
     wall = time.perf_counter() - t0
-    return analyse(sc, setup, bounds, rec, seeds, wall)
+    return analyse(sc, setup, bounds, rec, seeds, wall, engine=sim.engine)
 
 
 def formation_error(sc: Scenario, setup: SimSetup, rec: SimRecord) -> tuple[np.ndarray, np.ndarray]:
@@ -67,13 +70,14 @@ def formation_error(sc: Scenario, setup: SimSetup, rec: SimRecord) -> tuple[np.n
         err, theta = metrics.rotating_error(r, r0, G0, setup.d_star, setup.phi_r)
         ang = theta[..., None] + setup.phi_r
     c = np.stack((np.cos(ang), np.sin(ang)), -1)
-    targets = r0[:, :, None, :] + setup.d_star[:, None] * np.einsum(
-        "tsij,tsnj->tsni", np.broadcast_to(G0, (*r.shape[:2], 2, 2)), c
-    )
+    targets = r0[:, :, None, :] + setup.d_star[:, None] * np.einsum("tsij,tsnj->tsni", np.broadcast_to(G0, (*r.shape[:2], 2, 2)), c)
     return err, targets
 
 
-def analyse(sc: Scenario, setup: SimSetup, bounds: DerivedBounds, rec: SimRecord, seeds: list[int], wall: float) -> RunResult:
+def analyse(
+    sc: Scenario, setup: SimSetup, bounds: DerivedBounds, rec: SimRecord, seeds: list[int], wall: float, engine: str | None = None
+) -> RunResult:
+    """Errors, targets and one summary per seed; ``engine`` (the simulator engine that ran) goes into the summary when given."""
     err, targets = formation_error(sc, setup, rec)
     iv = bounds.intervals
     summaries = []
@@ -119,6 +123,8 @@ def analyse(sc: Scenario, setup: SimSetup, bounds: DerivedBounds, rec: SimRecord
             "wall_time_s": wall,
             "sim_seconds_per_wall_second": setup.duration * len(seeds) / wall if wall > 0 else None,
         }
+        if engine is not None:
+            summary["engine"] = engine
         if sc.mode == "rotating":
             order = metrics.ccw_order(rec.r[-1, i], rec.r0[-1], rec.G0[-1])
             want = metrics.desired_order(setup.phi_r)
@@ -142,10 +148,7 @@ def aggregate(result: RunResult) -> dict[str, object]:
         max_abs_omega_rad_s=max(float(x["max_abs_omega_rad_s"]) for x in s),
         bounds_respected=all(bool(x["bounds_respected"]) for x in s),
         converged_0p1=sum(1 for v in settle if v is not None),
-        per_seed=[
-            {k: x[k] for k in ("seed", "settle_time_0p1_s", "final_error_m", "bounds_respected", "order", "order_correct")}
-            for x in s
-        ],
+        per_seed=[{k: x[k] for k in ("seed", "settle_time_0p1_s", "final_error_m", "bounds_respected", "order", "order_correct")} for x in s],
     )
     if result.scenario.mode == "rotating":
         out["order_correct"] = all(bool(x["order_correct"]) for x in s)
@@ -158,9 +161,7 @@ def _worst(values: list) -> float | None:
     return None if any(v is None for v in values) else max(values)
 
 
-def write_run_dir(
-    out: Path, result: RunResult, config_text: str, overrides: list[str], extra: dict | None = None, plots: bool = True
-) -> dict:
+def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: list[str], extra: dict | None = None, plots: bool = True) -> dict:
     """Write the run directory; return the summary written to ``summary.json``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(config_text)

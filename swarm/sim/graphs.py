@@ -84,6 +84,11 @@ class SwitchingGraphs:
         i = int(np.searchsorted(self._times, t + 1e-12, side="right")) - 1
         return self.sequence[max(i, 0)]
 
+    def indices_at(self, t: np.ndarray) -> np.ndarray:
+        """:meth:`index_at` for an array of times (the same comparisons, vectorised)."""
+        i = np.searchsorted(self._times, np.asarray(t, dtype=float) + 1e-12, side="right") - 1
+        return np.asarray(self.sequence, dtype=np.int64)[np.maximum(i, 0)]
+
     def at(self, t: float, seeds: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(nbr, mask, phase_mask) of the graph active at ``t``, each (seeds, N, M)."""
         key = (self.index_at(t), seeds)

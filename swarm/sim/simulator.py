@@ -8,6 +8,12 @@ Two discretisations of the same laws (:func:`swarm.core.laws.agent_update`, unch
 - ``exact`` (validation): the joint continuous-time system with RK4 and the neighbour-derivative
   terms solved exactly each stage (:mod:`swarm.core.coupling`).
 
+Two engines run the distributed discretisation (``SimSetup.engine``): ``numpy`` calls the laws of
+:mod:`swarm.core` on (S, N) arrays each tick (the reference); ``compiled`` runs the same tick as one
+numba kernel (:mod:`swarm.sim.kernel`) in scalar loops, for tracking mode without sensing noise
+(:func:`compiled_unsupported`). ``auto`` (default) picks ``compiled`` where it applies. Both give the
+same :class:`SimRecord` up to rounding.
+
 Arrays carry a leading seed axis S and an agent axis N; the neighbour table has N+1 rows with row 0
 the reference (agent 0). Every agent's estimates live in its own frame (random O_k per seed).
 """
@@ -20,9 +26,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm.core import coupling, laws, order
-from swarm.core.geometry import conjugate, rotate, vec
+from swarm.core.geometry import conjugate, real_vec, rotate, vec
 from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
 from swarm.core.state import Derivatives, EstimatorState, LawParams, OwnData, euler_advance
+from swarm.errors import ConfigError
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 from swarm.sim.plant import step_unicycle_complex
 
@@ -59,6 +66,41 @@ class SimSetup:
     rng_seed: int = 0
     flow_split: str = "random"
     seeds: list[int] = field(default_factory=list)
+    engine: str = "auto"  # "auto" | "numpy" | "compiled" (see the module docstring)
+
+
+ENGINES = ("auto", "numpy", "compiled")
+
+
+def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
+    """Why the compiled engine cannot run ``setup``, as (config field, reason); None if it can."""
+    p = setup.params
+    if p.mode != "tracking":
+        return "$.mode", f"mode = '{p.mode}' (chapter 4: the order estimator and flow exchange) runs on the numpy engine only"
+    if setup.discretisation != "distributed":
+        return "$.discretisation", f"discretisation = '{setup.discretisation}' (joint RK4, the validation path) runs on the numpy engine only"
+    if setup.sensing_noise_pos_m > 0.0:
+        return "$.sensing.noise_pos_m", "sensing noise runs on the numpy engine only (it draws from numpy's generator)"
+    if setup.sensing_noise_angle_rad > 0.0:
+        return "$.sensing.noise_angle_rad", "sensing noise runs on the numpy engine only (it draws from numpy's generator)"
+    if p.controller not in ("thesis", "integrator"):
+        return "$.baseline.controller", f"controller = '{p.controller}' is not in the compiled kernel"
+    return None
+
+
+def resolve_engine(setup: SimSetup) -> str:
+    """The engine that runs ``setup``: ``numpy`` or ``compiled`` (ConfigError for ``compiled`` where it cannot)."""
+    if setup.engine not in ENGINES:
+        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {setup.engine!r}", "$.engine")
+    if setup.engine == "numpy":
+        return "numpy"
+    why = compiled_unsupported(setup)
+    if why is not None:
+        if setup.engine == "compiled":
+            field_path, reason = why
+            raise ConfigError(f"engine 'compiled' cannot run this scenario: {reason}; use engine = 'auto' (picks numpy here) or 'numpy'", field_path)
+        return "numpy"
+    return "compiled"
 
 
 @dataclass
@@ -101,6 +143,18 @@ def state_to_local(s: EstimatorState, O: np.ndarray) -> EstimatorState:
     )
 
 
+def _kernel_array(a: np.ndarray, owned: dict[int, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """``a`` as a writable C-contiguous array, so the kernel is compiled for one array type only.
+    Read-only graph arrays (the cached broadcasts of :class:`SwitchingGraphs`) are copied once per run:
+    ``owned`` maps id → (original, copy) and holds the original, so an id is never reused meanwhile."""
+    if a.flags.writeable and a.flags.c_contiguous:
+        return a
+    hit = owned.get(id(a))
+    if hit is None or hit[0] is not a:
+        hit = owned[id(a)] = (a, np.array(a, order="C"))
+    return hit[1]
+
+
 class Simulator:
     """Runs a :class:`SimSetup`. ``progress`` is called with the fraction done (0..1) now and then."""
 
@@ -118,6 +172,7 @@ class Simulator:
         self.O_all = np.concatenate([np.zeros((self.S, 1)), self.O], axis=1)
         self.s_ix = np.arange(self.S)[:, None, None]
         self.k_ix = np.arange(1, self.N + 1)[None, :, None]
+        self.engine = resolve_engine(setup)
 
     # -- sensing and the neighbour view ------------------------------------------------------------
     def _view(self, rows_table, r, r0, nbr, mask, phase, flow_table):
@@ -162,6 +217,8 @@ class Simulator:
 
     # -- the run -------------------------------------------------------------------------------------
     def run(self, progress: Callable[[float], None] | None = None) -> SimRecord:
+        if self.engine == "compiled":
+            return self._run_compiled(progress)
         st = self.setup
         steps = round(st.duration / st.dt)
         every = max(1, round(st.record_dt / st.dt))
@@ -266,6 +323,119 @@ class Simulator:
             clamped_steps=clamped_steps,
         )
 
+    # -- the compiled engine ---------------------------------------------------------------------------
+    def _block_starts(self, steps: int, every: int) -> np.ndarray:
+        """Ticks where the kernel hands back to Python: recordings, graph switches or range-graph updates, the end."""
+        st = self.setup
+        marks = [np.arange(0, steps + 1, every), np.array([steps])]
+        g = st.graph
+        if isinstance(g, SwitchingGraphs):
+            idx = g.indices_at(np.arange(steps + 1) * st.dt)
+            marks.append(np.flatnonzero(np.diff(idx)) + 1)
+        else:
+            marks.append(np.arange(0, steps + 1, st.graph_update_every))
+        return np.unique(np.concatenate(marks))
+
+    def _run_compiled(self, progress: Callable[[float], None] | None) -> SimRecord:
+        """The distributed discretisation with :func:`swarm.sim.kernel.run_block` between block starts.
+
+        Same ticks, graph calls, recordings and progress calls as the numpy loop of :meth:`run`; state
+        lives in flat (S, N) arrays for the whole run and the kernel updates it in place.
+        """
+        from swarm.sim import kernel
+
+        st = self.setup
+        steps = round(st.duration / st.dt)
+        every = max(1, round(st.record_dt / st.dt))
+        grid = np.arange(steps + 1) * st.dt
+        ref = reference_on_grid(st.reference, grid)
+        ref_rows = np.ascontiguousarray(pack_reference(ref))
+        ref_r0 = np.ascontiguousarray(ref.r0, dtype=float)
+        S, N = self.S, self.N
+        self._last_graph = None
+
+        ini = st.initial
+        state = state_to_local(ini.state_world, self.O)
+        c_hat, z_hat, e_hat = (np.array(x, dtype=complex, order="C") for x in (state.c_hat, state.z_hat, state.e_hat))
+        v_hat, psi_hat = (np.array(x, dtype=float, order="C") for x in (state.v_hat, state.psi_hat))
+        G_hat, G_hat_dot = (np.array(x, dtype=complex, order="C") for x in (state.G_hat, state.G_hat_dot))
+        r = np.array(vec(ini.r), dtype=complex, order="C")
+        psi = np.array(ini.psi, dtype=float, order="C")
+        O = np.ascontiguousarray(self.O)
+        d_star = np.ascontiguousarray(self.d_star)
+        phi_law = np.ascontiguousarray(self.phi_law)
+        par = kernel.law_vector(self.p)
+        saturate = bool(self.p.saturate)
+        integrator = self.p.controller == "integrator"
+        theta_world = state.theta_hat + self.O  # θ̂ and w have zero rates in tracking
+        w_rec = np.array(state.w, dtype=float)
+
+        pub = np.zeros((S, N + 1, laws.WIDTH))
+        zeros = (np.zeros((S, N), complex), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2), complex))
+        pub[:, 1:] = laws.pack_rows(self.p, self._own(psi), state, *zeros)
+
+        T = steps // every + 1
+        rec_r = np.empty((T, S, N), dtype=complex)
+        rec_psi = np.empty((T, S, N))
+        rec_nn = np.empty((T, S, N), dtype=np.int64)
+        rec_v = np.zeros((T, S, N))
+        rec_om = np.zeros((T, S, N))
+        rec_hold = np.zeros((T, S, N), dtype=bool)
+        rec_clamp = np.zeros((T, S, N), dtype=bool)
+        cmd = np.zeros((2, 2, S, N))  # (v, ω) of a block's first and last tick
+        flags = np.zeros((2, 2, S, N), dtype=bool)  # (holding, clamp active) of the same ticks
+        extremes = np.zeros((4, S, N))  # min v, max v, min ω, max ω (from 0, as the numpy loop)
+        clamped_steps = 0
+        report_every = max(1, steps // 200)
+
+        starts = self._block_starts(steps, every).tolist()
+        owned: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for n0, n1 in zip(starts, [*starts[1:], steps], strict=True):
+            nbr, mask, _ = self._graph(n0 * st.dt, r, n0)
+            record = n0 % every == 0
+            if record:
+                i = n0 // every
+                rec_r[i] = r
+                rec_psi[i] = psi
+                rec_nn[i] = mask.sum(-1)
+            if n0 == steps:
+                break
+            clamped_steps += kernel.run_block(
+                n0, n1, st.dt, _kernel_array(nbr, owned), _kernel_array(mask, owned), ref_rows, ref_r0, O, d_star, phi_law,
+                par, saturate, integrator, pub, c_hat, z_hat, v_hat, psi_hat, G_hat, G_hat_dot, e_hat, r, psi,
+                cmd, flags, extremes,
+            )  # fmt: skip
+            if record:  # the command of tick n0
+                rec_v[i], rec_om[i], rec_hold[i], rec_clamp[i] = cmd[0, 0], cmd[0, 1], flags[0, 0], flags[0, 1]
+            if progress is not None:
+                first = -(-n0 // report_every) * report_every
+                for n in range(first, n1, report_every):
+                    progress(n / steps)
+        if steps % every == 0:  # the final record has no command of its own: repeat the last one applied
+            rec_v[-1], rec_om[-1], rec_hold[-1], rec_clamp[-1] = cmd[1, 0], cmd[1, 1], flags[1, 0], flags[1, 1]
+        if progress is not None:
+            progress(1.0)
+        idx = np.arange(T) * every
+        return SimRecord(
+            t=idx * st.dt,
+            r=real_vec(rec_r),
+            psi=rec_psi,
+            v=rec_v,
+            omega=rec_om,
+            theta_hat=np.broadcast_to(theta_world, (T, S, N)).copy(),
+            w=np.broadcast_to(w_rec, (T, S, N)).copy(),
+            holding=rec_hold,
+            clamped=rec_clamp,
+            r0=ref.r0[idx],
+            psi0=ref.psi0[idx],
+            psi_c=ref.psi_c[idx],
+            G0=ref.G0[idx],
+            n_neighbours=rec_nn,
+            v_extreme=np.stack([extremes[0], extremes[1]], -1),
+            omega_extreme=np.stack([extremes[2], extremes[3]], -1),
+            clamped_steps=clamped_steps,
+        )
+
     # -- exact validation path -------------------------------------------------------------------------
     def _exact_update(self, state, r, psi, ref, ref_rows, i, nbr, mask, phase, split):
         S, N = self.S, self.N
@@ -316,9 +486,7 @@ class Simulator:
         u2, dr2, dp2 = f(add(state, u1.deriv, h / 2), r + h / 2 * dr1, psi + h / 2 * dp1, i + 1)
         u3, dr3, dp3 = f(add(state, u2.deriv, h / 2), r + h / 2 * dr2, psi + h / 2 * dp2, i + 1)
         u4, dr4, dp4 = f(add(state, u3.deriv, h), r + h * dr3, psi + h * dp3, i + 2)
-        combo = Derivatives(
-            *((a + 2 * b + 2 * c + d) / 6.0 for a, b, c, d in zip(u1.deriv, u2.deriv, u3.deriv, u4.deriv, strict=True))
-        )
+        combo = Derivatives(*((a + 2 * b + 2 * c + d) / 6.0 for a, b, c, d in zip(u1.deriv, u2.deriv, u3.deriv, u4.deriv, strict=True)))
         new_state = add(state, combo, h)
         new_state = laws.finish_step(self.p, new_state, self._reset(n))
         r_new = r + h / 6.0 * (dr1 + 2 * dr2 + 2 * dr3 + dr4)

@@ -1,0 +1,220 @@
+"""The compiled engine (swarm/sim/kernel.py) against the numpy laws of swarm/core: the same SimRecord
+on short runs of every tracking scenario, on range graphs (with an agent that holds), on seed batches,
+and with the kernel run as plain Python; which scenarios it refuses, and the CLI flag."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+from sim_helpers import CONFIGS, ROOT, load
+
+from swarm.config import Scenario, build_setup
+from swarm.errors import ConfigError
+from swarm.sim import kernel
+from swarm.sim.simulator import SimRecord, Simulator, compiled_unsupported
+
+FLOAT_FIELDS = ("t", "r", "psi", "v", "omega", "theta_hat", "w", "r0", "psi0", "psi_c", "G0", "v_extreme", "omega_extreme")
+EXACT_FIELDS = ("holding", "clamped", "n_neighbours")
+RTOL = 1e-9
+
+
+def run(sc: Scenario, engine: str, duration_s: float | None = None, seeds: list[int] | None = None, progress=None) -> SimRecord:
+    setup, _ = build_setup(sc, seeds=seeds, duration_s=duration_s, engine=engine)
+    sim = Simulator(setup)
+    assert sim.engine == engine
+    return sim.run(progress)
+
+
+def assert_same_record(a: SimRecord, b: SimRecord) -> float:
+    """Every field of two records agrees: floats to RTOL of the field's scale, flags and counts exactly.
+    Returns the largest relative difference seen."""
+    worst = 0.0
+    for name in FLOAT_FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape, (name, x.shape, y.shape)
+        assert np.all(np.isfinite(x)), name
+        scale = max(1.0, float(np.abs(y).max()))
+        diff = float(np.abs(x - y).max()) / scale
+        assert diff <= RTOL, f"{name}: max difference {diff:.3e} of scale {scale:.3g}"
+        worst = max(worst, diff)
+    for name in EXACT_FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape and x.dtype == y.dtype, name
+        assert np.array_equal(x, y), f"{name}: {int((x != y).sum())} entries differ"
+    assert a.clamped_steps == b.clamped_steps
+    return worst
+
+
+def compare(sc: Scenario, duration_s: float, seeds: list[int] | None = None) -> tuple[SimRecord, SimRecord]:
+    compiled = run(sc, "compiled", duration_s, seeds)
+    reference = run(sc, "numpy", duration_s, seeds)
+    worst = assert_same_record(compiled, reference)
+    print(f"{sc.scenario}: {compiled.t.size} records, largest relative difference {worst:.2e}")
+    return compiled, reference
+
+
+TRACKING = [
+    ("sim1_natural_tracking.toml", ()),
+    ("sim2_fixed_orientation.toml", ()),
+    ("sim3_predefined_orientation.toml", ()),
+    ("sim4_affine.toml", ()),
+    ("sim5_with_saturation.toml", ()),
+    ("sim5_no_saturation.toml", ()),
+    # Sim VIII's integrator baseline on a tracking scenario (Sim VIII itself is rotating: numpy only)
+    ("sim4_affine.toml", ("baseline.controller='integrator'", "baseline.saturate=false")),
+    # graph switches and recordings off each other's ticks, the last tick not a recording
+    ("sim1_natural_tracking.toml", ("graph.period_s=3.337", "record_dt_s=0.07")),
+    ("rovers5.toml", ()),
+]
+
+
+@pytest.mark.parametrize(("name", "overrides"), TRACKING, ids=[f"{n}{'+' if o else ''}{'|'.join(o)}" for n, o in TRACKING])
+def test_compiled_matches_numpy(name: str, overrides: tuple[str, ...]) -> None:
+    sc = load(name, overrides)
+    _, reference = compare(sc, 12.0)
+    # the runs did something: the agents moved and (saturated designs) the commands are non-trivial
+    assert float(np.abs(reference.r[-1] - reference.r[0]).max()) > 1.0
+    assert float(np.abs(reference.v).max()) > 0.1
+
+
+def test_unsaturated_and_saturated_differ_in_the_compiled_engine() -> None:
+    """``saturate`` reaches the kernel: the Sim V baseline leaves the bounds where (3.19) does not."""
+    sat = run(load("sim5_with_saturation.toml"), "compiled", 12.0)
+    free = run(load("sim5_no_saturation.toml"), "compiled", 12.0)
+    assert float(np.abs(free.v_extreme).max()) > float(np.abs(sat.v_extreme).max()) + 0.1
+
+
+def test_seed_batch_matches_numpy() -> None:
+    compiled, _ = compare(load("sim1_natural_tracking.toml"), 8.0, seeds=[3, 4, 5])
+    assert compiled.r.shape[1] == 3
+    assert not np.allclose(compiled.r[:, 0], compiled.r[:, 1])  # distinct seeds, distinct runs
+
+
+def crowd(n: int = 11, duration_s: float = 6.0, dt_s: float = 0.02) -> Scenario:
+    """A range graph with up to 8 neighbours (9 slots: numpy's pairwise summation order) and one
+    agent far away from everyone and not pinned, which holds for the whole run."""
+    phi = [*(2 * np.pi * np.arange(n - 1) / (n - 1)).tolist(), 0.0]
+    rng = np.random.default_rng(7)
+    pos = np.stack((4.0 * np.cos(phi), 4.0 * np.sin(phi)), -1) + rng.normal(0.0, 0.5, (n, 2))
+    pos[-1] = [200.0, 200.0]
+    doc = {
+        "scenario": "crowd",
+        "mode": "tracking",
+        "duration_s": duration_s,
+        "dt_s": dt_s,
+        "pattern": {"d_star": [4.0] * n, "phi_r": phi, "phi_star": phi},
+        "reference": {"r0": [0.0, 0.0], "psi0": 0.3, "v0": "0.4", "omega0": "0.02", "G0_scale": "1 + 0.2*sin(0.1*t)"},
+        "limits": {"v_max_m_s": 2.0, "omega_max_rad_s": 2.0},
+        "graph": {"kind": "range", "r_in_m": 9.0, "r_out_m": 11.0, "max_neighbours": 8, "pinned": [1, 4], "update_every_s": 0.1},
+        "initial": {"positions": pos.tolist()},
+        "seed": 2,
+    }
+    return msgspec.convert(doc, type=Scenario, strict=True)
+
+
+def test_range_graph_with_a_holding_agent_matches_numpy() -> None:
+    compiled, reference = compare(crowd(), 6.0, seeds=[2, 9])
+    assert int(reference.n_neighbours.max()) == 9  # 8 neighbours + the reference slot: pairwise sums
+    far = compiled.holding[:, :, -1]
+    assert far.all() and not compiled.holding[:, :, :-1].any()
+    assert np.all(compiled.v[:, :, -1] == 0.0) and np.all(compiled.omega[:, :, -1] == 0.0)
+    assert np.array_equal(compiled.r[:, :, -1], np.broadcast_to(compiled.r[0, :, -1], compiled.r[:, :, -1].shape))
+
+
+def test_kernel_as_plain_python_matches_numpy() -> None:
+    """The kernel's Python originals (``py_func``), no JIT: the law code itself against swarm/core."""
+    cases = [(load("sim1_natural_tracking.toml"), 0.6, None), (crowd(duration_s=0.3), 0.3, None)]
+    for sc, duration, seeds in cases:
+        reference = run(sc, "numpy", duration, seeds)
+        with kernel.pure_python():
+            assert not hasattr(kernel.run_block, "py_func")  # really the Python function now
+            compiled = run(sc, "compiled", duration, seeds)
+        assert hasattr(kernel.run_block, "py_func")
+        assert_same_record(compiled, reference)
+
+
+def test_progress_calls_are_the_same() -> None:
+    sc = load("sim1_natural_tracking.toml", ("record_dt_s=0.07",))
+    seen: dict[str, list[float]] = {"compiled": [], "numpy": []}
+    for engine, calls in seen.items():
+        run(sc, engine, 3.0, progress=calls.append)
+    assert seen["compiled"] == seen["numpy"] and seen["numpy"][-1] == 1.0 and len(seen["numpy"]) > 100
+
+
+def test_kernel_sums_in_numpys_order() -> None:
+    rng = np.random.default_rng(0)
+    for m in range(1, 40):
+        x = rng.normal(size=m) * 10.0 ** rng.uniform(-8, 8, m)
+        z = (rng.normal(size=m) + 1j * rng.normal(size=m)) * 10.0 ** rng.uniform(-8, 8, m)
+        for fn in (kernel._sum_real, kernel._sum_real.py_func):
+            assert fn(x, m) == x.sum(), m
+        for fn in (kernel._sum_complex, kernel._sum_complex.py_func):
+            assert fn(z, m) == z.sum(), m
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides", "field"),
+    [
+        ("sim6_ordered_rotating.toml", (), "$.mode"),
+        ("sim8_ours.toml", (), "$.mode"),
+        ("sim8_integrator_baseline.toml", (), "$.mode"),
+        ("sim1_natural_tracking.toml", ("discretisation='exact'",), "$.discretisation"),
+        ("sim1_natural_tracking.toml", ("sensing.noise_pos_m=0.01",), "$.sensing.noise_pos_m"),
+        ("sim1_natural_tracking.toml", ("sensing.noise_angle_rad=0.01",), "$.sensing.noise_angle_rad"),
+    ],
+)
+def test_compiled_refuses_what_it_does_not_cover_and_auto_falls_back(name: str, overrides: tuple[str, ...], field: str) -> None:
+    sc = load(name, overrides)
+    setup, _ = build_setup(sc, duration_s=1.0, engine="compiled")
+    assert compiled_unsupported(setup) is not None
+    with pytest.raises(ConfigError, match="engine 'compiled' cannot run this scenario") as exc:
+        Simulator(setup)
+    assert exc.value.field == field
+    auto, _ = build_setup(sc, duration_s=1.0)
+    assert auto.engine == "auto" and Simulator(auto).engine == "numpy"
+
+
+def test_auto_picks_compiled_for_tracking() -> None:
+    setup, _ = build_setup(load("sim1_natural_tracking.toml"), duration_s=1.0)
+    assert setup.engine == "auto" and Simulator(setup).engine == "compiled"
+
+
+def test_engine_field_is_validated() -> None:
+    with pytest.raises(ConfigError) as exc:
+        load("sim1_natural_tracking.toml", ("engine='fast'",))
+    assert exc.value.field == "$.engine"
+    sc = load("sim1_natural_tracking.toml", ("engine='numpy'",))
+    setup, _ = build_setup(sc, duration_s=1.0)
+    assert Simulator(setup).engine == "numpy"
+
+
+_ENTRY = Path(sys.executable).parent / "swarm"
+SWARM = [str(_ENTRY)] if _ENTRY.exists() else [sys.executable, "-m", "swarm.cli"]
+
+
+def swarm(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*SWARM, *args], capture_output=True, text=True, cwd=ROOT, timeout=300)
+
+
+def test_cli_engine_flag(tmp_path: Path) -> None:
+    sim1 = str(CONFIGS / "sim1_natural_tracking.toml")
+    finals = {}
+    for engine in ("compiled", "numpy"):
+        proc = swarm("sim", sim1, "--engine", engine, "--duration", "3", "--no-plots", "--json", "--out", str(tmp_path / engine))
+        assert proc.returncode == 0, proc.stderr
+        summary = json.loads(proc.stdout)
+        assert summary["engine"] == engine
+        finals[engine] = summary["final_error_m"]
+    assert finals["compiled"] == pytest.approx(finals["numpy"], rel=1e-9)
+    proc = swarm(
+        "sim", str(CONFIGS / "sim6_ordered_rotating.toml"), "--engine", "compiled", "--duration", "1", "--no-plots", "--out", str(tmp_path / "rot")
+    )
+    assert proc.returncode == 2
+    assert "engine 'compiled' cannot run this scenario" in proc.stderr and "$.mode" in proc.stderr
+    assert "Traceback" not in proc.stderr
