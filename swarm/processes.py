@@ -50,7 +50,7 @@ def _bus(args: argparse.Namespace):
 
 
 def _serve(args: argparse.Namespace, make) -> int:
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    sys.setswitchinterval(SWITCH_INTERVAL_S if getattr(args, "clock", "lockstep") == "lockstep" else 0.005)
     from swarm.proc.common import Lifecycle, load
 
     loaded = load(args.config, args.seed, args.duration, args.set)

@@ -44,6 +44,9 @@ from swarm.transport.session import Bus, Subscription
 CHUNK = 16
 """Real time: agents ticked (or Statuses published) between two yields to the event loop."""
 
+PERCENTILES_EVERY = 5
+"""A hosted agent's Status refreshes its age/dt percentiles every this many periods (its counters every period)."""
+
 HOST_SAMPLES = 2000
 """Samples kept per hosted agent for its age/dt percentiles (a single agent process keeps 20000)."""
 
@@ -334,13 +337,15 @@ class AgentHost:
 
     async def status_loop(self) -> None:
         """Every agent's Status once per period, in chunks between yields (percentiles are not free)."""
+        n = 0
         while not self.life.stop.is_set():
             t0 = time.monotonic()
             for i, a in enumerate(self.agents.values()):
                 if i and i % CHUNK == 0:
                     await asyncio.sleep(0)
-                a.status()
+                a.status(percentiles=(i + n) % PERCENTILES_EVERY == 0)
             self.status()
+            n += 1
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.life.stop.wait(), max(0.0, self.opts.status_period_s - (time.monotonic() - t0)))
         for a in self.agents.values():

@@ -142,6 +142,7 @@ class AgentProcess:
         self.ref_sub: Subscription | None = None
         self.follow_sensed = False
         self.on_published: Callable[[AgentState], None] | None = None  # a host's in-process delivery
+        self._percentiles: dict[str, int] = {}
         self._pruned_at = 0.0
         self._retired_received = 0
         self._retired_dropped = 0
@@ -432,7 +433,9 @@ class AgentProcess:
         self.tick(s, ref, -1, count, dt)
         return 1
 
-    def status(self, state: str = "running") -> None:
+    def status(self, state: str = "running", percentiles: bool = True) -> None:
+        """Publish this agent's Status. ``percentiles=False``: reuse the last percentiles (a host
+        refreshes them for a fifth of its agents each period; they cost ~0.1 ms per agent)."""
         c = dict(self.counters)
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
@@ -441,16 +444,19 @@ class AgentProcess:
         c["received"] = sum(sub.delivered for sub in subs) + self._retired_received
         c["state_subscriptions"] = len(self.sensed_subs)
         c["stale_uses"] = self.table.stale_uses
-        age_p50, age_p99 = self.ages.percentiles((50, 99))
-        c["age_p50_us"] = int(1e6 * age_p50)
-        c["age_p99_us"] = int(1e6 * age_p99)
-        c["age_p99_recent_us"] = int(1e6 * self.ages.percentile(99, last=RECENT_SAMPLES))
+        if percentiles or not self._percentiles:
+            p = self._percentiles = {}
+            age_p50, age_p99 = self.ages.percentiles((50, 99))
+            p["age_p50_us"] = int(1e6 * age_p50)
+            p["age_p99_us"] = int(1e6 * age_p99)
+            p["age_p99_recent_us"] = int(1e6 * self.ages.percentile(99, last=RECENT_SAMPLES))
+            if self.dts.count:
+                dt_p50, dt_p99 = self.dts.percentiles((50, 99))
+                p["dt_p50_us"] = int(1e6 * dt_p50)
+                p["dt_p99_us"] = int(1e6 * dt_p99)
+                p["late_p99_us"] = int(1e6 * max(0.0, self.lateness.percentile(99)))
+        c.update(self._percentiles)
         c["age_samples"] = self.ages.count
-        if self.dts.count:
-            dt_p50, dt_p99 = self.dts.percentiles((50, 99))
-            c["dt_p50_us"] = int(1e6 * dt_p50)
-            c["dt_p99_us"] = int(1e6 * dt_p99)
-            c["late_p99_us"] = int(1e6 * max(0.0, self.lateness.percentile(99)))
         c = {k: max(0, int(v)) for k, v in c.items()}
         self.bus.publish(self.keys.status(self.k), Status(who=agent_who(self.k), seq=self._seq("status"),
                                                           t_s=max(0.0, time.time() - self.epoch), state=state,

@@ -19,6 +19,7 @@ holds) and reported. Real time: physics at ``physics_hz`` with wall-clock dt, se
 from __future__ import annotations
 
 import asyncio
+import cmath
 import contextlib
 import os
 import sys
@@ -132,36 +133,48 @@ class WorldProcess:
             return sets, [bool(mask[0, k, 0]) for k in range(self.N)]
         assert isinstance(g, RangeGraph)
         d = np.abs(self.r[None, :] - self.r[:, None])
-        sets = [[int(j) + 1 for j in np.argsort(d[k]) if j != k and d[k, j] < g.r_out] for k in range(self.N)]
+        np.fill_diagonal(d, np.inf)
+        sets = []
+        for row in d:  # nearest first, only those within the sensing range (no full sort per agent)
+            near = np.flatnonzero(row < g.r_out)
+            sets.append((near[np.argsort(row[near], kind="stable")] + 1).tolist())
         return sets, [bool(x) for x in g.pinned]
 
-    def sensing_for(self, k: int, nbrs: list[int], pinned: bool, r0: complex | None, t: float, step: int, dt: float) -> Sensing:
+    def sensing_for(self, k: int, nbrs: list[int], pinned: bool, r0: complex | None, t: float, step: int, dt: float,
+                    snap: tuple[list, list, list, list, list] | None = None) -> Sensing:
+        """Agent k's Sensing; ``snap``: this step's (r, O, ψ, v, ω) as Python lists (one conversion for all agents)."""
+        r, O, psi, v, om = snap if snap is not None else self._snapshot()
         i = k - 1
-        rot = np.exp(-1j * self.O[i])
+        r_k, O_k = r[i], O[i]
+        rot = cmath.exp(-1j * O_k)
         sig_p, sig_a = self.st.sensing_noise_pos_m, self.st.sensing_noise_angle_rad
 
         def rel(j: int, pos: complex, O_j: float) -> Relative:
-            w = pos - self.r[i]
-            O_rel = self.O[i] - O_j
+            w = pos - r_k
+            O_rel = O_k - O_j
             if sig_p > 0:
                 n = self.rng.normal(0.0, sig_p, 2)
                 w = w + complex(n[0], n[1])
             if sig_a > 0:
                 O_rel = O_rel + float(self.rng.normal(0.0, sig_a))
             x = rot * w
-            return Relative(id=j, r_rel=(float(x.real), float(x.imag)), O_rel=float(O_rel), range_m=float(abs(w)))
+            return Relative(id=j, r_rel=(x.real, x.imag), O_rel=O_rel, range_m=abs(w))
 
-        others = tuple(rel(j, self.r[j - 1], self.O[j - 1]) for j in nbrs)
-        reference = rel(0, r0, 0.0) if pinned and r0 is not None else None
-        msg = Sensing(agent=k, seq=self.seq["sensing"], t_s=max(0.0, t), step=step, psi=float(self.psi[i] - self.O[i]),
-                      v_meas=float(self.v[i]), omega_meas=float(self.om[i]), neighbours=others, reference=reference, dt_s=dt)
+        others = tuple(rel(j, r[j - 1], O[j - 1]) for j in nbrs)
+        reference = rel(0, complex(r0), 0.0) if pinned and r0 is not None else None
+        msg = Sensing(agent=k, seq=self.seq["sensing"], t_s=max(0.0, t), step=step, psi=psi[i] - O_k,
+                      v_meas=v[i], omega_meas=om[i], neighbours=others, reference=reference, dt_s=dt)
         self.seq["sensing"] += 1
         return msg
 
+    def _snapshot(self) -> tuple[list, list, list, list, list]:
+        return self.r.tolist(), self.O.tolist(), self.psi.tolist(), self.v.tolist(), self.om.tolist()
+
     def publish_sensing(self, t: float, step: int, dt: float, r0: complex | None, only: list[int]) -> None:
         sets, pinned = self.neighbour_sets(t, step)
+        snap = self._snapshot()
         for k in only:
-            self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt))
+            self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt, snap))
 
     def publish_poses(self, t: float, step: int) -> None:
         for k in range(1, self.N + 1):
