@@ -11,9 +11,10 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
   /proc/<pid>/stat, tick CPU (``tick_cpu_us``, thread time inside ``tick()``), missed ticks and
   p99 age of the neighbour data at use (Status counters, ``age_p99_recent_us``: last 1000 uses).
 - ``bare``: the same topology with no control: N processes publishing an AgentState (same size,
-  msgspec msgpack) and a Command at 20 Hz, each subscribed to ``agent/*/state`` (what a
-  range-graph agent subscribes to) and to its sensing, decoding everything; one bare world
-  publishing N Sensing (6 neighbours each) at 20 Hz. Per process CPU per tick, p99 latency.
+  msgspec msgpack) and a Command at 20 Hz, each subscribed, like a real-time range-graph agent, to
+  ``agent/<j>/state`` of every agent within sensing range (14.8 m) and to its sensing, inboxes
+  drained at each 20 Hz tick, decoding everything; one bare world publishing N Sensing (6
+  neighbours each) at 20 Hz. Per process CPU per tick, p99 latency.
 - ``host``: 200 agents in ONE ``swarm agents`` process (``swarm run --hosts 1``), same measures,
   and the bare equivalent (one process, one session, one wildcard subscriber, 200 publishers).
 - ``cells``: 200 agents on a large circle (8 m apart, R ≈ 255 m), hosted in 4 processes by
@@ -242,9 +243,10 @@ async def bare_child(a: argparse.Namespace) -> None:
     stats = {"received": 0, "used": 0, "ticks": 0, "missed": 0}
     state = {"on": False}
     dec = msgspec.msgpack.Decoder()
+    drained: list = []
     with Bus(client_config(int(port), host, connect_timeout_ms=10000), direct_callbacks=True) as bus:
 
-        def on_state(key: str, payload: bytes) -> None:
+        def on_state(key: str, payload: bytes, _arrived: float | None = None) -> None:
             m = codec.decode_any(payload)
             if not state["on"]:
                 return
@@ -258,7 +260,7 @@ async def bare_child(a: argparse.Namespace) -> None:
                         if (pk[0] - pj[0]) ** 2 + (pk[1] - pj[1]) ** 2 < a.range_m ** 2:
                             stats["used"] += 1
 
-        def on_any(key: str, payload: bytes) -> None:
+        def on_any(key: str, payload: bytes, _arrived: float | None = None) -> None:
             dec.decode(payload)
             if state["on"]:
                 stats["received"] += 1
@@ -270,10 +272,14 @@ async def bare_child(a: argparse.Namespace) -> None:
                 cells = sorted({c for k in ids for c in cells_within(*pos[k - 1], a.range_m, a.cell_m)})
                 for c in cells:
                     bus.subscribe(keys.cell_states(c), on_state)
+            elif a.sensed:  # what a real-time agent does: the keys of the agents in sensing range, drained at each tick
+                near = sorted({j for k in ids for j in range(1, a.n + 1) if j not in ids
+                               and math.dist(pos[k - 1], pos[j - 1]) < a.range_m})
+                drained.extend(bus.subscribe(keys.state(j), on_state, wake=False) for j in near)
             else:
                 bus.subscribe(keys.all_states(), on_state)
             if len(ids) == 1:
-                bus.subscribe(keys.sensing(ids[0]), on_any)
+                drained.append(bus.subscribe(keys.sensing(ids[0]), on_any, wake=not a.sensed))
             else:
                 bus.subscribe(keys.all_of_kind(Kind.SENSING), on_any)
         tmpl = {k: sample_state(k) for k in ids}
@@ -303,6 +309,8 @@ async def bare_child(a: argparse.Namespace) -> None:
                     m = tmpl[k]
                     pubs[k].put(codec.encode(msgspec.structs.replace(m, seq=seq, t_s=time.time())))
                     cmd_pubs[k].put(codec.encode(Command(agent=k, seq=seq, t_s=time.time(), step=-1, v_m_s=0.3, omega_rad_s=0.01)))
+            for sub in drained:
+                sub.drain()
             seq += 1
             if state["on"]:
                 stats["ticks"] += 1
@@ -320,7 +328,7 @@ async def bare_child(a: argparse.Namespace) -> None:
 
 
 def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = True, cells: bool = False, filt: bool = False,
-             spacing: float = 4.0, range_m: float = 14.8, cell_m: float = 15.0, warm: float = 3.0) -> dict:
+             spacing: float = 4.0, range_m: float = 14.8, cell_m: float = 15.0, warm: float = 3.0, sensed: bool = False) -> dict:
     """Router in this process; one bare child per group of agent ids (+ one bare world)."""
     port = free_port()
     endpoint = tcp_endpoint("127.0.0.1", port)
@@ -333,7 +341,7 @@ def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = T
         if world:
             procs.append(("world", subprocess.Popen([*base, "--world", "--settle", str(settle)], stdout=subprocess.PIPE, cwd=ROOT)))
         for g in groups:
-            extra = (["--cells"] if cells else []) + (["--filter"] if filt else [])
+            extra = (["--cells"] if cells else []) + (["--filter"] if filt else []) + (["--sensed"] if sensed else [])
             procs.append(("agents", subprocess.Popen([*base, "--ids", ",".join(map(str, g)), "--settle", str(settle), *extra],
                                                      stdout=subprocess.PIPE, cwd=ROOT)))
         time.sleep(settle + warm)
@@ -346,7 +354,7 @@ def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = T
     cpu = sum(o["cpu_s"] for o in ag)
     wall = max(o["wall_s"] for o in ag)
     res = {
-        "n": n, "processes": len(groups), "seconds": wall, "load_before": load0, "load_after": load1, "cells": cells,
+        "n": n, "processes": len(groups), "seconds": wall, "load_before": load0, "load_after": load1, "cells": cells, "sensed": sensed,
         "agents_cpu_percent_total": 100 * cpu / wall,
         "process_cpu_us_per_agent_tick": 1e6 * cpu / ticks if ticks else None,
         "received_per_process_per_s": pct([o["received"] / o["wall_s"] for o in ag], 50),
@@ -432,6 +440,7 @@ def main() -> None:
     ap.add_argument("--world", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--cells", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--filter", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--sensed", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", help=argparse.SUPPRESS)
     ap.add_argument("--name", help=argparse.SUPPRESS)
     ap.add_argument("--ids", default="", help=argparse.SUPPRESS)
@@ -466,7 +475,7 @@ def main() -> None:
             results.setdefault("swarm", {})[str(n)] = r
             save()
         if "bare" in only:
-            r = bare_run(n, [[k] for k in range(1, n + 1)], seconds)
+            r = bare_run(n, [[k] for k in range(1, n + 1)], seconds, sensed=True)
             print("bare", json.dumps(r), flush=True)
             results.setdefault("bare", {})[str(n)] = r
             save()

@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from swarm.agent.runtime import DT_MAX_FACTOR, LINGER_S, AgentOptions, AgentProcess
+from swarm.agent.runtime import DT_MAX_FACTOR, AgentOptions, AgentProcess
 from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, order
 from swarm.core.state import OwnData
@@ -116,11 +116,9 @@ class AgentHost:
         self.counters = {"sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
                          "missed_rounds": 0}
         # real time: inputs drained at each round; hosted agents' states delivered in-process; remote
-        # senders followed one key each while a hosted agent senses them (range-filtered on the wire)
+        # senders followed one key each once a hosted agent senses them (range-filtered on the wire)
         self.realtime_inputs = opts.clock == "realtime"
-        self.remote_subs: dict[int, Subscription] = {}
-        self.unwatched_at: dict[int, float] = {}
-        self.retired = [0, 0]  # delivered, dropped of undeclared remote subscriptions
+        self.remote_subs: dict[int, Subscription] = {}  # kept once made (see AgentProcess._follow)
         self.round_s = Samples()
         self.subs = []
         self.status_seq = 0
@@ -150,25 +148,12 @@ class AgentHost:
             w = self.watchers.get(j)
             if w is not None:
                 w.discard(k)
-                if not w:
-                    self.unwatched_at[j] = a.sensing_at
         for j in now_set - old:
             self.watchers.setdefault(j, set()).add(k)
-            self.unwatched_at.pop(j, None)
             if self.realtime_inputs and j not in self.agents and j not in self.remote_subs:
                 self.remote_subs[j] = self.bus.subscribe(self.keys.state(j), self.on_state, wake=False)
             for msg, row, at in self.recent.get(j, ()):
                 a.accept_state(msg, row, at)
-
-    def prune_remote(self, now: float) -> None:
-        """Real time: drop the state subscription of a remote sender no hosted agent has sensed for LINGER_S."""
-        for j in [j for j, at in self.unwatched_at.items() if now - at > LINGER_S]:
-            del self.unwatched_at[j]
-            sub = self.remote_subs.pop(j, None)
-            if sub is not None:
-                self.retired[0] += sub.delivered
-                self.retired[1] += sub.dropped
-                sub.undeclare()
 
     def on_state(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         self.counters["states"] += 1
@@ -250,7 +235,6 @@ class AgentHost:
         """Real time: what arrived since the last round, remote states first, sensing last."""
         for sub in [*self.remote_subs.values(), *self.subs[::-1]]:
             sub.drain()
-        self.prune_remote(time.monotonic())
 
     def round(self, agents: list[AgentProcess], due: float, period: float, last: dict[int, float], counts: dict[int, int]) -> None:
         """One real-time tick of ``agents``: their laws in ONE call over the leading agent axis."""
@@ -322,8 +306,8 @@ class AgentHost:
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["agents"] = len(self.agents)
         subs = [*self.subs, *self.remote_subs.values()]
-        c["inbox_dropped"] = sum(s.dropped for s in subs) + self.retired[1]
-        c["received"] = sum(s.delivered for s in subs) + self.retired[0]
+        c["inbox_dropped"] = sum(s.dropped for s in subs)
+        c["received"] = sum(s.delivered for s in subs)
         c["remote_state_subscriptions"] = len(self.remote_subs)
         c["cpu_us"] = int(1e6 * time.process_time())
         if self.round_s.count:

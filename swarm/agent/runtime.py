@@ -41,9 +41,6 @@ DT_MAX_FACTOR = 5.0
 """Real time: a tick integrates at most DT_MAX_FACTOR / rate_hz seconds (a stalled loop must not jump)."""
 
 
-LINGER_S = 2.0
-"""Real time, range graph: a neighbour's state subscription outlives its last sensing by this long."""
-
 RECENT_SAMPLES = 1000
 """Status ``age_p99_recent_us``: p99 over the most recent ages at use only (a window past start-up)."""
 
@@ -138,14 +135,10 @@ class AgentProcess:
         # real time: the reference once pinned, and for a range graph one subscription per sensed
         # neighbour (range-filtered on the wire); see _follow
         self.sensed_subs: dict[int, Subscription] = {}
-        self.sensed_at: dict[int, float] = {}
         self.ref_sub: Subscription | None = None
         self.follow_sensed = False
         self.on_published: Callable[[AgentState], None] | None = None  # a host's in-process delivery
         self._percentiles: dict[str, int] = {}
-        self._pruned_at = 0.0
-        self._retired_received = 0
-        self._retired_dropped = 0
         iv = self.p.intervals
         self.v_lim = (iv.v_lo, iv.v_hi)
         self.om_lim = (iv.omega_lo, iv.omega_hi)
@@ -175,30 +168,21 @@ class AgentProcess:
         self.arrived.set()
 
     def _follow(self, msg: Sensing) -> None:
-        """Real time: subscribe to the reference once this agent is pinned (kept from then on) and,
-        for a range graph, to the state key of every agent this sensing lists (all within sensing
-        range, a superset of the hysteresis filter's r_in); drop those not sensed for LINGER_S."""
+        """Real time: subscribe to the reference once this agent is pinned and, for a range graph, to
+        the state key of every agent this sensing lists (all within sensing range, a superset of the
+        hysteresis filter's r_in). Subscriptions are kept once made, so they are bounded by the agents
+        this one has ever sensed (one that left keeps delivering, and is decoded and left out by the
+        range filter): undeclaring and re-declaring them as agents crossed the sensing range starved
+        this agent of neighbour data for up to 0.5 s at a time in our runs (docs/performance.md)."""
         if msg.reference is not None and self.ref_sub is None:
             self.ref_sub = self.bus.subscribe(self.keys.reference_state(), self.on_reference, wake=False)
             self.subs.append(self.ref_sub)
         if self.possible_neighbours is not None:
             return
-        now = self.sensing_at
         for rel in msg.neighbours:
             j = rel.id
-            if j == self.k or j == 0:
-                continue
-            self.sensed_at[j] = now
-            if j not in self.sensed_subs:
+            if j != self.k and j != 0 and j not in self.sensed_subs:
                 self.sensed_subs[j] = self.bus.subscribe(self.keys.state(j), self.on_state, wake=False)
-        if now - self._pruned_at >= 1.0:
-            self._pruned_at = now
-            for j in [j for j, at in self.sensed_at.items() if now - at > LINGER_S]:
-                del self.sensed_at[j]
-                sub = self.sensed_subs.pop(j)
-                self._retired_received += sub.delivered
-                self._retired_dropped += sub.dropped
-                sub.undeclare()
 
     def on_reference(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         got = self._validated(key, payload)
@@ -440,8 +424,8 @@ class AgentProcess:
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
         subs = [*self.subs, *self.sensed_subs.values()]
-        c["inbox_dropped"] = sum(sub.dropped for sub in subs) + self._retired_dropped
-        c["received"] = sum(sub.delivered for sub in subs) + self._retired_received
+        c["inbox_dropped"] = sum(sub.dropped for sub in subs)
+        c["received"] = sum(sub.delivered for sub in subs)
         c["state_subscriptions"] = len(self.sensed_subs)
         c["stale_uses"] = self.table.stale_uses
         if percentiles or not self._percentiles:
