@@ -57,6 +57,10 @@ def _serve(args: argparse.Namespace, make) -> int:
     n_agents = loaded.setup.d_star.shape[0]
     if getattr(args, "id", None) is not None and not 1 <= args.id <= n_agents:
         raise ConfigError(f"agent id {args.id} is not in 1..{n_agents} of this scenario", "--id")
+    if getattr(args, "engine", None) is not None:  # `swarm agent --engine`: refuse before connecting
+        from swarm.agent.runtime import pick_engine
+
+        pick_engine(loaded.setup.params, args.engine)
 
     async def main() -> None:
         life = Lifecycle(args.parent_pid)
@@ -93,7 +97,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     args.rate_hz = tick_rate(args, _scenario_of(args))
     opts = AgentOptions(k=args.id, clock=args.clock, rate_hz=args.rate_hz, deadline_s=args.deadline, stale_s=args.stale,
-                        epoch=args.epoch, name=args.name)
+                        epoch=args.epoch, name=args.name, engine=args.engine)
     return _serve(args, lambda loaded, bus, life: AgentProcess(loaded, opts, bus, life))
 
 
@@ -219,6 +223,8 @@ def add_subcommands(sub) -> None:
     ag.add_argument("--rate-hz", type=positive_number("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
     ag.add_argument("--deadline", type=positive_number("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
     ag.add_argument("--stale", type=positive_number("--stale"), default=0.5, help="neighbour data older than this is not used, s")
+    ag.add_argument("--engine", choices=["auto", "numpy", "compiled"], default="auto",
+                    help="the tick's laws: compiled kernel (tracking), numpy, or auto (compiled where it applies)")
     ag.set_defaults(func=cmd_agent)
 
     ags = sub.add_parser("agents", help="many agents in one process on one shared Zenoh session")

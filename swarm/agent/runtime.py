@@ -31,7 +31,7 @@ from swarm.core.state import OwnData, euler_advance
 from swarm.errors import MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_reference, state_message, swarm_name
 from swarm.sim.graphs import RangeGraph
-from swarm.sim.simulator import state_to_local
+from swarm.sim.simulator import ENGINES, compiled_laws_unsupported, state_to_local
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import AgentState, Command, ReferenceState, Sensing, Status, agent_who
@@ -58,6 +58,9 @@ class AgentOptions:
     status_period_s: float = 1.0
     epoch: float | None = None
     name: str | None = None
+    engine: str = "auto"
+    """Laws of a tick: ``compiled`` (:func:`swarm.sim.kernel.agent_tick`, tracking only), ``numpy``, or
+    ``auto`` (compiled where it applies and numba imports, else numpy)."""
 
 
 class TickInputs(NamedTuple):
@@ -74,6 +77,64 @@ class TickInputs(NamedTuple):
     flow_in: np.ndarray
     own: OwnData
     split: np.ndarray
+
+
+class _Tick(NamedTuple):
+    """What :meth:`AgentProcess.complete` reads of a compiled tick (as :class:`swarm.core.laws.Update`, leading axis 1)."""
+
+    v: tuple[float]
+    omega: tuple[float]
+    holding: tuple[bool]
+    clamped: tuple[bool]
+    flows_out: np.ndarray
+
+
+def _flat_state(s) -> np.ndarray:
+    """An :class:`EstimatorState` (leading axis 1, tracking) as :func:`swarm.sim.kernel.agent_tick`'s flat vector."""
+    return np.concatenate((s.c_hat.view(float), s.z_hat.view(float), s.v_hat, s.psi_hat, s.G_hat.view(float).ravel(),
+                           s.G_hat_dot.view(float).ravel(), s.e_hat.view(float), s.theta_hat, s.w))
+
+
+def _state_of_flat(x: np.ndarray, old):
+    """The inverse of :func:`_flat_state` (ϖ̂ kept from ``old``: zero rate in tracking)."""
+    return type(old)(c_hat=x[0:2].view(complex), z_hat=x[2:4].view(complex), v_hat=x[4:5], psi_hat=x[5:6],
+                     G_hat=x[6:10].view(complex).reshape(1, 2), G_hat_dot=x[10:14].view(complex).reshape(1, 2),
+                     e_hat=x[14:16].view(complex), theta_hat=x[16:17], varpi_hat=old.varpi_hat, w=x[17:18])
+
+
+def pick_engine(p, engine: str) -> str:
+    """The engine of an agent's tick for laws ``p``: ``numpy`` or ``compiled`` (ConfigError for
+    ``compiled`` where it cannot run: :func:`swarm.sim.simulator.compiled_laws_unsupported`, or no numba)."""
+    from swarm.errors import ConfigError
+
+    if engine not in ENGINES:
+        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}", "--engine")
+    if engine == "numpy":
+        return "numpy"
+    why = compiled_laws_unsupported(p)
+    if why is None:
+        try:
+            import numba  # noqa: F401
+        except ImportError:
+            why = ("--engine", "numba is not installed")
+    if why is not None:
+        if engine == "compiled":
+            field_path, reason = why
+            raise ConfigError(f"engine 'compiled' cannot run this agent: {reason}; use --engine auto (picks numpy here) or numpy",
+                              field_path)
+        return "numpy"
+    return "compiled"
+
+
+def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None) -> None:
+    """Load :func:`swarm.sim.kernel.agent_tick` from numba's cache, compiling it first if the cache has
+    none (~8 s). ``swarm run`` calls this once before it starts the agents, so a fresh checkout does not
+    compile in every agent process at once."""
+    from swarm.sim import kernel
+
+    x = np.zeros(kernel.N_STATE) if state is None else state
+    kernel.agent_tick(np.zeros((1, laws.WIDTH)), np.zeros(1), np.zeros(1, complex), np.zeros(1, bool), 1.0, 0.0, 0.0, x, dt,
+                      kernel.law_vector(p), bool(p.saturate), p.controller == "integrator")
 
 
 class AgentProcess:
@@ -142,6 +203,15 @@ class AgentProcess:
         iv = self.p.intervals
         self.v_lim = (iv.v_lo, iv.v_hi)
         self.om_lim = (iv.omega_lo, iv.omega_hi)
+        self.engine = pick_engine(self.p, opts.engine)
+        if self.engine == "compiled":
+            from swarm.sim import kernel  # imports numba: only here
+
+            self._kernel = kernel
+            self._law_vector = kernel.law_vector(self.p)
+            self._saturate = bool(self.p.saturate)
+            self._integrator = self.p.controller == "integrator"
+            warm_compiled_tick(self.p, self.dt, _flat_state(self.state))  # load (or compile) now, not in the first tick
 
     # ---- inputs (on the event loop, via the Bus inboxes) -----------------------------------------------------
     def _validated(self, key: str, payload: bytes):
@@ -229,11 +299,25 @@ class AgentProcess:
         """Agent k's update for the sensing ``s``; publishes Command and AgentState."""
         cpu0 = time.thread_time()
         tin = self.prepare(s, ref, step, draw_step)
+        if self.engine == "compiled":
+            self._tick_compiled(tin, step, dt)
+            self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
+            return
         view = laws.unpack_neighbours(tin.rows, tin.O_rel, tin.r_rel, tin.mask, tin.phase, tin.flow_in)
         u = laws.agent_update(self.p, tin.own, self.state, view, tin.split)
         new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt), order.reset_draw(self.seed, np.array([self.k]), draw_step))
         self.complete(tin, u, new_state, step)
         self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
+
+    def _tick_compiled(self, tin: TickInputs, step: int, dt: float) -> None:
+        """The laws, Euler step and published row of :meth:`tick` in :func:`swarm.sim.kernel.agent_tick`
+        (tracking: :func:`laws.finish_step` is the identity)."""
+        new, row, v, om, holding, clamped, finite = self._kernel.agent_tick(
+            tin.rows[0], tin.O_rel[0], tin.r_rel[0], tin.mask[0], float(self.d_star[0]), float(self.phi[0]), float(tin.own.psi[0]),
+            _flat_state(self.state), float(dt), self._law_vector, self._saturate, self._integrator)
+        few = _Tick((v,), (om,), (holding,), (clamped,), np.zeros(tin.flow_in.shape))
+        finite = finite and bool(np.isfinite(self.state.varpi_hat).all())
+        self.complete(tin, few, _state_of_flat(new, self.state), step, finite, row)
 
     def prepare(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int) -> TickInputs:
         """The law inputs of one tick (leading axis 1): neighbours selected and used, rows, masks."""

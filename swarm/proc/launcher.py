@@ -353,6 +353,10 @@ class Launcher:
         port = free_port()
         endpoint = tcp_endpoint("127.0.0.1", port)
         N = self.loaded.setup.d_star.shape[0]
+        from swarm.agent.runtime import pick_engine, warm_compiled_tick
+
+        if pick_engine(self.loaded.setup.params, "auto") == "compiled":
+            warm_compiled_tick(self.loaded.setup.params, self.loaded.setup.dt)  # the agents then load it from the cache
         with Bus(router_config(port)) as bus:
             (self.out / "router.txt").write_text(endpoint + "\n")
             (self.out / "swarm_name.txt").write_text(self.name + "\n")

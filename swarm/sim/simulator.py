@@ -72,19 +72,27 @@ class SimSetup:
 ENGINES = ("auto", "numpy", "compiled")
 
 
-def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
-    """Why the compiled engine cannot run ``setup``, as (config field, reason); None if it can."""
-    p = setup.params
+def compiled_laws_unsupported(p: LawParams) -> tuple[str, str] | None:
+    """Why the compiled kernel cannot run the laws ``p`` (mode, controller), as (config field, reason);
+    None if it can. An agent process's tick needs only this part of :func:`compiled_unsupported`."""
     if p.mode != "tracking":
         return "$.mode", f"mode = '{p.mode}' (chapter 4: the order estimator and flow exchange) runs on the numpy engine only"
+    if p.controller not in ("thesis", "integrator"):
+        return "$.baseline.controller", f"controller = '{p.controller}' is not in the compiled kernel"
+    return None
+
+
+def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
+    """Why the compiled engine cannot run ``setup``, as (config field, reason); None if it can."""
+    why = compiled_laws_unsupported(setup.params)
+    if why is not None:
+        return why
     if setup.discretisation != "distributed":
         return "$.discretisation", f"discretisation = '{setup.discretisation}' (joint RK4, the validation path) runs on the numpy engine only"
     if setup.sensing_noise_pos_m > 0.0:
         return "$.sensing.noise_pos_m", "sensing noise runs on the numpy engine only (it draws from numpy's generator)"
     if setup.sensing_noise_angle_rad > 0.0:
         return "$.sensing.noise_angle_rad", "sensing noise runs on the numpy engine only (it draws from numpy's generator)"
-    if p.controller not in ("thesis", "integrator"):
-        return "$.baseline.controller", f"controller = '{p.controller}' is not in the compiled kernel"
     return None
 
 

@@ -1,0 +1,203 @@
+"""An agent process's compiled tick (swarm.sim.kernel.agent_tick) against the numpy chain that
+AgentProcess.tick runs (unpack_neighbours → agent_update → euler_advance → finish_step →
+pack_published), on random states and neighbour sets; the engine choice of AgentProcess and
+``swarm agent --engine``."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarm.agent.runtime import AgentOptions, AgentProcess, _flat_state, _state_of_flat, pick_engine
+from swarm.core import laws
+from swarm.core.state import EstimatorState, OwnData, euler_advance
+from swarm.errors import ConfigError
+from swarm.proc.common import Lifecycle, load
+from swarm.sim import kernel
+from swarm.transport.messages import Relative, Sensing
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIGS = ROOT / "configs"
+TOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load(str(CONFIGS / "sim5_with_saturation.toml")).setup.params
+
+
+def random_case(rng: np.random.Generator, M: int, reference: bool, holes: bool):
+    rows = rng.normal(size=(M, laws.WIDTH))
+    rows[:, 0] = rng.uniform(1.0, 5.0, M)  # d*_j
+    O_rel = rng.uniform(-np.pi, np.pi, M)
+    r_rel = rng.normal(scale=4.0, size=M) + 1j * rng.normal(scale=4.0, size=M)
+    mask = np.ones(M, bool)
+    if not reference:
+        mask[0] = False
+    if holes and M > 2:
+        mask[rng.choice(np.arange(1, M), size=rng.integers(1, M - 1), replace=False)] = False
+    c = lambda *shape: rng.normal(size=shape) + 1j * rng.normal(size=shape)  # noqa: E731
+    state = EstimatorState(
+        c_hat=c(1), z_hat=c(1), v_hat=rng.normal(size=1), psi_hat=rng.uniform(-3, 3, 1), G_hat=c(1, 2),
+        G_hat_dot=0.3 * c(1, 2), e_hat=c(1), theta_hat=rng.normal(size=1), varpi_hat=rng.normal(size=1), w=rng.uniform(0, 1, 1),
+    )  # fmt: skip
+    own = (float(rng.uniform(1, 5)), float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-np.pi, np.pi)))
+    return rows, O_rel, r_rel, mask, own, state
+
+
+def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt):
+    M = mask.size
+    own = OwnData(np.array([own_vals[0]]), np.array([own_vals[1]]), np.array([own_vals[2]]))
+    phase = mask[None].copy()
+    phase[0, 0] = False
+    view = laws.unpack_neighbours(rows[None], O_rel[None], r_rel[None], mask[None], phase, np.zeros((1, M)))
+    u = laws.agent_update(p, own, state, view, np.ones((1, M)))
+    new = laws.finish_step(p, euler_advance(state, u.deriv, dt), None)
+    return new, laws.pack_published(p, own, new, u)[0], u
+
+
+def check_case(p, case, dt, fn) -> tuple[bool, bool]:
+    rows, O_rel, r_rel, mask, own, state = case
+    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt)
+    new, row, v, om, holding, clamped, finite = fn(
+        rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(p), bool(p.saturate), p.controller == "integrator"
+    )
+    assert finite
+    assert holding == bool(u.holding[0]) == (not mask.any())
+    assert clamped == bool(u.clamped[0])
+    np.testing.assert_allclose([v, om], [u.v[0], u.omega[0]], rtol=TOL, atol=TOL)
+    np.testing.assert_allclose(row, ref_row, rtol=TOL, atol=TOL)
+    got = _state_of_flat(new, state)
+    for name, a, b in zip(EstimatorState._fields, got, ref_state, strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        np.testing.assert_allclose(a, b, rtol=TOL, atol=TOL, err_msg=name)
+    return bool(holding), bool(clamped)
+
+
+VARIANTS = {
+    "thesis": {},
+    "no_saturation": {"saturate": False},
+    "integrator": {"controller": "integrator", "saturate": False},
+}
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_agent_tick_matches_numpy_chain(params, variant: str) -> None:
+    p = dataclasses.replace(params, **VARIANTS[variant])
+    if variant == "thesis":  # final clamp tighter than the sat bounds of (3.19): it becomes active
+        p = dataclasses.replace(p, intervals=dataclasses.replace(p.intervals, v_lo=-0.3, v_hi=0.3, omega_lo=-0.2, omega_hi=0.2))
+    seen_holding = seen_clamped = 0
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        for M in range(1, 7):
+            for reference in (True, False):
+                for holes in (False, True):
+                    holding, clamped = check_case(p, random_case(rng, M, reference, holes), 0.05, kernel.agent_tick)
+                    seen_holding += holding
+                    seen_clamped += clamped
+    assert seen_holding >= 4  # M = 1 without the reference slot: no neighbours
+    if variant == "thesis":
+        assert seen_clamped > 0  # the final clamp was exercised
+
+
+def test_agent_tick_as_plain_python(params) -> None:
+    rng = np.random.default_rng(11)
+    with kernel.pure_python():
+        assert not hasattr(kernel.agent_tick, "py_func")
+        for p in (params, dataclasses.replace(params, controller="integrator")):
+            for M, reference, holes in ((1, False, False), (4, True, True), (6, False, True)):
+                check_case(p, random_case(rng, M, reference, holes), 0.05, kernel.agent_tick)
+    assert hasattr(kernel.agent_tick, "py_func")
+
+
+class NullBus:
+    def __init__(self) -> None:
+        self.out: dict[str, object] = {}
+
+    def publish(self, key: str, message: object) -> None:
+        self.out[key] = message
+
+
+def agents(engine: str) -> dict[int, AgentProcess]:
+    loaded = load(str(CONFIGS / "rovers5.toml"))
+    return {k: AgentProcess(loaded, AgentOptions(k=k, clock="realtime", epoch=0.0, engine=engine), NullBus(), Lifecycle())
+            for k in range(1, 6)}
+
+
+def feed_and_tick(group: dict[int, AgentProcess], positions: np.ndarray) -> None:
+    for a in group.values():
+        a.publish_state(-1, 0.0)
+    states = {k: a.bus.out[a.keys.state(k)] for k, a in group.items()}
+    now = time.monotonic()
+    for k, a in group.items():
+        rels = tuple(Relative(id=j, r_rel=tuple(map(float, positions[j - 1] - positions[k - 1])), O_rel=0.1 * j,
+                              range_m=float(np.linalg.norm(positions[j - 1] - positions[k - 1]))) for j in group if j != k)
+        a.accept_sensing(Sensing(agent=k, seq=0, t_s=0.0, step=-1, psi=0.4 * k, v_meas=0.0, omega_meas=0.0, neighbours=rels))
+        for j, m in states.items():
+            if j != k:
+                a.accept_state(m, now_s=now)
+    for a in group.values():
+        assert a.realtime_step(now, 0.05, 0) == 1
+
+
+def test_agent_process_engines_publish_the_same() -> None:
+    positions = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])
+    compiled, numpy_ = agents("auto"), agents("numpy")
+    assert {a.engine for a in compiled.values()} == {"compiled"} and {a.engine for a in numpy_.values()} == {"numpy"}
+    for _ in range(3):  # three ticks, each on the other agents' latest publications
+        feed_and_tick(compiled, positions)
+        feed_and_tick(numpy_, positions)
+    for k in compiled:
+        a, b = compiled[k], numpy_[k]
+        np.testing.assert_allclose(a.row, b.row, rtol=TOL, atol=TOL)
+        for x, y in zip(a.state, b.state, strict=True):
+            assert x.shape == y.shape and x.dtype == y.dtype
+            np.testing.assert_allclose(x, y, rtol=TOL, atol=TOL)
+        ca, cb = a.bus.out[a.keys.cmd(k)], b.bus.out[b.keys.cmd(k)]
+        assert ca.holding == cb.holding and ca.reason == cb.reason
+        np.testing.assert_allclose([ca.v_m_s, ca.omega_rad_s], [cb.v_m_s, cb.omega_rad_s], rtol=TOL, atol=TOL)
+        assert a.counters["ticks"] == b.counters["ticks"] == 3 and a.counters["neighbours"] == b.counters["neighbours"] >= 2
+        assert abs(ca.v_m_s) > 0.0
+
+
+def test_engine_choice() -> None:
+    rot = load(str(CONFIGS / "sim6_ordered_rotating.toml")).setup.params
+    track = load(str(CONFIGS / "sim1_natural_tracking.toml")).setup.params
+    assert pick_engine(track, "auto") == "compiled" and pick_engine(track, "numpy") == "numpy"
+    assert pick_engine(rot, "auto") == "numpy"
+    with pytest.raises(ConfigError, match="engine 'compiled' cannot run this agent") as exc:
+        pick_engine(rot, "compiled")
+    assert exc.value.field == "$.mode"
+    with pytest.raises(ConfigError):
+        pick_engine(track, "fast")
+
+
+def test_runtime_imports_and_falls_back_without_numba() -> None:
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "from swarm.agent.runtime import pick_engine\n"
+        "from swarm.errors import ConfigError\n"
+        "from swarm.proc.common import load\n"
+        f"p = load({str(CONFIGS / 'sim1_natural_tracking.toml')!r}).setup.params\n"
+        "assert pick_engine(p, 'auto') == 'numpy'\n"
+        "try:\n    pick_engine(p, 'compiled')\nexcept ConfigError as e:\n    print(e)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    assert "numba is not installed" in proc.stdout
+
+
+def test_cli_compiled_on_rotating_exits_2() -> None:
+    entry = Path(sys.executable).parent / "swarm"
+    cmd = [str(entry)] if entry.exists() else [sys.executable, "-m", "swarm.cli"]
+    proc = subprocess.run([*cmd, "agent", "--config", str(CONFIGS / "sim6_ordered_rotating.toml"), "--id", "1", "--engine", "compiled",
+                           "--router", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 2, proc.stderr
+    assert "engine 'compiled' cannot run this agent" in proc.stderr and "$.mode" in proc.stderr
+    assert "Traceback" not in proc.stderr
