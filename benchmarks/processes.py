@@ -111,6 +111,19 @@ omega0 = "0.0"
 orientation = "natural"
 G0_scale = "1"
 
+# Half the default estimator gains: with the defaults the Jacobi tick diverges at 20 Hz on this
+# graph (swarm sim of this file: NaN for N = 40, no settling for N = 10; they converge at 100 Hz),
+# and a diverging swarm is not a benchmark (states beyond the magnitude limits are rejected, agents
+# hold). With these, swarm sim settles below 0.1 m at 124 s (N = 10) and 184 s (N = 40).
+[gains]
+alpha1 = 1.0
+alpha2 = 0.5
+beta1 = 1.5
+beta2 = 1.5
+beta3 = 1.0
+beta4 = 0.5
+beta5 = 2.5
+
 [limits]
 v_max_m_s = 2.0
 omega_max_rad_s = 2.0
