@@ -26,11 +26,10 @@ import contextlib
 import dataclasses
 import time
 from collections import deque
-from typing import NamedTuple
 
 import numpy as np
 
-from swarm.agent.runtime import DT_MAX_FACTOR, AgentOptions, AgentProcess
+from swarm.agent.runtime import DT_MAX_FACTOR, AgentOptions, AgentProcess, TickResult
 from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, order
 from swarm.core.state import OwnData
@@ -49,16 +48,6 @@ PERCENTILES_EVERY = 5
 
 HOST_SAMPLES = 2000
 """Samples kept per hosted agent for its age/dt percentiles (a single agent process keeps 20000)."""
-
-
-class _Few(NamedTuple):
-    """The fields of :class:`swarm.core.laws.Update` that :meth:`AgentProcess.complete` reads when given a row."""
-
-    v: np.ndarray
-    omega: np.ndarray
-    holding: np.ndarray
-    clamped: np.ndarray
-    flows_out: np.ndarray
 
 
 def _take(x, i: int):
@@ -287,7 +276,7 @@ class AgentHost:
         for x in new:
             finite &= np.isfinite(x.reshape(n, -1)).all(axis=1)
         published = laws.pack_published(first.p, own, new, u)
-        few = _Few(u.v, u.omega, u.holding, u.clamped, u.flows_out)
+        few = TickResult(u.v, u.omega, u.holding, u.clamped, u.flows_out)
         share = int(1e6 * (time.thread_time() - cpu0) / n)
         for i, (a, t, _, _) in enumerate(todo):
             c0 = time.thread_time()

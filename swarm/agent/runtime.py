@@ -79,13 +79,14 @@ class TickInputs(NamedTuple):
     split: np.ndarray
 
 
-class _Tick(NamedTuple):
-    """What :meth:`AgentProcess.complete` reads of a compiled tick (as :class:`swarm.core.laws.Update`, leading axis 1)."""
+class TickResult(NamedTuple):
+    """The fields of :class:`swarm.core.laws.Update` (leading axis 1) that :meth:`AgentProcess.complete`
+    reads when it is also given the published row: a compiled tick's or a host's batched result."""
 
-    v: tuple[float]
-    omega: tuple[float]
-    holding: tuple[bool]
-    clamped: tuple[bool]
+    v: np.ndarray | tuple[float]
+    omega: np.ndarray | tuple[float]
+    holding: np.ndarray | tuple[bool]
+    clamped: np.ndarray | tuple[bool]
     flows_out: np.ndarray
 
 
@@ -315,7 +316,7 @@ class AgentProcess:
         new, row, v, om, holding, clamped, finite = self._kernel.agent_tick(
             tin.rows[0], tin.O_rel[0], tin.r_rel[0], tin.mask[0], float(self.d_star[0]), float(self.phi[0]), float(tin.own.psi[0]),
             _flat_state(self.state), float(dt), self._law_vector, self._saturate, self._integrator)
-        few = _Tick((v,), (om,), (holding,), (clamped,), np.zeros(tin.flow_in.shape))
+        few = TickResult((v,), (om,), (holding,), (clamped,), np.zeros(tin.flow_in.shape))
         finite = finite and bool(np.isfinite(self.state.varpi_hat).all())
         self.complete(tin, few, _state_of_flat(new, self.state), step, finite, row)
 
