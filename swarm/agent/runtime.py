@@ -31,7 +31,7 @@ from swarm.core.state import OwnData, euler_advance
 from swarm.errors import MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_reference, state_message, swarm_name
 from swarm.sim.graphs import RangeGraph
-from swarm.sim.simulator import ENGINES, compiled_laws_unsupported, state_to_local
+from swarm.sim.simulator import choose_engine, compiled_laws_unsupported, state_to_local
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import AgentState, Command, ReferenceState, Sensing, Status, agent_who
@@ -106,25 +106,13 @@ def _state_of_flat(x: np.ndarray, old):
 def pick_engine(p, engine: str) -> str:
     """The engine of an agent's tick for laws ``p``: ``numpy`` or ``compiled`` (ConfigError for
     ``compiled`` where it cannot run: :func:`swarm.sim.simulator.compiled_laws_unsupported`, or no numba)."""
-    from swarm.errors import ConfigError
-
-    if engine not in ENGINES:
-        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}", "--engine")
-    if engine == "numpy":
-        return "numpy"
-    why = compiled_laws_unsupported(p)
-    if why is None:
+    why = None if engine == "numpy" else compiled_laws_unsupported(p)
+    if why is None and engine != "numpy":
         try:
             import numba  # noqa: F401
         except ImportError:
             why = ("--engine", "numba is not installed")
-    if why is not None:
-        if engine == "compiled":
-            field_path, reason = why
-            raise ConfigError(f"engine 'compiled' cannot run this agent: {reason}; use --engine auto (picks numpy here) or numpy",
-                              field_path)
-        return "numpy"
-    return "compiled"
+    return choose_engine(engine, why, "--engine", "agent")
 
 
 def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None) -> None:

@@ -96,19 +96,26 @@ def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
     return None
 
 
-def resolve_engine(setup: SimSetup) -> str:
-    """The engine that runs ``setup``: ``numpy`` or ``compiled`` (ConfigError for ``compiled`` where it cannot)."""
-    if setup.engine not in ENGINES:
-        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {setup.engine!r}", "$.engine")
-    if setup.engine == "numpy":
+def choose_engine(requested: str, why: tuple[str, str] | None, field: str, what: str) -> str:
+    """``numpy`` or ``compiled`` for the ``requested`` engine, given ``why`` the compiled one cannot run
+    (None if it can): ``auto`` falls back to numpy, ``compiled`` raises ConfigError naming the field.
+    ``field`` names the engine setting in errors, ``what`` the thing being run ("scenario", "agent")."""
+    if requested not in ENGINES:
+        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {requested!r}", field)
+    if requested == "numpy":
         return "numpy"
-    why = compiled_unsupported(setup)
     if why is not None:
-        if setup.engine == "compiled":
+        if requested == "compiled":
             field_path, reason = why
-            raise ConfigError(f"engine 'compiled' cannot run this scenario: {reason}; use engine = 'auto' (picks numpy here) or 'numpy'", field_path)
+            raise ConfigError(f"engine 'compiled' cannot run this {what}: {reason}; use engine auto (picks numpy here) or numpy",
+                              field_path)
         return "numpy"
     return "compiled"
+
+
+def resolve_engine(setup: SimSetup) -> str:
+    """The engine that runs ``setup``: ``numpy`` or ``compiled`` (ConfigError for ``compiled`` where it cannot)."""
+    return choose_engine(setup.engine, compiled_unsupported(setup), "$.engine", "scenario")
 
 
 @dataclass
