@@ -59,6 +59,61 @@ def load_avg() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
 
+# ---- the machine's own speed ------------------------------------------------------------------------------------
+# These VMs change speed by up to 2x from one second to the next with nothing else running (a fixed
+# pure-Python loop takes 7 ms, then 13 ms, then 7 ms again: docs/performance.md). Every window is
+# therefore measured beside a probe: that fixed loop every 0.25 s (~2% of a core), its CPU time (how
+# fast the CPU is running our code) and wall time (that, plus waiting for a core), reported as medians
+# over the window against the fastest CPU time seen on the idle machine at start.
+def _probe_work() -> int:
+    s = 0
+    for i in range(100_000):
+        s += i * i % 7
+    return s
+
+
+def probe_child(seconds: float) -> None:
+    out = []
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        c, w = time.thread_time(), time.perf_counter()
+        _probe_work()
+        out.append((1e3 * (time.thread_time() - c), 1e3 * (time.perf_counter() - w)))
+        time.sleep(0.25)
+    print(json.dumps(out))
+
+
+class SpeedProbe:
+    """``with SpeedProbe(seconds) as p: ...``, then ``p.result()``: the probe's CPU ms over the window."""
+
+    idle_ms: float | None = None  # fastest probe on the idle machine (set once by calibrate())
+
+    def __init__(self, seconds: float) -> None:
+        self.proc = subprocess.Popen([PY, __file__, "--probe", str(seconds)], stdout=subprocess.PIPE, cwd=ROOT)
+        self.samples: list[float] = []
+
+    def __enter__(self) -> SpeedProbe:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        out, _ = self.proc.communicate(timeout=120)
+        self.samples = json.loads(out.decode().strip().splitlines()[-1])
+
+    @classmethod
+    def calibrate(cls, seconds: float = 4.0) -> float:
+        with cls(seconds) as p:
+            pass
+        cls.idle_ms = min(c for c, _ in p.samples)
+        return cls.idle_ms
+
+    def result(self) -> dict:
+        cpu, wall = [c for c, _ in self.samples], [w for _, w in self.samples]
+        med = pct(cpu, 50)
+        return {"probe_cpu_ms_median": med, "probe_cpu_ms_p90": pct(cpu, 90), "probe_wall_ms_median": pct(wall, 50),
+                "probe_wall_ms_p90": pct(wall, 90), "probe_idle_ms": self.idle_ms,
+                "machine_slowdown": med / self.idle_ms if self.idle_ms else None}
+
+
 def proc_cpu(pid: int) -> float:
     """utime + stime of a process, s (0 if gone)."""
     try:
@@ -193,9 +248,10 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
         await asyncio.sleep(warm)
         a0, cpu0, w0 = probe.agents(), {k: proc_cpu(p) for k, p in pids.items()}, time.monotonic()
         load0 = load_avg()
-        await asyncio.sleep(seconds)
-        await asyncio.sleep(1.1)  # one more status period so the last counters cover the window
-        a1, cpu1, w1 = probe.agents(), {k: proc_cpu(p) for k, p in pids.items()}, time.monotonic()
+        with SpeedProbe(seconds + 1.0) as speed:
+            await asyncio.sleep(seconds)
+            await asyncio.sleep(1.1)  # one more status period so the last counters cover the window
+            a1, cpu1, w1 = probe.agents(), {k: proc_cpu(p) for k, p in pids.items()}, time.monotonic()
         load1 = load_avg()
         procs = {k: (cpu1[k] - cpu0[k]) / (w1 - w0) for k in pids}
         agent_procs = [v for k, v in procs.items() if k.startswith("agent") or k.startswith("host")]
@@ -220,6 +276,7 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
             "age_p50_ms_median_over_agents": pct([a1[w].get("age_p50_us", 0) / 1e3 for w in a1], 50),
             "late_p99_ms_max_over_agents": max((a1[w].get("late_p99_us", 0) / 1e3 for w in a1), default=None),
             "received_per_agent_per_s": sum(a1[w].get("received", 0) - a0.get(w, {}).get("received", 0) for w in a1) / max(1, len(a1)) / (w1 - w0),
+            **speed.result(),
         }
         probe.bus.close()
         return res
@@ -359,7 +416,8 @@ def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = T
                                                      stdout=subprocess.PIPE, cwd=ROOT)))
         time.sleep(settle + warm)
         load0 = load_avg()
-        outs = [(what, json.loads(p.communicate(timeout=seconds + 120)[0].decode().strip().splitlines()[-1])) for what, p in procs]
+        with SpeedProbe(seconds) as speed:
+            outs = [(what, json.loads(p.communicate(timeout=seconds + 120)[0].decode().strip().splitlines()[-1])) for what, p in procs]
         load1 = load_avg()
     ag = [o for w, o in outs if w == "agents"]
     n_ag = sum(o["ids"] for o in ag)
@@ -376,6 +434,7 @@ def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = T
         "lat_p99_ms_median_over_processes": pct([o["lat_p99_ms"] for o in ag], 50),
         "lat_p99_ms_max_over_processes": max(o["lat_p99_ms"] for o in ag),
         "missed_ticks_total": sum(o["missed"] for o in ag),
+        **speed.result(),
     }
     if world:
         w = next(o for x, o in outs if x == "world")
@@ -450,6 +509,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results_processes.json"))
     # bare child
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--probe", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--world", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--cells", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--filter", action="store_true", help=argparse.SUPPRESS)
@@ -463,6 +523,9 @@ def main() -> None:
     ap.add_argument("--range-m", type=float, default=14.8, help=argparse.SUPPRESS)
     ap.add_argument("--cell-m", type=float, default=15.0, help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.probe is not None:
+        probe_child(a.probe)
+        return
     if a.child:
         a.n = int(a.n)
         sys.setswitchinterval(0.0002)
@@ -475,7 +538,8 @@ def main() -> None:
     only = set(a.only.split(","))
     out = Path(a.out)
     results = json.loads(out.read_text()) if out.exists() else {}
-    results["machine"] = {"cores": os.cpu_count(), "python": sys.version.split()[0]}
+    results["machine"] = {"cores": os.cpu_count(), "python": sys.version.split()[0], "probe_idle_ms": SpeedProbe.calibrate()}
+    print(f"speed probe on the idle machine: {SpeedProbe.idle_ms:.2f} ms of CPU (fastest of 4 s)", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench-cfg-"))
 
     def save() -> None:

@@ -51,12 +51,8 @@ HOST_SAMPLES = 2000
 
 
 def _take(x, i: int):
-    """Row ``i`` (kept as a leading axis of 1) of an array or of a NamedTuple of them, recursively."""
-    if isinstance(x, tuple):
-        return type(x)(*(_take(f, i) for f in x))
-    if isinstance(x, np.ndarray) and x.ndim:
-        return x[i:i + 1]
-    return x
+    """Row ``i`` (kept as a leading axis of 1) of a NamedTuple of arrays (a scalar field stays as is)."""
+    return x._make([f[i:i + 1] if f.ndim else f for f in x])
 
 
 def parse_ids(text: str) -> list[int]:
@@ -296,6 +292,7 @@ class AgentHost:
         c["agents"] = len(self.agents)
         subs = [*self.subs, *self.remote_subs.values()]
         c["inbox_dropped"] = sum(s.dropped for s in subs)
+        c["inbox_overflows"] = sum(s.overflows for s in subs)
         c["received"] = sum(s.delivered for s in subs)
         c["remote_state_subscriptions"] = len(self.remote_subs)
         c["cpu_us"] = int(1e6 * time.process_time())
@@ -326,10 +323,12 @@ class AgentHost:
 
     async def run(self) -> None:
         keys, bus = self.keys, self.bus
-        wake = not self.realtime_inputs
+        # real time: sensing and reference pulled at each round (their arrival only feeds timeouts);
+        # remote states keep stamped arrivals (ages at use are measured from them)
+        poll = self.realtime_inputs
         self.subs = [
-            bus.subscribe(keys.all_of_kind(Kind.SENSING), self.on_sensing, wake=wake),
-            bus.subscribe(keys.reference_state(), self.on_reference, wake=wake),
+            bus.subscribe(keys.all_of_kind(Kind.SENSING), self.on_sensing, poll=poll, capacity=max(1024, 8 * len(self.agents))),
+            bus.subscribe(keys.reference_state(), self.on_reference, poll=poll),
             bus.subscribe_liveliness(keys.all_alive(), self.on_alive),
         ]
         if self.realtime_inputs:

@@ -234,7 +234,7 @@ class AgentProcess:
         range filter): undeclaring and re-declaring them as agents crossed the sensing range starved
         this agent of neighbour data for up to 0.5 s at a time in our runs (docs/performance.md)."""
         if msg.reference is not None and self.ref_sub is None:
-            self.ref_sub = self.bus.subscribe(self.keys.reference_state(), self.on_reference, wake=False)
+            self.ref_sub = self.bus.subscribe(self.keys.reference_state(), self.on_reference, poll=True)
             self.subs.append(self.ref_sub)
         if self.possible_neighbours is not None:
             return
@@ -498,6 +498,7 @@ class AgentProcess:
         c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
         subs = [*self.subs, *self.sensed_subs.values()]
         c["inbox_dropped"] = sum(sub.dropped for sub in subs)
+        c["inbox_overflows"] = sum(sub.overflows for sub in subs)
         c["received"] = sum(sub.delivered for sub in subs)
         c["state_subscriptions"] = len(self.sensed_subs)
         c["stale_uses"] = self.table.stale_uses
@@ -532,8 +533,8 @@ class AgentProcess:
         # arrivals, so its subscriptions wake the loop.
         realtime = self.opts.clock == "realtime"
         wake = not realtime
-        self.subs = [
-            bus.subscribe(keys.sensing(self.k), self.on_sensing, wake=wake),
+        self.subs = [  # real time: sensing pulled at each tick (its arrival only feeds the sensing timeout)
+            bus.subscribe(keys.sensing(self.k), self.on_sensing, wake=wake, poll=realtime),
             bus.subscribe_liveliness(keys.all_alive(), self.on_alive),
         ]
         if realtime:

@@ -73,8 +73,10 @@ class NeighbourTable:
         already computed; read-only, it may be shared between tables)."""
         n = self._get(message.sender)
         entry = Entry(message, row_from_state(message) if row is None else row, now_s)
-        if message.step >= 0:
-            n.entries = [e for e in n.entries if e.message.step != message.step]
+        if message.step < 0:  # real time: only the latest is ever used, and validated seqs only move forward
+            n.entries = [entry]
+            return
+        n.entries = [e for e in n.entries if e.message.step != message.step]
         n.entries.append(entry)
         n.entries.sort(key=lambda e: (e.message.step, e.message.seq))
         del n.entries[:-KEEP_STEPS]

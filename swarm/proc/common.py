@@ -73,51 +73,48 @@ def router_endpoint(text: str | None) -> tuple[str, int]:
 
 
 # ---- rows ↔ wire -----------------------------------------------------------------------------------------
-def _pair(z: complex) -> tuple[float, float]:
-    return (float(z.real), float(z.imag))
-
-
-def _mat4(P: np.ndarray) -> tuple[float, float, float, float]:
-    """Pair [α, β] → row-major (G11, G12, G21, G22): :func:`swarm.core.geometry.real_mat` for one
-    matrix in scalar Python (a numpy call per message dominated a hosted agent's tick)."""
-    al, be = complex(P[0]), complex(P[1])
-    return (al.real + be.real, be.imag - al.imag, al.imag + be.imag, al.real - be.real)
+_ROW_LAYOUT = (slice(8, 16), slice(16, 28))  # VEC_BLOCK, MAT_BLOCK as the converters below index them
+if (laws.VEC_BLOCK, laws.MAT_BLOCK) != _ROW_LAYOUT:
+    raise ImportError("swarm.proc.common's row converters hard-code the packed row layout of swarm.core.laws")
 
 
 def state_message(
     k: int, seq: int, t_s: float, step: int, mode: str, row: np.ndarray, varpi_hat: float,
     flows: tuple[tuple[int, float], ...], holding: bool,
 ) -> AgentState:
-    """Agent k's packed row (WIDTH,) → AgentState; every vector/matrix/angle stays in k's frame."""
-    vecs = row[laws.VEC_BLOCK].view(complex)
-    mats = row[laws.MAT_BLOCK].view(complex).reshape(len(laws.MATRICES), 2)
+    """Agent k's packed row (WIDTH,) → AgentState; every vector/matrix/angle stays in k's frame.
+
+    Scalar Python on ``row.tolist()`` (one conversion; per-field numpy indexing dominated a hosted
+    agent's publication). The pairs [α, β] of the matrix block become row-major (G11, G12, G21, G22)
+    as :func:`swarm.core.geometry.real_mat` does."""
+    x = row.tolist()
     return AgentState(
         sender=k, seq=seq, t_s=max(0.0, float(t_s)), mode=mode, holding=bool(holding),
-        d_star=float(row[0]), phi_star=float(row[1]), v_hat=float(row[2]), v_hat_dot=float(row[3]),
-        psi_hat=float(row[4]), psi_hat_dot=float(row[5]), theta_hat=float(row[6]), w=float(row[7]),
-        c_hat=_pair(vecs[0]), z_hat=_pair(vecs[1]), z_hat_dot=_pair(vecs[2]), e_hat=_pair(vecs[3]),
-        G_hat=_mat4(mats[0]), G_hat_dot=_mat4(mats[1]), G_hat_ddot=_mat4(mats[2]),
+        d_star=x[0], phi_star=x[1], v_hat=x[2], v_hat_dot=x[3], psi_hat=x[4], psi_hat_dot=x[5], theta_hat=x[6], w=x[7],
+        c_hat=(x[8], x[9]), z_hat=(x[10], x[11]), z_hat_dot=(x[12], x[13]), e_hat=(x[14], x[15]),
+        G_hat=_real4(x, 16), G_hat_dot=_real4(x, 20), G_hat_ddot=_real4(x, 24),
         varpi_hat=float(varpi_hat), flows=flows, step=step,
     )
 
 
-def _m(G: tuple[float, float, float, float]) -> np.ndarray:
-    """Row-major (a, b, c, d) → pair [α, β]: :func:`swarm.core.geometry.mat` for one matrix."""
+def _real4(x: list[float], i: int) -> tuple[float, float, float, float]:
+    """The pair [α, β] stored as x[i:i+4] = (Re α, Im α, Re β, Im β) → row-major (a, b, c, d)."""
+    ar, ai, br, bi = x[i], x[i + 1], x[i + 2], x[i + 3]
+    return (ar + br, bi - ai, ai + bi, ar - br)
+
+
+def _pair4(G: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    """Row-major (a, b, c, d) → (Re α, Im α, Re β, Im β): :func:`swarm.core.geometry.mat` for one matrix."""
     a, b, c, d = G
-    return np.array((0.5 * complex(a + d, c - b), 0.5 * complex(a - d, c + b)))
+    return (0.5 * (a + d), 0.5 * (c - b), 0.5 * (a - d), 0.5 * (c + b))
 
 
 def row_from_state(m: AgentState) -> np.ndarray:
     """AgentState → packed row (WIDTH,), in the sender's frame (rotate with unpack_neighbours)."""
-    row = np.empty(laws.WIDTH)
-    row[:8] = (m.d_star, m.phi_star, m.v_hat, m.v_hat_dot, m.psi_hat, m.psi_hat_dot, m.theta_hat, m.w)
-    vecs = row[laws.VEC_BLOCK].view(complex)
-    for i, x in enumerate((m.c_hat, m.z_hat, m.z_hat_dot, m.e_hat)):
-        vecs[i] = complex(x[0], x[1])
-    mats = row[laws.MAT_BLOCK].view(complex)
-    for i, G in enumerate((m.G_hat, m.G_hat_dot, m.G_hat_ddot)):
-        mats[2 * i : 2 * i + 2] = _m(G)
-    return row
+    return np.array((
+        m.d_star, m.phi_star, m.v_hat, m.v_hat_dot, m.psi_hat, m.psi_hat_dot, m.theta_hat, m.w,
+        *m.c_hat, *m.z_hat, *m.z_hat_dot, *m.e_hat, *_pair4(m.G_hat), *_pair4(m.G_hat_dot), *_pair4(m.G_hat_ddot),
+    ))  # fmt: skip
 
 
 def reference_message(ref, i: int, seq: int, t_s: float, step: int, varpi0: float) -> ReferenceState:
@@ -145,10 +142,7 @@ def row_from_reference(m: ReferenceState) -> np.ndarray:
     vecs[0] = complex(*m.c0)
     vecs[1] = complex(*m.c0_dot)
     vecs[2] = complex(*m.c0_ddot)
-    mats = row[laws.MAT_BLOCK].view(complex)
-    mats[0:2] = _m(m.G0)
-    mats[2:4] = _m(m.G0_dot)
-    mats[4:6] = _m(m.G0_ddot)
+    row[laws.MAT_BLOCK] = (*_pair4(m.G0), *_pair4(m.G0_dot), *_pair4(m.G0_ddot))
     return row
 
 

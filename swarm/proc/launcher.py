@@ -271,6 +271,7 @@ class Recorder:
                 "tick_dt_p99_ms": c.get("dt_p99_us", 0) / 1000.0 if "dt_p99_us" in c else None,
                 "tick_late_p99_ms": c.get("late_p99_us", 0) / 1000.0 if "late_p99_us" in c else None,
                 "inbox_dropped": c.get("inbox_dropped"),
+                "inbox_overflows": c.get("inbox_overflows"),
                 "received": c.get("received"),
                 "rejects": rejects,
                 "rates_hz": {kind: self.counts[(kind, k)] / wall_s for kind in ("state", "cmd", "sensing", "pose") if wall_s > 0},

@@ -320,9 +320,11 @@ class WorldProcess:
                 await asyncio.wait_for(self.life.stop.wait(), 1.0)
 
     async def run(self) -> None:
-        wake = self.clock != "realtime"  # real time drains its inputs at each physics step instead
-        self.subs = [self.bus.subscribe(self.keys.all_of_kind(Kind.CMD), self.on_cmd, wake=wake),
-                     self.bus.subscribe(self.keys.reference_state(), self.on_reference, wake=wake)]
+        # real time pulls its inputs at each physics step instead (a command's arrival only feeds
+        # the command timeout, so the drain's time will do: no Python on Zenoh's threads)
+        poll = self.clock == "realtime"
+        self.subs = [self.bus.subscribe(self.keys.all_of_kind(Kind.CMD), self.on_cmd, poll=poll),
+                     self.bus.subscribe(self.keys.reference_state(), self.on_reference, poll=poll)]
         self.bus.subscribe_liveliness(self.keys.all_alive(), self.on_alive)
         for k in range(0, self.N + 1):  # no batching delay on the lockstep critical path
             self.bus.publisher(self.keys.sensing(k))

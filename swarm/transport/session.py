@@ -17,6 +17,11 @@ Overload policy: when an inbox holds ``capacity`` items, the *oldest* is dropped
 counted in :attr:`Subscription.dropped` (state messages supersede each other, so the freshest
 matter most). Liveliness subscriptions are unbounded: presence changes are rare and must not be
 lost. Zenoh itself, over TCP, does not drop under overload; it delivers late.
+
+Consumers on their own clock: ``wake=False`` keeps the callback (which stamps each sample's arrival)
+but never wakes the loop; ``poll=True`` runs no Python on Zenoh's threads at all (a Zenoh ring
+channel, pulled at each drain) for inputs whose exact arrival time does not matter. See
+:meth:`Bus.subscribe`.
 """
 
 from __future__ import annotations
@@ -266,17 +271,65 @@ class _Inbox:
         return len(self._items)
 
 
+class _Ring:
+    """A ``poll=True`` subscription's samples: held by Zenoh in a ring channel (no Python runs on
+    Zenoh's threads), pulled on the consumer's thread by :meth:`drain_now`."""
+
+    __slots__ = ("_handler", "_loop", "_subscriber", "arrived", "capacity", "closed", "delivered", "handler_errors", "name",
+                 "overflows")
+
+    dropped = 0  # Zenoh drops a full ring's oldest sample without telling: see ``overflows``
+    pending = 0  # unknown until drained
+
+    def __init__(self, name: str, loop: asyncio.AbstractEventLoop, handler: Callable[..., object], capacity: int) -> None:
+        self.name = name
+        self._loop = loop
+        self._handler = handler
+        self.capacity = capacity
+        self._subscriber: Any = None
+        self.closed = False
+        self.arrived = 0
+        self.delivered = 0
+        self.handler_errors = 0
+        self.overflows = 0
+
+    def drain_now(self) -> int:
+        subscriber = self._subscriber
+        if subscriber is None or self.closed:
+            return 0
+        now = time.monotonic()
+        handler = self._handler
+        delete = zenoh.SampleKind.DELETE
+        n = 0
+        while (sample := subscriber.try_recv()) is not None:
+            n += 1
+            if sample.kind == delete:
+                continue
+            self.delivered += 1
+            try:
+                handler(str(sample.key_expr), sample.payload.to_bytes(), now)
+            except Exception as exc:  # as _Inbox._deliver: a handler bug must not stall the drain
+                self.handler_errors += 1
+                self._loop.call_exception_handler({"message": f"handler of subscription {self.name!r} raised", "exception": exc})
+        self.arrived += n
+        if n >= self.capacity:
+            self.overflows += 1
+        return n
+
+
 class Subscription:
     """One subscriber declared by :class:`Bus`, with its inbox counters.
 
     ``arrived``: samples Zenoh handed over; ``delivered``: handed to the handler; ``dropped``: lost
     to the overload policy; ``pending``: waiting for the loop. Once idle,
-    ``arrived == delivered + dropped``.
+    ``arrived == delivered + dropped``. A ``poll=True`` subscription cannot count what Zenoh's ring
+    drops (``dropped`` stays 0); ``overflows`` counts its drains that found the ring full, when
+    older samples were probably lost (0 for the other kinds).
     """
 
     __slots__ = ("_inbox", "_subscriber", "key_expr")
 
-    def __init__(self, key_expr: str, inbox: _Inbox, subscriber: Any) -> None:
+    def __init__(self, key_expr: str, inbox: _Inbox | _Ring, subscriber: Any) -> None:
         self.key_expr = key_expr
         self._inbox = inbox
         self._subscriber = subscriber
@@ -286,6 +339,7 @@ class Subscription:
     dropped = property(lambda self: self._inbox.dropped)
     handler_errors = property(lambda self: self._inbox.handler_errors)
     pending = property(lambda self: self._inbox.pending)
+    overflows = property(lambda self: getattr(self._inbox, "overflows", 0))
 
     def drain(self) -> int:
         """Deliver the waiting items now (a ``wake=False`` subscription's only way to deliver); the count."""
@@ -408,6 +462,7 @@ class Bus:
         capacity: int | None = None,
         loop: asyncio.AbstractEventLoop | None = None,
         wake: bool = True,
+        poll: bool = False,
     ) -> Subscription:
         """Call ``handler(key, payload)`` on the event loop for every sample matching ``key_expr``.
 
@@ -417,7 +472,17 @@ class Bus:
         and one self-pipe write per sample), and the handler is called as
         ``handler(key, payload, arrived_s)`` with the ``time.monotonic()`` of the sample's arrival on
         Zenoh's thread, so ages are not hidden by the wait. Delete samples are ignored.
+
+        ``poll=True``: like ``wake=False``, but no Python runs on Zenoh's threads at all: Zenoh keeps
+        the samples in a ring channel of ``capacity`` (its oldest sample dropped when full) and
+        :meth:`Subscription.drain` pulls them. That saves, per sample, a GIL hand-over to a Zenoh
+        thread (measured: docs/performance.md), at two costs: the handler's third argument is the
+        time of the *drain* (the sample arrived after the previous drain and before this one), so
+        it cannot measure ages; and what the ring drops is not counted, only
+        :attr:`Subscription.overflows`. For inputs whose arrival time only feeds a timeout.
         """
+        if poll:
+            return self._poll(key_expr, handler, self._inbox_capacity if capacity is None else capacity, loop)
         inbox = self._inbox(key_expr, handler, self._inbox_capacity if capacity is None else capacity, loop, wake)
         push = inbox.push
         delete = zenoh.SampleKind.DELETE
@@ -437,6 +502,18 @@ class Bus:
 
         session = self.session
         return self._declare(key_expr, inbox, lambda cb: session.declare_subscriber(key_expr, cb), on_sample)
+
+    def _poll(self, key_expr: str, handler: Callable[..., object], capacity: int,
+              loop: asyncio.AbstractEventLoop | None) -> Subscription:
+        inbox = self._inbox(key_expr, handler, capacity, loop)  # validates the arguments and the bus
+        ring = _Ring(key_expr, inbox._loop, handler, capacity)
+        try:
+            ring._subscriber = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+        except zenoh.ZError as exc:
+            raise TransportError(str(exc), f"declare_subscriber({key_expr!r})") from exc
+        subscription = Subscription(key_expr, ring, ring._subscriber)
+        self._subscriptions.append(subscription)
+        return subscription
 
     def declare_token(self, key: str) -> zenoh.LivelinessToken:
         """Declare a liveliness token on ``key``; it lives until undeclared or the session ends."""

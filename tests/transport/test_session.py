@@ -191,6 +191,43 @@ def test_a_no_wake_subscription_waits_for_drain_and_stamps_arrival(router_port: 
     asyncio.run(main())
 
 
+def test_a_poll_subscription_keeps_samples_in_zenoh_until_drain(router_port: int) -> None:
+    """poll=True: nothing reaches Python until drain(); the handler gets the drain's time; the ring
+    keeps the newest ``capacity`` samples and a drain that finds it full counts an overflow."""
+
+    async def main() -> None:
+        got: list[tuple[int, float]] = []
+        marks: list[int] = []
+        with Bus(client_config(router_port), direct_callbacks=True) as listener, Bus(client_config(router_port)) as talker:
+            sub = listener.subscribe(KEYS.state(3), lambda _k, p, at: got.append((codec.decode(p, AgentState, 3).seq, at)),
+                                     poll=True, capacity=4)
+            # a stamped subscription on the same session, behind which the state samples queue up
+            mark = listener.subscribe(KEYS.state(4), lambda _k, p, _at: marks.append(codec.decode(p, AgentState, 4).seq), wake=False)
+            await wait_until(lambda: talker.matching(KEYS.state(3)) and talker.matching(KEYS.state(4)), 5.0, "the subscribers to match")
+            t_sent = time.monotonic()
+            for seq in range(3):
+                talker.publish(KEYS.state(3), agent_state(seq=seq))
+            talker.publish(KEYS.state(4), agent_state(seq=0, sender=4))
+            await wait_until(lambda: (mark.drain(), len(marks) == 1)[1], 5.0, "the marker to arrive")
+            assert got == [] and sub.pending == 0 and sub.arrived == 0  # still in Zenoh's ring
+            assert sub.drain() == 3 and sub.drain() == 0
+            assert [seq for seq, _ in got] == [0, 1, 2]
+            assert len({at for _, at in got}) == 1 and got[0][1] >= t_sent  # one drain, one time
+            assert sub.delivered == sub.arrived == 3 and sub.overflows == 0 and sub.dropped == 0
+            got.clear()
+            for seq in range(3, 13):  # 10 more into a ring of 4
+                talker.publish(KEYS.state(3), agent_state(seq=seq))
+            talker.publish(KEYS.state(4), agent_state(seq=1, sender=4))
+            await wait_until(lambda: (mark.drain(), len(marks) == 2)[1], 5.0, "the second marker")
+            assert sub.drain() == 4
+            assert [seq for seq, _ in got] == [9, 10, 11, 12]  # the newest kept, the oldest dropped
+            assert sub.overflows == 1
+            sub.undeclare()
+            assert sub.drain() == 0
+
+    asyncio.run(main())
+
+
 def test_a_closed_bus_refuses_new_work(router_port: int) -> None:
     bus = Bus(client_config(router_port))
     bus.close()
