@@ -63,13 +63,22 @@ def load_avg() -> str:
 # These VMs change speed by up to 2x from one second to the next with nothing else running (a fixed
 # pure-Python loop takes 7 ms, then 13 ms, then 7 ms again: docs/performance.md). Every window is
 # therefore measured beside a probe: that fixed loop every 0.25 s (~2% of a core), its CPU time (how
-# fast the CPU is running our code) and wall time (that, plus waiting for a core), reported as medians
-# over the window against the fastest CPU time seen on the idle machine at start.
+# fast the CPU is running our code) and wall time (that, plus waiting for a core), and the CPU time of
+# 200 000 scattered reads from 16 MB (caches and memory, which a loop in L1 does not see), reported as
+# medians over the window against the fastest seen on the idle machine at start.
 def _probe_work() -> int:
     s = 0
     for i in range(100_000):
         s += i * i % 7
     return s
+
+
+_PROBE_MEM = np.arange(1 << 21, dtype=np.int64)  # 16 MB, beyond the caches
+_PROBE_IDX = np.random.default_rng(0).integers(0, 1 << 21, 200_000)
+
+
+def _probe_memory() -> int:
+    return int(_PROBE_MEM[_PROBE_IDX].sum())  # 200 000 scattered reads: cache and memory bandwidth
 
 
 def probe_child(seconds: float) -> None:
@@ -78,7 +87,9 @@ def probe_child(seconds: float) -> None:
     while time.monotonic() < t_end:
         c, w = time.thread_time(), time.perf_counter()
         _probe_work()
-        out.append((1e3 * (time.thread_time() - c), 1e3 * (time.perf_counter() - w)))
+        c1 = time.thread_time()
+        _probe_memory()
+        out.append((1e3 * (c1 - c), 1e3 * (time.perf_counter() - w), 1e3 * (time.thread_time() - c1)))
         time.sleep(0.25)
     print(json.dumps(out))
 
@@ -103,15 +114,20 @@ class SpeedProbe:
     def calibrate(cls, seconds: float = 4.0) -> float:
         with cls(seconds) as p:
             pass
-        cls.idle_ms = min(c for c, _ in p.samples)
+        cls.idle_ms = min(c for c, _, _ in p.samples)
+        cls.idle_mem_ms = min(m for _, _, m in p.samples)
         return cls.idle_ms
 
+    idle_mem_ms: float | None = None
+
     def result(self) -> dict:
-        cpu, wall = [c for c, _ in self.samples], [w for _, w in self.samples]
-        med = pct(cpu, 50)
+        cpu, wall, mem = ([x[i] for x in self.samples] for i in range(3))
+        med, med_mem = pct(cpu, 50), pct(mem, 50)
         return {"probe_cpu_ms_median": med, "probe_cpu_ms_p90": pct(cpu, 90), "probe_wall_ms_median": pct(wall, 50),
                 "probe_wall_ms_p90": pct(wall, 90), "probe_idle_ms": self.idle_ms,
-                "machine_slowdown": med / self.idle_ms if self.idle_ms else None}
+                "probe_memory_ms_median": med_mem, "probe_memory_idle_ms": self.idle_mem_ms,
+                "machine_slowdown": med / self.idle_ms if self.idle_ms else None,
+                "memory_slowdown": med_mem / self.idle_mem_ms if self.idle_mem_ms else None}
 
 
 def proc_cpu(pid: int) -> float:

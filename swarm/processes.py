@@ -51,7 +51,7 @@ def _bus(args: argparse.Namespace):
 
 def _serve(args: argparse.Namespace, make) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL_S if getattr(args, "clock", "lockstep") == "lockstep" else 0.005)
-    from swarm.proc.common import Lifecycle, load
+    from swarm.proc.common import Lifecycle, freeze_heap, load
 
     loaded = load(args.config, args.seed, args.duration, args.set)
     n_agents = loaded.setup.d_star.shape[0]
@@ -66,7 +66,9 @@ def _serve(args: argparse.Namespace, make) -> int:
         life = Lifecycle(args.parent_pid)
         life.install()
         with _bus(args) as bus:
-            await make(loaded, bus, life).run()
+            proc = make(loaded, bus, life)
+            freeze_heap()
+            await proc.run()
 
     asyncio.run(main())
     return 0

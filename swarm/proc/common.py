@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ctypes
+import gc
 import os
 import re
 import signal
@@ -180,6 +181,30 @@ class Samples:
 
 
 # ---- lifecycle -------------------------------------------------------------------------------------------
+GC_GEN0_THRESHOLD = 20_000
+"""Allocations between two collections of the youngest generation in a running process (CPython: 700)."""
+
+
+def freeze_heap() -> None:
+    """Collect, then move every object alive now out of the cyclic garbage collector's reach
+    (:func:`gc.freeze`), once a process is set up and before its loop starts.
+
+    An agent process holds a large heap it never frees (numpy, numba and llvmlite, the scenario);
+    without this, each full (generation 2) collection walks all of it. Measured in a 200-agent host
+    before this: full collections paused the loop for 60-150 ms (the launcher's: up to 200 ms), which
+    is a missed tick and a late neighbour state.
+
+    Then a youngest-generation threshold of :data:`GC_GEN0_THRESHOLD` allocations instead of 700: a
+    tick's garbage is freed by reference counting, but with 700 the objects a tick keeps for the
+    next (messages, table entries, inputs) were promoted to the older generations and triggered
+    full collections of 20-35 ms every few seconds in the same host.
+    """
+    gc.collect()
+    gc.freeze()
+    _, g1, g2 = gc.get_threshold()
+    gc.set_threshold(GC_GEN0_THRESHOLD, g1, g2)
+
+
 def die_with_parent() -> None:
     """``preexec_fn`` of every child: SIGTERM when the launcher dies (Linux PR_SET_PDEATHSIG)."""
     if sys.platform.startswith("linux"):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from swarm.errors import MessageError, SwarmError
-from swarm.proc.common import Lifecycle, Loaded, die_with_parent, swarm_name
+from swarm.proc.common import Lifecycle, Loaded, die_with_parent, freeze_heap, swarm_name
 from swarm.run import analyse, write_run_dir
 from swarm.sim.simulator import SimRecord
 from swarm.transport.codec import Validator
@@ -375,6 +375,7 @@ class Launcher:
                 for k in range(1, N + 1):
                     self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s)], endpoint)
             (self.out / "pids.json").write_text(json.dumps({"launcher": os.getpid(), **{n: p.pid for n, p in self.children.items()}}, indent=2))
+            freeze_heap()  # the recorder's loop is not paused by collections walking the whole heap
             t_start = time.perf_counter()
             interrupted = await self._watch(rec)
             wall = time.perf_counter() - t_start
