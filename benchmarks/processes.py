@@ -271,7 +271,8 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
         load1 = load_avg()
         procs = {k: (cpu1[k] - cpu0[k]) / (w1 - w0) for k in pids}
         agent_procs = [v for k, v in procs.items() if k.startswith("agent") or k.startswith("host")]
-        d = {w: {c: a1[w].get(c, 0) - a0[w].get(c, 0) for c in ("ticks", "missed_ticks", "tick_cpu_us", "holding_ticks")}
+        d = {w: {c: a1[w].get(c, 0) - a0[w].get(c, 0) for c in ("ticks", "missed_ticks", "tick_cpu_us", "holding_ticks", "uses",
+                                                                 "uses_older_than_period")}
              for w in a1 if w in a0}
         ticks = sum(x["ticks"] for x in d.values())
         ages = [a1[w].get("age_p99_recent_us", 0) / 1e3 for w in a1]
@@ -280,6 +281,8 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
             "n": n, "hosts": hosts, "seconds": w1 - w0, "startup_s": startup, "load_before": load0, "load_after": load1,
             "ticks_per_agent_per_s": ticks / len(d) / (w1 - w0) if d else 0.0,
             "missed_ticks_total": sum(x["missed_ticks"] for x in d.values()),
+            # every use in the window, all agents pooled: below 1% means the pooled p99 age is below one period (50 ms)
+            "uses_older_than_period_percent": 100 * sum(x["uses_older_than_period"] for x in d.values()) / max(1, sum(x["uses"] for x in d.values())),
             "holding_ticks_total": sum(x["holding_ticks"] for x in d.values()),
             "tick_cpu_us_per_agent_tick": sum(x["tick_cpu_us"] for x in d.values()) / ticks if ticks else None,
             "process_cpu_us_per_agent_tick": 1e6 * agent_cpu_total * (w1 - w0) / ticks if ticks else None,

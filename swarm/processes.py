@@ -99,7 +99,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     args.rate_hz = tick_rate(args, _scenario_of(args))
     opts = AgentOptions(k=args.id, clock=args.clock, rate_hz=args.rate_hz, deadline_s=args.deadline, stale_s=args.stale,
-                        epoch=args.epoch, name=args.name, engine=args.engine)
+                        epoch=args.epoch, name=args.name, engine=args.engine, tick_phases=args.tick_phases)
     return _serve(args, lambda loaded, bus, life: AgentProcess(loaded, opts, bus, life))
 
 
@@ -142,7 +142,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     args.rate_hz = tick_rate(args, loaded.scenario)
     out = Path(args.out) if args.out else Path("runs") / f"{loaded.scenario.scenario}-{args.clock}"
     launcher = Launcher(loaded, args.config, args.set, out, clock=args.clock, duration=args.duration,
-                        progress=not args.json, rate_hz=args.rate_hz, deadline_s=args.deadline, hosts=args.hosts)
+                        progress=not args.json, rate_hz=args.rate_hz, deadline_s=args.deadline, hosts=args.hosts,
+                        tick_phases=args.tick_phases)
     summary = asyncio.run(launcher.run())
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
@@ -216,6 +217,8 @@ def add_subcommands(sub) -> None:
     run.add_argument("--deadline", type=positive_number("--deadline"), default=2.0, help="lockstep: per-step wait deadline, s")
     run.add_argument("--hosts", type=int, default=0, metavar="K",
                      help="spread the agents over K `swarm agents` host processes (default 0: one process per agent)")
+    run.add_argument("--tick-phases", choices=["spread", "none"], default="spread",
+                     help="real time, one process per agent: neighbours tick apart in the period (docs/runtime.md)")
     run.add_argument("--json", action="store_true")
     run.set_defaults(func=cmd_run)
 
@@ -227,6 +230,8 @@ def add_subcommands(sub) -> None:
     ag.add_argument("--stale", type=positive_number("--stale"), default=0.5, help="neighbour data older than this is not used, s")
     ag.add_argument("--engine", choices=["auto", "numpy", "compiled"], default="auto",
                     help="the tick's laws: compiled kernel (tracking), numpy, or auto (compiled where it applies)")
+    ag.add_argument("--tick-phases", choices=["spread", "none"], default="spread",
+                    help="real time: tick at this agent's phase of the period, apart from its neighbours' (docs/runtime.md)")
     ag.set_defaults(func=cmd_agent)
 
     ags = sub.add_parser("agents", help="many agents in one process on one shared Zenoh session")

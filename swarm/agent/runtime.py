@@ -25,10 +25,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from swarm.agent.phases import PHASE_MODES, tick_phase
 from swarm.agent.table import NeighbourTable
 from swarm.core import laws, order
 from swarm.core.state import OwnData, euler_advance
-from swarm.errors import MessageError
+from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_reference, state_message, swarm_name
 from swarm.sim.graphs import RangeGraph
 from swarm.sim.simulator import choose_engine, compiled_laws_unsupported, state_to_local
@@ -61,6 +62,9 @@ class AgentOptions:
     engine: str = "auto"
     """Laws of a tick: ``compiled`` (:func:`swarm.sim.kernel.agent_tick`, tracking only), ``numpy``, or
     ``auto`` (compiled where it applies and numba imports, else numpy)."""
+    tick_phases: str = "spread"
+    """Real time: ``spread`` ticks at this agent's phase of :mod:`swarm.agent.phases` (neighbours apart
+    in the period, on the wall clock); ``none`` wherever the process started."""
 
 
 class TickInputs(NamedTuple):
@@ -130,11 +134,9 @@ class AgentProcess:
     """Agent ``k`` of a scenario; :meth:`run` until the lifecycle's stop event."""
 
     def __init__(self, loaded: Loaded, opts: AgentOptions, bus: Bus, life: Lifecycle) -> None:
-        st = loaded.setup
+        st = self.setup = loaded.setup
         n_agents = st.d_star.shape[0]
         if not 1 <= opts.k <= n_agents:
-            from swarm.errors import ConfigError
-
             raise ConfigError(f"agent id {opts.k} is not in 1..{n_agents} of this scenario", "--id")
         self.k = k = opts.k
         self.opts = opts
@@ -162,6 +164,9 @@ class AgentProcess:
             self.table = NeighbourTable(k, stale_s=opts.stale_s)
             self.possible_neighbours = {j for graph in g.graphs for j in graph[k - 1] if j >= 1 and j != k}
         self.validator = Validator(self.keys, silence_s=2.0)
+        if opts.tick_phases not in PHASE_MODES:
+            raise ConfigError(f"tick_phases {opts.tick_phases!r} must be one of {', '.join(PHASE_MODES)}", "tick_phases")
+        self.tick_phase: float | None = None  # set by realtime() (a host ticks its agents in its own loop)
         own0 = OwnData(self.d_star, self.phi, np.zeros(1))
         z = np.zeros(1)
         self.row = laws.pack_rows(self.p, own0, self.state, np.zeros(1, complex), z, z, np.zeros((1, 2), complex))[0]
@@ -176,7 +181,8 @@ class AgentProcess:
         self.ref_at = 0.0
         self.arrived = asyncio.Event()
         self.counters: dict[str, int] = {"ticks": 0, "missed_ticks": 0, "holding_ticks": 0, "clamped_ticks": 0,
-                                         "nonfinite_guard": 0}
+                                         "nonfinite_guard": 0, "uses": 0, "uses_older_than_period": 0}
+        self.period = 1.0 / opts.rate_hz  # uses of neighbour data older than this are counted (a missed update)
         self.ages = Samples()
         self.dts = Samples()
         self.lateness = Samples()
@@ -317,7 +323,10 @@ class AgentProcess:
             e = self.table.use(rel.id, step, self.dt, now)
             if e is not None:
                 used.append((rel, e))
-                self.ages.add(now - e.received_s)
+                age = now - e.received_s
+                self.ages.add(age)
+                self.counters["uses"] += 1
+                self.counters["uses_older_than_period"] += age > self.period
         M = 1 + len(used)
         rows = np.zeros((1, M, laws.WIDTH))
         O_rel = np.zeros((1, M))
@@ -458,7 +467,9 @@ class AgentProcess:
 
     async def realtime(self) -> None:
         period = 1.0 / self.opts.rate_hz
-        pacer = Pacer(period, self.life.stop)
+        if self.opts.tick_phases == "spread":
+            self.tick_phase = tick_phase(self.setup, self.k)
+        pacer = Pacer(period, self.life.stop, phase=self.tick_phase)
         last_tick = None
         count = 0
         while not self.life.stop.is_set():

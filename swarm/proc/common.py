@@ -247,12 +247,25 @@ class Pacer:
 
     When a wait finds the loop more than one period behind, the missed periods are counted and the
     schedule re-anchors at now, so a stalled loop does not fire a burst of catch-up ticks.
+
+    ``phase`` (a fraction of the period, :mod:`swarm.agent.phases`): deadlines fall where the wall
+    clock ``time.time()`` is ``phase`` of a period past a multiple of the period, so processes
+    sharing a clock tick in a chosen order; re-anchoring keeps the phase. None: wherever the loop
+    started.
     """
 
-    def __init__(self, period_s: float, stop: asyncio.Event) -> None:
+    def __init__(self, period_s: float, stop: asyncio.Event, phase: float | None = None) -> None:
         self.period = period_s
         self.stop = stop
-        self.deadline = time.monotonic()
+        self.phase = phase
+        self.deadline = self._anchor() - (period_s if phase is not None else 0.0)
+
+    def _anchor(self) -> float:
+        """Now on the monotonic clock, moved forward to the next instant of the phase if there is one."""
+        now = time.monotonic()
+        if self.phase is None:
+            return now
+        return now + (self.phase * self.period - time.time()) % self.period
 
     async def wait(self) -> int | None:
         """Sleep until the next deadline; return the periods missed (normally 0), or None once ``stop`` is set."""
@@ -261,8 +274,8 @@ class Pacer:
         missed = 0
         if delay < -self.period:
             missed = int(-delay / self.period)
-            self.deadline = time.monotonic()
-            delay = 0.0
+            self.deadline = self._anchor()
+            delay = self.deadline - time.monotonic()
         try:
             await asyncio.wait_for(self.stop.wait(), max(0.0, delay))
             return None

@@ -272,6 +272,8 @@ class Recorder:
                 "tick_late_p99_ms": c.get("late_p99_us", 0) / 1000.0 if "late_p99_us" in c else None,
                 "inbox_dropped": c.get("inbox_dropped"),
                 "inbox_overflows": c.get("inbox_overflows"),
+                "uses": c.get("uses"),
+                "uses_older_than_period": c.get("uses_older_than_period"),
                 "received": c.get("received"),
                 "rejects": rejects,
                 "rates_hz": {kind: self.counts[(kind, k)] / wall_s for kind in ("state", "cmd", "sensing", "pose") if wall_s > 0},
@@ -293,6 +295,8 @@ class Recorder:
                 "recorder_dropped": dropped,
                 "agent_inbox_dropped": sum(int(a["inbox_dropped"] or 0) for a in per_agent.values()),
                 "missed_ticks": sum(int(a["missed_ticks"] or 0) for a in per_agent.values()),
+                "uses_older_than_period_fraction": _fraction(sum(int(a["uses_older_than_period"] or 0) for a in per_agent.values()),
+                                                             sum(int(a["uses"] or 0) for a in per_agent.values())),
                 "age_at_use_p50_ms_median_over_agents": float(np.median(p50)) if p50 else None,
                 "age_at_use_p99_ms_max_over_agents": max(p99) if p99 else None,
             },
@@ -301,9 +305,14 @@ class Recorder:
         }
 
 
+def _fraction(part: int, whole: int) -> float | None:
+    return part / whole if whole else None
+
+
 class Launcher:
     def __init__(self, loaded: Loaded, config_path: str, overrides: list[str], out: Path, *, clock: str, duration: float | None,
-                 progress: bool = True, rate_hz: float = 20.0, deadline_s: float = 2.0, hosts: int = 0) -> None:
+                 progress: bool = True, rate_hz: float = 20.0, deadline_s: float = 2.0, hosts: int = 0,
+                 tick_phases: str = "spread") -> None:
         self.loaded = loaded
         self.config_path = str(Path(config_path).resolve())
         self.overrides = overrides
@@ -314,6 +323,7 @@ class Launcher:
         self.rate_hz = rate_hz
         self.deadline_s = deadline_s
         self.hosts = hosts  # 0: one process per agent; K > 0: the agents spread over K `swarm agents` hosts
+        self.tick_phases = tick_phases
         self.name = swarm_name(loaded.scenario)
         self.keys = SwarmKeys(self.name)
         self.children: dict[str, subprocess.Popen] = {}
@@ -373,7 +383,8 @@ class Launcher:
                                              "--deadline", str(self.deadline_s)], endpoint)
             else:
                 for k in range(1, N + 1):
-                    self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s)], endpoint)
+                    self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s),
+                                              "--tick-phases", self.tick_phases], endpoint)
             (self.out / "pids.json").write_text(json.dumps({"launcher": os.getpid(), **{n: p.pid for n, p in self.children.items()}}, indent=2))
             freeze_heap()  # the recorder's loop is not paused by collections walking the whole heap
             t_start = time.perf_counter()
