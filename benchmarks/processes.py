@@ -23,6 +23,8 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
   and decoded per process and per agent per second, CPU, p99 latency. Bare messaging, static positions.
 - ``lockstep``: ``swarm run configs/sim1_natural_tracking.toml --clock lockstep --duration 30``
   (one process per agent, and ``--hosts 1``): simulated s per wall s.
+- ``phases`` (not in the default set): the ``swarm`` part at the largest ``--n`` with
+  ``--tick-phases spread`` and ``none``, alternating, twice each.
 """
 
 from __future__ import annotations
@@ -246,9 +248,11 @@ async def wait_for(cond, timeout: float, what: str) -> None:
         await asyncio.sleep(0.2)
 
 
-async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: int = 0, warm: float = 3.0) -> dict:
+async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: int = 0, warm: float = 3.0,
+                         tick_phases: str = "spread") -> dict:
     out = Path(tempfile.mkdtemp(prefix=f"bench-{name}-"))
-    cmd = [PY, "-m", "swarm", "run", str(cfg), "--clock", "realtime", "--duration", str(seconds + 600), "--out", str(out), "--json"]
+    cmd = [PY, "-m", "swarm", "run", str(cfg), "--clock", "realtime", "--duration", str(seconds + 600), "--out", str(out), "--json",
+           "--tick-phases", tick_phases]
     if hosts:
         cmd += ["--hosts", str(hosts)]
     log = open(out.parent / f"{out.name}.log", "wb")  # noqa: SIM115
@@ -278,7 +282,7 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
         ages = [a1[w].get("age_p99_recent_us", 0) / 1e3 for w in a1]
         agent_cpu_total = sum(agent_procs)
         res = {
-            "n": n, "hosts": hosts, "seconds": w1 - w0, "startup_s": startup, "load_before": load0, "load_after": load1,
+            "n": n, "hosts": hosts, "tick_phases": tick_phases, "seconds": w1 - w0, "startup_s": startup, "load_before": load0, "load_after": load1,
             "ticks_per_agent_per_s": ticks / len(d) / (w1 - w0) if d else 0.0,
             "missed_ticks_total": sum(x["missed_ticks"] for x in d.values()),
             # every use in the window, all agents pooled: below 1% means the pooled p99 age is below one period (50 ms)
@@ -575,6 +579,14 @@ def main() -> None:
             print("bare", json.dumps(r), flush=True)
             results.setdefault("bare", {})[str(n)] = r
             save()
+    if "phases" in only:  # A/B of tick phases, alternating, at the largest N
+        n = ns[-1]
+        for rep in range(2):
+            for mode in ("spread", "none"):
+                r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, tick_phases=mode))
+                print("phases", mode, json.dumps(r), flush=True)
+                results.setdefault("phases", {})[f"{n}_{mode}_{rep}"] = r
+                save()
     if "host" in only:
         n = 20 if a.quick else a.host_n
         r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=1))

@@ -56,7 +56,7 @@ def initial_neighbours(setup) -> list[set[int]]:
     return out
 
 
-SEPARATIONS = (0.25, 0.2, 1 / 6, 0.125, 0.1)
+SEPARATIONS = (0.25, 0.225, 0.2, 0.175, 0.15, 0.125, 0.1)
 """Separations tried, largest first (a fraction of the period)."""
 
 ORDERS = 32
