@@ -13,7 +13,9 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
 - ``bare``: the same topology with no control: N processes publishing an AgentState (same size,
   msgspec msgpack) and a Command at 20 Hz, each subscribed, like a real-time range-graph agent, to
   ``agent/<j>/state`` of every agent within sensing range (14.8 m) and to its sensing, inboxes
-  drained at each 20 Hz tick, decoding everything; one bare world publishing N Sensing (6
+  drained at each 20 Hz tick, decoding everything, each ticking at the wall-clock phase the agent
+  would (``swarm.agent.phases``: spread ticks deliver one sample per wake-up, which costs more CPU
+  than the bursts of processes ticking together); one bare world publishing N Sensing (6
   neighbours each) at 20 Hz. Per process CPU per tick, p99 latency.
 - ``host``: 200 agents in ONE ``swarm agents`` process (``swarm run --hosts 1``), same measures,
   and the bare equivalent (one process, one session, one wildcard subscriber, 200 publishers).
@@ -47,6 +49,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from swarm.agent.phases import spread_phases  # noqa: E402
 from swarm.transport import codec  # noqa: E402
 from swarm.transport.keys import Kind, SwarmKeys, cell_of, cells_within  # noqa: E402
 from swarm.transport.messages import AgentState, Command, Relative, Sensing, Status  # noqa: E402
@@ -385,6 +388,8 @@ async def bare_child(a: argparse.Namespace) -> None:
         t_on = time.monotonic() + a.warm
         t_end = t_on + a.seconds
         next_t = time.monotonic()
+        if a.phase is not None:  # tick at the same wall-clock phase as the real agent would (swarm.agent.phases)
+            next_t += (a.phase * period - time.time()) % period
         seq = 0
         cpu0 = None
         while True:
@@ -433,8 +438,15 @@ def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = T
         procs = []
         if world:
             procs.append(("world", subprocess.Popen([*base, "--world", "--settle", str(settle)], stdout=subprocess.PIPE, cwd=ROOT)))
+        phase = {}
+        if sensed and all(len(g) == 1 for g in groups):  # one agent per process: the agents' tick phases
+            pos = circle_positions(n, spacing)
+            phase = dict(enumerate(spread_phases([{j for j in range(1, n + 1) if j != k and math.dist(pos[k - 1], pos[j - 1]) < range_m}
+                                                  for k in range(1, n + 1)]), start=1))
         for g in groups:
             extra = (["--cells"] if cells else []) + (["--filter"] if filt else []) + (["--sensed"] if sensed else [])
+            if g[0] in phase:
+                extra += ["--phase", repr(phase[g[0]])]
             procs.append(("agents", subprocess.Popen([*base, "--ids", ",".join(map(str, g)), "--settle", str(settle), *extra],
                                                      stdout=subprocess.PIPE, cwd=ROOT)))
         time.sleep(settle + warm)
@@ -540,6 +552,7 @@ def main() -> None:
     ap.add_argument("--endpoint", help=argparse.SUPPRESS)
     ap.add_argument("--name", help=argparse.SUPPRESS)
     ap.add_argument("--ids", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--phase", type=float, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--warm", type=float, default=3.0, help=argparse.SUPPRESS)
     ap.add_argument("--settle", type=float, default=2.0, help=argparse.SUPPRESS)
     ap.add_argument("--spacing", type=float, default=4.0, help=argparse.SUPPRESS)
