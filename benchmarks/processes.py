@@ -78,12 +78,14 @@ def _probe_work() -> int:
     return s
 
 
-_PROBE_MEM = np.arange(1 << 21, dtype=np.int64)  # 16 MB, beyond the caches
-_PROBE_IDX = np.random.default_rng(0).integers(0, 1 << 21, 200_000)
+_PROBE_MEM: list[np.ndarray] = []  # made on first use, in the probe process only
 
 
 def _probe_memory() -> int:
-    return int(_PROBE_MEM[_PROBE_IDX].sum())  # 200 000 scattered reads: cache and memory bandwidth
+    if not _PROBE_MEM:
+        _PROBE_MEM[:] = [np.arange(1 << 21, dtype=np.int64), np.random.default_rng(0).integers(0, 1 << 21, 200_000)]  # 16 MB
+    mem, idx = _PROBE_MEM
+    return int(mem[idx].sum())  # 200 000 scattered reads: cache and memory bandwidth
 
 
 def probe_child(seconds: float) -> None:

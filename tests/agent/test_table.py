@@ -36,6 +36,23 @@ def test_row_round_trip_is_exact_to_rounding():
     assert np.allclose(back, row, atol=1e-14, rtol=0)
 
 
+def test_the_wire_matrices_are_the_pairs_of_core_geometry():
+    """AgentState carries row-major 2x2 matrices; the row carries geometry.mat's pairs [alpha, beta]."""
+    from swarm.core import geometry
+
+    rng = np.random.default_rng(1)
+    row = rng.normal(size=laws.WIDTH)
+    row[0] = abs(row[0])
+    m = state_message(2, 0, 0.0, 0, "tracking", row, 0.0, (), False)
+    pairs = row[laws.MAT_BLOCK].view(complex).reshape(len(laws.MATRICES), 2)
+    for name, P in zip(laws.MATRICES, pairs, strict=True):
+        assert np.allclose(np.reshape(getattr(m, name), (2, 2)), geometry.real_mat(P), atol=1e-15, rtol=0), name
+        assert np.allclose(geometry.mat(np.reshape(getattr(m, name), (2, 2))), P, atol=1e-15, rtol=0), name
+    assert np.array_equal(row_from_state(m)[laws.MAT_BLOCK].view(complex).reshape(-1, 2), geometry.mat(
+        np.array([np.reshape(getattr(m, name), (2, 2)) for name in laws.MATRICES])))
+    assert (m.c_hat, m.z_hat, m.z_hat_dot, m.e_hat) == tuple(tuple(row[laws.VEC_BLOCK][2 * i:2 * i + 2]) for i in range(4))
+
+
 def test_range_filter_has_hysteresis():
     t = NeighbourTable(1, r_in_m=5.0, r_out_m=8.0, max_neighbours=2)
     assert [r.id for r in t.select((rel(2, 6.0),), 0)] == []  # beyond r_in: does not join
