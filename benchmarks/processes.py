@@ -27,6 +27,8 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
   (one process per agent, and ``--hosts 1``): simulated s per wall s.
 - ``phases`` (not in the default set): the ``swarm`` part at the largest ``--n`` with
   ``--tick-phases spread`` and ``none``, alternating, twice each.
+- ``pairs`` (not in the default set): for each N, three alternating (swarm, bare) pairs; the ratio
+  of their CPU per agent tick per pair and its median.
 """
 
 from __future__ import annotations
@@ -593,6 +595,19 @@ def main() -> None:
             r = bare_run(n, [[k] for k in range(1, n + 1)], seconds, sensed=True)
             print("bare", json.dumps(r), flush=True)
             results.setdefault("bare", {})[str(n)] = r
+            save()
+    if "pairs" in only:  # the own-tick/bare ratio from alternating pairs (run-to-run variation is larger than the target's margin)
+        for n in ns:
+            ratios = []
+            for rep in range(3):
+                s = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds))
+                b = bare_run(n, [[k] for k in range(1, n + 1)], seconds, sensed=True)
+                ratios.append(s["process_cpu_us_per_agent_tick"] / b["process_cpu_us_per_agent_tick"])
+                results.setdefault("pairs", {})[f"{n}_{rep}"] = {"swarm": s, "bare": b, "ratio": ratios[-1]}
+                print("pair", n, rep, f"swarm {s['process_cpu_us_per_agent_tick']:.0f} us, bare {b['process_cpu_us_per_agent_tick']:.0f} us, "
+                      f"ratio {ratios[-1]:.2f}", flush=True)
+                save()
+            results["pairs"][f"{n}_median_ratio"] = float(np.median(ratios))
             save()
     if "phases" in only:  # A/B of tick phases, alternating, at the largest N
         n = ns[-1]
