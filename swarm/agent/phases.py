@@ -25,6 +25,8 @@ for every process on a machine, and for companion computers as good as their clo
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 from swarm.sim.graphs import RangeGraph
@@ -78,6 +80,10 @@ def _greedy(neighbours: list[set[int]], order: list[int], slots: int, separation
     return [phase[k] for k in range(1, len(neighbours) + 1)]
 
 
+def _most_on_one_phase(phase: list[float]) -> int:
+    return max(Counter(phase).values())
+
+
 def spread_phases(neighbours: list[set[int]], *, slots: int | None = None) -> list[float]:
     """Phase in [0, 1) of each agent (index k-1 for agent k); see the module docstring.
 
@@ -94,8 +100,8 @@ def spread_phases(neighbours: list[set[int]], *, slots: int | None = None) -> li
     for separation in SEPARATIONS:
         found = [p for order in orders if (p := _greedy(neighbours, [int(k) for k in order], slots, separation)) is not None]
         if found:
-            best = min(found, key=lambda p: max(np.unique(p, return_counts=True)[1]))
-            if max(np.unique(best, return_counts=True)[1]) <= crowd:
+            best = min(found, key=_most_on_one_phase)
+            if _most_on_one_phase(best) <= crowd:
                 return best
             first = first or best
     return first or [0.0] * n

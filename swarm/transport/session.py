@@ -167,6 +167,10 @@ def open_session(config: zenoh.Config) -> Iterator[zenoh.Session]:
 
 
 # ---- Zenoh threads → asyncio -----------------------------------------------------------------------------
+def _report_handler_error(loop: asyncio.AbstractEventLoop, name: str, exc: Exception) -> None:
+    loop.call_exception_handler({"message": f"handler of subscription {name!r} raised", "exception": exc})
+
+
 class _Inbox:
     """Items from Zenoh's threads, drained in batches on one event loop (see the module docstring)."""
 
@@ -264,7 +268,9 @@ class _Inbox:
                 self._handler(*item)
             except Exception as exc:  # a handler bug must not stall the inbox; report it to the loop
                 self.handler_errors += 1
-                self._loop.call_exception_handler({"message": f"handler of subscription {self.name!r} raised", "exception": exc})
+                _report_handler_error(self._loop, self.name, exc)
+
+    overflows = 0  # an inbox counts each dropped item in ``dropped`` instead
 
     @property
     def pending(self) -> int:
@@ -310,7 +316,7 @@ class _Ring:
                 handler(str(sample.key_expr), sample.payload.to_bytes(), now)
             except Exception as exc:  # as _Inbox._deliver: a handler bug must not stall the drain
                 self.handler_errors += 1
-                self._loop.call_exception_handler({"message": f"handler of subscription {self.name!r} raised", "exception": exc})
+                _report_handler_error(self._loop, self.name, exc)
         self.arrived += n
         if n >= self.capacity:
             self.overflows += 1
@@ -339,7 +345,7 @@ class Subscription:
     dropped = property(lambda self: self._inbox.dropped)
     handler_errors = property(lambda self: self._inbox.handler_errors)
     pending = property(lambda self: self._inbox.pending)
-    overflows = property(lambda self: getattr(self._inbox, "overflows", 0))
+    overflows = property(lambda self: self._inbox.overflows)
 
     def drain(self) -> int:
         """Deliver the waiting items now (a ``wake=False`` subscription's only way to deliver); the count."""
@@ -505,8 +511,7 @@ class Bus:
 
     def _poll(self, key_expr: str, handler: Callable[..., object], capacity: int,
               loop: asyncio.AbstractEventLoop | None) -> Subscription:
-        inbox = self._inbox(key_expr, handler, capacity, loop)  # validates the arguments and the bus
-        ring = _Ring(key_expr, inbox._loop, handler, capacity)
+        ring = _Ring(key_expr, self._loop_for(key_expr, capacity, loop), handler, capacity)
         try:
             ring._subscriber = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
         except zenoh.ZError as exc:
@@ -557,12 +562,15 @@ class Bus:
         loop: asyncio.AbstractEventLoop | None,
         wake: bool = True,
     ) -> _Inbox:
+        return _Inbox(key_expr, self._loop_for(key_expr, capacity, loop), handler, capacity, self._batch_max, wake)
+
+    def _loop_for(self, key_expr: str, capacity: int | None, loop: asyncio.AbstractEventLoop | None) -> asyncio.AbstractEventLoop:
+        """The loop a new subscription delivers on, once the bus and ``capacity`` are checked."""
         if self._closed:
             raise TransportError("the bus is closed", f"subscribe({key_expr!r})")
         if capacity is not None and capacity < 1:
             raise ConfigError(f"inbox capacity {capacity!r} must be >= 1 or None", field="capacity")
-        loop = loop or self._loop or asyncio.get_running_loop()
-        return _Inbox(key_expr, loop, handler, capacity, self._batch_max, wake)
+        return loop or self._loop or asyncio.get_running_loop()
 
     def _declare(
         self,
