@@ -12,7 +12,8 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
   p99 age of the neighbour data at use (Status counters, ``age_p99_recent_us``: last 1000 uses).
 - ``bare``: the same topology with no control: N processes publishing an AgentState (same size,
   msgspec msgpack) and a Command at 20 Hz, each subscribed, like a real-time range-graph agent, to
-  ``agent/<j>/state`` of every agent within sensing range (14.8 m) and to its sensing, inboxes
+  ``agent/<j>/state`` of every agent within its subscribe range at the start (13.8 m, r_in plus half
+  the hysteresis band: ``swarm.agent.runtime.SUBSCRIBE_MARGIN``) and to its sensing, inboxes
   drained at each 20 Hz tick, decoding everything, each ticking at the wall-clock phase the agent
   would (``swarm.agent.phases``: spread ticks deliver one sample per wake-up, which costs more CPU
   than the bursts of processes ticking together); one bare world publishing N Sensing (6
@@ -52,6 +53,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from swarm.agent.phases import spread_phases  # noqa: E402
+from swarm.agent.runtime import SUBSCRIBE_MARGIN  # noqa: E402
 from swarm.transport import codec  # noqa: E402
 from swarm.transport.keys import Kind, SwarmKeys, cell_of, cells_within  # noqa: E402
 from swarm.transport.messages import AgentState, Command, Relative, Sensing, Status  # noqa: E402
@@ -59,6 +61,10 @@ from swarm.transport.session import Bus, client_config, router_config, tcp_endpo
 
 PY = sys.executable
 RATE = 20.0
+SPACING = 4.0
+R_IN, R_OUT = 3.2 * SPACING, 3.7 * SPACING  # the synthetic configs' range graph
+R_SUBSCRIBE = R_IN + SUBSCRIBE_MARGIN * (R_OUT - R_IN)
+"""Where a real-time agent of those configs subscribes to a sensed agent's state (swarm.agent.runtime._follow)."""
 CLK = os.sysconf("SC_CLK_TCK")
 
 
@@ -165,7 +171,7 @@ def circle_positions(n: int, spacing: float) -> list[tuple[float, float]]:
 
 
 def circle_config(n: int, path: Path, duration: float) -> Path:
-    spacing = 4.0
+    spacing = SPACING
     pos = circle_positions(n, spacing)
     R = math.hypot(*pos[0])
     phis = [2 * math.pi * i / n for i in range(n)]
@@ -210,8 +216,8 @@ omega_max_rad_s = 2.0
 
 [graph]
 kind = "range"
-r_in_m = {3.2 * spacing}
-r_out_m = {3.7 * spacing}
+r_in_m = {R_IN}
+r_out_m = {R_OUT}
 max_neighbours = 6
 pinned = {pinned}
 
@@ -374,7 +380,7 @@ async def bare_child(a: argparse.Namespace) -> None:
                     bus.subscribe(keys.cell_states(c), on_state)
             elif a.sensed:  # what a real-time agent does: the keys of the agents in sensing range, drained at each tick
                 near = sorted({j for k in ids for j in range(1, a.n + 1) if j not in ids
-                               and math.dist(pos[k - 1], pos[j - 1]) < a.range_m})
+                               and math.dist(pos[k - 1], pos[j - 1]) < a.subscribe_m})
                 drained.extend(bus.subscribe(keys.state(j), on_state, wake=False) for j in near)
             else:
                 bus.subscribe(keys.all_states(), on_state)
@@ -430,13 +436,15 @@ async def bare_child(a: argparse.Namespace) -> None:
 
 
 def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = True, cells: bool = False, filt: bool = False,
-             spacing: float = 4.0, range_m: float = 14.8, cell_m: float = 15.0, warm: float = 3.0, sensed: bool = False) -> dict:
+             spacing: float = SPACING, range_m: float = R_OUT, cell_m: float = 15.0, warm: float = 3.0, sensed: bool = False,
+             subscribe_m: float = R_SUBSCRIBE) -> dict:
     """Router in this process; one bare child per group of agent ids (+ one bare world)."""
     port = free_port()
     endpoint = tcp_endpoint("127.0.0.1", port)
     name = f"bare{n}"
     base = [PY, __file__, "--child", "--endpoint", endpoint, "--name", name, "--n", str(n), "--seconds", str(seconds),
-            "--warm", str(warm), "--spacing", str(spacing), "--range-m", str(range_m), "--cell-m", str(cell_m)]
+            "--warm", str(warm), "--spacing", str(spacing), "--range-m", str(range_m), "--cell-m", str(cell_m),
+            "--subscribe-m", str(subscribe_m)]
     with Bus(router_config(port)):
         settle = 2.0 + 0.15 * len(groups)
         procs = []
@@ -562,6 +570,7 @@ def main() -> None:
     ap.add_argument("--spacing", type=float, default=4.0, help=argparse.SUPPRESS)
     ap.add_argument("--range-m", type=float, default=14.8, help=argparse.SUPPRESS)
     ap.add_argument("--cell-m", type=float, default=15.0, help=argparse.SUPPRESS)
+    ap.add_argument("--subscribe-m", type=float, default=R_SUBSCRIBE, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.probe is not None:
         probe_child(a.probe)

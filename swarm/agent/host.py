@@ -22,7 +22,6 @@ chunks so deliveries are not held back. Lockstep: each agent runs its own
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import time
 from collections import deque
@@ -103,7 +102,7 @@ class AgentHost:
         # real time: inputs drained at each round; hosted agents' states delivered in-process; remote
         # senders followed one key each once a hosted agent senses them (range-filtered on the wire)
         self.realtime_inputs = opts.clock == "realtime"
-        self.remote_subs: dict[int, Subscription] = {}  # kept once made (see AgentProcess._follow)
+        self.remote_subs: dict[int, Subscription] = {}  # kept once made: a host's agents together sense most of their swarm
         self.round_s = Samples()
         self.subs = []
         self.status_seq = 0
@@ -257,7 +256,9 @@ class AgentHost:
         for i, (_, t, _, _) in enumerate(todo):
             m = t.rows.shape[1]
             rows[i, :m], O_rel[i, :m], r_rel[i, :m] = t.rows[0], t.O_rel[0], t.r_rel[0]
-            mask[i, :m], phase[i, :m], flow_in[i, :m], split[i, :m] = t.mask[0], t.phase[0], t.flow_in[0], t.split[0]
+            mask[i, :m], phase[i, :m], flow_in[i, :m] = t.mask[0], t.phase[0], t.flow_in[0]
+            if t.split is not None:
+                split[i, :m] = t.split[0]
         first = todo[0][0]
         state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
         own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))
@@ -316,8 +317,7 @@ class AgentHost:
                 a.status(percentiles=(i + n) % PERCENTILES_EVERY == 0)
             self.status()
             n += 1
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.life.stop.wait(), max(0.0, self.opts.status_period_s - (time.monotonic() - t0)))
+            await self.life.stop.sleep(self.opts.status_period_s - (time.monotonic() - t0))
         for a in self.agents.values():
             a.status("stopped")
 

@@ -14,7 +14,6 @@ and every computation run on the event loop. Protocol, deadlines and failure han
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 import os
 import sys
@@ -41,6 +40,15 @@ from swarm.transport.session import Bus, Subscription
 DT_MAX_FACTOR = 5.0
 """Real time: a tick integrates at most DT_MAX_FACTOR / rate_hz seconds (a stalled loop must not jump)."""
 
+
+SUBSCRIBE_MARGIN = 0.5
+"""Real time, range graph: subscribe to a sensed agent's state once its sensed range is below
+r_in + SUBSCRIBE_MARGIN·(r_out − r_in) (at least 5% past r_in), before the hysteresis filter can
+let it in at r_in, so its data is there when it joins (see :meth:`AgentProcess._follow`)."""
+
+UNSUBSCRIBE_AFTER_S = 2.0
+"""Real time, range graph: undeclare a state subscription after this long unwanted (beyond the
+subscribe range and not in the filter's range)."""
 
 RECENT_SAMPLES = 1000
 """Status ``age_p99_recent_us``: p99 over the most recent ages at use only (a window past start-up)."""
@@ -80,7 +88,8 @@ class TickInputs(NamedTuple):
     ids: np.ndarray
     flow_in: np.ndarray
     own: OwnData
-    split: np.ndarray
+    split: np.ndarray | None
+    """Fractions partitioning Φ_k over the slots (rotating with random flow splits), else None: all ones."""
 
 
 class TickResult(NamedTuple):
@@ -191,6 +200,10 @@ class AgentProcess:
         # real time: the reference once pinned, and for a range graph one subscription per sensed
         # neighbour (range-filtered on the wire); see _follow
         self.sensed_subs: dict[int, Subscription] = {}
+        self.wanted_at: dict[int, float] = {}  # sensed_subs' ids → when last wanted (monotonic s)
+        self.retired = {"received": 0, "inbox_dropped": 0, "inbox_overflows": 0, "state_subscribes": 0, "state_unsubscribes": 0}
+        band = self.table.r_out - self.table.r_in
+        self.subscribe_m = self.table.r_in + max(SUBSCRIBE_MARGIN * band, 0.05 * self.table.r_in) if math.isfinite(band) else math.inf
         self.ref_sub: Subscription | None = None
         self.follow_sensed = False
         self.on_published: Callable[[AgentState], None] | None = None  # a host's in-process delivery
@@ -206,6 +219,8 @@ class AgentProcess:
             self._law_vector = kernel.law_vector(self.p)
             self._saturate = bool(self.p.saturate)
             self._integrator = self.p.controller == "integrator"
+            self._d_star0, self._phi0 = float(self.d_star[0]), float(self.phi[0])
+            self._flat: tuple[object, np.ndarray] | None = None  # (state, its flat vector) of the last compiled tick
             warm_compiled_tick(self.p, self.dt, _flat_state(self.state))  # load (or compile) now, not in the first tick
 
     # ---- inputs (on the event loop, via the Bus inboxes) -----------------------------------------------------
@@ -233,21 +248,41 @@ class AgentProcess:
         self.arrived.set()
 
     def _follow(self, msg: Sensing) -> None:
-        """Real time: subscribe to the reference once this agent is pinned and, for a range graph, to
-        the state key of every agent this sensing lists (all within sensing range, a superset of the
-        hysteresis filter's r_in). Subscriptions are kept once made, so they are bounded by the agents
-        this one has ever sensed (one that left keeps delivering, and is decoded and left out by the
-        range filter): undeclaring and re-declaring them as agents crossed the sensing range starved
-        this agent of neighbour data for up to 0.5 s at a time in our runs (docs/performance.md)."""
+        """Real time: subscribe to the reference once this agent is pinned and, for a range graph,
+        range-filter on the wire: hold a subscription to ``agent/<j>/state`` exactly while ``j`` is
+        wanted, i.e. in the hysteresis filter's range or sensed closer than :attr:`subscribe_m`
+        (between r_in and r_out, so a joining neighbour's data has arrived by the time the filter
+        lets it in at r_in), and undeclare it once ``j`` has been unwanted for
+        :data:`UNSUBSCRIBE_AFTER_S`. An agent then receives about the states it uses, not those of
+        everyone it ever sensed (N = 10 benchmark circle: 9.5 states a tick received for 4.2 used,
+        when subscriptions were kept forever)."""
         if msg.reference is not None and self.ref_sub is None:
             self.ref_sub = self.bus.subscribe(self.keys.reference_state(), self.on_reference, poll=True)
             self.subs.append(self.ref_sub)
         if self.possible_neighbours is not None:
             return
+        now, wanted_at, near, table = self.sensing_at, self.wanted_at, self.subscribe_m, self.table
         for rel in msg.neighbours:
             j = rel.id
-            if j != self.k and j != 0 and j not in self.sensed_subs:
+            if j == self.k or j == 0 or not (rel.range_m < near or table.in_range(j)):
+                continue
+            wanted_at[j] = now
+            if j not in self.sensed_subs:
                 self.sensed_subs[j] = self.bus.subscribe(self.keys.state(j), self.on_state, wake=False)
+                self.retired["state_subscribes"] += 1
+        for j in [j for j, t in wanted_at.items() if now - t > UNSUBSCRIBE_AFTER_S]:
+            self._unsubscribe(j)
+
+    def _unsubscribe(self, j: int) -> None:
+        sub = self.sensed_subs.pop(j)
+        del self.wanted_at[j]
+        sub.drain()  # what already arrived is counted (and stored) like any other delivery
+        sub.undeclare()
+        r = self.retired
+        r["received"] += sub.delivered
+        r["inbox_dropped"] += sub.dropped
+        r["inbox_overflows"] += sub.overflows
+        r["state_unsubscribes"] += 1
 
     def on_reference(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         got = self._validated(key, payload)
@@ -299,7 +334,7 @@ class AgentProcess:
             self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
             return
         view = laws.unpack_neighbours(tin.rows, tin.O_rel, tin.r_rel, tin.mask, tin.phase, tin.flow_in)
-        u = laws.agent_update(self.p, tin.own, self.state, view, tin.split)
+        u = laws.agent_update(self.p, tin.own, self.state, view, np.ones(tin.mask.shape) if tin.split is None else tin.split)
         new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt), order.reset_draw(self.seed, np.array([self.k]), draw_step))
         self.complete(tin, u, new_state, step)
         self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
@@ -307,12 +342,16 @@ class AgentProcess:
     def _tick_compiled(self, tin: TickInputs, step: int, dt: float) -> None:
         """The laws, Euler step and published row of :meth:`tick` in :func:`swarm.sim.kernel.agent_tick`
         (tracking: :func:`laws.finish_step` is the identity)."""
+        flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
         new, row, v, om, holding, clamped, finite = self._kernel.agent_tick(
-            tin.rows[0], tin.O_rel[0], tin.r_rel[0], tin.mask[0], float(self.d_star[0]), float(self.phi[0]), float(tin.own.psi[0]),
-            _flat_state(self.state), float(dt), self._law_vector, self._saturate, self._integrator)
+            tin.rows[0], tin.O_rel[0], tin.r_rel[0], tin.mask[0], self._d_star0, self._phi0, float(tin.own.psi[0]),
+            flat, float(dt), self._law_vector, self._saturate, self._integrator)
         few = TickResult((v,), (om,), (holding,), (clamped,), np.zeros(tin.flow_in.shape))
-        finite = finite and bool(np.isfinite(self.state.varpi_hat).all())
-        self.complete(tin, few, _state_of_flat(new, self.state), step, finite, row)
+        finite = finite and math.isfinite(self.state.varpi_hat[0])
+        new_state = _state_of_flat(new, self.state)
+        self.complete(tin, few, new_state, step, finite, row)
+        if self.state is new_state:  # accepted: its fields are views of ``new``, the next tick's input as it is
+            self._flat = (new_state, new)
 
     def prepare(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int) -> TickInputs:
         """The law inputs of one tick (leading axis 1): neighbours selected and used, rows, masks."""
@@ -349,7 +388,7 @@ class AgentProcess:
         phase = mask.copy()
         phase[0, 0] = False
         own = OwnData(self.d_star, self.phi, np.array([s.psi]))
-        split = order.split_fractions(self.seed, np.array([self.k]), draw_step, ids) if self.flow_random else np.ones((1, M))
+        split = order.split_fractions(self.seed, np.array([self.k]), draw_step, ids) if self.flow_random else None
         return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, phase, ids, flow_in, own, split)
 
     def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, finite: bool | None = None,
@@ -508,10 +547,13 @@ class AgentProcess:
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
         subs = [*self.subs, *self.sensed_subs.values()]
-        c["inbox_dropped"] = sum(sub.dropped for sub in subs)
-        c["inbox_overflows"] = sum(sub.overflows for sub in subs)
-        c["received"] = sum(sub.delivered for sub in subs)
+        r = self.retired
+        c["inbox_dropped"] = r["inbox_dropped"] + sum(sub.dropped for sub in subs)
+        c["inbox_overflows"] = r["inbox_overflows"] + sum(sub.overflows for sub in subs)
+        c["received"] = r["received"] + sum(sub.delivered for sub in subs)
         c["state_subscriptions"] = len(self.sensed_subs)
+        c["state_subscribes"] = r["state_subscribes"]
+        c["state_unsubscribes"] = r["state_unsubscribes"]
         c["stale_uses"] = self.table.stale_uses
         if percentiles or not self._percentiles:
             p = self._percentiles = {}
@@ -534,8 +576,7 @@ class AgentProcess:
     async def status_loop(self) -> None:
         while not self.life.stop.is_set():
             self.status()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.life.stop.wait(), self.opts.status_period_s)
+            await self.life.stop.sleep(self.opts.status_period_s)
 
     async def run(self) -> None:
         keys, bus = self.keys, self.bus

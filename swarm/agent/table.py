@@ -19,13 +19,23 @@ KEEP_STEPS = 6
 """Lockstep: messages kept per neighbour (a neighbour may already have published later steps)."""
 
 
-@dataclass
 class Entry:
-    """One accepted AgentState: its packed row, the flows it hands out, arrival time (monotonic s)."""
+    """One accepted AgentState, its arrival time (monotonic s), and its packed row, converted on first
+    use (:func:`swarm.proc.common.row_from_state`; a real-time agent receives states it never uses:
+    superseded ones, and neighbours not, or not yet, in the range filter)."""
 
-    message: AgentState
-    row: np.ndarray
-    received_s: float
+    __slots__ = ("_row", "message", "received_s")
+
+    def __init__(self, message: AgentState, row: np.ndarray | None, received_s: float) -> None:
+        self.message = message
+        self._row = row
+        self.received_s = received_s
+
+    @property
+    def row(self) -> np.ndarray:
+        if self._row is None:
+            self._row = row_from_state(self.message)
+        return self._row
 
 
 @dataclass
@@ -72,7 +82,7 @@ class NeighbourTable:
         """Store an accepted AgentState of neighbour ``message.sender`` (``row``: its packed row, if
         already computed; read-only, it may be shared between tables)."""
         n = self._get(message.sender)
-        entry = Entry(message, row_from_state(message) if row is None else row, now_s)
+        entry = Entry(message, row, now_s)
         if message.step < 0:  # real time: only the latest is ever used, and validated seqs only move forward
             n.entries = [entry]
             return
@@ -86,6 +96,10 @@ class NeighbourTable:
         n.alive = alive
         if alive:
             n.entries.clear()  # a restarted process: its old data is another life's
+
+    def in_range(self, j: int) -> bool:
+        """Whether the range filter's hysteresis holds ``j`` in range (as of the last :meth:`select`)."""
+        return j in self._in_range
 
     def alive(self, j: int) -> bool:
         """Whether neighbour ``j`` is worth waiting for: not known to be gone."""

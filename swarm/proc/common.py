@@ -212,11 +212,50 @@ def die_with_parent() -> None:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
 
 
+def _wake(future: asyncio.Future) -> None:
+    if not future.done():
+        future.set_result(None)
+
+
+class StopEvent(asyncio.Event):
+    """An :class:`asyncio.Event` whose :meth:`sleep` ends early when it is set.
+
+    ``await asyncio.wait_for(event.wait(), t)``, the usual way to sleep until a stop, costs a task,
+    a timeout, a cancellation and about six event-loop callbacks each time; in a 20 Hz agent it was
+    a tenth of the main thread's CPU (py-spy, docs/performance.md). :meth:`sleep` costs one future
+    and one timer.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._sleepers: set[asyncio.Future] = set()
+
+    def set(self) -> None:
+        super().set()
+        for future in list(self._sleepers):
+            _wake(future)
+
+    async def sleep(self, seconds: float) -> bool:
+        """Sleep ``seconds`` (≤ 0: just yield), or less if the event is set meanwhile; True if it is set."""
+        if self.is_set():
+            return True
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
+        timer = loop.call_later(max(0.0, seconds), _wake, future)
+        self._sleepers.add(future)
+        try:
+            await future
+        finally:
+            timer.cancel()
+            self._sleepers.discard(future)
+        return self.is_set()
+
+
 class Lifecycle:
     """A stop event set by SIGTERM/SIGINT, or by the parent watchdog when ``parent_pid`` is gone."""
 
     def __init__(self, parent_pid: int | None = None) -> None:
-        self.stop = asyncio.Event()
+        self.stop = StopEvent()
         self.parent_pid = parent_pid
         self.reason = ""
 
@@ -238,8 +277,7 @@ class Lifecycle:
             if os.getppid() != self.parent_pid:
                 self.request("launcher gone")
                 return
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.stop.wait(), period_s)
+            await self.stop.sleep(period_s)
 
 
 class Pacer:
@@ -254,7 +292,7 @@ class Pacer:
     started.
     """
 
-    def __init__(self, period_s: float, stop: asyncio.Event, phase: float | None = None) -> None:
+    def __init__(self, period_s: float, stop: StopEvent, phase: float | None = None) -> None:
         self.period = period_s
         self.stop = stop
         self.phase = phase
@@ -276,9 +314,5 @@ class Pacer:
             missed = int(-delay / self.period)
             self.deadline = self._anchor()
             delay = self.deadline - time.monotonic()
-        try:
-            await asyncio.wait_for(self.stop.wait(), max(0.0, delay))
-            return None
-        except TimeoutError:
-            return missed
+        return None if await self.stop.sleep(delay) else missed
 

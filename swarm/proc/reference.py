@@ -12,7 +12,6 @@ t = wall-clock time since the run's epoch.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import math
 import time
@@ -112,14 +111,12 @@ class ReferenceProcess:
             self.publish(-1)
             next_t += period
             next_t = max(next_t, time.monotonic() - period)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.life.stop.wait(), max(0.0, next_t - time.monotonic()))
+            await self.life.stop.sleep(next_t - time.monotonic())
 
     async def status_loop(self) -> None:
         while not self.life.stop.is_set():
             self.status()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.life.stop.wait(), 1.0)
+            await self.life.stop.sleep(1.0)
 
     async def run(self) -> None:
         self.bus.subscribe(self.keys.sensing(0), self.on_tick)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import cmath
-import contextlib
 import os
 import sys
 import time
@@ -307,17 +306,13 @@ class WorldProcess:
             i += 1
             next_t += period
             next_t = max(next_t, time.monotonic() - period)
-            try:
-                await asyncio.wait_for(self.life.stop.wait(), max(0.0, next_t - time.monotonic()))
+            if await self.life.stop.sleep(next_t - time.monotonic()):
                 return
-            except TimeoutError:
-                pass
 
     async def status_loop(self) -> None:
         while not self.life.stop.is_set():
             self.status("done" if self.done else "running")
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.life.stop.wait(), 1.0)
+            await self.life.stop.sleep(1.0)
 
     async def run(self) -> None:
         # real time pulls its inputs at each physics step instead (a command's arrival only feeds

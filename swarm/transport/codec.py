@@ -53,6 +53,10 @@ REASONS = ("decode", "non_finite", "magnitude", "type", "sender", "stale", "seq"
 ENCODER = msgspec.msgpack.Encoder()
 """The shared encoder (reuse it: building one per message costs more than encoding)."""
 
+PARSED_KEYS_KEPT = 4096
+"""Valid keys a :class:`Validator` remembers parsed (only keys that parsed: a bad key is parsed, and
+rejected, every time)."""
+
 ARRAY_DECODER = msgspec.msgpack.Decoder(ArrayMessage)
 MAP_DECODER = msgspec.msgpack.Decoder(MapMessage)
 
@@ -286,17 +290,25 @@ class Validator:
         self.trackers = {
             kind: SequenceTracker(restart_below=restart_below, silence_s=silence_s, clock=clock) for kind in KIND_TO_TYPE
         }
+        self._parsed: dict[str, tuple[ParsedKey, type]] = {}  # keys seen before (a subscriber sees few)
 
     def __call__(self, key: str, payload: bytes, now_s: float | None = None) -> tuple[ParsedKey, Message]:
         """Validate one received sample; raise MessageError (already counted) if it is rejected."""
-        try:
-            parsed = self.keys.parse(key)
-            expected = KIND_TO_TYPE.get(parsed.kind)
-            if expected is None:
-                raise MessageError("key", f"{key!r} carries no message")
-        except MessageError as error:
-            self.counter[error.reason] += 1
-            raise
+        known = self._parsed.get(key)
+        if known is None:
+            try:
+                parsed = self.keys.parse(key)
+                expected = KIND_TO_TYPE.get(parsed.kind)
+                if expected is None:
+                    raise MessageError("key", f"{key!r} carries no message")
+            except MessageError as error:
+                self.counter[error.reason] += 1
+                raise
+            if len(self._parsed) >= PARSED_KEYS_KEPT:  # a flood of distinct keys: start again
+                self._parsed.clear()
+            self._parsed[key] = parsed, expected
+        else:
+            parsed, expected = known
         message = decode(payload, expected, parsed.agent, counter=self.counter, now_s=now_s, max_age_s=self.max_age_s)
         try:
             if parsed.kind is Kind.PROC_STATUS and message.who != parsed.name:

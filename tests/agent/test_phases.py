@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from swarm.agent.phases import SEPARATIONS, circular_distance, initial_neighbours, spread_phases, tick_phase
-from swarm.proc.common import Pacer, load
+from swarm.proc.common import Pacer, StopEvent, load
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
@@ -58,7 +58,7 @@ def test_every_process_computes_the_same_table_from_the_scenario():
 def test_the_pacer_puts_its_deadlines_at_the_phase_of_the_wall_clock():
     async def main():
         period, phase = 0.02, 0.35
-        pacer = Pacer(period, asyncio.Event(), phase=phase)
+        pacer = Pacer(period, StopEvent(), phase=phase)
         for _ in range(5):
             assert await pacer.wait() == 0
             wall_at_deadline = time.time() - (time.monotonic() - pacer.deadline)

@@ -297,6 +297,23 @@ def test_validator_checks_key_type_sender_and_seq() -> None:
     assert parsed.name == "world"
 
 
+def test_validator_remembers_only_good_keys_and_stays_bounded() -> None:
+    validator = Validator(KEYS)
+    for _ in range(2):  # a bad key is parsed, and rejected, every time
+        with pytest.raises(MessageError, match="malformed"):
+            validator("swarm/demo/agent/03/state", codec.encode(agent_state(seq=1)))
+    assert validator.counter["key"] == 2
+    payload = codec.encode(agent_state(seq=1))  # from agent 3
+    for k in range(4, codec.PARSED_KEYS_KEPT + 100):  # a flood of distinct valid keys, each checked in full
+        with pytest.raises(MessageError, match="on the key of"):
+            validator(KEYS.state(k), payload)
+    assert validator.counter["sender"] == codec.PARSED_KEYS_KEPT + 96
+    assert len(validator._parsed) <= codec.PARSED_KEYS_KEPT
+    assert validator(KEYS.state(3), payload)[1].seq == 1
+    with pytest.raises(MessageError, match="replayed"):
+        validator(KEYS.state(3), payload)
+
+
 def test_validator_liveliness_arms_the_restart_rule() -> None:
     validator = Validator(KEYS)
     validator(KEYS.state(3), codec.encode(agent_state(seq=500)))

@@ -1,0 +1,80 @@
+"""Range filtering on the wire: a real-time agent holds a subscription to a neighbour's state key
+only while it wants that neighbour (swarm.agent.runtime.AgentProcess._follow). Real Zenoh sessions
+on loopback; sensing is fed with chosen arrival times, so no test waits out the unsubscribe delay."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from pathlib import Path
+
+from swarm.agent.runtime import UNSUBSCRIBE_AFTER_S, AgentOptions, AgentProcess
+from swarm.proc.common import Lifecycle, load
+from swarm.transport.messages import Relative, Sensing
+from swarm.transport.session import Bus, client_config, router_config
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "rovers5.toml"  # range graph: r_in 25 m, r_out 30 m
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def sensing(seq: int, ranges: dict[int, float]) -> Sensing:
+    rels = tuple(Relative(id=j, r_rel=(d, 0.0), O_rel=0.0, range_m=d) for j, d in ranges.items())
+    return Sensing(agent=1, seq=seq, t_s=0.0, step=-1, psi=0.0, v_meas=0.0, omega_meas=0.0, neighbours=rels)
+
+
+async def wait_for_state(agent: AgentProcess, peers: dict[int, AgentProcess], j: int, timeout_s: float = 10.0) -> None:
+    """Publish j's state until agent 1's table holds it (a new subscription takes a moment to reach the router)."""
+    deadline = time.monotonic() + timeout_s
+    while not agent.table.nbrs.get(j) or not agent.table.nbrs[j].entries:
+        assert time.monotonic() < deadline, f"agent 1 never received agent {j}'s state"
+        peers[j].publish_state(-1, 1.0)
+        await asyncio.sleep(0.01)
+        agent.drain_inputs()
+
+
+def test_an_agent_subscribes_to_the_neighbours_it_may_use_and_lets_go_of_the_others():
+    async def main() -> None:
+        loaded = load(str(CONFIG))
+        port = free_port()
+        with Bus(router_config(port)), Bus(client_config(port)) as bus, Bus(client_config(port)) as other_bus:
+            agent = AgentProcess(loaded, AgentOptions(k=1, clock="realtime", epoch=0.0), bus, Lifecycle())
+            agent.follow_sensed = True
+            peers = {j: AgentProcess(loaded, AgentOptions(k=j, clock="realtime", epoch=0.0), other_bus, Lifecycle()) for j in (2, 3, 4)}
+            assert agent.table.r_in < agent.subscribe_m < agent.table.r_out  # 25 < 27.5 < 30
+            t = 100.0
+            # 2 inside r_in, 3 between the subscribe range and r_out, 4 between r_in and the subscribe range
+            agent.accept_sensing(sensing(0, {2: 10.0, 3: 29.0, 4: 26.0}), arrived_s=t)
+            assert sorted(agent.sensed_subs) == [2, 4]
+            await wait_for_state(agent, peers, 4)  # data of 4 is here before the filter can let it in
+            assert [r.id for r in agent.table.select(agent.sensing.neighbours, -1)] == [2]
+            await wait_for_state(agent, peers, 2)
+
+            # 2 moves out to 28 m, still in the filter's range (it leaves at r_out): kept
+            t += 1.0
+            agent.accept_sensing(sensing(1, {2: 28.0, 3: 29.0, 4: 26.0}), arrived_s=t)
+            assert agent.table.in_range(2) and 2 in agent.sensed_subs
+            # 4 no longer sensed: kept for UNSUBSCRIBE_AFTER_S, then undeclared; its count survives
+            t += 0.5
+            agent.accept_sensing(sensing(2, {2: 28.0}), arrived_s=t)
+            assert sorted(agent.sensed_subs) == [2, 4]
+            received_before = agent.retired["received"] + sum(s.delivered for s in agent.sensed_subs.values())
+            t += UNSUBSCRIBE_AFTER_S
+            agent.accept_sensing(sensing(3, {2: 28.0}), arrived_s=t)
+            assert sorted(agent.sensed_subs) == [2]
+            assert agent.retired["state_subscribes"] == 2 and agent.retired["state_unsubscribes"] == 1
+            assert agent.retired["received"] + sum(s.delivered for s in agent.sensed_subs.values()) >= received_before >= 2
+            # 4 comes back within the subscribe range: subscribed again, and its data flows again
+            t += 0.1
+            agent.accept_sensing(sensing(4, {2: 28.0, 4: 27.0}), arrived_s=t)
+            assert sorted(agent.sensed_subs) == [2, 4]
+            agent.table.nbrs[4].entries.clear()
+            await wait_for_state(agent, peers, 4)
+            assert agent.retired["state_subscribes"] == 3
+
+    asyncio.run(main())
