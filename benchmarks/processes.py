@@ -30,12 +30,17 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
   ``--tick-phases spread`` and ``none``, alternating, twice each.
 - ``pairs`` (not in the default set): for each N, three alternating (swarm, bare) pairs; the ratio
   of their CPU per agent tick per pair and its median.
+- ``together`` (not in the default set; ``--n 5,10``): the swarm and the bare baseline running at
+  the same time, so that both see the same machine speed (which changes by 2x over minutes here);
+  CPU per agent tick of each over one shared window, main thread and Zenoh's threads apart
+  (/proc/<pid>/task). Only for N whose two sides fit on the 2 cores together.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import math
 import os
@@ -489,6 +494,70 @@ def bare_run(n: int, groups: list[list[int]], seconds: float, *, world: bool = T
     return res
 
 
+# ---- swarm and bare at the same time --------------------------------------------------------------------------
+def thread_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds of process ``pid`` so far: its main thread and all its other threads (Zenoh's)."""
+    out = {"main": 0.0, "other": 0.0}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(FileNotFoundError):
+            text = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+            f = text[text.rindex(")") + 2:].split()
+            out["main" if int(tid) == pid else "other"] += (int(f[11]) + int(f[12])) / CLK
+    return out
+
+
+def pids_matching(pattern: str) -> list[int]:
+    return [int(x) for x in subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()]
+
+
+def together(n: int, seconds: float, tmp: Path) -> dict:
+    """The swarm and its bare baseline running at once, so both see the same machine speed; CPU per
+    agent tick of each over one shared window, split into the main thread and Zenoh's threads."""
+    cfg = circle_config(n, tmp / f"c{n}.toml", 600)
+    out = Path(tempfile.mkdtemp(prefix=f"bench-together{n}-"))
+    swarm = subprocess.Popen([PY, "-m", "swarm", "run", str(cfg), "--clock", "realtime", "--duration", str(seconds + 60), "--out",
+                              str(out / "run")], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    bare = subprocess.Popen([PY, __file__, "--only", "bare", "--n", str(n), "--seconds", str(seconds + 40), "--out", str(out / "bare.json")],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while True:  # both sides up: every agent process and every bare child
+            agents = pids_matching(f"swarm agent --id .* --name bench{n} ")
+            children = pids_matching(f"processes.py --child .*--name bare{n} .*--ids ")
+            if len(agents) == n and len(children) == n:
+                break
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"together {n}: {len(agents)} agents and {len(children)} bare processes after 120 s")
+            time.sleep(0.5)
+        time.sleep(12.0)  # both past start-up and the bare's warm-up
+        c0, w0 = {p: thread_cpu(p) for p in agents + children}, time.monotonic()
+        with SpeedProbe(seconds) as speed:
+            time.sleep(seconds)
+            c1, w1 = {p: thread_cpu(p) for p in agents + children}, time.monotonic()
+        ticks = RATE * (w1 - w0)  # both tick at 20 Hz (missed ticks are reported by the swarm and bare parts)
+
+        def per_tick(pids: list[int], part: str) -> float:
+            return 1e6 * sum(c1[p][part] - c0[p][part] for p in pids) / len(pids) / ticks
+
+        res = {"n": n, "seconds": w1 - w0,
+               "swarm_main_us_per_agent_tick": per_tick(agents, "main"), "swarm_zenoh_us_per_agent_tick": per_tick(agents, "other"),
+               "bare_main_us_per_agent_tick": per_tick(children, "main"), "bare_zenoh_us_per_agent_tick": per_tick(children, "other")}
+        res["swarm_us_per_agent_tick"] = res["swarm_main_us_per_agent_tick"] + res["swarm_zenoh_us_per_agent_tick"]
+        res["bare_us_per_agent_tick"] = res["bare_main_us_per_agent_tick"] + res["bare_zenoh_us_per_agent_tick"]
+        res["ratio"] = res["swarm_us_per_agent_tick"] / res["bare_us_per_agent_tick"]
+        res.update(speed.result())
+        return res
+    finally:
+        for p in (swarm, bare):
+            p.send_signal(signal.SIGINT)
+        for p in (swarm, bare):
+            try:
+                p.wait(60)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
 def lockstep(hosts: int) -> dict:
     out = Path(tempfile.mkdtemp(prefix="bench-lockstep-"))
     cmd = [PY, "-m", "swarm", "run", "configs/sim1_natural_tracking.toml", "--clock", "lockstep", "--duration", "30",
@@ -617,6 +686,12 @@ def main() -> None:
                       f"ratio {ratios[-1]:.2f}", flush=True)
                 save()
             results["pairs"][f"{n}_median_ratio"] = float(np.median(ratios))
+            save()
+    if "together" in only:  # swarm and bare at once: the same machine speed for both (small N: both must fit on 2 cores)
+        for n in ns:
+            r = together(n, seconds, tmp)
+            print("together", json.dumps(r), flush=True)
+            results.setdefault("together", {})[str(n)] = r
             save()
     if "phases" in only:  # A/B of tick phases, alternating, at the largest N
         n = ns[-1]

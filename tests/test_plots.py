@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pathlib
-import time
 
 import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
@@ -111,15 +110,12 @@ def test_minimal_summary_and_unsaturated_baseline(tmp_path: pathlib.Path) -> Non
         check_png(p)
 
 
-def test_many_agents_long_run_is_fast(tmp_path: pathlib.Path) -> None:
+def test_many_agents_long_run(tmp_path: pathlib.Path) -> None:
     data, summary = synthetic_run("rotating", T=20_000, N=8, duration=200.0)
-    start = time.perf_counter()
     written = plots.write_plots(tmp_path, data, summary)
-    elapsed = time.perf_counter() - start
     assert len(written) == 5
     for p in written:
         check_png(p)
-    assert elapsed < 10.0, f"plotting 20k records took {elapsed:.1f} s"
 
 
 @pytest.mark.parametrize("n", [1, 10, 3999, 4000, 4001, 20_000, 123_457])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import timeit
 
 import msgspec
 import pytest
@@ -324,22 +323,3 @@ def test_validator_liveliness_arms_the_restart_rule() -> None:
     validator.note_alive(KEYS.alive(3), alive=True)  # back: it may count from 0 again
     validator(KEYS.state(3), codec.encode(agent_state(seq=0)))
     validator(KEYS.status(3), codec.encode(Status(who="agent/3", seq=0, t_s=0.0, state="starting")))
-
-
-# ---- cost ----------------------------------------------------------------------------------------
-def test_decode_and_validate_cost_a_few_microseconds() -> None:
-    """Recorded in docs/protocol.md; the bound here is loose so that a busy machine does not fail it."""
-    message = agent_state(flows=((2, 0.1), (4, 0.2), (5, 0.3)))
-    payload = codec.encode(message)
-    tracker = SequenceTracker()
-    n = 20_000
-
-    def decode_checked() -> None:
-        tracker.forget(3)
-        codec.decode(payload, AgentState, 3, tracker=tracker)
-
-    encode_us = min(timeit.repeat(lambda: codec.encode(message), number=n, repeat=3)) / n * 1e6
-    decode_us = min(timeit.repeat(decode_checked, number=n, repeat=3)) / n * 1e6
-    print(f"\nAgentState ({len(payload)} B): encode {encode_us:.2f} µs, decode+validate+seq {decode_us:.2f} µs")
-    assert encode_us < 10.0
-    assert decode_us < 20.0
