@@ -155,6 +155,7 @@ class AgentProcess:
         self.dt = st.dt
         self.seed = int(st.seeds[0]) if st.seeds else int(st.rng_seed)
         self.keys = SwarmKeys(opts.name or swarm_name(loaded.scenario))
+        self.state_key, self.cmd_key, self.status_key = self.keys.state(k), self.keys.cmd(k), self.keys.status(k)
         self.epoch = opts.epoch if opts.epoch is not None else time.time()
         i = slice(k - 1, k)
         world = st.initial.state_world
@@ -164,6 +165,7 @@ class AgentProcess:
         self.d_star = st.d_star[i].astype(float)
         self.phi = st.phi_law[i].astype(float)
         self.flow_random = self.p.mode == "rotating" and self.p.flow_exchange and st.flow_split != "equal"
+        self.hands_out_flows = self.p.mode == "rotating" and self.p.flow_exchange
         g = st.graph
         if isinstance(g, RangeGraph):
             self.table = NeighbourTable(k, r_in_m=g.r_in, r_out_m=g.r_out, max_neighbours=g.m,
@@ -299,7 +301,7 @@ class AgentProcess:
         self.arrived.set()
 
     def on_state(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
-        if key == self.keys.state(self.k):
+        if key == self.state_key:
             return  # our own publication
         got = self._validated(key, payload)
         if got is not None:
@@ -411,7 +413,8 @@ class AgentProcess:
         else:
             self.state = new_state
             self.row = laws.pack_published(self.p, tin.own, new_state, u)[0] if row is None else row
-            self.flows = tuple((int(ids[0, i]), float(u.flows_out[0, i])) for i in range(1, M) if phase[0, i])
+            if self.hands_out_flows:  # f_kj of Definition 4.2 / (4.4): other modes hand out none
+                self.flows = tuple((int(ids[0, i]), float(u.flows_out[0, i])) for i in range(1, M) if phase[0, i])
             reason = ""
             if holding:
                 reason = "no neighbours sensed" if not tin.any_selected and s.reference is None else "neighbour data stale or missing"
@@ -422,20 +425,20 @@ class AgentProcess:
         self.counters["ticks"] += 1
         self.counters["holding_ticks"] += int(holding)
         self.counters["clamped_ticks"] += int(bool(u.clamped[0]))
-        self.counters["neighbours"] = int(tin.mask.sum())
+        self.counters["neighbours"] = M - 1 + bool(tin.mask[0, 0])  # every neighbour slot of prepare() is used
         if step >= 0:
             t_cmd, t_next, next_step = step * self.dt, (step + 1) * self.dt, step + 1
         else:
             t_cmd = t_next = time.time() - self.epoch
             next_step = -1
         self.publish_state(next_step, t_next)
-        self.bus.publish(self.keys.cmd(self.k), Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t_cmd), step=step,
+        self.bus.publish(self.cmd_key, Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t_cmd), step=step,
                                                         v_m_s=v, omega_rad_s=om, holding=holding, reason=reason[:64]))
 
     def publish_state(self, step: int, t_s: float) -> None:
         msg = state_message(self.k, self._seq("state"), t_s, step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
                             self.flows, self.holding)
-        self.bus.publish(self.keys.state(self.k), msg)
+        self.bus.publish(self.state_key, msg)
         self.published_step = max(self.published_step, step)
         if self.on_published is not None:
             self.on_published(msg)
@@ -446,7 +449,7 @@ class AgentProcess:
         self.last_reason = reason
         self.counters["holding_ticks"] += 1
         t = step * self.dt if step >= 0 else time.time() - self.epoch
-        self.bus.publish(self.keys.cmd(self.k), Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t), step=step,
+        self.bus.publish(self.cmd_key, Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t), step=step,
                                                         v_m_s=0.0, omega_rad_s=0.0, holding=True, reason=reason[:64]))
 
     def _seq(self, stream: str) -> int:
@@ -569,7 +572,7 @@ class AgentProcess:
         c.update(self._percentiles)
         c["age_samples"] = self.ages.count
         c = {k: max(0, int(v)) for k, v in c.items()}
-        self.bus.publish(self.keys.status(self.k), Status(who=agent_who(self.k), seq=self._seq("status"),
+        self.bus.publish(self.status_key, Status(who=agent_who(self.k), seq=self._seq("status"),
                                                           t_s=max(0.0, time.time() - self.epoch), state=state,
                                                           detail=self.last_reason[:1024], counters=c))
 
