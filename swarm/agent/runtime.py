@@ -203,7 +203,8 @@ class AgentProcess:
         # neighbour (range-filtered on the wire); see _follow
         self.sensed_subs: dict[int, Subscription] = {}
         self.wanted_at: dict[int, float] = {}  # sensed_subs' ids → when last wanted (monotonic s)
-        self.retired = {"received": 0, "inbox_dropped": 0, "inbox_overflows": 0, "state_subscribes": 0, "state_unsubscribes": 0}
+        # _follow's counts: subscriptions made and undeclared, and what the undeclared ones had counted
+        self.follow_counts = {"received": 0, "inbox_dropped": 0, "inbox_overflows": 0, "state_subscribes": 0, "state_unsubscribes": 0}
         band = self.table.r_out - self.table.r_in
         self.subscribe_m = self.table.r_in + max(SUBSCRIBE_MARGIN * band, 0.05 * self.table.r_in) if math.isfinite(band) else math.inf
         self.ref_sub: Subscription | None = None
@@ -271,7 +272,7 @@ class AgentProcess:
             wanted_at[j] = now
             if j not in self.sensed_subs:
                 self.sensed_subs[j] = self.bus.subscribe(self.keys.state(j), self.on_state, wake=False)
-                self.retired["state_subscribes"] += 1
+                self.follow_counts["state_subscribes"] += 1
         for j in [j for j, t in wanted_at.items() if now - t > UNSUBSCRIBE_AFTER_S]:
             self._unsubscribe(j)
 
@@ -280,7 +281,7 @@ class AgentProcess:
         del self.wanted_at[j]
         sub.drain()  # what already arrived is counted (and stored) like any other delivery
         sub.undeclare()
-        r = self.retired
+        r = self.follow_counts
         r["received"] += sub.delivered
         r["inbox_dropped"] += sub.dropped
         r["inbox_overflows"] += sub.overflows
@@ -550,7 +551,7 @@ class AgentProcess:
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
         subs = [*self.subs, *self.sensed_subs.values()]
-        r = self.retired
+        r = self.follow_counts
         c["inbox_dropped"] = r["inbox_dropped"] + sum(sub.dropped for sub in subs)
         c["inbox_overflows"] = r["inbox_overflows"] + sum(sub.overflows for sub in subs)
         c["received"] = r["received"] + sum(sub.delivered for sub in subs)

@@ -63,18 +63,18 @@ def test_an_agent_subscribes_to_the_neighbours_it_may_use_and_lets_go_of_the_oth
             t += 0.5
             agent.accept_sensing(sensing(2, {2: 28.0}), arrived_s=t)
             assert sorted(agent.sensed_subs) == [2, 4]
-            received_before = agent.retired["received"] + sum(s.delivered for s in agent.sensed_subs.values())
+            received_before = agent.follow_counts["received"] + sum(s.delivered for s in agent.sensed_subs.values())
             t += UNSUBSCRIBE_AFTER_S
             agent.accept_sensing(sensing(3, {2: 28.0}), arrived_s=t)
             assert sorted(agent.sensed_subs) == [2]
-            assert agent.retired["state_subscribes"] == 2 and agent.retired["state_unsubscribes"] == 1
-            assert agent.retired["received"] + sum(s.delivered for s in agent.sensed_subs.values()) >= received_before >= 2
+            assert agent.follow_counts["state_subscribes"] == 2 and agent.follow_counts["state_unsubscribes"] == 1
+            assert agent.follow_counts["received"] + sum(s.delivered for s in agent.sensed_subs.values()) >= received_before >= 2
             # 4 comes back within the subscribe range: subscribed again, and its data flows again
             t += 0.1
             agent.accept_sensing(sensing(4, {2: 28.0, 4: 27.0}), arrived_s=t)
             assert sorted(agent.sensed_subs) == [2, 4]
             agent.table.nbrs[4].entries.clear()
             await wait_for_state(agent, peers, 4)
-            assert agent.retired["state_subscribes"] == 3
+            assert agent.follow_counts["state_subscribes"] == 3
 
     asyncio.run(main())
