@@ -33,6 +33,7 @@ from swarm.sim.graphs import RangeGraph
 
 PHASE_MODES = ("spread", "none")
 
+
 def circular_distance(a: float, b: float) -> float:
     """Distance between two phases in [0, 1), around the circle (at most 0.5)."""
     d = abs(a - b) % 1.0

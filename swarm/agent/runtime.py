@@ -164,8 +164,8 @@ class AgentProcess:
         self.state = type(local)(*(np.array(x[i]) for x in local))
         self.d_star = st.d_star[i].astype(float)
         self.phi = st.phi_law[i].astype(float)
-        self.flow_random = self.p.mode == "rotating" and self.p.flow_exchange and st.flow_split != "equal"
         self.hands_out_flows = self.p.mode == "rotating" and self.p.flow_exchange
+        self.flow_random = self.hands_out_flows and st.flow_split != "equal"
         g = st.graph
         if isinstance(g, RangeGraph):
             self.table = NeighbourTable(k, r_in_m=g.r_in, r_out_m=g.r_out, max_neighbours=g.m,
