@@ -245,7 +245,7 @@ class AgentHost:
         if not todo:
             return
         n = len(todo)
-        width = max(t.rows.shape[1] for _, t, _, _ in todo)
+        width = max(len(t.ids) for _, t, _, _ in todo)
         rows = np.zeros((n, width, laws.WIDTH))
         O_rel = np.zeros((n, width))
         r_rel = np.zeros((n, width), complex)
@@ -254,11 +254,13 @@ class AgentHost:
         flow_in = np.zeros((n, width))
         split = np.ones((n, width))
         for i, (_, t, _, _) in enumerate(todo):
-            m = t.rows.shape[1]
-            rows[i, :m], O_rel[i, :m], r_rel[i, :m] = t.rows[0], t.O_rel[0], t.r_rel[0]
-            mask[i, :m], phase[i, :m], flow_in[i, :m] = t.mask[0], t.phase[0], t.flow_in[0]
+            m = len(t.ids)
+            rows[i, :m], O_rel[i, :m], r_rel[i, :m], mask[i, :m] = t.rows, t.O_rel, t.r_rel, t.mask
+            phase[i, 1:m] = True  # every neighbour slot is used; slot 0, the reference, is not in the phase sums
+            if t.flow_in is not None:
+                flow_in[i, :m] = t.flow_in
             if t.split is not None:
-                split[i, :m] = t.split[0]
+                split[i, :m] = t.split
         first = todo[0][0]
         state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
         own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))

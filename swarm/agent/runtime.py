@@ -76,20 +76,28 @@ class AgentOptions:
 
 
 class TickInputs(NamedTuple):
-    """What :meth:`AgentProcess.prepare` hands the laws (arrays with leading axis 1, M slots)."""
+    """What :meth:`AgentProcess.prepare` hands the laws: M slots, slot 0 the reference (used if
+    ``mask[0]``), slots 1.. the neighbours used, every one of them with data. The laws' phase mask
+    is ``mask`` without slot 0."""
 
     sensing: Sensing
     any_selected: bool
     rows: np.ndarray
+    """(M, WIDTH): packed rows, each in its sender's frame."""
     O_rel: np.ndarray
+    """(M,): the sensed O_kj."""
     r_rel: np.ndarray
+    """(M,) complex: the sensed relative positions, own frame."""
     mask: np.ndarray
-    phase: np.ndarray
-    ids: np.ndarray
-    flow_in: np.ndarray
+    """(M,) bool."""
+    ids: list[int]
+    """The slots' agent ids (0: the reference)."""
+    flow_in: np.ndarray | None
+    """(M,): the flows f_jk the neighbours handed this agent (rotating with flow exchange), else None: zeros."""
     own: OwnData
+    """Leading axis 1."""
     split: np.ndarray | None
-    """Fractions partitioning Φ_k over the slots (rotating with random flow splits), else None: all ones."""
+    """(M,): fractions partitioning Φ_k over the slots (rotating with random flow splits), else None: all ones."""
 
 
 class TickResult(NamedTuple):
@@ -100,7 +108,12 @@ class TickResult(NamedTuple):
     omega: np.ndarray | tuple[float]
     holding: np.ndarray | tuple[bool]
     clamped: np.ndarray | tuple[bool]
-    flows_out: np.ndarray
+    flows_out: np.ndarray | None
+    """Read only where flows are handed out (rotating with flow exchange)."""
+
+
+_NO_ROW = np.zeros(laws.WIDTH)
+_NO_ROW.flags.writeable = False
 
 
 def _flat_state(s) -> np.ndarray:
@@ -304,9 +317,11 @@ class AgentProcess:
     def on_state(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         if key == self.state_key:
             return  # our own publication
-        got = self._validated(key, payload)
-        if got is not None:
-            self.accept_state(got[1], now_s=arrived_s)
+        try:  # _validated, inline: every neighbour state of every tick comes this way
+            msg = self.validator(key, payload)[1]
+        except MessageError:
+            return
+        self.accept_state(msg, now_s=arrived_s)
 
     def accept_state(self, msg: AgentState, row: np.ndarray | None = None, now_s: float | None = None) -> None:
         """A validated neighbour AgentState (``row``: its packed row if already computed, shared by a host)."""
@@ -334,12 +349,16 @@ class AgentProcess:
         tin = self.prepare(s, ref, step, draw_step)
         if self.engine == "compiled":
             self._tick_compiled(tin, step, dt)
-            self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
-            return
-        view = laws.unpack_neighbours(tin.rows, tin.O_rel, tin.r_rel, tin.mask, tin.phase, tin.flow_in)
-        u = laws.agent_update(self.p, tin.own, self.state, view, np.ones(tin.mask.shape) if tin.split is None else tin.split)
-        new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt), order.reset_draw(self.seed, np.array([self.k]), draw_step))
-        self.complete(tin, u, new_state, step)
+        else:
+            M = len(tin.ids)
+            phase = tin.mask.copy()
+            phase[0] = False
+            flow_in = np.zeros(M) if tin.flow_in is None else tin.flow_in
+            view = laws.unpack_neighbours(tin.rows[None], tin.O_rel[None], tin.r_rel[None], tin.mask[None], phase[None], flow_in[None])
+            u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None])
+            new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt),
+                                         order.reset_draw(self.seed, np.array([self.k]), draw_step))
+            self.complete(tin, u, new_state, step)
         self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
 
     def _tick_compiled(self, tin: TickInputs, step: int, dt: float) -> None:
@@ -347,9 +366,9 @@ class AgentProcess:
         (tracking: :func:`laws.finish_step` is the identity)."""
         flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
         new, row, v, om, holding, clamped, finite = self._kernel.agent_tick(
-            tin.rows[0], tin.O_rel[0], tin.r_rel[0], tin.mask[0], self._d_star0, self._phi0, float(tin.own.psi[0]),
+            tin.rows, tin.O_rel, tin.r_rel, tin.mask, self._d_star0, self._phi0, tin.sensing.psi,
             flat, float(dt), self._law_vector, self._saturate, self._integrator)
-        few = TickResult((v,), (om,), (holding,), (clamped,), np.zeros(tin.flow_in.shape))
+        few = TickResult((v,), (om,), (holding,), (clamped,), None)  # tracking: no flows
         finite = finite and math.isfinite(self.state.varpi_hat[0])
         new_state = _state_of_flat(new, self.state)
         self.complete(tin, few, new_state, step, finite, row)
@@ -357,42 +376,44 @@ class AgentProcess:
             self._flat = (new_state, new)
 
     def prepare(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int) -> TickInputs:
-        """The law inputs of one tick (leading axis 1): neighbours selected and used, rows, masks."""
+        """The law inputs of one tick: neighbours selected and used, their rows, the sensed geometry.
+
+        Built as Python lists and made arrays once each (per-slot numpy stores cost more than the
+        laws on this path)."""
         now = time.monotonic()
-        rels = self.table.select(s.neighbours, step)
-        used = []
+        table, dt, period, ages = self.table, self.dt, self.period, self.ages
+        rels = table.select(s.neighbours, step)
+        sref = s.reference
+        if sref is not None and ref is not None:
+            rows, O_rel, r_rel, mask = [row_from_reference(ref)], [sref.O_rel], [complex(*sref.r_rel)], [True]
+        else:
+            rows, O_rel, r_rel, mask = [_NO_ROW], [0.0], [0j], [False]
+        ids = [0]
+        flows = [0.0] if self.hands_out_flows else None
+        k = self.k
+        old = 0
         for rel in rels:
-            e = self.table.use(rel.id, step, self.dt, now)
-            if e is not None:
-                used.append((rel, e))
-                age = now - e.received_s
-                self.ages.add(age)
-                self.counters["uses"] += 1
-                self.counters["uses_older_than_period"] += age > self.period
-        M = 1 + len(used)
-        rows = np.zeros((1, M, laws.WIDTH))
-        O_rel = np.zeros((1, M))
-        r_rel = np.zeros((1, M), complex)
-        mask = np.zeros((1, M), bool)
-        ids = np.zeros((1, M), np.int64)
-        flow_in = np.zeros((1, M))
-        if s.reference is not None and ref is not None:
-            rows[0, 0] = row_from_reference(ref)
-            O_rel[0, 0] = s.reference.O_rel
-            r_rel[0, 0] = complex(*s.reference.r_rel)
-            mask[0, 0] = True
-        for i, (rel, e) in enumerate(used, start=1):
-            rows[0, i] = e.row
-            O_rel[0, i] = rel.O_rel
-            r_rel[0, i] = complex(*rel.r_rel)
-            mask[0, i] = True
-            ids[0, i] = rel.id
-            flow_in[0, i] = next((f for j, f in e.message.flows if j == self.k), 0.0)
-        phase = mask.copy()
-        phase[0, 0] = False
+            e = table.use(rel.id, step, dt, now)
+            if e is None:
+                continue
+            age = now - e.received_s
+            ages.add(age)
+            old += age > period
+            rows.append(e.row)
+            O_rel.append(rel.O_rel)
+            r_rel.append(complex(*rel.r_rel))
+            ids.append(rel.id)
+            if flows is not None:
+                flows.append(next((f for j, f in e.message.flows if j == k), 0.0))
+        used = len(ids) - 1
+        mask += [True] * used
+        counters = self.counters
+        counters["uses"] += used
+        counters["uses_older_than_period"] += old
         own = OwnData(self.d_star, self.phi, np.array([s.psi]))
-        split = order.split_fractions(self.seed, np.array([self.k]), draw_step, ids) if self.flow_random else None
-        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, phase, ids, flow_in, own, split)
+        split = order.split_fractions(self.seed, np.array([k]), draw_step, np.array([ids]))[0] if self.flow_random else None
+        return TickInputs(s, bool(rels), np.array(rows), np.array(O_rel), np.array(r_rel), np.array(mask), ids,
+                          None if flows is None else np.array(flows), own, split)
 
     def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, finite: bool | None = None,
                  row: np.ndarray | None = None) -> None:
@@ -400,7 +421,8 @@ class AgentProcess:
         A caller that ran many agents at once may pass ``finite`` (every field of ``new_state`` is finite)
         and ``row`` (:func:`laws.pack_published` of this agent); ``u`` then needs only v, omega,
         holding, clamped and flows_out."""
-        s, M, ids, phase = tin.sensing, tin.rows.shape[1], tin.ids, tin.phase
+        s, ids = tin.sensing, tin.ids
+        M = len(ids)
         v, om = float(u.v[0]), float(u.omega[0])
         if finite is None:
             finite = all(np.all(np.isfinite(x)) for x in new_state)
@@ -415,7 +437,7 @@ class AgentProcess:
             self.state = new_state
             self.row = laws.pack_published(self.p, tin.own, new_state, u)[0] if row is None else row
             if self.hands_out_flows:  # f_kj of Definition 4.2 / (4.4): other modes hand out none
-                self.flows = tuple((int(ids[0, i]), float(u.flows_out[0, i])) for i in range(1, M) if phase[0, i])
+                self.flows = tuple((ids[i], float(u.flows_out[0, i])) for i in range(1, M))
             reason = ""
             if holding:
                 reason = "no neighbours sensed" if not tin.any_selected and s.reference is None else "neighbour data stale or missing"
@@ -426,7 +448,7 @@ class AgentProcess:
         self.counters["ticks"] += 1
         self.counters["holding_ticks"] += int(holding)
         self.counters["clamped_ticks"] += int(bool(u.clamped[0]))
-        self.counters["neighbours"] = M - 1 + bool(tin.mask[0, 0])  # every neighbour slot of prepare() is used
+        self.counters["neighbours"] = M - 1 + bool(tin.mask[0])  # every neighbour slot of prepare() is used
         if step >= 0:
             t_cmd, t_next, next_step = step * self.dt, (step + 1) * self.dt, step + 1
         else:

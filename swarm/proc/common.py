@@ -136,15 +136,13 @@ def reference_message(ref, i: int, seq: int, t_s: float, step: int, varpi0: floa
 
 
 def row_from_reference(m: ReferenceState) -> np.ndarray:
-    """ReferenceState → the reference row of :func:`swarm.core.reference.pack_reference` (world frame)."""
-    row = np.zeros(laws.WIDTH)
-    row[2], row[3], row[4], row[5] = m.v0, m.v0_dot, m.psi0, m.omega0
-    vecs = row[laws.VEC_BLOCK].view(complex)
-    vecs[0] = complex(*m.c0)
-    vecs[1] = complex(*m.c0_dot)
-    vecs[2] = complex(*m.c0_ddot)
-    row[laws.MAT_BLOCK] = (*_pair4(m.G0), *_pair4(m.G0_dot), *_pair4(m.G0_ddot))
-    return row
+    """ReferenceState → the reference row of :func:`swarm.core.reference.pack_reference` (world frame):
+    v0, v̇0, ψ0, ω0 in the scalar block, c0, ċ0, c̈0 in the first three vector slots, G0, Ġ0, G̈0
+    in the matrix block (scalar Python, one array: a pinned agent converts one per tick)."""
+    return np.array((
+        0.0, 0.0, m.v0, m.v0_dot, m.psi0, m.omega0, 0.0, 0.0,
+        *m.c0, *m.c0_dot, *m.c0_ddot, 0.0, 0.0, *_pair4(m.G0), *_pair4(m.G0_dot), *_pair4(m.G0_ddot),
+    ))  # fmt: skip
 
 
 # ---- statistics ------------------------------------------------------------------------------------------

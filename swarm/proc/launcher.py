@@ -89,8 +89,9 @@ class Recorder:
         self.counts[("pose", m.agent)] += 1
         idx = m.step if m.step >= 0 else m.seq
         if m.step < 0 or m.step % self.record_every == 0 or m.step == self._last_step():
-            self.poses[idx][m.agent] = (m.t_s, *m.r_world_m, m.psi_world_rad, m.v_m_s, m.omega_rad_s)
-            if m.step < 0:
+            poses = self.poses[idx]
+            poses[m.agent] = (m.t_s, *m.r_world_m, m.psi_world_rad, m.v_m_s, m.omega_rad_s)
+            if m.step < 0 and len(poses) == self.N:  # a complete real-time round (the only ones recorded): what came with it
                 self.states[idx] = dict(self.state_latest)
                 self.nn[idx] = dict(self.nn_latest)
                 self.cmds[idx] = dict(self.cmd_latest)

@@ -153,16 +153,20 @@ def sender_of(message: Message) -> Hashable:
     return field(message)
 
 
-def _check_sender(message: Message, key_sender: int) -> None:
-    if type(message) is Status:
-        ok = message.who == agent_who(key_sender)
-    elif type(message) is Reshape:
-        ok = False  # a reshape key carries no agent id
-    else:
-        ok = sender_of(message) == key_sender
-    if not ok:
-        claimed = sender_of(message)
-        raise MessageError("sender", f"{type(message).__name__} from {claimed!r} on the key of {key_sender}")
+def _check(message: Message, expected_type: type, key_sender: int | None, now_s: float | None,
+           max_age_s: float | None) -> Hashable:
+    """The checks of :func:`decode` after decoding (MessageError, not counted); the sender's identity."""
+    if type(message) is not expected_type:
+        raise MessageError("type", f"{type(message).__name__} where {expected_type.__name__} belongs")
+    claimed = _SENDER_FIELD[expected_type](message)
+    if key_sender is not None:
+        # a Status names its sender "agent/<k>"; a reshape key carries no agent id
+        expected_claim = agent_who(key_sender) if expected_type is Status else key_sender
+        if claimed != expected_claim or expected_type is Reshape:
+            raise MessageError("sender", f"{expected_type.__name__} from {claimed!r} on the key of {key_sender}")
+    if max_age_s is not None and now_s is not None and now_s - message.t_s > max_age_s:
+        raise MessageError("stale", f"t_s {message.t_s} is {now_s - message.t_s:.3g} s old")
+    return claimed
 
 
 class SequenceTracker:
@@ -251,14 +255,9 @@ def decode(
     """
     try:
         message = decode_any(payload)
-        if type(message) is not expected_type:
-            raise MessageError("type", f"{type(message).__name__} where {expected_type.__name__} belongs")
-        if key_sender is not None:
-            _check_sender(message, key_sender)
-        if max_age_s is not None and now_s is not None and now_s - message.t_s > max_age_s:
-            raise MessageError("stale", f"t_s {message.t_s} is {now_s - message.t_s:.3g} s old")
+        sender = _check(message, expected_type, key_sender, now_s, max_age_s)
         if tracker is not None:
-            tracker.check(sender_of(message), message.seq)
+            tracker.check(sender, message.seq)
     except MessageError as error:
         if counter is not None:
             counter[error.reason] += 1
@@ -309,11 +308,12 @@ class Validator:
             self._parsed[key] = parsed, expected
         else:
             parsed, expected = known
-        message = decode(payload, expected, parsed.agent, counter=self.counter, now_s=now_s, max_age_s=self.max_age_s)
-        try:
+        try:  # decode(), with one tracker per key kind
+            message = decode_any(payload)
+            sender = _check(message, expected, parsed.agent, now_s, self.max_age_s)
             if parsed.kind is Kind.PROC_STATUS and message.who != parsed.name:
                 raise MessageError("sender", f"Status from {message.who!r} on the key of {parsed.name!r}")
-            self.trackers[parsed.kind].check(sender_of(message), message.seq)
+            self.trackers[parsed.kind].check(sender, message.seq)
         except MessageError as error:
             self.counter[error.reason] += 1
             raise

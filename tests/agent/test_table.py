@@ -9,9 +9,11 @@ import pytest
 
 from swarm.agent.table import NeighbourTable
 from swarm.core import laws
+from swarm.core.expr import Signal
+from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
 from swarm.core.state import LawParams, OwnData, zeros_state
 from swarm.errors import ConfigError
-from swarm.proc.common import row_from_state, state_message
+from swarm.proc.common import reference_message, row_from_reference, row_from_state, state_message
 from swarm.proc.reference import check_reshape
 from swarm.transport.messages import Relative
 
@@ -51,6 +53,19 @@ def test_the_wire_matrices_are_the_pairs_of_core_geometry():
     assert np.array_equal(row_from_state(m)[laws.MAT_BLOCK].view(complex).reshape(-1, 2), geometry.mat(
         np.array([np.reshape(getattr(m, name), (2, 2)) for name in laws.MATRICES])))
     assert (m.c_hat, m.z_hat, m.z_hat_dot, m.e_hat) == tuple(tuple(row[laws.VEC_BLOCK][2 * i:2 * i + 2]) for i in range(4))
+
+
+def test_the_reference_row_off_the_wire_is_pack_reference():
+    """ReferenceState → row (row_from_reference) against the simulator's own rows, for a turning,
+    reshaping reference (every field nonzero)."""
+    spec = ReferenceSpec((1.0, -2.0), 0.3, Signal.from_text("0.5 + 0.1*sin(t)"), Signal.from_text("0.2*cos(t)"),
+                         tuple(Signal.from_text(x) for x in ("1 + 0.1*t", "0.2", "-0.3*sin(t)", "0.9")))
+    ref = reference_on_grid(spec, np.linspace(0.0, 5.0, 11))
+    rows = pack_reference(ref)
+    for i in (0, 3, 10):
+        got = row_from_reference(reference_message(ref, i, i, float(ref.t[i]), i, 0.0))
+        assert np.allclose(got, rows[i], atol=1e-14, rtol=0), i
+    assert np.count_nonzero(rows[3]) >= 20
 
 
 def test_range_filter_has_hysteresis():
