@@ -62,7 +62,7 @@ from swarm.agent.runtime import SUBSCRIBE_MARGIN  # noqa: E402
 from swarm.transport import codec  # noqa: E402
 from swarm.transport.keys import Kind, SwarmKeys, cell_of, cells_within  # noqa: E402
 from swarm.transport.messages import AgentState, Command, Relative, Sensing, Status  # noqa: E402
-from swarm.transport.session import Bus, client_config, router_config, tcp_endpoint  # noqa: E402
+from swarm.transport.session import Bus, client_config, prefer_one_runtime_thread, router_config, tcp_endpoint  # noqa: E402
 
 PY = sys.executable
 RATE = 20.0
@@ -355,6 +355,7 @@ async def bare_child(a: argparse.Namespace) -> None:
     state = {"on": False}
     dec = msgspec.msgpack.Decoder()
     drained: list = []
+    prefer_one_runtime_thread()  # as the swarm's processes (swarm.processes._bus)
     with Bus(client_config(int(port), host, connect_timeout_ms=10000), direct_callbacks=True) as bus:
 
         def on_state(key: str, payload: bytes, _arrived: float | None = None) -> None:

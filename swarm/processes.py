@@ -43,9 +43,10 @@ def _common(p: argparse.ArgumentParser, *, config_flag: bool = True) -> None:
 
 def _bus(args: argparse.Namespace):
     from swarm.proc.common import router_endpoint
-    from swarm.transport.session import Bus, client_config
+    from swarm.transport.session import Bus, client_config, prefer_one_runtime_thread
 
     host, port = router_endpoint(args.router)
+    prefer_one_runtime_thread()
     return Bus(client_config(port, host, connect_timeout_ms=10000), direct_callbacks=True)
 
 

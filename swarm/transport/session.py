@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import threading
 import time
 from collections import deque
@@ -46,6 +47,21 @@ _MODES = ("peer", "client", "router")
 
 DEFAULT_INBOX_CAPACITY = 1024
 DEFAULT_BATCH_MAX = 256
+
+
+ONE_RUNTIME_THREAD = "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app))"
+"""``ZENOH_RUNTIME`` of a client process (:func:`prefer_one_runtime_thread`): Zenoh's five tokio
+runtimes (app, acc, tx, rx, net: six worker threads, rx has two) handed over to one. A swarm process
+moves a few dozen small messages per tick; on two cores shared by 40 such processes, the wake-ups
+between Zenoh's own threads cost more than the work (bare messaging at N = 40: 12% less CPU per
+tick; docs/performance.md)."""
+
+
+def prefer_one_runtime_thread() -> None:
+    """Run this process's Zenoh on one worker thread (:data:`ONE_RUNTIME_THREAD`) unless the
+    ``ZENOH_RUNTIME`` environment variable already says otherwise. Zenoh reads the variable when its
+    runtimes start, i.e. at the first session the process opens: call this before."""
+    os.environ.setdefault("ZENOH_RUNTIME", ONE_RUNTIME_THREAD)
 
 
 class TransportError(SwarmError, ConnectionError):
