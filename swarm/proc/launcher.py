@@ -25,6 +25,8 @@ import subprocess
 import sys
 import time
 from collections import Counter, defaultdict
+from collections.abc import Callable
+from operator import itemgetter
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +37,10 @@ from swarm.run import analyse, write_run_dir
 from swarm.sim.simulator import SimRecord
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
-from swarm.transport.session import Bus, router_config, tcp_endpoint
+from swarm.transport.session import Bus, Subscription, router_config, tcp_endpoint
+
+WATCH_PERIOD_S = 0.1
+"""The launcher's watch loop: progress, the world's liveness, and the recorder's drain."""
 
 STOP_GRACE_S = 5.0
 
@@ -74,6 +79,8 @@ class Recorder:
         self.world_done = asyncio.Event()
         self.changed = asyncio.Event()
         self.record_every = max(1, round(loaded.setup.record_dt / loaded.setup.dt))
+        self.drained: list[Subscription] = []
+        self._pending: list[tuple[float, Callable[[str, bytes], None], str, bytes]] = []  # (arrival, handler, key, payload)
 
     def _ok(self, key: str, payload: bytes):
         try:
@@ -178,15 +185,32 @@ class Recorder:
         self.alive_events.append(f"{time.strftime('%H:%M:%S')} agent {parsed.agent} {'alive' if alive else 'gone'}")
 
     def subscribe(self, bus: Bus) -> None:
+        """Poses, commands, states and the reference wait in their inboxes for :meth:`drain` (the
+        record needs them all, but not at once: one drain per watch period instead of a loop
+        wake-up per batch of samples); statuses and liveliness are handled as they come."""
         k = self.keys
-        bus.subscribe(k.all_of_kind(Kind.POSE), self.on_pose, capacity=100000)
-        bus.subscribe(k.all_of_kind(Kind.CMD), self.on_cmd, capacity=100000)
+        streams = [(k.all_of_kind(Kind.POSE), self.on_pose), (k.all_of_kind(Kind.CMD), self.on_cmd),
+                   (k.reference_state(), self.on_reference)]
         if self.loaded.scenario.mode == "rotating":  # θ̂, w are recorded for rotating runs only
-            bus.subscribe(k.all_of_kind(Kind.STATE), self.on_state, capacity=100000)
-        bus.subscribe(k.reference_state(), self.on_reference, capacity=100000)
+            streams.append((k.all_of_kind(Kind.STATE), self.on_state))
+        for key_expr, handler in streams:
+            def later(key: str, payload: bytes, arrived_s: float, handler=handler) -> None:
+                self._pending.append((arrived_s, handler, key, payload))
+
+            self.drained.append(bus.subscribe(key_expr, later, capacity=100000, wake=False))
         bus.subscribe(k.all_of_kind(Kind.STATUS), self.on_status)
         bus.subscribe(f"{k.prefix}proc/*/status", self.on_status)
         bus.subscribe_liveliness(k.all_alive(), self.on_alive)
+
+    def drain(self) -> None:
+        """Record what :meth:`subscribe`'s inboxes hold, in order of arrival across the streams (as
+        handling each sample on arrival would: a real-time pose round records the latest command)."""
+        for sub in self.drained:
+            sub.drain()
+        batch, self._pending = self._pending, []
+        batch.sort(key=itemgetter(0))  # stable: a tie keeps its stream's order
+        for _, handler, key, payload in batch:
+            handler(key, payload)
 
     # ---- the record -------------------------------------------------------------------------------------
     def record(self) -> SimRecord:
@@ -369,7 +393,7 @@ class Launcher:
 
         if pick_engine(self.loaded.setup.params, "auto") == "compiled":
             warm_compiled_tick(self.loaded.setup.params, self.loaded.setup.dt)  # the agents then load it from the cache
-        with Bus(router_config(port)) as bus:
+        with Bus(router_config(port)) as bus:  # callbacks on their own Python threads: the router's never wait for the GIL
             (self.out / "router.txt").write_text(endpoint + "\n")
             (self.out / "swarm_name.txt").write_text(self.name + "\n")
             rec = Recorder(self.loaded, self.keys, self.clock)
@@ -403,6 +427,7 @@ class Launcher:
                     await asyncio.wait_for(rec.changed.wait(), max(0.0, t_wait - time.monotonic()))
                 except TimeoutError:
                     break
+            rec.drain()
             dropped = {s.key_expr: s.dropped for s in bus._subscriptions if s.dropped}
         world_status = rec.statuses.get("world")
         events = [e for e in (world_status.detail.split("; ") if world_status is not None and world_status.detail else []) if e]
@@ -439,11 +464,12 @@ class Launcher:
                       TimeElapsedColumn(), transient=True, disable=not self.show_progress, console=_stderr_console()) as bar:
             task = bar.add_task(f"{self.loaded.scenario.scenario} ({self.clock}) × {rec.N} agents", total=total, t=0.0)
             while not self.life.stop.is_set() and not rec.world_done.is_set():
+                rec.drain()
                 world = self.children["world"]
                 if world.poll() is not None:
                     return True
                 t = rec.world_step * self.loaded.setup.dt if self.clock == "lockstep" else rec.world_t
                 bar.update(task, completed=min(t, total), t=t)
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(rec.world_done.wait(), 0.25)
+                    await asyncio.wait_for(rec.world_done.wait(), WATCH_PERIOD_S)
         return self.life.stop.is_set()
