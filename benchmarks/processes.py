@@ -9,12 +9,15 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
   tracking a reference at 0.3 m/s, range graph r_in 12.8 m / r_out 14.8 m, ≤ 6 neighbours each.
   After every agent ticks, a warm-up, then a window of ``--seconds``: per agent process CPU from
   /proc/<pid>/stat, tick CPU (``tick_cpu_us``, thread time inside ``tick()``), missed ticks and
-  p99 age of the neighbour data at use (Status counters, ``age_p99_recent_us``: last 1000 uses).
+  p99 age of the neighbour data at use (Status counters, ``age_p99_recent_us``: last 1000 uses;
+  counted from publication, the agents share the run's epoch), the main thread's and Zenoh's
+  threads' CPU apart (/proc/<pid>/task), and the CPU of draining the inputs (``inputs_cpu_us``).
 - ``bare``: the same topology with no control: N processes publishing an AgentState (same size,
   msgspec msgpack) and a Command at 20 Hz, each subscribed, like a real-time range-graph agent, to
   ``agent/<j>/state`` of every agent within its subscribe range at the start (13.8 m, r_in plus half
-  the hysteresis band: ``swarm.agent.runtime.SUBSCRIBE_MARGIN``) and to its sensing, inboxes
-  drained at each 20 Hz tick, decoding everything, each ticking at the wall-clock phase the agent
+  the hysteresis band: ``swarm.agent.runtime.SUBSCRIBE_MARGIN``) and to its sensing, pulled from
+  Zenoh ring channels at each 20 Hz tick as the agent does (``STATE_RING``), decoding everything,
+  each ticking at the wall-clock phase the agent
   would (``swarm.agent.phases``: spread ticks deliver one sample per wake-up, which costs more CPU
   than the bursts of processes ticking together); one bare world publishing N Sensing (6
   neighbours each) at 20 Hz. Per process CPU per tick, p99 latency.
@@ -58,7 +61,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from swarm.agent.phases import spread_phases  # noqa: E402
-from swarm.agent.runtime import SUBSCRIBE_MARGIN  # noqa: E402
+from swarm.agent.runtime import STATE_RING, SUBSCRIBE_MARGIN  # noqa: E402
 from swarm.transport import codec  # noqa: E402
 from swarm.transport.keys import Kind, SwarmKeys, cell_of, cells_within  # noqa: E402
 from swarm.transport.messages import AgentState, Command, Relative, Sensing, Status  # noqa: E402
@@ -284,17 +287,20 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
                        180, "every agent ticking")
         startup = time.monotonic() - t0
         await asyncio.sleep(warm)
+        is_agent = [k for k in pids if k.startswith(("agent", "host"))]
         a0, cpu0, w0 = probe.agents(), {k: proc_cpu(p) for k, p in pids.items()}, time.monotonic()
+        th0 = {k: thread_cpu(pids[k]) for k in is_agent}
         load0 = load_avg()
         with SpeedProbe(seconds + 1.0) as speed:
             await asyncio.sleep(seconds)
             await asyncio.sleep(1.1)  # one more status period so the last counters cover the window
             a1, cpu1, w1 = probe.agents(), {k: proc_cpu(p) for k, p in pids.items()}, time.monotonic()
+            th1 = {k: thread_cpu(pids[k]) for k in is_agent}
         load1 = load_avg()
         procs = {k: (cpu1[k] - cpu0[k]) / (w1 - w0) for k in pids}
         agent_procs = [v for k, v in procs.items() if k.startswith("agent") or k.startswith("host")]
-        d = {w: {c: a1[w].get(c, 0) - a0[w].get(c, 0) for c in ("ticks", "missed_ticks", "tick_cpu_us", "holding_ticks", "uses",
-                                                                 "uses_older_than_period")}
+        d = {w: {c: a1[w].get(c, 0) - a0[w].get(c, 0) for c in ("ticks", "missed_ticks", "tick_cpu_us", "inputs_cpu_us", "holding_ticks",
+                                                                 "uses", "uses_older_than_period")}
              for w in a1 if w in a0}
         ticks = sum(x["ticks"] for x in d.values())
         ages = [a1[w].get("age_p99_recent_us", 0) / 1e3 for w in a1]
@@ -308,6 +314,10 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
             "holding_ticks_total": sum(x["holding_ticks"] for x in d.values()),
             "tick_cpu_us_per_agent_tick": sum(x["tick_cpu_us"] for x in d.values()) / ticks if ticks else None,
             "process_cpu_us_per_agent_tick": 1e6 * agent_cpu_total * (w1 - w0) / ticks if ticks else None,
+            # the agent processes' main threads (event loop: inputs, tick, publishing, Status) and Zenoh's threads
+            "main_thread_us_per_agent_tick": 1e6 * sum(th1[k]["main"] - th0[k]["main"] for k in is_agent) / ticks if ticks else None,
+            "zenoh_threads_us_per_agent_tick": 1e6 * sum(th1[k]["other"] - th0[k]["other"] for k in is_agent) / ticks if ticks else None,
+            "inputs_cpu_us_per_agent_tick": sum(x["inputs_cpu_us"] for x in d.values()) / ticks if ticks else None,
             "agents_cpu_percent_total": 100 * agent_cpu_total,
             "world_cpu_percent": 100 * procs.get("world", 0.0),
             "reference_cpu_percent": 100 * procs.get("reference", 0.0),
@@ -384,14 +394,15 @@ async def bare_child(a: argparse.Namespace) -> None:
                 cells = sorted({c for k in ids for c in cells_within(*pos[k - 1], a.range_m, a.cell_m)})
                 for c in cells:
                     bus.subscribe(keys.cell_states(c), on_state)
-            elif a.sensed:  # what a real-time agent does: the keys of the agents in sensing range, drained at each tick
+            elif a.sensed:  # what a real-time agent does: the keys of the agents in sensing range, pulled at each tick
                 near = sorted({j for k in ids for j in range(1, a.n + 1) if j not in ids
                                and math.dist(pos[k - 1], pos[j - 1]) < a.subscribe_m})
-                drained.extend(bus.subscribe(keys.state(j), on_state, wake=False) for j in near)
+                drained.extend(bus.subscribe(keys.state(j), on_state, poll=True, capacity=STATE_RING) for j in near)
             else:
                 bus.subscribe(keys.all_states(), on_state)
             if len(ids) == 1:
-                drained.append(bus.subscribe(keys.sensing(ids[0]), on_any, wake=not a.sensed))
+                drained.append(bus.subscribe(keys.sensing(ids[0]), on_any, poll=True) if a.sensed else
+                               bus.subscribe(keys.sensing(ids[0]), on_any))
             else:
                 bus.subscribe(keys.all_of_kind(Kind.SENSING), on_any)
         tmpl = {k: sample_state(k) for k in ids}

@@ -46,6 +46,10 @@ SUBSCRIBE_MARGIN = 0.5
 r_in + SUBSCRIBE_MARGIN·(r_out − r_in) (at least 5% past r_in), before the hysteresis filter can
 let it in at r_in, so its data is there when it joins (see :meth:`AgentProcess._follow`)."""
 
+STATE_RING = 4
+"""Real time with a shared epoch: a polled neighbour-state subscription's ring (only the latest
+state is used; a full ring at a drain means the loop stalled for 4 of the neighbour's periods)."""
+
 UNSUBSCRIBE_AFTER_S = 2.0
 """Real time, range graph: undeclare a state subscription after this long unwanted (beyond the
 subscribe range and not in the filter's range)."""
@@ -170,6 +174,10 @@ class AgentProcess:
         self.keys = SwarmKeys(opts.name or swarm_name(loaded.scenario))
         self.state_key, self.cmd_key, self.status_key = self.keys.state(k), self.keys.cmd(k), self.keys.status(k)
         self.epoch = opts.epoch if opts.epoch is not None else time.time()
+        # real time: with an epoch shared by the swarm (swarm run passes it), neighbour states are
+        # pulled from Zenoh ring channels at each tick and dated by their publication (on_polled_state);
+        # without one, a sender's t_s says nothing here, and they are stamped on arrival (on_state)
+        self.poll_states = opts.epoch is not None
         i = slice(k - 1, k)
         world = st.initial.state_world
         # initial estimates are given in the world frame; the agent starts from them in its own frame
@@ -284,7 +292,9 @@ class AgentProcess:
                 continue
             wanted_at[j] = now
             if j not in self.sensed_subs:
-                self.sensed_subs[j] = self.bus.subscribe(self.keys.state(j), self.on_state, wake=False)
+                key = self.keys.state(j)
+                self.sensed_subs[j] = (self.bus.subscribe(key, self.on_polled_state, poll=True, capacity=STATE_RING)
+                                       if self.poll_states else self.bus.subscribe(key, self.on_state, wake=False))
                 self.follow_counts["state_subscribes"] += 1
         for j in [j for j, t in wanted_at.items() if now - t > UNSUBSCRIBE_AFTER_S]:
             self._unsubscribe(j)
@@ -322,6 +332,20 @@ class AgentProcess:
         except MessageError:
             return
         self.accept_state(msg, now_s=arrived_s)
+
+    def on_polled_state(self, key: str, payload: bytes, drained_s: float) -> None:
+        """A neighbour state pulled from its ring at monotonic ``drained_s``. It arrived before that,
+        and its ``t_s`` is when it was published, on the clock of the shared epoch: it is taken as
+        received then (never later than the drain), so its age at use and its staleness count from
+        publication, transport included. A sender whose clock runs ahead is dated by the drain."""
+        if key == self.state_key:
+            return
+        try:
+            msg = self.validator(key, payload)[1]
+        except MessageError:
+            return
+        published_ago = time.time() - self.epoch - msg.t_s
+        self.accept_state(msg, now_s=drained_s - max(0.0, published_ago))
 
     def accept_state(self, msg: AgentState, row: np.ndarray | None = None, now_s: float | None = None) -> None:
         """A validated neighbour AgentState (``row``: its packed row if already computed, shared by a host)."""
@@ -542,7 +566,9 @@ class AgentProcess:
             if missed is None:
                 return
             self.counters["missed_ticks"] += missed
+            cpu0 = time.thread_time()
             self.drain_inputs()
+            self.counters["inputs_cpu_us"] = self.counters.get("inputs_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
             now = time.monotonic()
             self.lateness.add(now - pacer.deadline)
             dt = period if last_tick is None else min(now - last_tick, DT_MAX_FACTOR * period)

@@ -78,3 +78,45 @@ def test_an_agent_subscribes_to_the_neighbours_it_may_use_and_lets_go_of_the_oth
             assert agent.follow_counts["state_subscribes"] == 3
 
     asyncio.run(main())
+
+
+def test_polled_states_are_dated_by_publication_and_arrival_stamped_ones_by_arrival():
+    """With the swarm's epoch shared, a neighbour state pulled from its ring counts its age from its
+    publication (its t_s); a sender whose clock runs ahead is dated by the drain; without an epoch,
+    states are stamped on arrival by Zenoh's thread."""
+
+    async def latest(agent: AgentProcess, peer: AgentProcess, t_s: float) -> tuple[float, float]:
+        """Publish the peer's state with ``t_s`` until agent 1 holds one; (its received_s, monotonic after the drain)."""
+        agent.drain_inputs()  # states published for another agent on this session wait here too
+        agent.table.nbrs.pop(peer.k, None)
+        deadline = time.monotonic() + 10.0
+        while not agent.table.nbrs.get(peer.k) or not agent.table.nbrs[peer.k].entries:
+            assert time.monotonic() < deadline, "agent 1 never received the state"
+            peer.publish_state(-1, t_s)
+            await asyncio.sleep(0.01)
+            agent.drain_inputs()
+        return agent.table.nbrs[peer.k].entries[-1].received_s, time.monotonic()
+
+    async def main() -> None:
+        loaded = load(str(CONFIG))
+        port = free_port()
+        epoch = time.time() - 100.0
+        with Bus(router_config(port)), Bus(client_config(port)) as bus, Bus(client_config(port)) as other_bus:
+            shared = AgentProcess(loaded, AgentOptions(k=1, clock="realtime", epoch=epoch), bus, Lifecycle())
+            alone = AgentProcess(loaded, AgentOptions(k=1, clock="realtime", name=shared.keys.name), bus, Lifecycle())
+            peer = AgentProcess(loaded, AgentOptions(k=2, clock="realtime", epoch=epoch), other_bus, Lifecycle())
+            assert shared.poll_states and not alone.poll_states
+            for agent in (shared, alone):
+                agent.follow_sensed = True
+                agent.accept_sensing(sensing(0, {2: 10.0}), arrived_s=time.monotonic())
+                assert list(agent.sensed_subs) == [2]
+
+            received, after = await latest(shared, peer, time.time() - epoch - 0.3)  # published 0.3 s ago
+            assert after - 0.3 - 0.05 < received < after - 0.3 + 0.01
+            received, after = await latest(shared, peer, time.time() - epoch + 5.0)  # the sender's clock 5 s ahead
+            assert after - 0.05 < received <= after
+            before = time.monotonic()
+            received, after = await latest(alone, peer, 1.0)  # t_s on another epoch: meaningless here
+            assert before < received < after
+
+    asyncio.run(main())
