@@ -334,10 +334,11 @@ class AgentProcess:
         self.accept_state(msg, now_s=arrived_s)
 
     def on_polled_state(self, key: str, payload: bytes, drained_s: float) -> None:
-        """A neighbour state pulled from its ring at monotonic ``drained_s``. It arrived before that,
-        and its ``t_s`` is when it was published, on the clock of the shared epoch: it is taken as
-        received then (never later than the drain), so its age at use and its staleness count from
-        publication, transport included. A sender whose clock runs ahead is dated by the drain."""
+        """A neighbour state pulled from its ring at monotonic ``drained_s``: received then for its
+        staleness (it arrived after the previous drain, at most a period earlier), and published at
+        its ``t_s`` on the clock of the shared epoch, never later than the drain, for its age at use,
+        which then includes the transport. A sender whose clock runs ahead is dated by the drain; one
+        on another epoch shows as old data in the ages, and is still used while it keeps arriving."""
         if key == self.state_key:
             return
         try:
@@ -345,14 +346,16 @@ class AgentProcess:
         except MessageError:
             return
         published_ago = time.time() - self.epoch - msg.t_s
-        self.accept_state(msg, now_s=drained_s - max(0.0, published_ago))
+        self.accept_state(msg, now_s=drained_s, published_s=drained_s - max(0.0, published_ago))
 
-    def accept_state(self, msg: AgentState, row: np.ndarray | None = None, now_s: float | None = None) -> None:
-        """A validated neighbour AgentState (``row``: its packed row if already computed, shared by a host)."""
+    def accept_state(self, msg: AgentState, row: np.ndarray | None = None, now_s: float | None = None,
+                     published_s: float | None = None) -> None:
+        """A validated neighbour AgentState received at monotonic ``now_s`` (default: now; ``row``: its
+        packed row if already computed, shared by a host; ``published_s``: when it was published, if known)."""
         if msg.mode != self.p.mode:
             self.validator.counter["mode"] += 1
             return
-        self.table.update(msg, time.monotonic() if now_s is None else now_s, row)
+        self.table.update(msg, time.monotonic() if now_s is None else now_s, row, published_s)
         self.arrived.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
@@ -420,7 +423,7 @@ class AgentProcess:
             e = table.use(rel.id, step, dt, now)
             if e is None:
                 continue
-            age = now - e.received_s
+            age = now - e.published_s
             ages.add(age)
             old += age > period
             rows.append(e.row)

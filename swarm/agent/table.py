@@ -20,16 +20,19 @@ KEEP_STEPS = 6
 
 
 class Entry:
-    """One accepted AgentState, its arrival time (monotonic s), and its packed row, converted on first
-    use (:func:`swarm.proc.common.row_from_state`; a real-time agent receives states it never uses:
-    superseded ones, and neighbours not, or not yet, in the range filter)."""
+    """One accepted AgentState; when it was received (monotonic s: staleness counts from it) and
+    published (monotonic s, the same unless the receiver knows better: ages at use count from it);
+    its packed row, converted on first use (:func:`swarm.proc.common.row_from_state`; a real-time
+    agent receives states it never uses: superseded ones, and neighbours not, or not yet, in the
+    range filter)."""
 
-    __slots__ = ("_row", "message", "received_s")
+    __slots__ = ("_row", "message", "published_s", "received_s")
 
-    def __init__(self, message: AgentState, row: np.ndarray | None, received_s: float) -> None:
+    def __init__(self, message: AgentState, row: np.ndarray | None, received_s: float, published_s: float | None = None) -> None:
         self.message = message
         self._row = row
         self.received_s = received_s
+        self.published_s = received_s if published_s is None else published_s
 
     @property
     def row(self) -> np.ndarray:
@@ -78,11 +81,12 @@ class NeighbourTable:
         return n
 
     # ---- inputs ------------------------------------------------------------------------------------------
-    def update(self, message: AgentState, now_s: float, row: np.ndarray | None = None) -> None:
-        """Store an accepted AgentState of neighbour ``message.sender`` (``row``: its packed row, if
-        already computed; read-only, it may be shared between tables)."""
+    def update(self, message: AgentState, now_s: float, row: np.ndarray | None = None, published_s: float | None = None) -> None:
+        """Store an accepted AgentState of neighbour ``message.sender`` received at ``now_s`` (``row``:
+        its packed row, if already computed; read-only, it may be shared between tables;
+        ``published_s``: when it was published, if known, on the same clock)."""
         n = self._get(message.sender)
-        entry = Entry(message, row, now_s)
+        entry = Entry(message, row, now_s, published_s)
         if message.step < 0:  # real time: only the latest is ever used, and validated seqs only move forward
             n.entries = [entry]
             return

@@ -82,20 +82,23 @@ def test_an_agent_subscribes_to_the_neighbours_it_may_use_and_lets_go_of_the_oth
 
 def test_polled_states_are_dated_by_publication_and_arrival_stamped_ones_by_arrival():
     """With the swarm's epoch shared, a neighbour state pulled from its ring counts its age from its
-    publication (its t_s); a sender whose clock runs ahead is dated by the drain; without an epoch,
-    states are stamped on arrival by Zenoh's thread."""
+    publication (its t_s) and its staleness from the drain; a sender whose clock runs ahead is dated
+    by the drain; without an epoch, states are stamped on arrival by Zenoh's thread."""
 
-    async def latest(agent: AgentProcess, peer: AgentProcess, t_s: float) -> tuple[float, float]:
-        """Publish the peer's state with ``t_s`` until agent 1 holds one; (its received_s, monotonic after the drain)."""
+    async def latest(agent: AgentProcess, peer: AgentProcess, t_s: float) -> tuple[float, float, float, float]:
+        """Publish the peer's state with ``t_s`` until agent 1 holds one: (monotonic before, its
+        published_s, its received_s, monotonic after the drain)."""
         agent.drain_inputs()  # states published for another agent on this session wait here too
         agent.table.nbrs.pop(peer.k, None)
-        deadline = time.monotonic() + 10.0
+        before = time.monotonic()
+        deadline = before + 10.0
         while not agent.table.nbrs.get(peer.k) or not agent.table.nbrs[peer.k].entries:
             assert time.monotonic() < deadline, "agent 1 never received the state"
             peer.publish_state(-1, t_s)
             await asyncio.sleep(0.01)
             agent.drain_inputs()
-        return agent.table.nbrs[peer.k].entries[-1].received_s, time.monotonic()
+        e = agent.table.nbrs[peer.k].entries[-1]
+        return before, e.published_s, e.received_s, time.monotonic()
 
     async def main() -> None:
         loaded = load(str(CONFIG))
@@ -111,12 +114,12 @@ def test_polled_states_are_dated_by_publication_and_arrival_stamped_ones_by_arri
                 agent.accept_sensing(sensing(0, {2: 10.0}), arrived_s=time.monotonic())
                 assert list(agent.sensed_subs) == [2]
 
-            received, after = await latest(shared, peer, time.time() - epoch - 0.3)  # published 0.3 s ago
-            assert after - 0.3 - 0.05 < received < after - 0.3 + 0.01
-            received, after = await latest(shared, peer, time.time() - epoch + 5.0)  # the sender's clock 5 s ahead
-            assert after - 0.05 < received <= after
-            before = time.monotonic()
-            received, after = await latest(alone, peer, 1.0)  # t_s on another epoch: meaningless here
-            assert before < received < after
+            before, published, received, after = await latest(shared, peer, time.time() - epoch - 0.3)  # published 0.3 s ago
+            assert before - 0.3 - 0.01 < published < after - 0.3 + 0.01
+            assert before < received < after  # staleness counts from the drain
+            before, published, received, after = await latest(shared, peer, time.time() - epoch + 5.0)  # sender's clock 5 s ahead
+            assert before < published == received < after
+            before, published, received, after = await latest(alone, peer, 1.0)  # t_s on another epoch: meaningless here
+            assert before < published == received < after
 
     asyncio.run(main())
