@@ -28,7 +28,7 @@ from collections import deque
 
 import numpy as np
 
-from swarm.agent.runtime import DT_MAX_FACTOR, AgentOptions, AgentProcess, TickResult
+from swarm.agent.runtime import DT_MAX_FACTOR, NO_ROW, AgentOptions, AgentProcess, TickResult
 from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, order
 from swarm.core.state import OwnData
@@ -246,21 +246,33 @@ class AgentHost:
             return
         n = len(todo)
         width = max(len(t.ids) for _, t, _, _ in todo)
-        rows = np.zeros((n, width, laws.WIDTH))
-        O_rel = np.zeros((n, width))
-        r_rel = np.zeros((n, width), complex)
-        mask = np.zeros((n, width), bool)
-        phase = np.zeros((n, width), bool)
-        flow_in = np.zeros((n, width))
+        rows_l: list[np.ndarray] = []
+        O_l: list[float] = []
+        r_l: list[complex] = []
+        mask_l: list[bool] = []
+        flow_l: list[float] = []
+        for _, t, _, _ in todo:  # every agent's slots, padded to the widest: one array per input below
+            pad = width - len(t.ids)
+            rows_l += t.rows
+            rows_l += [NO_ROW] * pad
+            O_l += t.O_rel
+            O_l += [0.0] * pad
+            r_l += t.r_rel
+            r_l += [0j] * pad
+            mask_l += t.mask
+            mask_l += [False] * pad
+            flow_l += [0.0] * width if t.flow_in is None else t.flow_in + [0.0] * pad
+        rows = np.array(rows_l).reshape(n, width, laws.WIDTH)
+        O_rel = np.array(O_l).reshape(n, width)
+        r_rel = np.array(r_l, complex).reshape(n, width)
+        mask = np.array(mask_l, bool).reshape(n, width)
+        phase = mask.copy()
+        phase[:, 0] = False  # slot 0, the reference, is not in the phase sums
+        flow_in = np.array(flow_l).reshape(n, width)
         split = np.ones((n, width))
         for i, (_, t, _, _) in enumerate(todo):
-            m = len(t.ids)
-            rows[i, :m], O_rel[i, :m], r_rel[i, :m], mask[i, :m] = t.rows, t.O_rel, t.r_rel, t.mask
-            phase[i, 1:m] = True  # every neighbour slot is used; slot 0, the reference, is not in the phase sums
-            if t.flow_in is not None:
-                flow_in[i, :m] = t.flow_in
             if t.split is not None:
-                split[i, :m] = t.split
+                split[i, :len(t.ids)] = t.split
         first = todo[0][0]
         state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
         own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))

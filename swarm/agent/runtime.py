@@ -82,22 +82,22 @@ class AgentOptions:
 class TickInputs(NamedTuple):
     """What :meth:`AgentProcess.prepare` hands the laws: M slots, slot 0 the reference (used if
     ``mask[0]``), slots 1.. the neighbours used, every one of them with data. The laws' phase mask
-    is ``mask`` without slot 0."""
+    is ``mask`` without slot 0. Per-slot values are Python lists: one agent's tick makes each an
+    array once; a host stacks many agents' lists into one array each."""
 
     sensing: Sensing
     any_selected: bool
-    rows: np.ndarray
-    """(M, WIDTH): packed rows, each in its sender's frame."""
-    O_rel: np.ndarray
-    """(M,): the sensed O_kj."""
-    r_rel: np.ndarray
-    """(M,) complex: the sensed relative positions, own frame."""
-    mask: np.ndarray
-    """(M,) bool."""
+    rows: list[np.ndarray]
+    """M packed rows (WIDTH,), each in its sender's frame."""
+    O_rel: list[float]
+    """The sensed O_kj."""
+    r_rel: list[complex]
+    """The sensed relative positions, own frame."""
+    mask: list[bool]
     ids: list[int]
     """The slots' agent ids (0: the reference)."""
-    flow_in: np.ndarray | None
-    """(M,): the flows f_jk the neighbours handed this agent (rotating with flow exchange), else None: zeros."""
+    flow_in: list[float] | None
+    """The flows f_jk the neighbours handed this agent (rotating with flow exchange), else None: zeros."""
     own: OwnData
     """Leading axis 1."""
     split: np.ndarray | None
@@ -116,8 +116,9 @@ class TickResult(NamedTuple):
     """Read only where flows are handed out (rotating with flow exchange)."""
 
 
-_NO_ROW = np.zeros(laws.WIDTH)
-_NO_ROW.flags.writeable = False
+NO_ROW = np.zeros(laws.WIDTH)
+"""The row of an unused slot (the reference slot of an agent that is not pinned, a host's padding)."""
+NO_ROW.flags.writeable = False
 
 
 def _flat_state(s) -> np.ndarray:
@@ -378,10 +379,11 @@ class AgentProcess:
             self._tick_compiled(tin, step, dt)
         else:
             M = len(tin.ids)
-            phase = tin.mask.copy()
-            phase[0] = False
-            flow_in = np.zeros(M) if tin.flow_in is None else tin.flow_in
-            view = laws.unpack_neighbours(tin.rows[None], tin.O_rel[None], tin.r_rel[None], tin.mask[None], phase[None], flow_in[None])
+            mask = np.array([tin.mask])
+            phase = mask.copy()
+            phase[0, 0] = False
+            flow_in = np.zeros((1, M)) if tin.flow_in is None else np.array([tin.flow_in])
+            view = laws.unpack_neighbours(np.array(tin.rows)[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
             u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None])
             new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt),
                                          order.reset_draw(self.seed, np.array([self.k]), draw_step))
@@ -393,7 +395,7 @@ class AgentProcess:
         (tracking: :func:`laws.finish_step` is the identity)."""
         flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
         new, row, v, om, holding, clamped, finite = self._kernel.agent_tick(
-            tin.rows, tin.O_rel, tin.r_rel, tin.mask, self._d_star0, self._phi0, tin.sensing.psi,
+            np.array(tin.rows), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
             flat, float(dt), self._law_vector, self._saturate, self._integrator)
         few = TickResult((v,), (om,), (holding,), (clamped,), None)  # tracking: no flows
         finite = finite and math.isfinite(self.state.varpi_hat[0])
@@ -403,10 +405,8 @@ class AgentProcess:
             self._flat = (new_state, new)
 
     def prepare(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int) -> TickInputs:
-        """The law inputs of one tick: neighbours selected and used, their rows, the sensed geometry.
-
-        Built as Python lists and made arrays once each (per-slot numpy stores cost more than the
-        laws on this path)."""
+        """The law inputs of one tick: neighbours selected and used, their rows, the sensed geometry,
+        as Python lists (per-slot numpy stores cost more than the laws on this path)."""
         now = time.monotonic()
         table, dt, period, ages = self.table, self.dt, self.period, self.ages
         rels = table.select(s.neighbours, step)
@@ -414,7 +414,7 @@ class AgentProcess:
         if sref is not None and ref is not None:
             rows, O_rel, r_rel, mask = [row_from_reference(ref)], [sref.O_rel], [complex(*sref.r_rel)], [True]
         else:
-            rows, O_rel, r_rel, mask = [_NO_ROW], [0.0], [0j], [False]
+            rows, O_rel, r_rel, mask = [NO_ROW], [0.0], [0j], [False]
         ids = [0]
         flows = [0.0] if self.hands_out_flows else None
         k = self.k
@@ -439,8 +439,7 @@ class AgentProcess:
         counters["uses_older_than_period"] += old
         own = OwnData(self.d_star, self.phi, np.array([s.psi]))
         split = order.split_fractions(self.seed, np.array([k]), draw_step, np.array([ids]))[0] if self.flow_random else None
-        return TickInputs(s, bool(rels), np.array(rows), np.array(O_rel), np.array(r_rel), np.array(mask), ids,
-                          None if flows is None else np.array(flows), own, split)
+        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split)
 
     def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, finite: bool | None = None,
                  row: np.ndarray | None = None) -> None:

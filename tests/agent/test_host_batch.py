@@ -7,13 +7,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from swarm.agent.host import AgentHost, parse_ids
 from swarm.agent.runtime import AgentOptions, AgentProcess
 from swarm.proc.common import Lifecycle, load
 from swarm.transport.messages import AgentState, Command, Relative, Sensing
 
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "rovers5.toml"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
 class RecordingBus:
@@ -38,8 +39,25 @@ def _feed(agents: dict[int, AgentProcess], positions: np.ndarray, states: dict[i
                 a.accept_state(m, now_s=now)
 
 
-def test_batched_round_matches_single_ticks():
-    loaded = load(str(CONFIG))
+def _same_publications(singles: dict[int, AgentProcess], single_bus: RecordingBus, host: AgentHost, host_bus: RecordingBus) -> None:
+    for k in singles:
+        for key in (singles[k].keys.state(k), singles[k].keys.cmd(k)):
+            a, b = single_bus.out[key], host_bus.out[key]
+            assert type(a) is type(b) and isinstance(a, AgentState | Command)
+            for f in (f for f in a.__struct_fields__ if f not in ("t_s", "seq", "mode", "reason", "flows")):
+                np.testing.assert_allclose(np.asarray(getattr(a, f), dtype=float), np.asarray(getattr(b, f), dtype=float),
+                                           rtol=1e-12, atol=1e-12, err_msg=f"agent {k} {key} {f}")
+            if isinstance(a, AgentState):
+                assert [j for j, _ in a.flows] == [j for j, _ in b.flows], f"agent {k} flows"
+                np.testing.assert_allclose([f for _, f in a.flows], [f for _, f in b.flows], rtol=1e-12, atol=1e-12)
+        assert singles[k].counters["neighbours"] == host.agents[k].counters["neighbours"] >= 2
+
+
+@pytest.mark.parametrize("config", ["rovers5.toml", "sim6_ordered_rotating.toml"])
+def test_batched_round_matches_single_ticks(config: str):
+    """Two rounds, so that the second uses the states (and, rotating with random flow splits, the
+    flows f_kj) the first published."""
+    loaded = load(str(CONFIGS / config))
     ids = list(range(1, 6))
     positions = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])  # rovers5 homes
     single_bus, host_bus = RecordingBus(), RecordingBus()
@@ -47,24 +65,21 @@ def test_batched_round_matches_single_ticks():
     host = AgentHost(loaded, ids, AgentOptions(k=1, clock="realtime", epoch=0.0), host_bus, Lifecycle())
     for a in singles.values():
         a.publish_state(-1, 0.0)
-    states = {k: single_bus.out[singles[k].keys.state(k)] for k in ids}
-    _feed(singles, positions, states)
-    _feed(host.agents, positions, states)
-    now = time.monotonic()
-    for a in singles.values():
-        assert a.realtime_step(now, 0.05, 0) == 1
-    host.round(list(host.agents.values()), now, 0.05, {}, dict.fromkeys(ids, 0))
-    assert host.counters["batched_ticks"] == 5
-    for k in ids:
-        for key in (singles[k].keys.state(k), singles[k].keys.cmd(k)):
-            a, b = single_bus.out[key], host_bus.out[key]
-            assert type(a) is type(b) and isinstance(a, AgentState | Command)
-            fa = [f for f in a.__struct_fields__ if f not in ("t_s", "seq")]
-            for f in fa:
-                np.testing.assert_allclose(np.asarray(getattr(a, f), dtype=object).astype(float) if f not in ("mode", "reason") else 0,
-                                           np.asarray(getattr(b, f), dtype=object).astype(float) if f not in ("mode", "reason") else 0,
-                                           rtol=1e-12, atol=1e-12, err_msg=f"agent {k} {key} {f}")
-        assert singles[k].counters["neighbours"] == host.agents[k].counters["neighbours"] >= 2
+    counts = dict.fromkeys(ids, 0)
+    for n in range(2):
+        states = {k: single_bus.out[singles[k].keys.state(k)] for k in ids}
+        for a in (*singles.values(), *host.agents.values()):
+            a.table.nbrs.clear()
+        _feed(singles, positions, states)
+        _feed(host.agents, positions, states)
+        now = time.monotonic()
+        for a in singles.values():
+            assert a.realtime_step(now, 0.05, n) == 1
+        host.round(list(host.agents.values()), now, 0.05, {}, counts)
+        assert host.counters["batched_ticks"] == 5 * (n + 1)
+        _same_publications(singles, single_bus, host, host_bus)
+    if singles[1].hands_out_flows:
+        assert any(f != 0.0 for k in ids for _, f in single_bus.out[singles[k].keys.state(k)].flows)
 
 
 def test_parse_ids():
