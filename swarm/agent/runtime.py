@@ -325,14 +325,19 @@ class AgentProcess:
                 del self.ref_by_step[min(self.ref_by_step)]
         self.arrived.set()
 
-    def on_state(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
+    def _neighbour_state(self, key: str, payload: bytes) -> AgentState | None:
+        """A received state validated, or None (rejected and counted, or our own publication)."""
         if key == self.state_key:
-            return  # our own publication
-        try:  # _validated, inline: every neighbour state of every tick comes this way
-            msg = self.validator(key, payload)[1]
+            return None
+        try:
+            return self.validator(key, payload)[1]
         except MessageError:
-            return
-        self.accept_state(msg, now_s=arrived_s)
+            return None
+
+    def on_state(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
+        msg = self._neighbour_state(key, payload)
+        if msg is not None:
+            self.accept_state(msg, now_s=arrived_s)
 
     def on_polled_state(self, key: str, payload: bytes, drained_s: float) -> None:
         """A neighbour state pulled from its ring at monotonic ``drained_s``: received then for its
@@ -340,14 +345,10 @@ class AgentProcess:
         its ``t_s`` on the clock of the shared epoch, never later than the drain, for its age at use,
         which then includes the transport. A sender whose clock runs ahead is dated by the drain; one
         on another epoch shows as old data in the ages, and is still used while it keeps arriving."""
-        if key == self.state_key:
-            return
-        try:
-            msg = self.validator(key, payload)[1]
-        except MessageError:
-            return
-        published_ago = time.time() - self.epoch - msg.t_s
-        self.accept_state(msg, now_s=drained_s, published_s=drained_s - max(0.0, published_ago))
+        msg = self._neighbour_state(key, payload)
+        if msg is not None:
+            published_ago = time.time() - self.epoch - msg.t_s
+            self.accept_state(msg, now_s=drained_s, published_s=drained_s - max(0.0, published_ago))
 
     def accept_state(self, msg: AgentState, row: np.ndarray | None = None, now_s: float | None = None,
                      published_s: float | None = None) -> None:
