@@ -303,6 +303,7 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
                                                                  "uses", "uses_older_than_period")}
              for w in a1 if w in a0}
         ticks = sum(x["ticks"] for x in d.values())
+        rejects = {w: sum(a1[w].get(c, 0) - a0[w].get(c, 0) for c in a1[w] if c.startswith("reject_")) for w in a1 if w in a0}
         ages = [a1[w].get("age_p99_recent_us", 0) / 1e3 for w in a1]
         agent_cpu_total = sum(agent_procs)
         res = {
@@ -312,6 +313,8 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
             # every use in the window, all agents pooled: below 1% means the pooled p99 age is below one period (50 ms)
             "uses_older_than_period_percent": 100 * sum(x["uses_older_than_period"] for x in d.values()) / max(1, sum(x["uses"] for x in d.values())),
             "holding_ticks_total": sum(x["holding_ticks"] for x in d.values()),
+            # messages the agents rejected in the window (e.g. ``magnitude``: a diverging neighbour's states)
+            "rejects_total": sum(rejects.values()),
             "tick_cpu_us_per_agent_tick": sum(x["tick_cpu_us"] for x in d.values()) / ticks if ticks else None,
             "process_cpu_us_per_agent_tick": 1e6 * agent_cpu_total * (w1 - w0) / ticks if ticks else None,
             # the agent processes' main threads (event loop: inputs, tick, publishing, Status) and Zenoh's threads
