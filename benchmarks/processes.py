@@ -298,7 +298,7 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
             th1 = {k: thread_cpu(pids[k]) for k in is_agent}
         load1 = load_avg()
         procs = {k: (cpu1[k] - cpu0[k]) / (w1 - w0) for k in pids}
-        agent_procs = [v for k, v in procs.items() if k.startswith("agent") or k.startswith("host")]
+        agent_procs = [procs[k] for k in is_agent]
         d = {w: {c: a1[w].get(c, 0) - a0[w].get(c, 0) for c in ("ticks", "missed_ticks", "tick_cpu_us", "inputs_cpu_us", "holding_ticks",
                                                                  "uses", "uses_older_than_period")}
              for w in a1 if w in a0}
@@ -404,8 +404,7 @@ async def bare_child(a: argparse.Namespace) -> None:
             else:
                 bus.subscribe(keys.all_states(), on_state)
             if len(ids) == 1:
-                drained.append(bus.subscribe(keys.sensing(ids[0]), on_any, poll=True) if a.sensed else
-                               bus.subscribe(keys.sensing(ids[0]), on_any))
+                drained.append(bus.subscribe(keys.sensing(ids[0]), on_any, poll=a.sensed))
             else:
                 bus.subscribe(keys.all_of_kind(Kind.SENSING), on_any)
         tmpl = {k: sample_state(k) for k in ids}

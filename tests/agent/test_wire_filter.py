@@ -28,12 +28,14 @@ def sensing(seq: int, ranges: dict[int, float]) -> Sensing:
     return Sensing(agent=1, seq=seq, t_s=0.0, step=-1, psi=0.0, v_meas=0.0, omega_meas=0.0, neighbours=rels)
 
 
-async def wait_for_state(agent: AgentProcess, peers: dict[int, AgentProcess], j: int, timeout_s: float = 10.0) -> None:
-    """Publish j's state until agent 1's table holds it (a new subscription takes a moment to reach the router)."""
+async def wait_for_state(agent: AgentProcess, peers: dict[int, AgentProcess], j: int, t_s: float = 1.0,
+                         timeout_s: float = 10.0) -> None:
+    """Publish j's state (stamped ``t_s``) until agent 1's table holds it (a new subscription takes a
+    moment to reach the router)."""
     deadline = time.monotonic() + timeout_s
     while not agent.table.nbrs.get(j) or not agent.table.nbrs[j].entries:
         assert time.monotonic() < deadline, f"agent 1 never received agent {j}'s state"
-        peers[j].publish_state(-1, 1.0)
+        peers[j].publish_state(-1, t_s)
         await asyncio.sleep(0.01)
         agent.drain_inputs()
 
@@ -91,12 +93,7 @@ def test_polled_states_are_dated_by_publication_and_arrival_stamped_ones_by_arri
         agent.drain_inputs()  # states published for another agent on this session wait here too
         agent.table.nbrs.pop(peer.k, None)
         before = time.monotonic()
-        deadline = before + 10.0
-        while not agent.table.nbrs.get(peer.k) or not agent.table.nbrs[peer.k].entries:
-            assert time.monotonic() < deadline, "agent 1 never received the state"
-            peer.publish_state(-1, t_s)
-            await asyncio.sleep(0.01)
-            agent.drain_inputs()
+        await wait_for_state(agent, {peer.k: peer}, peer.k, t_s)
         e = agent.table.nbrs[peer.k].entries[-1]
         return before, e.published_s, e.received_s, time.monotonic()
 
