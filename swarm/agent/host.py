@@ -28,7 +28,7 @@ from collections import deque
 
 import numpy as np
 
-from swarm.agent.runtime import DT_MAX_FACTOR, NO_ROW, AgentOptions, AgentProcess, TickResult
+from swarm.agent.runtime import DT_MAX_FACTOR, NO_ROW, PERCENTILES_EVERY, AgentOptions, AgentProcess, TickResult
 from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, order
 from swarm.core.state import OwnData
@@ -41,9 +41,6 @@ from swarm.transport.session import Bus, Subscription
 
 CHUNK = 16
 """Real time: agents ticked (or Statuses published) between two yields to the event loop."""
-
-PERCENTILES_EVERY = 5
-"""A hosted agent's Status refreshes its age/dt percentiles every this many periods (its counters every period)."""
 
 HOST_SAMPLES = 2000
 """Samples kept per hosted agent for its age/dt percentiles (a single agent process keeps 20000)."""

@@ -57,6 +57,11 @@ subscribe range and not in the filter's range)."""
 RECENT_SAMPLES = 1000
 """Status ``age_p99_recent_us``: p99 over the most recent ages at use only (a window past start-up)."""
 
+PERCENTILES_EVERY = 5
+"""Real time: a Status refreshes its age/dt percentiles every this many periods (its counters every
+period; the last Status, "stopped", always). Percentiles over 20 000 samples cost ~0.5 ms of CPU in
+a process that has just woken up, a tenth of a 20 Hz agent's main-thread time if paid every second."""
+
 _TRACE = bool(os.environ.get("SWARM_TRACE"))
 
 
@@ -596,8 +601,8 @@ class AgentProcess:
         return 1
 
     def status(self, state: str = "running", percentiles: bool = True) -> None:
-        """Publish this agent's Status. ``percentiles=False``: reuse the last percentiles (a host
-        refreshes them for a fifth of its agents each period; they cost ~0.1 ms per agent)."""
+        """Publish this agent's Status. ``percentiles=False``: reuse the last percentiles
+        (:data:`PERCENTILES_EVERY`; a host refreshes them for a fifth of its agents each period)."""
         c = dict(self.counters)
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
@@ -629,8 +634,10 @@ class AgentProcess:
                                                           detail=self.last_reason[:1024], counters=c))
 
     async def status_loop(self) -> None:
+        n = 0
         while not self.life.stop.is_set():
-            self.status()
+            self.status(percentiles=n % PERCENTILES_EVERY == 0)
+            n += 1
             await self.life.stop.sleep(self.opts.status_period_s)
 
     async def run(self) -> None:
