@@ -297,14 +297,17 @@ class _Ring:
     """A ``poll=True`` subscription's samples: held by Zenoh in a ring channel (no Python runs on
     Zenoh's threads), pulled on the consumer's thread by :meth:`drain_now`."""
 
-    __slots__ = ("_handler", "_loop", "_subscriber", "arrived", "capacity", "closed", "delivered", "handler_errors", "name",
-                 "overflows")
+    __slots__ = ("_handler", "_key", "_loop", "_subscriber", "arrived", "capacity", "closed", "delivered", "handler_errors",
+                 "name", "overflows")
 
     dropped = 0  # Zenoh drops a full ring's oldest sample without telling: see ``overflows``
     pending = 0  # unknown until drained
 
     def __init__(self, name: str, loop: asyncio.AbstractEventLoop, handler: Callable[..., object], capacity: int) -> None:
         self.name = name
+        # a key expression without wildcards matches exactly itself: its samples' key is known
+        # (saves a call into Zenoh and a string per sample)
+        self._key = name if "*" not in name else ""
         self._loop = loop
         self._handler = handler
         self.capacity = capacity
@@ -320,7 +323,7 @@ class _Ring:
         if subscriber is None or self.closed:
             return 0
         now = time.monotonic()
-        handler = self._handler
+        handler, key = self._handler, self._key
         delete = zenoh.SampleKind.DELETE
         n = 0
         while (sample := subscriber.try_recv()) is not None:
@@ -329,7 +332,7 @@ class _Ring:
                 continue
             self.delivered += 1
             try:
-                handler(str(sample.key_expr), sample.payload.to_bytes(), now)
+                handler(key or str(sample.key_expr), sample.payload.to_bytes(), now)
             except Exception as exc:  # as _Inbox._deliver: a handler bug must not stall the drain
                 self.handler_errors += 1
                 _report_handler_error(self._loop, self.name, exc)

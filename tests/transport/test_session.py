@@ -199,8 +199,12 @@ def test_a_poll_subscription_keeps_samples_in_zenoh_until_drain(router_port: int
         got: list[tuple[int, float]] = []
         marks: list[int] = []
         with Bus(client_config(router_port), direct_callbacks=True) as listener, Bus(client_config(router_port)) as talker:
-            sub = listener.subscribe(KEYS.state(3), lambda _k, p, at: got.append((codec.decode(p, AgentState, 3).seq, at)),
+            keys_got: set[str] = set()
+            sub = listener.subscribe(KEYS.state(3), lambda k, p, at: (keys_got.add(k), got.append((codec.decode(p, AgentState, 3).seq, at))),
                                      poll=True, capacity=4)
+            # a wildcard ring hands each sample its own key (an exact one, its key without asking Zenoh)
+            every: list[str] = []
+            wild = listener.subscribe(KEYS.all_states(), lambda k, _p, _at: every.append(k), poll=True, capacity=16)
             # a stamped subscription on the same session, behind which the state samples queue up
             mark = listener.subscribe(KEYS.state(4), lambda _k, p, _at: marks.append(codec.decode(p, AgentState, 4).seq), wake=False)
             await wait_until(lambda: talker.matching(KEYS.state(3)) and talker.matching(KEYS.state(4)), 5.0, "the subscribers to match")
@@ -214,6 +218,8 @@ def test_a_poll_subscription_keeps_samples_in_zenoh_until_drain(router_port: int
             assert [seq for seq, _ in got] == [0, 1, 2]
             assert len({at for _, at in got}) == 1 and got[0][1] >= t_sent  # one drain, one time
             assert sub.delivered == sub.arrived == 3 and sub.overflows == 0 and sub.dropped == 0
+            assert keys_got == {KEYS.state(3)}
+            assert wild.drain() == 4 and sorted(every) == [KEYS.state(3)] * 3 + [KEYS.state(4)]
             got.clear()
             for seq in range(3, 13):  # 10 more into a ring of 4
                 talker.publish(KEYS.state(3), agent_state(seq=seq))
