@@ -117,17 +117,22 @@ class NeighbourTable:
             return [r for r in sensed if r.id != self.k and r.id != 0]
         by_id = {r.id: r for r in sensed if r.id != self.k and r.id != 0}
         if self._selected is None or step < 0 or step % self.update_every == 0:
-            for j in [j for j in self._in_range if j not in by_id]:  # no longer sensed: out of range
-                self.nbrs[j].in_range = False
-                self._in_range.discard(j)
+            nbrs, r_in, r_out = self.nbrs, self.r_in, self.r_out
+            for j in self._in_range.difference(by_id):  # no longer sensed: out of range
+                nbrs[j].in_range = False
+            in_range: set[int] = set()
+            ranked = []
             for j, r in by_id.items():
-                n = self._get(j)
-                n.in_range = r.range_m < self.r_in or (n.in_range and r.range_m < self.r_out)
+                n = nbrs.get(j)
+                if n is None:
+                    n = nbrs[j] = Neighbour()
+                d = r.range_m
+                n.in_range = d < r_in or (n.in_range and d < r_out)
                 if n.in_range:
-                    self._in_range.add(j)
-                else:
-                    self._in_range.discard(j)
-            ranked = sorted((by_id[j].range_m, j) for j in self._in_range)
+                    in_range.add(j)
+                    ranked.append((d, j))
+            self._in_range = in_range
+            ranked.sort()
             self._selected = [j for _, j in ranked[: self.max_neighbours]]
         return [by_id[j] for j in self._selected if j in by_id]
 
