@@ -100,7 +100,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     args.rate_hz = tick_rate(args, _scenario_of(args))
     opts = AgentOptions(k=args.id, clock=args.clock, rate_hz=args.rate_hz, deadline_s=args.deadline, stale_s=args.stale,
-                        epoch=args.epoch, name=args.name, engine=args.engine, tick_phases=args.tick_phases)
+                        epoch=args.epoch, name=args.name, engine=args.engine, tick_phases=args.tick_phases,
+                        predict=not args.no_predict)
     return _serve(args, lambda loaded, bus, life: AgentProcess(loaded, opts, bus, life))
 
 
@@ -111,7 +112,7 @@ def cmd_agents(args: argparse.Namespace) -> int:
     ids = parse_ids(args.ids)
     args.rate_hz = tick_rate(args, _scenario_of(args))
     opts = AgentOptions(k=ids[0], clock=args.clock, rate_hz=args.rate_hz, deadline_s=args.deadline, stale_s=args.stale,
-                        epoch=args.epoch, name=args.name)
+                        epoch=args.epoch, name=args.name, predict=not args.no_predict)
     return _serve(args, lambda loaded, bus, life: AgentHost(loaded, ids, opts, bus, life, batch=args.batch))
 
 
@@ -144,7 +145,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"{loaded.scenario.scenario}-{args.clock}"
     launcher = Launcher(loaded, args.config, args.set, out, clock=args.clock, duration=args.duration,
                         progress=not args.json, rate_hz=args.rate_hz, deadline_s=args.deadline, hosts=args.hosts,
-                        tick_phases=args.tick_phases)
+                        tick_phases=args.tick_phases, predict=not args.no_predict)
     summary = asyncio.run(launcher.run())
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
@@ -220,6 +221,8 @@ def add_subcommands(sub) -> None:
                      help="spread the agents over K `swarm agents` host processes (default 0: one process per agent)")
     run.add_argument("--tick-phases", choices=["spread", "none"], default="spread",
                      help="real time, one process per agent: neighbours tick apart in the period (docs/runtime.md)")
+    run.add_argument("--no-predict", action="store_true",
+                     help="real time: use neighbour states as published, not moved to the time of use (docs/runtime.md)")
     run.add_argument("--json", action="store_true")
     run.set_defaults(func=cmd_run)
 
@@ -233,6 +236,8 @@ def add_subcommands(sub) -> None:
                     help="the tick's laws: compiled kernel (tracking), numpy, or auto (compiled where it applies)")
     ag.add_argument("--tick-phases", choices=["spread", "none"], default="spread",
                     help="real time: tick at this agent's phase of the period, apart from its neighbours' (docs/runtime.md)")
+    ag.add_argument("--no-predict", action="store_true",
+                    help="real time: use neighbour states as published, not moved to the time of use (docs/runtime.md)")
     ag.set_defaults(func=cmd_agent)
 
     ags = sub.add_parser("agents", help="many agents in one process on one shared Zenoh session")
@@ -241,6 +246,8 @@ def add_subcommands(sub) -> None:
     ags.add_argument("--rate-hz", type=positive_number("--rate-hz"), default=None, help="real time: tick rate (default 1/dt_s)")
     ags.add_argument("--deadline", type=positive_number("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
     ags.add_argument("--stale", type=positive_number("--stale"), default=0.5, help="neighbour data older than this is not used, s")
+    ags.add_argument("--no-predict", action="store_true",
+                     help="real time: use neighbour states as published, not moved to the time of use (docs/runtime.md)")
     ags.add_argument("--batch", type=int, default=64,
                      help="real time: agents whose laws run in one vectorised call (1: each agent's own tick)")
     ags.set_defaults(func=cmd_agents)

@@ -248,8 +248,12 @@ class AgentHost:
         r_l: list[complex] = []
         mask_l: list[bool] = []
         flow_l: list[float] = []
+        shift_l: list[float] | None = [] if todo[0][1].shift is not None else None
         for _, t, _, _ in todo:  # every agent's slots, padded to the widest: one array per input below
             pad = width - len(t.ids)
+            if shift_l is not None:
+                shift_l += t.shift
+                shift_l += [0.0] * pad
             rows_l += t.rows
             rows_l += [NO_ROW] * pad
             O_l += t.O_rel
@@ -260,6 +264,8 @@ class AgentHost:
             mask_l += [False] * pad
             flow_l += [0.0] * width if t.flow_in is None else t.flow_in + [0.0] * pad
         rows = np.array(rows_l).reshape(n, width, laws.WIDTH)
+        if shift_l is not None:
+            rows = laws.advance_rows(rows, np.array(shift_l).reshape(n, width))
         O_rel = np.array(O_l).reshape(n, width)
         r_rel = np.array(r_l, complex).reshape(n, width)
         mask = np.array(mask_l, bool).reshape(n, width)

@@ -65,6 +65,7 @@ a process that has just woken up, a tenth of a 20 Hz agent's main-thread time if
 _TRACE = bool(os.environ.get("SWARM_TRACE"))
 
 
+
 @dataclass
 class AgentOptions:
     k: int
@@ -82,6 +83,9 @@ class AgentOptions:
     tick_phases: str = "spread"
     """Real time: ``spread`` ticks at this agent's phase of :mod:`swarm.agent.phases` (neighbours apart
     in the period, on the wall clock); ``none`` wherever the process started."""
+    predict: bool = True
+    """Real time: move each neighbour's row to the time of use (:func:`swarm.core.laws.advance_rows`);
+    False uses rows as published (docs/runtime.md, "Neighbour data moved to the time of use")."""
 
 
 class TickInputs(NamedTuple):
@@ -107,6 +111,8 @@ class TickInputs(NamedTuple):
     """Leading axis 1."""
     split: np.ndarray | None
     """(M,): fractions partitioning Φ_k over the slots (rotating with random flow splits), else None: all ones."""
+    shift: list[float] | None = None
+    """Real time: seconds to move each slot's row by before the laws (:func:`laws.advance_rows`), else None."""
 
 
 class TickResult(NamedTuple):
@@ -389,7 +395,8 @@ class AgentProcess:
             phase = mask.copy()
             phase[0, 0] = False
             flow_in = np.zeros((1, M)) if tin.flow_in is None else np.array([tin.flow_in])
-            view = laws.unpack_neighbours(np.array(tin.rows)[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
+            rows = np.array(tin.rows) if tin.shift is None else laws.advance_rows(tin.rows, tin.shift)
+            view = laws.unpack_neighbours(rows[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
             u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None])
             new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt),
                                          order.reset_draw(self.seed, np.array([self.k]), draw_step))
@@ -400,8 +407,9 @@ class AgentProcess:
         """The laws, Euler step and published row of :meth:`tick` in :func:`swarm.sim.kernel.agent_tick`
         (tracking: :func:`laws.finish_step` is the identity)."""
         flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
+        rows = np.array(tin.rows) if tin.shift is None else laws.advance_rows(tin.rows, tin.shift)
         new, row, v, om, holding, clamped, finite = self._kernel.agent_tick(
-            np.array(tin.rows), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
+            rows, np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
             flat, float(dt), self._law_vector, self._saturate, self._integrator)
         few = TickResult((v,), (om,), (holding,), (clamped,), None)  # tracking: no flows
         finite = finite and math.isfinite(self.state.varpi_hat[0])
@@ -423,6 +431,9 @@ class AgentProcess:
             rows, O_rel, r_rel, mask = [NO_ROW], [0.0], [0j], [False]
         ids = [0]
         flows = [0.0] if self.hands_out_flows else None
+        # real time: each neighbour's row moved from its sender's next tick to now (laws.advance_rows);
+        # the reference's values are for its t_s and it closes no consensus loop: left as published
+        shift = [0.0] if step < 0 and self.opts.predict else None
         k = self.k
         old = 0
         for rel in rels:
@@ -433,6 +444,8 @@ class AgentProcess:
             ages.add(age)
             old += age > period
             rows.append(e.row)
+            if shift is not None:
+                shift.append(age - period)
             O_rel.append(rel.O_rel)
             r_rel.append(complex(*rel.r_rel))
             ids.append(rel.id)
@@ -445,7 +458,7 @@ class AgentProcess:
         counters["uses_older_than_period"] += old
         own = OwnData(self.d_star, self.phi, np.array([s.psi]))
         split = order.split_fractions(self.seed, np.array([k]), draw_step, np.array([ids]))[0] if self.flow_random else None
-        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split)
+        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift)
 
     def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, finite: bool | None = None,
                  row: np.ndarray | None = None) -> None:

@@ -194,6 +194,38 @@ def pack_rows(
     return out
 
 
+# advance_rows: each estimate and the derivative it is moved along (columns of the packed row)
+_V, _PSI = SCALARS.index("v_hat"), SCALARS.index("psi_hat")
+_VDOT, _PSIDOT = SCALARS.index("v_hat_dot"), SCALARS.index("psi_hat_dot")
+_Z = slice(_NS + 2 * VECTORS.index("z_hat"), _NS + 2 * VECTORS.index("z_hat") + 2)
+_ZDOT = slice(_NS + 2 * VECTORS.index("z_hat_dot"), _NS + 2 * VECTORS.index("z_hat_dot") + 2)
+_G, _GDOT, _GDDOT = (slice(MAT_BLOCK.start + 4 * i, MAT_BLOCK.start + 4 * i + 4) for i in range(3))
+
+
+def advance_rows(rows: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Published rows (..., M, WIDTH) moved ``s`` (..., M) seconds along the derivatives they carry:
+    v̂ += s·v̂̇, ψ̂ += s·ψ̂̇, ẑ += s·ẑ̇, Ĝ += s·Ĝ̇ + s²/2·Ĝ̈, Ĝ̇ += s·Ĝ̈ (a new array; ĉ, ê, θ̂ and the
+    frame-free pattern values, which carry no derivative, unchanged).
+
+    Real time: a row holds its sender's estimates at its next tick t_j + h (:func:`pack_published`),
+    used at t_k, when the published derivatives of (3.27)-(3.30) are the sender's at t_j. The
+    discrete Jacobi step the estimators are stable for (:mod:`swarm.core.stability`) reads values
+    at the time of use; moving each row by s = t_k − (t_j + h) gives it that, to first order (Ĝ:
+    second). Without it, values that run up to a period ahead of their derivatives destabilise the
+    consensus loops (docs/runtime.md, "Neighbour data moved to the time of use"). Linear in the
+    row, so it commutes with the frame rotation of :func:`unpack_neighbours`.
+    """
+    out = np.array(rows, dtype=float)
+    s = np.asarray(s, dtype=float)
+    s1 = s[..., None]
+    out[..., _V] += s * out[..., _VDOT]
+    out[..., _PSI] += s * out[..., _PSIDOT]
+    out[..., _Z] += s1 * out[..., _ZDOT]
+    out[..., _G] += s1 * (out[..., _GDOT] + 0.5 * s1 * out[..., _GDDOT])
+    out[..., _GDOT] += s1 * out[..., _GDDOT]
+    return out
+
+
 def pack_published(p: LawParams, own: OwnData, s: EstimatorState, u: Update) -> np.ndarray:
     """What an agent publishes after advancing to t_{n+1}: the new state with tick n's derivatives."""
     return pack_rows(p, own, s, u.z_dot_used, u.deriv.v_hat, u.deriv.psi_hat, u.deriv.G_hat_dot)

@@ -337,7 +337,7 @@ def _fraction(part: int, whole: int) -> float | None:
 class Launcher:
     def __init__(self, loaded: Loaded, config_path: str, overrides: list[str], out: Path, *, clock: str, duration: float | None,
                  progress: bool = True, rate_hz: float = 20.0, deadline_s: float = 2.0, hosts: int = 0,
-                 tick_phases: str = "spread") -> None:
+                 tick_phases: str = "spread", predict: bool = True) -> None:
         self.loaded = loaded
         self.config_path = str(Path(config_path).resolve())
         self.overrides = overrides
@@ -349,6 +349,7 @@ class Launcher:
         self.deadline_s = deadline_s
         self.hosts = hosts  # 0: one process per agent; K > 0: the agents spread over K `swarm agents` hosts
         self.tick_phases = tick_phases
+        self.predict = predict  # False: agents run with --no-predict
         self.name = swarm_name(loaded.scenario)
         self.keys = SwarmKeys(self.name)
         self.children: dict[str, subprocess.Popen] = {}
@@ -400,16 +401,17 @@ class Launcher:
             rec.subscribe(bus)
             self._spawn("world", ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)], endpoint)
             self._spawn("reference", ["reference"], endpoint)
+            no_predict = [] if self.predict else ["--no-predict"]
             if self.hosts > 0:
                 K = min(self.hosts, N)
                 for h in range(K):
                     lo, hi = h * N // K + 1, (h + 1) * N // K
                     self._spawn(f"host{h}", ["agents", "--ids", f"{lo}-{hi}", "--rate-hz", str(self.rate_hz),
-                                             "--deadline", str(self.deadline_s)], endpoint)
+                                             "--deadline", str(self.deadline_s), *no_predict], endpoint)
             else:
                 for k in range(1, N + 1):
                     self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s),
-                                              "--tick-phases", self.tick_phases], endpoint)
+                                              "--tick-phases", self.tick_phases, *no_predict], endpoint)
             (self.out / "pids.json").write_text(json.dumps({"launcher": os.getpid(), **{n: p.pid for n, p in self.children.items()}}, indent=2))
             freeze_heap()  # the recorder's loop is not paused by collections walking the whole heap
             t_start = time.perf_counter()

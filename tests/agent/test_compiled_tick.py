@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -130,11 +129,10 @@ def agents(engine: str) -> dict[int, AgentProcess]:
             for k in range(1, 6)}
 
 
-def feed_and_tick(group: dict[int, AgentProcess], positions: np.ndarray) -> None:
+def feed_and_tick(group: dict[int, AgentProcess], positions: np.ndarray, now: float) -> None:
     for a in group.values():
         a.publish_state(-1, 0.0)
     states = {k: a.bus.out[a.keys.state(k)] for k, a in group.items()}
-    now = time.monotonic()
     for k, a in group.items():
         rels = tuple(Relative(id=j, r_rel=tuple(map(float, positions[j - 1] - positions[k - 1])), O_rel=0.1 * j,
                               range_m=float(np.linalg.norm(positions[j - 1] - positions[k - 1]))) for j in group if j != k)
@@ -146,13 +144,16 @@ def feed_and_tick(group: dict[int, AgentProcess], positions: np.ndarray) -> None
         assert a.realtime_step(now, 0.05, 0) == 1
 
 
-def test_agent_process_engines_publish_the_same() -> None:
+def test_agent_process_engines_publish_the_same(frozen_clock) -> None:
+    """Both engines, real time: the same publications over three ticks (the clock frozen, so both
+    groups move the neighbour rows by the same ages, laws.advance_rows)."""
     positions = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])
     compiled, numpy_ = agents("auto"), agents("numpy")
     assert {a.engine for a in compiled.values()} == {"compiled"} and {a.engine for a in numpy_.values()} == {"numpy"}
     for _ in range(3):  # three ticks, each on the other agents' latest publications
-        feed_and_tick(compiled, positions)
-        feed_and_tick(numpy_, positions)
+        frozen_clock.t += 0.05
+        feed_and_tick(compiled, positions, frozen_clock.t)
+        feed_and_tick(numpy_, positions, frozen_clock.t)
     for k in compiled:
         a, b = compiled[k], numpy_[k]
         np.testing.assert_allclose(a.row, b.row, rtol=TOL, atol=TOL)

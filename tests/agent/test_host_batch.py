@@ -3,7 +3,6 @@ each agent's own ``tick()`` publishes, given the same inputs (no Zenoh: a record
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +27,7 @@ class RecordingBus:
         return None
 
 
-def _feed(agents: dict[int, AgentProcess], positions: np.ndarray, states: dict[int, AgentState]) -> None:
-    now = time.monotonic()
+def _feed(agents: dict[int, AgentProcess], positions: np.ndarray, states: dict[int, AgentState], now: float) -> None:
     for k, a in agents.items():
         rels = tuple(Relative(id=j, r_rel=tuple(map(float, positions[j - 1] - positions[k - 1])), O_rel=0.0,
                               range_m=float(np.linalg.norm(positions[j - 1] - positions[k - 1]))) for j in agents if j != k)
@@ -53,16 +51,20 @@ def _same_publications(singles: dict[int, AgentProcess], single_bus: RecordingBu
         assert singles[k].counters["neighbours"] == host.agents[k].counters["neighbours"] >= 2
 
 
+@pytest.mark.parametrize("predict", [True, False])
 @pytest.mark.parametrize("config", ["rovers5.toml", "sim6_ordered_rotating.toml"])
-def test_batched_round_matches_single_ticks(config: str):
+def test_batched_round_matches_single_ticks(config: str, predict: bool, frozen_clock):
     """Two rounds, so that the second uses the states (and, rotating with random flow splits, the
-    flows f_kj) the first published."""
+    flows f_kj) the first published. ``predict``: neighbour rows moved to the time of use (here by
+    −period: the states were received at the tick's instant), or used as published."""
+    clock = frozen_clock
     loaded = load(str(CONFIGS / config))
     ids = list(range(1, 6))
     positions = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])  # rovers5 homes
     single_bus, host_bus = RecordingBus(), RecordingBus()
-    singles = {k: AgentProcess(loaded, AgentOptions(k=k, clock="realtime", epoch=0.0), single_bus, Lifecycle()) for k in ids}
-    host = AgentHost(loaded, ids, AgentOptions(k=1, clock="realtime", epoch=0.0), host_bus, Lifecycle())
+    singles = {k: AgentProcess(loaded, AgentOptions(k=k, clock="realtime", epoch=0.0, predict=predict), single_bus, Lifecycle())
+               for k in ids}
+    host = AgentHost(loaded, ids, AgentOptions(k=1, clock="realtime", epoch=0.0, predict=predict), host_bus, Lifecycle())
     for a in singles.values():
         a.publish_state(-1, 0.0)
     counts = dict.fromkeys(ids, 0)
@@ -70,9 +72,9 @@ def test_batched_round_matches_single_ticks(config: str):
         states = {k: single_bus.out[singles[k].keys.state(k)] for k in ids}
         for a in (*singles.values(), *host.agents.values()):
             a.table.nbrs.clear()
-        _feed(singles, positions, states)
-        _feed(host.agents, positions, states)
-        now = time.monotonic()
+        now = clock.t = clock.t + 0.05
+        _feed(singles, positions, states, now)
+        _feed(host.agents, positions, states, now)
         for a in singles.values():
             assert a.realtime_step(now, 0.05, n) == 1
         host.round(list(host.agents.values()), now, 0.05, {}, counts)
@@ -84,3 +86,25 @@ def test_batched_round_matches_single_ticks(config: str):
 
 def test_parse_ids():
     assert parse_ids("1-3,7,5-6") == [1, 2, 3, 5, 6, 7]
+
+
+@pytest.mark.parametrize("predict", [True, False])
+def test_real_time_rows_are_moved_by_their_age_less_a_period(predict: bool, frozen_clock):
+    """A neighbour state published 20 ms before the tick holds the sender's estimates for its next
+    tick, 30 ms after this one at 20 Hz: prepare() moves its row by 0.02 − 0.05 s; the reference
+    slot (values for its t_s) and lockstep steps are not moved; --no-predict moves nothing."""
+    clock = frozen_clock
+    loaded = load(str(CONFIGS / "rovers5.toml"))
+    bus = RecordingBus()
+    a, b = (AgentProcess(loaded, AgentOptions(k=k, clock="realtime", epoch=0.0, predict=predict), bus, Lifecycle()) for k in (1, 2))
+    b.publish_state(-1, 0.0)
+    a.accept_state(bus.out[b.keys.state(2)], now_s=clock.t, published_s=clock.t - 0.02)
+    s = Sensing(agent=1, seq=0, t_s=0.0, step=-1, psi=0.0, v_meas=0.0, omega_meas=0.0,
+                neighbours=(Relative(id=2, r_rel=(3.0, 0.0), O_rel=0.0, range_m=3.0),))
+    tin = a.prepare(s, None, -1, 0)
+    assert tin.ids == [0, 2]
+    if predict:
+        assert tin.shift == [0.0, pytest.approx(0.02 - a.period, abs=1e-9)]
+    else:
+        assert tin.shift is None
+    assert a.prepare(s, None, 0, 0).shift is None  # a lockstep step uses the data of that step as it is

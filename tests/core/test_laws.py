@@ -119,3 +119,34 @@ def test_jacobi_iteration_converges_to_the_exact_solve():
     for _ in range(200):
         x = (weight * factor * np.concatenate([np.zeros((1, 1)), x], 1)[0][nbr]).sum(-1) + gvec
     np.testing.assert_allclose(x, exact, atol=1e-10)
+
+
+def test_advance_rows_moves_rows_along_their_published_derivatives():
+    """laws.advance_rows: exact for estimates moving as the published derivatives say (ẑ, v̂, ψ̂
+    linearly, Ĝ quadratically), the identity at s = 0, and the same before or after the frame
+    rotation of unpack_neighbours (it is linear in the row)."""
+    rng = np.random.default_rng(3)
+    n = 3
+    s = random_world(rng, n)
+    p = LawParams(mode="tracking", intervals=IV)
+    own = OwnData(d_star=rng.uniform(3, 6, n), phi_star=rng.uniform(-3, 3, n), psi=np.zeros(n))
+    z_dot, v_dot, psi_dot = rng.normal(size=n) + 1j * rng.normal(size=n), rng.normal(size=n), rng.normal(size=n)
+    G_ddot = g.mat(rng.normal(size=(n, 2, 2)))
+    rows = laws.pack_rows(p, own, s, z_dot, v_dot, psi_dot, G_ddot)
+    before = rows.copy()
+    t = np.array([0.03, -0.05, 0.2])
+    moved = s._replace(z_hat=s.z_hat + t * z_dot, v_hat=s.v_hat + t * v_dot, psi_hat=s.psi_hat + t * psi_dot,
+                       G_hat=s.G_hat + t[:, None] * s.G_hat_dot + 0.5 * t[:, None] ** 2 * G_ddot,
+                       G_hat_dot=s.G_hat_dot + t[:, None] * G_ddot)
+    out = laws.advance_rows(rows, t)
+    np.testing.assert_allclose(out, laws.pack_rows(p, own, moved, z_dot, v_dot, psi_dot, G_ddot), rtol=0, atol=1e-14)
+    assert np.array_equal(rows, before)  # a new array
+    assert np.array_equal(laws.advance_rows(rows, np.zeros(n)), rows)
+    # rotation: O_kj per slot, as a receiver unpacks them
+    O_rel = np.array([0.7, -1.2, 2.5])
+    args = (O_rel, np.zeros(n, complex), np.ones(n, bool), np.ones(n, bool), np.zeros(n))
+    v0, v1 = laws.unpack_neighbours(rows, *args), laws.unpack_neighbours(out, *args)
+    np.testing.assert_allclose(v1.z_hat, v0.z_hat + t * v0.z_hat_dot, atol=1e-14)
+    np.testing.assert_allclose(v1.psi_hat, v0.psi_hat + t * v0.psi_hat_dot, atol=1e-14)
+    np.testing.assert_allclose(v1.G_hat, v0.G_hat + t[:, None] * v0.G_hat_dot + 0.5 * t[:, None] ** 2 * v0.G_hat_ddot, atol=1e-14)
+    np.testing.assert_allclose(v1.c_hat, v0.c_hat, atol=0)

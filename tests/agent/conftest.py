@@ -1,0 +1,34 @@
+"""Fixtures of the in-process agent tests."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+
+class FrozenMonotonic:
+    """The ``time`` module with ``monotonic()`` stopped at ``t`` (the test moves it): agents compared
+    with each other then see the same ages of neighbour data, which real time moves rows by
+    (:func:`swarm.core.laws.advance_rows`)."""
+
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def __getattr__(self, name: str):
+        return getattr(time, name)
+
+
+@pytest.fixture
+def frozen_clock(monkeypatch) -> FrozenMonotonic:
+    """``time.monotonic()`` frozen for :mod:`swarm.agent.runtime` and :mod:`swarm.agent.host`."""
+    import swarm.agent.host
+    import swarm.agent.runtime
+
+    clock = FrozenMonotonic(time.monotonic())
+    monkeypatch.setattr(swarm.agent.runtime, "time", clock)
+    monkeypatch.setattr(swarm.agent.host, "time", clock)
+    return clock
