@@ -205,23 +205,21 @@ omega0 = "0.0"
 orientation = "natural"
 G0_scale = "1"
 
-# A quarter of the default estimator gains. A diverging swarm is not a benchmark: states beyond
-# the magnitude limits are rejected and agents hold. With the defaults the Jacobi tick diverges at
-# 20 Hz on this graph in swarm sim (NaN for N = 40). With half of them swarm sim settles (below
-# 0.1 m at 124 s for N = 10, 0.5 m at 138 s for N = 40), but a real-time swarm run does not: its
-# neighbour data is up to a period older still (15 Dec: N = 10 reached 48.7 m and 1762 magnitude
-# rejects in 130 s, N = 40 62.6 m and 28 464 in 150 s). With these, in real time: 0 rejects, the
-# error bounded (N = 10: 1-2 m after 40 s; N = 40: 10-20 m over 100 s), not converging; swarm sim
-# settles below 0.5 m at 92 s (N = 10) and 166 s (N = 40). docs/performance.md, "Real-time
-# convergence of the benchmark swarm".
+# Half the default estimator gains: with the defaults the Jacobi tick diverges at 20 Hz on this
+# graph (swarm sim of this file: NaN for N = 40, no settling for N = 10; they converge at 100 Hz),
+# and a diverging swarm is not a benchmark (states beyond the magnitude limits are rejected, agents
+# hold). With these, swarm sim settles below 0.1 m at 124 s (N = 10) and 184 s (N = 40), and so
+# does a real-time swarm run (72 s, 127 s) with neighbour rows moved to the time of use, the
+# default; with --no-predict it diverges (15 Dec: N = 10 reached 48.7 m and 1762 magnitude rejects
+# in 130 s, N = 40 62.6 m and 28 464). docs/runtime.md, "Neighbour data moved to the time of use".
 [gains]
-alpha1 = 0.5
-alpha2 = 0.25
-beta1 = 0.75
-beta2 = 0.75
-beta3 = 0.5
-beta4 = 0.25
-beta5 = 1.25
+alpha1 = 1.0
+alpha2 = 0.5
+beta1 = 1.5
+beta2 = 1.5
+beta3 = 1.0
+beta4 = 0.5
+beta5 = 2.5
 
 [limits]
 v_max_m_s = 2.0
