@@ -59,11 +59,11 @@ RECENT_SAMPLES = 1000
 
 PERCENTILES_EVERY = 5
 """Real time: a Status refreshes its age/dt percentiles every this many periods (its counters every
-period; the last Status, "stopped", always). Percentiles over 20 000 samples cost ~0.5 ms of CPU in
-a process that has just woken up, a tenth of a 20 Hz agent's main-thread time if paid every second."""
+period; the last Status, "stopped", always). Percentiles over 20 000 samples cost 0.54-0.86 ms of CPU
+in a process that has just woken up: about a twentieth of a 20 Hz agent's main thread if paid every
+second (docs/runtime.md)."""
 
 _TRACE = bool(os.environ.get("SWARM_TRACE"))
-
 
 
 @dataclass
