@@ -114,6 +114,10 @@ class TickInputs(NamedTuple):
     shift: list[float] | None = None
     """Real time: seconds to move each slot's row by before the laws (:func:`laws.advance_rows`), else None."""
 
+    def law_rows(self) -> np.ndarray:
+        """The rows (M, WIDTH) the laws read: as published, or moved by :attr:`shift`."""
+        return np.array(self.rows) if self.shift is None else laws.advance_rows(self.rows, self.shift)
+
 
 class TickResult(NamedTuple):
     """The fields of :class:`swarm.core.laws.Update` (leading axis 1) that :meth:`AgentProcess.complete`
@@ -395,8 +399,7 @@ class AgentProcess:
             phase = mask.copy()
             phase[0, 0] = False
             flow_in = np.zeros((1, M)) if tin.flow_in is None else np.array([tin.flow_in])
-            rows = np.array(tin.rows) if tin.shift is None else laws.advance_rows(tin.rows, tin.shift)
-            view = laws.unpack_neighbours(rows[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
+            view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
             u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None])
             new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt),
                                          order.reset_draw(self.seed, np.array([self.k]), draw_step))
@@ -407,9 +410,8 @@ class AgentProcess:
         """The laws, Euler step and published row of :meth:`tick` in :func:`swarm.sim.kernel.agent_tick`
         (tracking: :func:`laws.finish_step` is the identity)."""
         flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
-        rows = np.array(tin.rows) if tin.shift is None else laws.advance_rows(tin.rows, tin.shift)
         new, row, v, om, holding, clamped, finite = self._kernel.agent_tick(
-            rows, np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
+            tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
             flat, float(dt), self._law_vector, self._saturate, self._integrator)
         few = TickResult((v,), (om,), (holding,), (clamped,), None)  # tracking: no flows
         finite = finite and math.isfinite(self.state.varpi_hat[0])
