@@ -41,6 +41,10 @@ def _common(p: argparse.ArgumentParser, *, config_flag: bool = True) -> None:
     p.add_argument("--parent-pid", type=int, help="exit when this process is no longer our parent (the launcher)")
 
 
+_NO_PREDICT_HELP = "real time: use neighbour states as published, not moved to the time of use (docs/runtime.md)"
+"""``--no-predict`` of ``swarm run``, ``swarm agent`` and ``swarm agents`` (AgentOptions.predict)."""
+
+
 def _bus(args: argparse.Namespace):
     from swarm.proc.common import router_endpoint
     from swarm.transport.session import Bus, client_config, prefer_one_runtime_thread
@@ -222,7 +226,7 @@ def add_subcommands(sub) -> None:
     run.add_argument("--tick-phases", choices=["spread", "none"], default="spread",
                      help="real time, one process per agent: neighbours tick apart in the period (docs/runtime.md)")
     run.add_argument("--no-predict", action="store_true",
-                     help="real time: use neighbour states as published, not moved to the time of use (docs/runtime.md)")
+                     help=_NO_PREDICT_HELP)
     run.add_argument("--json", action="store_true")
     run.set_defaults(func=cmd_run)
 
@@ -237,7 +241,7 @@ def add_subcommands(sub) -> None:
     ag.add_argument("--tick-phases", choices=["spread", "none"], default="spread",
                     help="real time: tick at this agent's phase of the period, apart from its neighbours' (docs/runtime.md)")
     ag.add_argument("--no-predict", action="store_true",
-                    help="real time: use neighbour states as published, not moved to the time of use (docs/runtime.md)")
+                    help=_NO_PREDICT_HELP)
     ag.set_defaults(func=cmd_agent)
 
     ags = sub.add_parser("agents", help="many agents in one process on one shared Zenoh session")
@@ -247,7 +251,7 @@ def add_subcommands(sub) -> None:
     ags.add_argument("--deadline", type=positive_number("--deadline"), default=2.0, help="lockstep: wait for a step's data, s")
     ags.add_argument("--stale", type=positive_number("--stale"), default=0.5, help="neighbour data older than this is not used, s")
     ags.add_argument("--no-predict", action="store_true",
-                     help="real time: use neighbour states as published, not moved to the time of use (docs/runtime.md)")
+                     help=_NO_PREDICT_HELP)
     ags.add_argument("--batch", type=int, default=64,
                      help="real time: agents whose laws run in one vectorised call (1: each agent's own tick)")
     ags.set_defaults(func=cmd_agents)
