@@ -194,7 +194,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_reshape(args: argparse.Namespace) -> int:
     from swarm.proc.reference import check_reshape
     from swarm.proc.sessions import client_session_config
-    from swarm.transport.keys import SwarmKeys
+    from swarm.transport.keys import OPERATOR_NAME, SwarmKeys
     from swarm.transport.messages import Reshape, boot_id
     from swarm.transport.session import Bus
 
@@ -222,17 +222,24 @@ def cmd_reshape(args: argparse.Namespace) -> int:
     keys_dir = args.keys
     if keys_dir is None and args.run_dir and (endpoint or "").startswith("tls/") and (Path(args.run_dir) / "keys" / "ca.pem").is_file():
         keys_dir = str(Path(args.run_dir) / "keys")  # a secured run: its operator-cli certificate
-    zconf = client_session_config("operator", args.operator or args.issued_by, name, router=endpoint,
+    if args.operator is not None and args.issued_by is not None and args.operator != args.issued_by:
+        raise ConfigError(f"--operator {args.operator!r} and --issued-by {args.issued_by!r} differ: a reshape goes on its "
+                          "operator's own key, under that operator's name (give one of them)", "--operator")
+    issuer = args.operator or args.issued_by or "cli"
+    if OPERATOR_NAME.fullmatch(issuer) is None:
+        raise ConfigError(f"operator name {issuer!r} must be 1-32 of [a-z0-9_-], starting with a letter or digit (it is "
+                          "part of the reshape's key)", "--issued-by" if args.operator is None else "--operator")
+    reshape_key = SwarmKeys(name).reshape(issuer)
+    zconf = client_session_config("operator", issuer, name, router=endpoint,
                                   zenoh_config=args.zenoh_config, keys=keys_dir, connect_timeout_ms=3000)
-    keys = SwarmKeys(name)
-    msg = Reshape(seq=time.time_ns() // 1000, t_s=time.time(), G_target=target, over_s=float(args.over), issued_by=args.issued_by,
+    msg = Reshape(seq=time.time_ns() // 1000, t_s=time.time(), G_target=target, over_s=float(args.over), issued_by=issuer,
                   boot=boot_id())
     with Bus(zconf) as bus:
-        pub = bus.publisher(keys.reshape())
+        pub = bus.publisher(reshape_key)
         deadline = time.monotonic() + 3.0
-        while not bus.matching(keys.reshape()) and time.monotonic() < deadline:
+        while not bus.matching(reshape_key) and time.monotonic() < deadline:
             time.sleep(0.02)
-        if not bus.matching(keys.reshape()):
+        if not bus.matching(reshape_key):
             print("error: no reference process is listening for reshapes on this router", file=sys.stderr)
             return 1
         pub.put(__import__("swarm.transport.codec", fromlist=["encode"]).encode(msg))
@@ -316,7 +323,8 @@ def add_subcommands(sub) -> None:
     rs.add_argument("--router")
     rs.add_argument("--run-dir")
     rs.add_argument("--name")
-    rs.add_argument("--issued-by", default="cli")
-    rs.add_argument("--operator", help="secured: the operator certificate (operator-NAME) to use (default: --issued-by)")
+    rs.add_argument("--issued-by", metavar="NAME", help="the operator's name (default cli): the reshape goes on its key "
+                                                         "reference/reshape/NAME")
+    rs.add_argument("--operator", metavar="NAME", help="the same as --issued-by; secured, the certificate operator-NAME is used")
     _zenoh_flags(rs, router=False)
     rs.set_defaults(func=cmd_reshape)

@@ -9,6 +9,7 @@
 | G0, Ġ0, G̈0 (Assumption 3.4)      | formulas of t and ψ0, times a reshape M | :func:`sample_signals`      |
 | online reshape M(t)               | C² quintic blends, superposed           | :func:`reshape_multiplier`  |
 | the reference as a neighbour row  | Lemma 3.3's agent-0 conventions         | :func:`pack_reference`      |
+| the reference at arbitrary times  | integrated over the dt grid plus them   | :func:`reference_at`        |
 | where a signal is first not finite | every sample the laws use               | :func:`first_non_finite`    |
 
 Derivatives of the formulas are symbolic (:mod:`swarm.core.expr`), so nothing lags. Only r0 and ψ0
@@ -196,6 +197,30 @@ def reference_on_grid(spec: ReferenceSpec, t: np.ndarray) -> ReferenceSamples:
     """Integrate and sample the reference on a grid starting at t = 0."""
     r0, psi0 = integrate_reference(spec, t)
     return sample_signals(spec, t, r0, psi0)
+
+
+def reference_at(spec: ReferenceSpec, t: np.ndarray, dt: float) -> ReferenceSamples:
+    """The reference at arbitrary times ``t`` (T,) ≥ 0, in any order, as agent 0 publishes it.
+
+    r0, ψ0 are integrated from t = 0 over the grid k·``dt`` (k = 0 … ⌊max t/dt⌋) merged with ``t``
+    itself, so on the grid the values are :func:`reference_on_grid`'s (a lockstep run's, the
+    simulator's) and between grid points they differ from any other piecewise integration (a
+    real-time reference process stepping at its own instants) by Simpson's O(h⁴) only. Everything
+    else is a formula of t (and ψ0), sampled exactly. ValueError for a time that is negative or not
+    finite; the work grows with max t / dt, so callers bound ``t``.
+    """
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1:
+        raise ValueError("t must be one-dimensional")
+    if t.size and not (np.isfinite(t).all() and (t >= 0.0).all()):
+        raise ValueError("times must be finite and >= 0")
+    if not (np.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+    t_max = float(t.max()) if t.size else 0.0
+    grid = np.union1d(np.arange(int(np.floor(t_max / dt)) + 1) * dt, t)  # sorted, unique, starts at 0
+    r0, psi0 = integrate_reference(spec, grid)
+    at = np.searchsorted(grid, t)
+    return sample_signals(spec, t, r0[at], psi0[at])
 
 
 class NonFinite(NamedTuple):

@@ -11,20 +11,36 @@ The run directory is ``swarm sim``'s (:func:`swarm.run.write_run_dir`) with ``ru
 recording, on the swarm's epoch) plus ``router.txt`` (the endpoint, for ``swarm reshape --run-dir``),
 ``pids.json``, ``logs/``, ``live.txt`` (with ``live``: the URL of the Foxglove live view) and, in ``summary.json``,
 ``messages`` (rates, ages at use p50/p99, drops, rejects per reason, per agent and in total) and
-``process_run`` (clock, wall time, events such as lost or rejoined agents, exit codes).
+``process_run`` (clock, wall time, events such as lost or rejoined agents, exit codes, the reshapes
+operators issued, and how the published reference compared with the scenario's).
+
+What the summary measures against: the recorder does not take r0, ψ0, G0 from the
+``reference/state`` messages it hears (anyone who may put there, or anyone at all with security
+off, could move the measure). It computes the reference itself from the scenario
+(:func:`swarm.core.reference.reference_at`, the spec the reference process runs; deterministic in
+t, on the swarm's epoch) plus the reshapes it saw on the operators' keys (``reference/reshape/*``;
+with security on only an operator may put there, and only on its own name's key). Each reshape's
+blend starts at the step the reference acknowledged in its Status (so both agree exactly) if that
+is within :data:`RESHAPE_ACK_WINDOW_S` of the recorder's own estimate, else at the estimate. The
+published states are then compared with the computed reference and the gaps reported
+(``process_run.reference``): large gaps mean the agents were fed another reference, which is what
+the summary then says, not hides.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
+import math
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+from array import array
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from operator import itemgetter
@@ -32,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from swarm.core.reference import ReshapeEvent
 from swarm.errors import ConfigError, MessageError, SwarmError
 from swarm.net.faults import faults_from_runtime
 from swarm.net.launch import free_ports
@@ -45,6 +62,18 @@ from swarm.transport.session import Bus, Subscription
 WATCH_PERIOD_S = 0.1
 """The launcher's watch loop: progress, the world's liveness, and the recorder's drain."""
 
+RESHAPE_ACK_WINDOW_S = 1.0
+"""A reshape's start acknowledged by the reference is used only within this much swarm time of the
+recorder's own estimate (its arrival), so a forged acknowledgement moves a blend by at most this."""
+
+REFERENCE_AGREEMENT = 1e-6
+"""A published reference state agrees with the computed one when r0 (m), ψ0 (rad) and every G0
+entry are within this (rounding and Simpson's O(h⁴) between grid points are far below it)."""
+
+REFERENCE_CHECK_AFTER_S = 1.0
+"""Published states stamped later than the record's last time plus this are not evaluated (counted
+as outside the run: a forged t_s could otherwise make the recorder integrate to t = 1e10 s)."""
+
 STOP_GRACE_S = 5.0
 
 
@@ -57,8 +86,9 @@ def free_port() -> int:
 class Recorder:
     """Everything a run directory needs, gathered from the bus (on the launcher's event loop)."""
 
-    def __init__(self, loaded: Loaded, keys: SwarmKeys, clock: str) -> None:
+    def __init__(self, loaded: Loaded, keys: SwarmKeys, clock: str, epoch: float | None = None) -> None:
         self.loaded = loaded
+        self.epoch = time.time() if epoch is None else epoch  # real time: the swarm's t = 0 (wall clock)
         self.N = loaded.setup.d_star.shape[0]
         self.keys = keys
         self.clock = clock
@@ -71,8 +101,11 @@ class Recorder:
         self.nn: dict[int, dict[int, int]] = defaultdict(dict)
         self.nn_latest: dict[int, int] = {}
         self.complete: list[int] = []  # pose rounds (step or seq) in the order they became complete (the live view's feed)
-        self.refs: dict[int, tuple] = {}
-        self.ref_list: list[tuple] = []
+        self.refs: dict[int, tuple] = {}  # what was published (the live view shows it), by lockstep step
+        self.ref_list: list[tuple] = []  # the same in real time
+        self.ref_all = array("d")  # every published state, 9 doubles each (t_s, r0, psi0, psi_c, G0): compared with the scenario's
+        self.reshapes_seen: list[dict] = []  # every operator reshape, in order of arrival
+        self.reshape_acks: dict[tuple[int, int], tuple[int, int]] = {}  # (boot, seq) → (index, start step), from the reference
         self.statuses: dict[str, object] = {}
         self.counts: Counter[tuple[str, int]] = Counter()
         self.v_ext = np.zeros((self.N, 2))
@@ -168,11 +201,67 @@ class Recorder:
         m = got[1]
         self.counts[("reference", 0)] += 1
         entry = (m.t_s, *m.r0, m.psi0, float(np.arctan2(m.c0[1], m.c0[0])), *m.G0)
+        self.ref_all.extend(entry)
         if m.step >= 0:
             if m.step % self.record_every == 0 or m.step == self._last_step():
                 self.refs[m.step] = entry
         else:
             self.ref_list.append(entry)
+
+    def on_reshape(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
+        """An operator's reshape (the key's operator is ``issued_by``): logged, and applied to the
+        reference the summary measures against, from the step :meth:`operator_reshapes` decides."""
+        from swarm.proc.reference import reshape_target
+
+        got = self._ok(key, payload)
+        if got is None:
+            return
+        m = got[1]
+        target = reshape_target(m)
+        if target is None:  # the reference refuses it too
+            self.validator.counter["singular"] += 1
+            return
+        dt = self.loaded.setup.dt
+        if self.clock == "lockstep":
+            # the world ticked world_step (its latest round heard); the reference has published one more
+            t_arrival = self.world_step * dt
+            estimate = self.world_step + 2
+        else:
+            wall = time.time() - (time.monotonic() - arrived_s) if arrived_s is not None else time.time()
+            t_arrival = max(0.0, wall - self.epoch)
+            estimate = math.ceil(t_arrival / dt)
+        self.reshapes_seen.append({"issued_by": m.issued_by, "seq": m.seq, "boot": m.boot, "G_target": list(target),
+                                   "over_s": float(m.over_s), "received_t_s": t_arrival, "estimated_step": estimate})
+
+    def _note_reshape_acks(self, m) -> None:
+        """The reference's acknowledgements in its Status: ``reshape_<i>_at_step`` / ``_seq`` / ``_boot``."""
+        c = m.counters
+        for name, at_step in c.items():
+            if name.startswith("reshape_") and name.endswith("_at_step"):
+                i = name[len("reshape_"):-len("_at_step")]
+                seq, boot = c.get(f"reshape_{i}_seq"), c.get(f"reshape_{i}_boot")
+                if i.isdigit() and seq is not None and boot is not None:
+                    self.reshape_acks[(boot, seq)] = (int(i), at_step)
+
+    def operator_reshapes(self) -> list[tuple[ReshapeEvent, dict]]:
+        """Every reshape seen, as the blend the summary applies and its log entry (summary.json
+        ``process_run.reshapes``), in the order the reference applies them (by start, then its index)."""
+        dt = self.loaded.setup.dt
+        out = []
+        for n, r in enumerate(self.reshapes_seen):
+            ack = self.reshape_acks.get((r["boot"], r["seq"]))
+            entry = {"issued_by": r["issued_by"], "received_t_s": r["received_t_s"], "G_target": r["G_target"], "over_s": r["over_s"]}
+            if ack is not None and abs(ack[1] - r["estimated_step"]) * dt <= RESHAPE_ACK_WINDOW_S:
+                step, order, entry["start_from"] = ack[1], ack[0], "the reference's acknowledgement"
+            else:
+                step, order = r["estimated_step"], float("inf")
+                entry["start_from"] = ("the recorder's arrival time: no acknowledgement from the reference" if ack is None else
+                                       f"the recorder's arrival time: the reference acknowledged step {ack[1]}, more than "
+                                       f"{RESHAPE_ACK_WINDOW_S:g} s away")
+            entry["start_t_s"] = step * dt
+            out.append(((step, order, n), ReshapeEvent(step * dt, r["over_s"], tuple(r["G_target"])), entry))
+        out.sort(key=itemgetter(0))
+        return [(ev, entry) for _, ev, entry in out]
 
     def on_status(self, key: str, payload: bytes) -> None:
         got = self._ok(key, payload)
@@ -180,6 +269,8 @@ class Recorder:
             return
         parsed, m = got
         self.statuses[m.who] = m
+        if parsed.kind is Kind.PROC_STATUS and m.who == "reference":
+            self._note_reshape_acks(m)
         if parsed.kind is Kind.PROC_STATUS and m.who == "world" and m.state == "done":
             self.world_done.set()
         self.changed.set()
@@ -205,6 +296,11 @@ class Recorder:
                 self._pending.append((arrived_s, handler, key, payload))
 
             self.drained.append(bus.subscribe(key_expr, later, capacity=100000, wake=False))
+
+        def reshape_later(key: str, payload: bytes, arrived_s: float) -> None:  # in order with the poses: its step
+            self._pending.append((arrived_s, functools.partial(self.on_reshape, arrived_s=arrived_s), key, payload))
+
+        self.drained.append(bus.subscribe(k.all_reshapes(), reshape_later, capacity=1000, wake=False))
         bus.subscribe(k.all_of_kind(Kind.STATUS), self.on_status)
         bus.subscribe(f"{k.prefix}proc/*/status", self.on_status)
         bus.subscribe_liveliness(k.all_alive(), self.on_alive)
@@ -257,17 +353,10 @@ class Recorder:
                 q = self.nn.get(i, {}).get(k, last_nn.get(k, 0))
                 last_nn[k] = q
                 nn[a, k - 1] = q
-        if not self.refs and not self.ref_list:
+        if not self.ref_all:
             raise SwarmError("the run recorded no reference state (did the reference process start?)")
-        if self.clock == "lockstep":
-            ref = np.array([self.refs.get(i, self.refs[max(j for j in self.refs if j <= i)]) for i in idxs])
-        else:
-            rl = np.array(sorted(self.ref_list))
-            ref = np.stack([np.interp(t, rl[:, 0], rl[:, c]) for c in range(rl.shape[1])], -1)
-        r0 = ref[:, 1:3]
-        psi0 = ref[:, 3]
-        psi_c = np.unwrap(ref[:, 4]) if self.loaded.scenario.reference.orientation != "natural" else psi0
-        G0 = ref[:, 5:9].reshape(T, 2, 2)
+        ref = self._measured_reference(t)
+        r0, psi0, psi_c, G0 = ref.r0, ref.psi0, ref.psi_c, ref.G0
         clamped_steps = sum(int(m.counters.get("clamped_ticks", 0)) for who, m in self.statuses.items() if who.startswith("agent/"))
         diverged = np.full((1, N), -1, dtype=np.int64)  # the agents' own divergence guards (swarm.core.limits), by swarm time
         for k in range(1, N + 1):
@@ -280,6 +369,42 @@ class Recorder:
             n_neighbours=nn[:, None], v_extreme=self.v_ext[None], omega_extreme=self.om_ext[None], clamped_steps=clamped_steps,
             diverged_step=diverged,
         )
+
+    def _measured_reference(self, t: np.ndarray):
+        """The scenario's reference with the operators' reshapes at the record's times ``t``, and in
+        :attr:`reference_report` how every published state compared with it."""
+        import dataclasses
+
+        from swarm.core.reference import reference_at
+
+        st = self.loaded.setup
+        events = tuple(ev for ev, _ in self.operator_reshapes())
+        spec = dataclasses.replace(st.reference, reshapes=(*st.reference.reshapes, *events))
+        pub = np.frombuffer(self.ref_all, dtype=float).reshape(-1, 9)
+        inside = (pub[:, 0] <= t[-1] + REFERENCE_CHECK_AFTER_S)
+        pub_in = pub[inside]
+        both = reference_at(spec, np.concatenate([t, pub_in[:, 0]]), st.dt)
+        T = t.shape[0]
+        ref = type(both)(*(x[:T] for x in both))
+        r0_gap = np.hypot(*(pub_in[:, 1:3] - both.r0[T:]).T)
+        psi_gap = np.abs(np.remainder(pub_in[:, 3] - both.psi0[T:] + np.pi, 2 * np.pi) - np.pi)
+        G0_gap = np.abs(pub_in[:, 5:9] - both.G0[T:].reshape(-1, 4)).max(axis=1) if len(pub_in) else np.zeros(0)
+        disagree = (r0_gap > REFERENCE_AGREEMENT) | (psi_gap > REFERENCE_AGREEMENT) | (G0_gap > REFERENCE_AGREEMENT)
+
+        def worst(x: np.ndarray) -> float | None:
+            return float(x.max()) if x.size else None
+
+        self.reference_report = {
+            "measured_against": "the scenario's reference" + (" and the operators' reshapes (process_run.reshapes)" if events else ""),
+            "published_states": int(pub.shape[0]),
+            "published_outside_run": int((~inside).sum()),
+            "published_disagreeing": int(disagree.sum()),
+            "published_max_r0_gap_m": worst(r0_gap),
+            "published_max_psi0_gap_rad": worst(psi_gap),
+            "published_max_G0_gap": worst(G0_gap),
+            "agreement_tolerance": REFERENCE_AGREEMENT,
+        }
+        return ref
 
     def _neighbour_counts(self, t: float, r: np.ndarray) -> list[int]:
         """|N̄_k| as the world senses it at ``t`` (switching schedule; range: within r_out), for the record."""
@@ -341,7 +466,8 @@ class Recorder:
                 "age_at_use_p99_ms_max_over_agents": max(p99) if p99 else None,
             },
             "world": dict(self.statuses["world"].counters) if "world" in self.statuses else None,
-            "reference": dict(self.statuses["reference"].counters) if "reference" in self.statuses else None,
+            "reference": ({k: v for k, v in self.statuses["reference"].counters.items() if not k.startswith("reshape_")}
+                          if "reference" in self.statuses else None),  # its reshape acknowledgements: process_run.reshapes
         }
 
 
@@ -431,7 +557,7 @@ class Launcher:
         with Bus(router_conf) as bus, contextlib.ExitStack() as stack:  # callbacks on own threads
             (self.out / "router.txt").write_text(endpoint + "\n")
             (self.out / "swarm_name.txt").write_text(self.name + "\n")
-            rec = Recorder(self.loaded, self.keys, self.clock)
+            rec = Recorder(self.loaded, self.keys, self.clock, self.epoch)
             rec.subscribe(bus)
             if self.live is not None:
                 from swarm.record.live import LiveView, parse_live
@@ -476,8 +602,7 @@ class Launcher:
         world_status = rec.statuses.get("world")
         events = [e for e in (world_status.detail.split("; ") if world_status is not None and world_status.detail else []) if e]
         events += self.events
-        ref_status = rec.statuses.get("reference")
-        reshapes = [e for e in (ref_status.detail.split("; ") if ref_status is not None and ref_status.detail else []) if e]
+        reshapes = [entry for _, entry in rec.operator_reshapes()]
         extra = {
             "failure": self.failure,
             "process_run": {
@@ -490,8 +615,8 @@ class Launcher:
                 "liveliness": rec.alive_events,
                 "exit_codes": codes,
                 "security": self._security_summary(),
-                # reshapes the reference applied, with the issuer each named (with security on, only an
-                # operator's certificate may put a reshape; which operator, Zenoh does not tell)
+                # every reshape the recorder saw and applied to what it measures against, with its issuer: the
+                # operator of its key (with security on, only that operator's certificate may put there)
                 "reshapes": reshapes,
             },
             "messages": rec.message_stats(wall, dropped),
@@ -500,6 +625,7 @@ class Launcher:
             extra["faults"] = faults
         try:
             record = rec.record()
+            extra["process_run"]["reference"] = rec.reference_report  # type: ignore[index]
             setup = self.loaded.setup
             if self.clock == "realtime" or interrupted:
                 import dataclasses

@@ -6,7 +6,15 @@ publishes :class:`ReferenceState`; applies operator :class:`Reshape` messages on
 Lockstep: the world's tick for step n (its Sensing on ``agent/0/sensing``) makes the reference
 publish step n (if not yet) and step n + 1, exactly on the grid t = n·dt, so the values are the
 simulator's and the world never waits for step n + 1. Real time: published at ``rate_hz`` with
-t = wall-clock time since the run's epoch.
+t = wall-clock time since the run's epoch (t = 0 until the epoch).
+
+Reshapes arrive on every operator's key (``reference/reshape/*``; ``issued_by`` is the key's
+operator, docs/security.md). Each blend starts on the dt grid, at step s = the first step not yet
+published (lockstep) or the first grid point at or after now (real time): t_start = s·dt. The
+reference acknowledges each in its Status counters (``reshape_<i>_at_step``, ``_seq``, ``_boot``
+for the last :data:`RESHAPE_ACKS_KEPT`), so the launcher's recorder, which computes the reference
+itself from the scenario and the reshapes it saw (swarm/proc/launcher.py), starts each blend at
+the same instant.
 """
 
 from __future__ import annotations
@@ -23,8 +31,20 @@ from swarm.errors import MessageError
 from swarm.proc.common import Lifecycle, Loaded, reference_message, swarm_name
 from swarm.transport.codec import Validator
 from swarm.transport.keys import SwarmKeys
-from swarm.transport.messages import Status, boot_id
+from swarm.transport.messages import Reshape, Status, boot_id
 from swarm.transport.session import Bus
+
+RESHAPE_ACKS_KEPT = 16
+"""Reshapes acknowledged in each Status (the latest; a Status goes out every second)."""
+
+SINGULAR_DET = 1e-9
+"""A reshape target with |det| below this is refused (a formation cannot be squashed to a line)."""
+
+
+def reshape_target(msg: Reshape) -> tuple[float, float, float, float] | None:
+    """The target multiplier of a validated Reshape, or None if it is singular (refused)."""
+    a, b, c, d = msg.G_target
+    return None if abs(a * d - b * c) < SINGULAR_DET else (a, b, c, d)
 
 
 class ReferenceProcess:
@@ -43,7 +63,8 @@ class ReferenceProcess:
         self.seq = 0
         self.status_seq = 0
         self.reshapes_applied = 0
-        self.reshape_log: list[str] = []  # every reshape applied: when, to what, and who says it issued it
+        self.reshape_log: list[str] = []  # every reshape applied: when, to what, and who issued it
+        self.reshape_acks: list[tuple[int, int, int, int]] = []  # (index, start step, seq, boot) of the latest
         self.ticked = asyncio.Event()
         self.tick_step = -1
 
@@ -62,14 +83,19 @@ class ReferenceProcess:
             _, msg = self.validator(key, payload)
         except MessageError:
             return
-        a, b, c, d = msg.G_target
-        if abs(a * d - b * c) < 1e-9:
+        target = reshape_target(msg)
+        if target is None:
             self.validator.counter["singular"] += 1
             return
-        start = (self.step + 1) * self.dt if self.clock == "lockstep" else max(self.t, time.time() - self.epoch)
-        ev = ReshapeEvent(start, float(msg.over_s), (a, b, c, d))
+        # lockstep: the first step not yet published; real time: the first grid point from now on
+        now = max(self.t, time.time() - self.epoch)
+        at_step = self.step + 1 if self.clock == "lockstep" else max(0, math.ceil(now / self.dt))
+        start = at_step * self.dt
+        ev = ReshapeEvent(start, float(msg.over_s), target)
         self.spec = dataclasses.replace(self.spec, reshapes=(*self.spec.reshapes, ev))
+        self.reshape_acks = [*self.reshape_acks, (self.reshapes_applied, at_step, msg.seq, msg.boot)][-RESHAPE_ACKS_KEPT:]
         self.reshapes_applied += 1
+        a, b, c, d = target
         self.reshape_log.append(f"t={start:.2f}s reshape to ({a:g}, {b:g}, {c:g}, {d:g}) over {msg.over_s:g} s "
                                 f"issued by {msg.issued_by!r} (boot {msg.boot:x})")
 
@@ -95,6 +121,8 @@ class ReferenceProcess:
     def status(self, state: str = "running") -> None:
         c = {"published": self.seq, "reshapes_applied": self.reshapes_applied, "step": max(self.step, 0)}
         c.update(self.validator.counter.as_status_counters())
+        for i, at_step, seq, boot in self.reshape_acks:
+            c.update({f"reshape_{i}_at_step": at_step, f"reshape_{i}_seq": seq, f"reshape_{i}_boot": boot})
         self.bus.publish(self.keys.proc_status("reference"), Status(
             who="reference", seq=self.status_seq, t_s=max(0.0, time.time() - self.epoch), state=state, counters=c,
             detail="; ".join(self.reshape_log[-8:])[:1024], boot=boot_id()))
@@ -124,7 +152,7 @@ class ReferenceProcess:
 
     async def run(self) -> None:
         self.bus.subscribe(self.keys.sensing(0), self.on_tick)
-        self.bus.subscribe(self.keys.reshape(), self.on_reshape)
+        self.bus.subscribe(self.keys.all_reshapes(), self.on_reshape)
         self.bus.publisher(self.keys.reference_state())
         self.bus.declare_token(self.keys.alive(0))
         async with asyncio.TaskGroup() as tg:

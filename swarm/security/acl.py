@@ -19,8 +19,9 @@ gets nothing at all). Keys are those of :class:`~swarm.transport.keys.SwarmKeys`
 - **world** puts ``agent/*/pose``, ``agent/*/sensing`` (with agent 0's lockstep tick),
   ``proc/world/status``; subscribes ``agent/*/cmd``, ``reference/state``; watches ``alive/agent/*``.
 - **reference** puts ``reference/state``, ``proc/reference/status``; subscribes ``agent/0/sensing``
-  and ``reference/reshape``; holds the token ``alive/agent/0``.
-- **operator NAME** puts ``reference/reshape``; subscribes everything (``**``), watches ``alive/**``.
+  and ``reference/reshape/*``; holds the token ``alive/agent/0``.
+- **operator NAME** puts ``reference/reshape/NAME`` only (so the key names the authenticated issuer:
+  Zenoh does not tell subscribers who put a sample); subscribes everything (``**``), watches ``alive/**``.
 - **recorder** puts nothing; subscribes everything, watches ``alive/**``.
 - **router**: nothing (its own session is not filtered: the launcher's recorder runs in it).
 
@@ -82,9 +83,10 @@ def rights(identity: Identity, keys: SwarmKeys | None = None) -> Rights:
                       subscribe=(keys.all_of_kind(Kind.CMD), keys.reference_state()), watch=(keys.all_alive(),))
     if role is Role.REFERENCE:
         return Rights(put=(keys.reference_state(), keys.proc_status("reference")),
-                      subscribe=(keys.sensing(0), keys.reshape()), tokens=(keys.alive(0),))
+                      subscribe=(keys.sensing(0), keys.all_reshapes()), tokens=(keys.alive(0),))
     if role is Role.OPERATOR:
-        return Rights(put=(keys.reshape(),), subscribe=(keys.everything(),), watch=(f"{p}alive/**",))
+        assert identity.name is not None
+        return Rights(put=(keys.reshape(identity.name),), subscribe=(keys.everything(),), watch=(f"{p}alive/**",))
     if role is Role.RECORDER:
         return Rights(subscribe=(keys.everything(),), watch=(f"{p}alive/**",))
     return Rights(notes=("the router's own session is not filtered by its access control",))

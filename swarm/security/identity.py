@@ -29,7 +29,7 @@ from enum import StrEnum
 from typing import NamedTuple
 
 from swarm.errors import ConfigError
-from swarm.transport.keys import MAX_AGENT_ID, validate_swarm_name
+from swarm.transport.keys import MAX_AGENT_ID, OPERATOR_NAME, validate_swarm_name
 
 MAX_COMMON_NAME = 64
 """X.509's upper bound on a common name (ub-common-name), in characters."""
@@ -52,7 +52,7 @@ SINGLETONS = (Role.REFERENCE, Role.WORLD, Role.RECORDER, Role.ROUTER)
 """Roles without an id or a name."""
 
 _ID = r"(?:[1-9][0-9]{0,5})"
-_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,31}")
+_NAME = OPERATOR_NAME  # one grammar for the CN and the operator's reshape key
 _PRINCIPAL = re.compile(
     rf"(?P<role>agent|gateway)-(?P<id>{_ID})"
     rf"|agents-(?P<lo>{_ID})-(?P<hi>{_ID})"

@@ -413,8 +413,9 @@ def decode(
 class Validator:
     """Everything a subscriber needs between ``(key, payload)`` and a trusted message.
 
-    Parses the key with ``keys``, picks the expected type, and decodes with one
-    :class:`SequenceTracker` per key kind, counting rejects in :attr:`counter`. Feed liveliness
+    Parses the key with ``keys``, picks the expected type, checks that the message's sender is the
+    key's (the agent id; a Status's ``who``; a Reshape's ``issued_by``, the operator of its key), and
+    decodes with one :class:`SequenceTracker` per key kind, counting rejects in :attr:`counter`. Feed liveliness
     events to :meth:`note_alive` so restarted agents are recognised.
     """
 
@@ -460,6 +461,8 @@ class Validator:
             sender = _check(message, expected, parsed.agent, now_s, self.max_age_s)
             if parsed.kind is Kind.PROC_STATUS and message.who != parsed.name:
                 raise MessageError("sender", f"Status from {message.who!r} on the key of {parsed.name!r}")
+            if parsed.kind is Kind.RESHAPE and message.issued_by != parsed.name:
+                raise MessageError("sender", f"Reshape issued by {message.issued_by!r} on the key of operator {parsed.name!r}")
             self.trackers[parsed.kind].check(sender, message.seq, message.boot)
         except MessageError as error:
             self.counter[error.reason] += 1

@@ -12,12 +12,16 @@ Every key lives under ``swarm/<name>/``:
 | ``agent/<k>/status``               | status      | agent k → launcher / recorder         | Status         |
 | ``proc/<name>/status``             | proc_status | world, reference, launcher → recorder | Status         |
 | ``reference/state``                | reference   | agent 0 → pinned agents               | ReferenceState |
-| ``reference/reshape``              | reshape     | operator → agent 0                    | Reshape        |
+| ``reference/reshape/<operator>``   | reshape     | operator → agent 0, recorder          | Reshape        |
 | ``alive/agent/<k>``                | alive       | liveliness token of agent k           | (none)         |
 
 Agent ids are canonical decimals (``0`` … ``100000``, no sign, no leading zeros), so one agent has
-exactly one key. Cell coordinates are signed canonical decimals. An incoming key that does not
-match this table exactly raises :class:`~swarm.errors.MessageError` with reason ``"key"``.
+exactly one key. An operator's reshapes go on its own key (``<operator>``: :data:`OPERATOR_NAME`,
+the NAME of its certificate ``operator-NAME``), so with security on the router's access control,
+which lets operator NAME put only there, makes the key name the authenticated issuer
+(docs/security.md); the message's ``issued_by`` must equal it. Cell coordinates are signed
+canonical decimals. An incoming key that does not match this table exactly raises
+:class:`~swarm.errors.MessageError` with reason ``"key"``.
 
 Cells (:func:`cell_of`, :func:`cells_within`) tile the shared world plane (the simulator's world
 frame; on rovers a local ENU frame around a common origin, from GNSS) into squares of side
@@ -43,6 +47,8 @@ MAX_CELLS = 4096
 
 _SWARM_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 _PROC_NAME = _SWARM_NAME
+OPERATOR_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,31}")
+"""An operator's name: in its reshape key and its certificate's CN (``operator-NAME``)."""
 
 
 class Kind(StrEnum):
@@ -70,7 +76,8 @@ _AGENT_KINDS = {
 
 class ParsedKey(NamedTuple):
     """An incoming key taken apart: ``agent`` is the id in the key (None for reference/proc keys),
-    ``cell`` the ``(cx, cy)`` of a cell-variant state key, ``name`` the process of a proc key."""
+    ``cell`` the ``(cx, cy)`` of a cell-variant state key, ``name`` the process of a proc key or the
+    operator of a reshape key."""
 
     kind: Kind
     agent: int | None
@@ -89,6 +96,15 @@ def validate_swarm_name(name: str) -> str:
             f"swarm name {name!r} must be 1-64 characters of [A-Za-z0-9_-] starting with a letter or digit",
             field="swarm.name",
         )
+    return name
+
+
+def validate_operator_name(name: str) -> str:
+    """Return ``name`` if it is an operator's name (:data:`OPERATOR_NAME`: 1-32 of ``[a-z0-9_-]``,
+    first a letter or digit); else :class:`~swarm.errors.ConfigError`."""
+    if not isinstance(name, str) or OPERATOR_NAME.fullmatch(name) is None:
+        raise ConfigError(f"operator name {name!r} must be 1-32 of [a-z0-9_-], starting with a letter or digit",
+                          field="operator")
     return name
 
 
@@ -219,9 +235,13 @@ class SwarmKeys:
         """``swarm/<name>/reference/state``: ReferenceState of agent 0."""
         return f"{self.prefix}reference/state"
 
-    def reshape(self) -> str:
-        """``swarm/<name>/reference/reshape``: operator Reshape commands for agent 0."""
-        return f"{self.prefix}reference/reshape"
+    def reshape(self, operator: str) -> str:
+        """``swarm/<name>/reference/reshape/<operator>``: the Reshape commands of one operator."""
+        return f"{self.prefix}reference/reshape/{validate_operator_name(operator)}"
+
+    def all_reshapes(self) -> str:
+        """``swarm/<name>/reference/reshape/*``: every operator's reshapes (agent 0, the recorder)."""
+        return f"{self.prefix}reference/reshape/*"
 
     # ---- wildcard subscriptions ----------------------------------------------------------------------
     def all_states(self) -> str:
@@ -274,11 +294,10 @@ class SwarmKeys:
             k = _parse_id(parts[4])
             if cx is not None and cy is not None and k is not None and k <= MAX_AGENT_ID:
                 return ParsedKey(Kind.STATE, k, (cx, cy))
-        elif head == "reference" and n == 2:
-            if parts[1] == "state":
-                return ParsedKey(Kind.REFERENCE, None)
-            if parts[1] == "reshape":
-                return ParsedKey(Kind.RESHAPE, None)
+        elif head == "reference" and n == 2 and parts[1] == "state":
+            return ParsedKey(Kind.REFERENCE, None)
+        elif head == "reference" and n == 3 and parts[1] == "reshape" and OPERATOR_NAME.fullmatch(parts[2]):
+            return ParsedKey(Kind.RESHAPE, None, name=parts[2])
         elif head == "alive" and n == 3 and parts[1] == "agent":
             k = _parse_id(parts[2])
             if k is not None and k <= MAX_AGENT_ID:

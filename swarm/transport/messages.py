@@ -7,7 +7,7 @@
 | sensing   | :class:`Sensing`     | array    | ``agent/<k>/sensing``                  | tick rate |
 | command   | :class:`Command`     | array    | ``agent/<k>/cmd``                      | tick rate |
 | pose      | :class:`Pose`        | array    | ``agent/<k>/pose``                     | tick rate |
-| reshape   | :class:`Reshape`     | map      | ``reference/reshape``                  | rare      |
+| reshape   | :class:`Reshape`     | map      | ``reference/reshape/<operator>``       | rare      |
 | status    | :class:`Status`      | map      | ``agent/<k>/status``, ``proc/<p>/status`` | ~1 Hz  |
 
 Every struct starts with ``v``, the schema revision of that message type (2 today: revision 2
@@ -237,7 +237,9 @@ class Pose(Struct, tag="pose", **_FAST):
 class Reshape(Struct, tag="reshape", kw_only=True, frozen=True, tag_field="type", forbid_unknown_fields=True):
     """Operator command: blend G0 to ``G_target`` (4,) row-major, world frame, over ``over_s`` s (> 0).
 
-    ``issued_by`` names the operator or tool (also the key of its sequence tracker).
+    ``issued_by`` names the operator: the ``<operator>`` of the key it is put on (a receiver rejects
+    any other as ``sender``), with security on the NAME of the ``operator-NAME`` certificate that
+    alone may put there; also the key of its sequence tracker.
     """
 
     v: Version = 2

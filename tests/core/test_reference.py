@@ -91,3 +91,34 @@ def test_reshape_blend_is_smooth_and_ends_at_the_target():
     np.testing.assert_allclose(np.gradient(M, t, axis=0)[1:-1], dM[1:-1], atol=1e-5)
     # bounded, as Assumption 3.4 needs: |Ṁ| ≤ 1.875 |ΔM| / T
     assert np.abs(dM).max() < 1.875 * 0.5 / 5 + 1.875 * 0.5 / 4 + 1e-9
+
+
+def test_reference_at_arbitrary_times_is_the_grid_reference_and_a_piecewise_integration():
+    """What the launcher's recorder measures against (reference_at) equals, on the dt grid, the
+    simulator's reference_on_grid; at any other instants (a real-time reference process publishing
+    when its clock says), the values of a step-by-step integration through exactly those instants."""
+    s = spec(v0="0.4 + 0.2*cos(0.2*t)", omega0="0.015 - 0.01*sin(0.2*t) - t/4000", G0=("1 + 0.1*sin(t)", "0", "0", "cos(psi0)"),
+             reshapes=[ref.ReshapeEvent(3.0, 2.0, (1.5, 0.2, 0.0, 0.5))])
+    dt = 0.05
+    grid = np.arange(0, 201) * dt
+    on_grid = ref.reference_on_grid(s, grid)
+    picked = np.array([150, 3, 77, 200, 0, 77])  # any order, repeats
+    got = ref.reference_at(s, grid[picked], dt)
+    for name in ("r0", "psi0", "G0", "G0_dot", "c0"):
+        np.testing.assert_allclose(getattr(got, name), getattr(on_grid, name)[picked], rtol=0, atol=1e-12, err_msg=name)
+    rng = np.random.default_rng(3)
+    instants = np.cumsum(rng.uniform(0.005, 0.04, 400))  # a 50 Hz-ish clock with jitter, off the grid
+    r_now, p_now, t_now, rows = np.array(s.r0_0), s.psi0_0, 0.0, []
+    for t in instants:
+        r1, p1 = ref.integrate_reference(s, np.array([t_now, t]), r_now, p_now)
+        r_now, p_now, t_now = r1[-1], float(p1[-1]), t
+        rows.append((*r_now, p_now))
+    rows = np.array(rows)
+    got = ref.reference_at(s, instants[::-1], dt)
+    np.testing.assert_allclose(got.r0[::-1], rows[:, :2], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.psi0[::-1], rows[:, 2], rtol=0, atol=1e-9)
+    direct = ref.sample_signals(s, instants, rows[:, :2], rows[:, 2])
+    np.testing.assert_allclose(got.G0[::-1], direct.G0, rtol=0, atol=1e-9)
+    for bad in (np.array([-0.1]), np.array([np.nan]), np.array([[1.0]])):
+        with pytest.raises(ValueError):
+            ref.reference_at(s, bad, dt)

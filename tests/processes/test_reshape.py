@@ -18,7 +18,10 @@ SCALE = 1.5
 
 def test_reshape_cli_rejects_bad_input(tmp_path):
     for args in (["--scale", "nan"], ["--scale", "2", "--over", "0"], ["--matrix", "1,2,2,4"], ["--matrix", "1,2,3"],
-                 ["--scale", "inf"], [], ["--scale", "2", "--matrix", "1,0,0,1"]):
+                 ["--scale", "inf"], [], ["--scale", "2", "--matrix", "1,0,0,1"],
+                 # the issuer names the reshape's key reference/reshape/<operator>
+                 ["--scale", "2", "--issued-by", "Jane Doe"], ["--scale", "2", "--issued-by", "a/b"],
+                 ["--scale", "2", "--operator", "alice", "--issued-by", "bob"]):
         proc = subprocess.run(swarm("reshape", *args, "--router", "tcp/127.0.0.1:1", "--name", "x"), cwd=ROOT,
                               capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2, (args, proc.stderr)
@@ -61,3 +64,14 @@ def test_live_reshape_reaches_new_shape(tmp_path, reap):
     assert s["process_run"]["interrupted"] is False
     ref = s["messages"]["reference"]
     assert ref["reshapes_applied"] == 1
+    # logged with its issuer; its blend starts where the reference acknowledged it, so the recorder's
+    # reference (the scenario's with that reshape) and every published state agree to rounding (lockstep)
+    [log] = s["process_run"]["reshapes"]
+    assert log["issued_by"] == "cli" and log["start_from"] == "the reference's acknowledgement", log
+    assert log["G_target"] == [SCALE, 0.0, 0.0, SCALE] and log["over_s"] == 4.0
+    assert RESHAPE_AT <= log["start_t_s"] and abs(log["start_t_s"] - log["received_t_s"]) < 1.0, log
+    report = s["process_run"]["reference"]
+    assert report["published_disagreeing"] == 0 and report["published_states"] >= round(DURATION / 0.05), report
+    assert report["published_max_r0_gap_m"] < 1e-9 and report["published_max_G0_gap"] < 1e-9, report
+    blend = (t >= log["start_t_s"]) & (t <= log["start_t_s"] + 4.0)
+    assert blend.sum() >= 30 and np.allclose(G0[t < log["start_t_s"]], plain[t < log["start_t_s"]], atol=1e-12)

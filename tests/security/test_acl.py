@@ -25,7 +25,7 @@ PROBE_KEYS = [
     *(KEYS.cmd(k) for k in range(1, N_AGENTS + 1)), *(KEYS.sensing(k) for k in range(N_AGENTS + 1)),
     *(KEYS.pose(k) for k in range(1, N_AGENTS + 1)), *(KEYS.status(k) for k in range(1, N_AGENTS + 1)),
     KEYS.proc_status("world"), KEYS.proc_status("reference"), KEYS.proc_status("gateway-2"), KEYS.proc_status("host-1-3"),
-    KEYS.reference_state(), KEYS.reshape(), "swarm/other/agent/2/state",
+    KEYS.reference_state(), KEYS.reshape("alice"), KEYS.reshape("bob"), "swarm/other/agent/2/state",
 ]
 MEMBERS = ["agent-1", "agent-2", "agent-3", "agents-1-3", "gateway-2", "world", "reference", "operator-alice", "recorder"]
 
@@ -71,7 +71,7 @@ def test_an_agent_2_certificate_puts_only_on_its_own_keys(pki, secured_router) -
         rec.declare_subscriber(KEYS.everything(), seen.callback("all"))
         repeat_until(lambda: agent2.put(KEYS.state(2), b"ready"), lambda: b"ready" in seen.payloads(), "agent 2 ready")
         denied = [KEYS.state(3), KEYS.cmd(3), KEYS.status(3), KEYS.sensing(2), KEYS.pose(2), KEYS.reference_state(),
-                  KEYS.reshape(), KEYS.proc_status("world")]
+                  KEYS.reshape("alice"), KEYS.reshape("operator"), KEYS.proc_status("world")]
         for round_ in range(3):
             for key in denied:
                 agent2.put(key, f"forged {key} {round_}".encode())

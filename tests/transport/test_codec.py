@@ -285,16 +285,22 @@ def test_validator_checks_key_type_sender_and_seq() -> None:
         ("swarm/demo/agent/3/odometry", codec.encode(agent_state(seq=3)), "key"),
         (KEYS.alive(3), codec.encode(agent_state(seq=3)), "key"),
         (KEYS.proc_status("world"), codec.encode(Status(who="launcher", seq=0, t_s=0, state="up")), "sender"),
+        # a reshape goes on its operator's own key: one signed by another name is refused
+        (KEYS.reshape("mallory"), codec.encode(Reshape(seq=1, t_s=1.0, G_target=(2.0, 0.0, 0.0, 2.0), over_s=1.0,
+                                                       issued_by="operator")), "sender"),
         (KEYS.state(3), b"\x00junk", "decode"),
     ]
     for key, payload, reason in cases:
         with pytest.raises(MessageError) as info:
             validator(key, payload)
         assert info.value.reason == reason, key
-    assert validator.counter == {"seq": 1, "sender": 2, "type": 1, "key": 2, "decode": 1}
+    assert validator.counter == {"seq": 1, "sender": 3, "type": 1, "key": 2, "decode": 1}
     assert validator.counter.as_status_counters()["reject_key"] == 2
     parsed, message = validator(KEYS.proc_status("world"), codec.encode(Status(who="world", seq=0, t_s=0, state="up")))
     assert parsed.name == "world"
+    parsed, message = validator(KEYS.reshape("alice"), codec.encode(Reshape(seq=1, t_s=1.0, G_target=(2.0, 0.0, 0.0, 2.0),
+                                                                            over_s=1.0, issued_by="alice")))
+    assert parsed.kind is Kind.RESHAPE and parsed.name == "alice" and message.issued_by == "alice"
 
 
 def test_validator_remembers_only_good_keys_and_stays_bounded() -> None:

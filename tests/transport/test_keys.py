@@ -33,7 +33,8 @@ def test_hand_built_keys() -> None:
     assert KEYS.alive(3) == "swarm/demo-1/alive/agent/3"
     assert KEYS.cell_state(3, (-2, 5)) == "swarm/demo-1/cell/-2/5/agent/3/state"
     assert KEYS.reference_state() == "swarm/demo-1/reference/state"
-    assert KEYS.reshape() == "swarm/demo-1/reference/reshape"
+    assert KEYS.reshape("alice") == "swarm/demo-1/reference/reshape/alice"
+    assert KEYS.all_reshapes() == "swarm/demo-1/reference/reshape/*"
     assert KEYS.proc_status("world") == "swarm/demo-1/proc/world/status"
     assert KEYS.all_states() == "swarm/demo-1/agent/*/state"
     assert KEYS.all_of_kind(Kind.CMD) == "swarm/demo-1/agent/*/cmd"
@@ -60,7 +61,8 @@ def test_cell_state_keys_round_trip(k: int, cell: tuple[int, int]) -> None:
 
 def test_singleton_keys_round_trip() -> None:
     assert KEYS.parse(KEYS.reference_state()) == ParsedKey(Kind.REFERENCE, None)
-    assert KEYS.parse(KEYS.reshape()) == ParsedKey(Kind.RESHAPE, None)
+    assert KEYS.parse(KEYS.reshape("alice")) == ParsedKey(Kind.RESHAPE, None, name="alice")
+    assert KEYS.parse(KEYS.reshape("cli")) == ParsedKey(Kind.RESHAPE, None, name="cli")
     assert KEYS.parse(KEYS.proc_status("launcher")) == ParsedKey(Kind.PROC_STATUS, None, name="launcher")
 
 
@@ -87,6 +89,11 @@ def test_singleton_keys_round_trip() -> None:
         "swarm/demo-1/cell/1/agent/3/state",
         "swarm/demo-1/reference/other",
         "swarm/demo-1/reference",
+        "swarm/demo-1/reference/reshape",  # a reshape names its operator
+        "swarm/demo-1/reference/reshape/Alice",  # not an operator name (nor a certificate's)
+        "swarm/demo-1/reference/reshape/-x",
+        "swarm/demo-1/reference/reshape/" + "a" * 33,
+        "swarm/demo-1/reference/reshape/alice/extra",
         "swarm/demo-1/alive/agent/x",
         "swarm/demo-1/alive/3",
         "swarm/demo-1/proc/bad$name/status",
@@ -124,6 +131,9 @@ def test_builders_reject_bad_cells_and_names() -> None:
         KEYS.proc_status("a/b")
     with pytest.raises(ConfigError, match="per-agent"):
         KEYS.all_of_kind(Kind.RESHAPE)
+    for name in ("", "Alice", "a*", "a/b", "$x", "a" * 33, None):
+        with pytest.raises(ConfigError, match="operator name"):
+            KEYS.reshape(name)  # type: ignore[arg-type]
 
 
 def test_cell_of_hand_worked() -> None:

@@ -52,7 +52,7 @@ STREAMS: dict[str, tuple[str, Callable[[int, int], object]]] = {
     "status": (KEYS.status(5), lambda seq, boot: Status(who="agent/5", seq=seq, t_s=1.0, state="running", boot=boot)),
     "proc_status": (KEYS.proc_status("world"), lambda seq, boot: Status(who="world", seq=seq, t_s=1.0, state="running",
                                                                          boot=boot)),
-    "reshape": (KEYS.reshape(), lambda seq, boot: Reshape(seq=seq, t_s=1.0, G_target=(1.0, 0.0, 0.0, 1.0), over_s=1.0,
+    "reshape": (KEYS.reshape("alice"), lambda seq, boot: Reshape(seq=seq, t_s=1.0, G_target=(1.0, 0.0, 0.0, 1.0), over_s=1.0,
                                                            issued_by="alice", boot=boot)),
 }
 

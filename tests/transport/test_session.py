@@ -142,10 +142,10 @@ def test_handler_errors_are_reported_and_do_not_stall_the_inbox(router_port: int
                 raise MessageError("decode", "a handler that lets an error escape")
 
         with Bus(client_config(router_port)) as listener, Bus(client_config(router_port)) as talker:
-            subscription = listener.subscribe(KEYS.reshape(), handle)
-            await wait_until(lambda: talker.matching(KEYS.reshape()), 5.0, "the subscriber to match")
+            subscription = listener.subscribe(KEYS.reshape("cli"), handle)
+            await wait_until(lambda: talker.matching(KEYS.reshape("cli")), 5.0, "the subscriber to match")
             for payload in (b"a", b"boom", b"b"):
-                talker.put(KEYS.reshape(), payload)
+                talker.put(KEYS.reshape("cli"), payload)
             await wait_until(lambda: len(seen) == 3, 5.0, "3 payloads")
         assert seen == [b"a", b"boom", b"b"]
         assert subscription.handler_errors == 1
