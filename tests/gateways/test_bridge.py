@@ -67,10 +67,10 @@ def start_standin(tmp_path: Path, *, sysid: int, home: tuple[float, float, float
 class GatewayProc:
     """A ``swarm gateway mavlink`` process; its JSON stdout lines are read on a thread."""
 
-    def __init__(self, k: int, vehicle_port: int, router_port: int, log_dir: Path, *extra: str) -> None:
+    def __init__(self, k: int, vehicle_port: int, router_port: int, log_dir: Path, *extra: str, protocol: str = "tcp") -> None:
         self.k = k
         args = [sys.executable, "-m", "swarm", "gateway", "mavlink", "--id", str(k), "--config", str(CONFIG),
-                "--connect", f"tcp:127.0.0.1:{vehicle_port}", "--router", f"tcp/127.0.0.1:{router_port}", *extra]
+                "--connect", f"tcp:127.0.0.1:{vehicle_port}", "--router", f"{protocol}/127.0.0.1:{router_port}", *extra]
         self.log_path = log_dir / f"gateway-{k}-{time.monotonic_ns()}.log"
         env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         with self.log_path.open("w") as log_file:
@@ -116,10 +116,18 @@ class GatewayProc:
 class Rig:
     """Router + stand-ins + gateways + observers of one test, all stopped by :meth:`close`."""
 
-    def __init__(self, tmp_path: Path) -> None:
+    def __init__(self, tmp_path: Path, keys=None) -> None:
+        """``keys``: a :class:`swarm.security.keys.KeyDir` of swarm rovers5: the router, the gateways and
+        :meth:`client` then use mutual TLS and the directory's generated access control."""
         self.tmp_path = tmp_path
         self.router_port = free_port()
-        self.router = Bus(router_config(self.router_port))
+        self.keys = keys
+        if keys is None:
+            self.router = Bus(router_config(self.router_port))
+        else:
+            from swarm.proc.sessions import router_session_config
+
+            self.router = Bus(router_session_config(KEYS.name, self.router_port, keys=keys.path)[0])
         self.table = parse_gateway_table(dict(load_scenario(CONFIG).gateway), 5)
         self.standins: dict[int, object] = {}
         self.gateways: dict[int, GatewayProc] = {}
@@ -136,9 +144,16 @@ class Rig:
             obs = Observer(s.port)
             obs.client.target_system = k
             self.observers[k] = obs
-        g = GatewayProc(k, s.port, self.router_port, self.tmp_path, *gateway_args)
+        secured = ("--keys", str(self.keys.path)) if self.keys is not None else ()
+        g = GatewayProc(k, s.port, self.router_port, self.tmp_path, *gateway_args, *secured,
+                        protocol="tcp" if self.keys is None else "tls")
         self.gateways[k] = g
         return g
+
+    def client(self, principal: str | None = None) -> Client:
+        """A client of the router; secured, holding the certificate ``<principal>.rovers5``."""
+        tls = self.keys.tls_files(f"{principal}.{KEYS.name}") if self.keys is not None else None
+        return Client(self.router_port, tls=tls)
 
     def close(self) -> dict[int, int | None]:
         codes = {k: g.stop() for k, g in self.gateways.items()}
@@ -161,8 +176,8 @@ def rig(tmp_path: Path):
 class Client:
     """The test's own Zenoh client: records what it subscribed to, publishes commands."""
 
-    def __init__(self, router_port: int) -> None:
-        self.bus = Bus(client_config(router_port))
+    def __init__(self, router_port: int, tls=None) -> None:
+        self.bus = Bus(client_config(router_port, tls=tls))
         self.got: dict[str, list[tuple[float, object]]] = {}
 
     def record(self, key: str) -> None:
@@ -193,15 +208,16 @@ async def until(predicate: Callable[[], object], timeout_s: float, what: str) ->
 class Commander:
     """Publishes agent k's Command at ``rate_hz`` like an agent would (seq increasing) until stopped."""
 
-    def __init__(self, client: Client, k: int, v_m_s: float, omega_rad_s: float, rate_hz: float = 20.0) -> None:
+    def __init__(self, client: Client, k: int, v_m_s: float, omega_rad_s: float, rate_hz: float = 20.0, boot: int = 0) -> None:
         self.client, self.k, self.v, self.omega, self.period = client, k, v_m_s, omega_rad_s, 1.0 / rate_hz
+        self.boot = boot  # the agent process's boot id (0: a revision-1 sender)
         self.seq = 0
         self.last_sent_s = 0.0
         self.task: asyncio.Task | None = None
 
     def send_one(self, **fields: object) -> None:
         msg = Command(agent=self.k, seq=self.seq, t_s=1.0 + self.seq * self.period, step=-1,
-                      v_m_s=self.v, omega_rad_s=self.omega, **fields)
+                      v_m_s=self.v, omega_rad_s=self.omega, boot=self.boot, **fields)
         self.seq += 1
         self.client.bus.put(KEYS.cmd(self.k), encode(msg))
         self.last_sent_s = time.monotonic()
@@ -471,3 +487,124 @@ def test_when_commands_stop_the_rover_is_stopped_within_stale_after(rig):
 
     run(scenario())
 
+
+
+# --- spoofed command streams (issue 14) ---------------------------------------------------------------------
+GENUINE_BOOT = 0x5EED_0001  # the real agent process's boot id
+SPOOF_S = 5.0  # the issue's spoofer drove the rover at its bounds for 5 s
+RECOVERY_LIMIT_S = 1.0
+OBSERVER_PERIOD_S = 0.1  # the stand-in's debug report (10 Hz): when a setpoint is seen, at most this late
+
+
+async def _spoof(spoofer: Client, real: Commander) -> tuple[float, float, int]:
+    """Issue 14's command spoof on agent 1's key: one copy of the real agent's stream (same sender,
+    same boot) with seq = 2⁶³ − 1, then SPOOF_S s at 50 Hz of v = 999 m/s, ω = −999 rad/s (valid
+    messages, far beyond the vehicle's bounds) under the real stream's own boot, 40 ahead of its seq:
+    inside the jump bound, so with security off they take the stream over while they last.
+    Returns (start, end, messages sent), monotonic."""
+    from swarm.transport.messages import MAX_SEQ
+
+    def cmd(seq: int) -> bytes:
+        return encode(Command(agent=1, seq=seq, t_s=1.0 + real.seq * real.period, step=-1, v_m_s=999.0, omega_rad_s=-999.0,
+                              boot=real.boot))
+
+    t_start = time.monotonic()
+    spoofer.bus.put(KEYS.cmd(1), cmd(MAX_SEQ))
+    sent, seq = 1, real.seq + 40
+    while time.monotonic() - t_start < SPOOF_S:
+        spoofer.bus.put(KEYS.cmd(1), cmd(seq))
+        seq += 1
+        sent += 1
+        await asyncio.sleep(0.02)  # the spoofer's pace
+    return t_start, time.monotonic(), sent
+
+
+@pytest.mark.processes
+def test_a_spoofed_burst_is_clipped_to_the_bounds_and_the_real_agent_is_back_within_a_second(rig):
+    """Security off: a stranger's valid commands beyond the vehicle's limits reach the rover clipped to
+    the gateway's effective bounds, never beyond; when the spoofer stops, the real agent's stream
+    (which it had displaced) is accepted again within a second (before issue 14: never, until the
+    agent restarted)."""
+    gw = rig.rover(1, "--take-control", observe=True)
+    gw.wait_event("controlling")
+    bounds = gw.event("preflight")["effective_bounds"]
+    obs = rig.observers[1]
+
+    async def scenario():
+        agent = rig.client()
+        agent.record(KEYS.proc_status("gateway-1"))
+        real = Commander(agent, 1, 0.4, 0.2, boot=GENUINE_BOOT).start()
+        await until(lambda: (x := obs.latest("SP_SPD")) and x[1] == pytest.approx(0.4), 10.0, "the real agent's setpoint")
+        before = (await until(lambda: status_of(agent, 1), 5.0, "the gateway's status")).counters
+        spoofer = rig.client()
+        t_start, t_stop, sent = await _spoof(spoofer, real)
+        back = await until(lambda: next((t for t, v in obs.series("SP_SPD") if t > t_stop and v == pytest.approx(0.4)), None),
+                           10.0, "the real agent's setpoint again")
+        await until(lambda: obs.series("SP_SPD")[-1][0] > back + 2.0, 5.0, "two seconds more of setpoints")
+        await until(lambda: (s := status_of(agent, 1)) and s.t_s > 0 and s.counters.get("commands_received", 0)
+                    >= before.get("commands_received", 0) + sent, 5.0, "a status after the spoof")
+        await real.stop()
+        c = status_of(agent, 1).counters
+        during = [(t, v) for t, v in obs.series("SP_SPD") if t_start + OBSERVER_PERIOD_S < t <= t_stop]
+        yaw = [v for t, v in obs.series("SP_YAWR") if t_start + OBSERVER_PERIOD_S < t <= t_stop]
+        print(f"\nspoof: {sent} commands over {t_stop - t_start:.1f} s; the real agent's setpoint back {1e3 * (back - t_stop):.0f} ms "
+              f"after the spoofer stopped; commands clipped {c['commands_clipped'] - before.get('commands_clipped', 0)}")
+        # clipped to the bounds at the vehicle, never beyond; and the spoof did drive it there
+        assert during and all(v <= bounds["v_max_m_s"] + 1e-6 for _, v in during), during
+        assert yaw and all(abs(v) <= max(-bounds["omega_min_rad_s"], bounds["omega_max_rad_s"]) + 1e-6 for v in yaw), yaw
+        assert sum(v == pytest.approx(bounds["v_max_m_s"]) for _, v in during) >= 0.8 * len(during)
+        assert c["commands_clipped"] - before.get("commands_clipped", 0) >= sent - 2
+        assert c["reject_seq"] >= 1  # the forged 2⁶³ − 1 at least
+        # the real agent's stream is back within a second (seen within the observer's period), and stays
+        assert back - t_stop <= RECOVERY_LIMIT_S + OBSERVER_PERIOD_S
+        after = [v for t, v in obs.series("SP_SPD") if t >= back]
+        assert after and all(v == pytest.approx(0.4) for v in after), after
+        agent.bus.close()
+        spoofer.bus.close()
+
+    run(scenario())
+
+
+@pytest.mark.processes
+def test_with_security_on_a_spoofers_commands_never_reach_the_gateway(tmp_path):
+    """The same spoof through a secured router (mutual TLS, generated ACL) by a member that may not put
+    on agent/1/cmd (rover 2's key): nothing is delivered; the vehicle holds the real agent's setpoint
+    throughout, the gateway receives, and rejects, nothing but the real agent's commands."""
+    from swarm.security.acl import swarm_identities
+    from swarm.security.keys import KeyDir
+
+    kd = KeyDir.init(tmp_path / "keys", KEYS.name)
+    kd.ensure(swarm_identities(KEYS.name, 5, gateways=True))
+    secured = Rig(tmp_path, keys=kd)
+    try:
+        gw = secured.rover(1, "--take-control", observe=True)
+        gw.wait_event("controlling")
+        obs = secured.observers[1]
+
+        async def scenario():
+            agent = secured.client("agent-1")
+            watcher = secured.client("recorder")
+            watcher.record(KEYS.proc_status("gateway-1"))
+            watcher.record(KEYS.cmd(1))
+            real = Commander(agent, 1, 0.4, 0.2, boot=GENUINE_BOOT).start()
+            await until(lambda: (x := obs.latest("SP_SPD")) and x[1] == pytest.approx(0.4), 10.0, "the real agent's setpoint")
+            spoofer = secured.client("agent-2")
+            t_start, t_stop, sent = await _spoof(spoofer, real)
+            await until(lambda: (s := status_of(watcher, 1)) and s.counters.get("commands_received", 0) > 0
+                        and watcher.got[KEYS.proc_status("gateway-1")][-1][0] > t_stop + 1.0, 5.0, "a status after the spoof")
+            await real.stop()
+            c = status_of(watcher, 1).counters
+            setpoints = [v for t, v in obs.series("SP_SPD") if t > t_start]
+            assert setpoints and all(v == pytest.approx(0.4) for v in setpoints), setpoints
+            assert c["commands_rejected"] == 0 and c["commands_clipped"] == 0, c
+            assert c["commands_received"] == c["commands_forwarded"] <= real.seq, c  # the real agent's, only
+            assert all(m.v_m_s == 0.4 for _, m in watcher.got[KEYS.cmd(1)])  # nor did any other member see the spoof
+            print(f"\nsecured: {sent} spoofed commands, none delivered; the gateway received {c['commands_received']} "
+                  f"(the real agent sent {real.seq})")
+            for client in (agent, watcher, spoofer):
+                client.bus.close()
+
+        run(scenario())
+    finally:
+        codes = secured.close()
+    assert all(c == 0 for c in codes.values()), f"gateway exit codes {codes}"

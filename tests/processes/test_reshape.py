@@ -69,9 +69,9 @@ def test_live_reshape_reaches_new_shape(tmp_path, reap):
     [log] = s["process_run"]["reshapes"]
     assert log["issued_by"] == "cli" and log["start_from"] == "the reference's acknowledgement", log
     assert log["G_target"] == [SCALE, 0.0, 0.0, SCALE] and log["over_s"] == 4.0
-    assert RESHAPE_AT <= log["start_t_s"] and abs(log["start_t_s"] - log["received_t_s"]) < 1.0, log
+    assert log["start_t_s"] >= RESHAPE_AT and abs(log["start_t_s"] - log["received_t_s"]) < 1.0, log
     report = s["process_run"]["reference"]
-    assert report["published_disagreeing"] == 0 and report["published_states"] >= round(DURATION / 0.05), report
+    assert report["published_disagreeing"] == 0 and report["published_states"] >= round(DURATION / 0.01), report  # dt_s = 0.01
     assert report["published_max_r0_gap_m"] < 1e-9 and report["published_max_G0_gap"] < 1e-9, report
     blend = (t >= log["start_t_s"]) & (t <= log["start_t_s"] + 4.0)
     assert blend.sum() >= 30 and np.allclose(G0[t < log["start_t_s"]], plain[t < log["start_t_s"]], atol=1e-12)
