@@ -31,6 +31,7 @@ import msgspec
 from swarm.errors import MessageError
 from swarm.transport.keys import Kind, ParsedKey, SwarmKeys
 from swarm.transport.messages import (
+    ARRAY_MESSAGES,
     AgentState,
     ArrayMessage,
     Command,
@@ -98,17 +99,35 @@ def _has_non_finite(tree: object) -> bool:
     return False
 
 
-def _classify(payload: bytes, exc: msgspec.ValidationError) -> str:
-    """Why a payload that is msgpack failed the schema: non_finite, magnitude or decode."""
+def _classify(payload: bytes, exc: msgspec.ValidationError) -> tuple[str, str]:
+    """Why a payload that is msgpack failed the schema (non_finite, magnitude or decode), and msgspec's
+    text with the path named by field: ``$[6][0]`` of an array message becomes ``r_world_m[0]``."""
     try:
         tree = msgspec.msgpack.decode(payload)
     except msgspec.DecodeError:
-        return "decode"
+        return "decode", str(exc)
+    text = _name_path(tree, str(exc))
     if _has_non_finite(tree):
-        return "non_finite"
+        return "non_finite", text
     if _BOUND_ERROR.match(str(exc)):
-        return "magnitude"
-    return "decode"
+        return "magnitude", text
+    return "decode", text
+
+
+_TAG_FIELDS = {m.__struct_config__.tag: m.__struct_fields__ for m in ARRAY_MESSAGES}
+_ARRAY_PATH = re.compile(r"`\$\[(\d+)\]")
+
+
+def _name_path(tree: object, text: str) -> str:
+    """msgspec's ``… - at `$[i]…``` for an array message, with element i named (element 0 is the tag)."""
+    match = _ARRAY_PATH.search(text)
+    if not (match and isinstance(tree, list) and tree and isinstance(tree[0], str)):
+        return text
+    fields = _TAG_FIELDS.get(tree[0])
+    i = int(match.group(1))
+    if fields is None or not 1 <= i <= len(fields):
+        return text
+    return f"{text} (field {fields[i - 1]} of {tree[0]})"
 
 
 def decode_any(payload: bytes) -> Message:
@@ -129,7 +148,7 @@ def decode_any(payload: bytes) -> Message:
     try:
         return decoder.decode(payload)
     except msgspec.ValidationError as exc:
-        raise MessageError(_classify(payload, exc), str(exc)) from None
+        raise MessageError(*_classify(payload, exc)) from None
     except msgspec.DecodeError as exc:
         raise MessageError("decode", str(exc)) from None
 
@@ -282,9 +301,13 @@ class Validator:
         silence_s: float = 2.0,
         max_age_s: float | None = None,
         clock: Callable[[], float] = time.monotonic,
+        on_first_reject: Callable[[str, MessageError], None] | None = None,
     ) -> None:
         self.keys = keys
         self.counter = RejectCounter() if counter is None else counter
+        self.first_rejects: dict[str, str] = {}
+        """The first reject of each reason, ``"<key>: <why>"`` (why names the field and the bound)."""
+        self.on_first_reject = on_first_reject
         self.max_age_s = max_age_s
         self.trackers = {
             kind: SequenceTracker(restart_below=restart_below, silence_s=silence_s, clock=clock) for kind in KIND_TO_TYPE
@@ -301,7 +324,7 @@ class Validator:
                 if expected is None:
                     raise MessageError("key", f"{key!r} carries no message")
             except MessageError as error:
-                self.counter[error.reason] += 1
+                self._reject(key, error)
                 raise
             if len(self._parsed) >= PARSED_KEYS_KEPT:  # a flood of distinct keys: start again
                 self._parsed.clear()
@@ -315,9 +338,17 @@ class Validator:
                 raise MessageError("sender", f"Status from {message.who!r} on the key of {parsed.name!r}")
             self.trackers[parsed.kind].check(sender, message.seq)
         except MessageError as error:
-            self.counter[error.reason] += 1
+            self._reject(key, error)
             raise
         return parsed, message
+
+    def _reject(self, key: str, error: MessageError) -> None:
+        """Count a reject; remember (and report to ``on_first_reject``) the first of each reason."""
+        self.counter[error.reason] += 1
+        if error.reason not in self.first_rejects:
+            self.first_rejects[error.reason] = f"{key}: {error}"
+            if self.on_first_reject is not None:
+                self.on_first_reject(key, error)
 
     def note_alive(self, key: str, alive: bool) -> None:
         """A liveliness event for ``alive/agent/<k>``: on appearance arm the restart rule for k."""

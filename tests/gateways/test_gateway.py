@@ -632,3 +632,51 @@ def test_a_serial_endpoint_over_a_pseudo_terminal():
         os.close(slave)
     hb = next(m for m in received if m.get_type() == "HEARTBEAT")
     assert (hb.get_srcSystem(), hb.get_srcComponent(), hb.type) == (1, 191, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER)
+
+
+# --- issue 15: a refusal says why; a vehicle without a position is no pose -------------------------------
+@pytest.mark.processes
+def test_a_refused_arm_reports_ardupilots_own_reasons(standin_factory):
+    """ArduPilot sends the reason after the COMMAND_ACK ("Arm: …") and repeats failing checks every 30 s
+    ("PreArm: …"): both are in the error (speed-up 20: the periodic report comes 1.5 s after start)."""
+    uncalibrated = ["--param", "INS_ACCOFFS_X=0", "--param", "INS_ACCOFFS_Y=0", "--param", "INS_ACCOFFS_Z=0"]
+    s = standin_factory(extra=[*uncalibrated, "--speed-up", "20"])
+
+    async def scenario():
+        async with RoverGateway(make_config(s.port)) as gw:
+            await gw.preflight()
+            await until(lambda: any(t.startswith("PreArm:") for t in gw.recent_statustexts()), 10.0, "a periodic PreArm report")
+            with pytest.raises(GatewayError) as info:
+                await gw.take_control()
+            text = str(info.value)
+            assert "refused to arm (MAV_RESULT_FAILED)" in text
+            assert "Arm: 3D Accel calibration needed" in text
+            assert "PreArm: 3D Accel calibration needed" in text
+            assert gw.state is not GatewayState.CONTROLLING
+
+    run(scenario())
+
+
+@pytest.mark.processes
+def test_global_position_before_a_gps_fix_is_no_pose(standin_factory):
+    """Before its GPS fix ArduPilot streams GLOBAL_POSITION_INT with lat = lon = 0 (seen on SITL): about the
+    anchor that is ~10⁷ m away, so it is counted (poses_without_location) and never becomes a pose."""
+    s = standin_factory(extra=["--gps-delay-s", "2.5", "--origin-delay-s", "2.6", "--ekf-delay-s", "2.7"])
+
+    async def scenario():
+        async with RoverGateway(make_config(s.port)) as gw:
+            poses = []
+            sub = gw.poses()
+
+            async def pump():
+                async for pose in sub:
+                    poses.append(pose)
+
+            task = asyncio.get_running_loop().create_task(pump())
+            await gw.preflight()  # waits for the EKF: past the GPS fix
+            await until(lambda: poses, 3.0, "a pose after the fix")
+            task.cancel()
+            assert gw.stats().poses_without_location > 0
+            assert all(abs(p.east_m) < 100.0 and abs(p.north_m) < 100.0 for p in poses), [(p.east_m, p.north_m) for p in poses[:3]]
+
+    run(scenario())

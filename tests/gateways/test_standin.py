@@ -103,8 +103,9 @@ def test_arming_is_refused_until_the_ekf_is_ready(standin_factory, client_factor
     assert c.recv("HEARTBEAT", 3.0) is not None
     assert c.set_mode(RoverMode.GUIDED) == mavlink2.MAV_RESULT_ACCEPTED  # disarmed: any mode is allowed
     assert c.arm() == mavlink2.MAV_RESULT_FAILED
-    prearm = [m for m in c.statustexts if m.text.startswith("PreArm")]  # sent just before the ACK
-    assert prearm and prearm[0].severity == mavlink2.MAV_SEVERITY_CRITICAL
+    assert not [m for m in c.statustexts if m.text.startswith("Arm:")]  # ArduPilot: the reason follows the ACK
+    reason = c.recv("STATUSTEXT", 2.0, lambda m: m.text.startswith("Arm: "))
+    assert reason is not None and reason.severity == mavlink2.MAV_SEVERITY_CRITICAL
     # the EKF evolves: GPS fix, origin, then "using GPS"
     origin = c.recv("GPS_GLOBAL_ORIGIN", 5.0)
     assert origin is not None and origin.latitude == pytest.approx(47.397742e7, abs=2)
@@ -355,3 +356,52 @@ def test_invalid_command_lines_are_rejected_naming_the_option(args, option):
     result = subprocess.run([sys.executable, "-m", "gateways.mavlink.standin", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=20)
     assert result.returncode == 2
     assert option in result.stderr
+
+
+def test_prearm_failures_are_reported_every_30_s_and_an_uncalibrated_imu_refuses(standin_factory, client_factory):
+    """AP_Arming::update reports a failing check as "PreArm: …" every 30 s (at speed-up 20: 1.5 s);
+    accelerometer offsets of exactly 0 are "3D Accel calibration needed" (ARMING_CHECK 0 skips it)."""
+    s = standin_factory(extra=["--speed-up", "20", "--param", "INS_ACCOFFS_X=0", "--param", "INS_ACCOFFS_Y=0",
+                               "--param", "INS_ACCOFFS_Z=0"])
+    c = client_factory(f"tcp:127.0.0.1:{s.port}")
+    first = c.recv("STATUSTEXT", 5.0, lambda m: m.text == "PreArm: 3D Accel calibration needed")
+    second = c.recv("STATUSTEXT", 5.0, lambda m: m.text == "PreArm: 3D Accel calibration needed")
+    assert first is not None and second is not None
+    assert c.arm() == mavlink2.MAV_RESULT_FAILED
+    assert c.recv("STATUSTEXT", 2.0, lambda m: m.text == "Arm: 3D Accel calibration needed") is not None
+    c.send(mavlink2.MAVLink_param_set_message(1, 1, b"ARMING_CHECK", 0.0, mavlink2.MAV_PARAM_TYPE_INT32))
+    assert c.recv("PARAM_VALUE", 2.0, lambda m: m.param_id == "ARMING_CHECK" and m.param_value == 0.0) is not None
+    assert c.arm() == mavlink2.MAV_RESULT_ACCEPTED
+
+
+def test_global_position_int_is_all_zeros_before_the_gps_fix(standin_factory, client_factory):
+    """ArduPilot streams GLOBAL_POSITION_INT before it has a location, with lat = lon = 0 (seen on SITL)."""
+    s = standin_factory(extra=["--gps-delay-s", "3", "--origin-delay-s", "3.1", "--ekf-delay-s", "3.2"])
+    c = client_factory(f"tcp:127.0.0.1:{s.port}")
+    early = c.recv("GLOBAL_POSITION_INT", 2.0)
+    assert early is not None and early.lat == 0 and early.lon == 0
+    later = c.recv("GLOBAL_POSITION_INT", 6.0, lambda m: m.lat != 0)
+    assert later is not None and later.lat == pytest.approx(47.397742e7, abs=2)
+
+
+def test_defaults_files_set_the_parameters_modelled_and_ignore_the_rest(standin_factory, client_factory, tmp_path):
+    """``--defaults`` reads ArduPilot's parameter-file format (the launcher passes deploy/sitl/rover-skid.parm)."""
+    first = tmp_path / "a.parm"
+    first.write_text("# a comment\nWP_SPEED 1.5\nATC_SPEED_P,0.3\nSERVO1_FUNCTION 26\n")
+    second = tmp_path / "b.parm"
+    second.write_text("SERVO1_FUNCTION 73\n")
+    s = standin_factory(extra=["--defaults", f"{first},{second}", "--param", "WP_SPEED=1.25"])
+    c = client_factory(f"tcp:127.0.0.1:{s.port}")
+    for name, value in (("WP_SPEED", 1.25), ("SERVO1_FUNCTION", 73.0)):  # --param over the files; the later file wins
+        c.send(mavlink2.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
+        got = c.recv("PARAM_VALUE", 3.0, lambda m, name=name: m.param_id == name)
+        assert got is not None and got.param_value == pytest.approx(value)
+    assert "not modelled, ignored: ATC_SPEED_P" in s.log()
+
+
+def test_a_defaults_file_with_a_bad_line_is_refused_naming_the_option(tmp_path):
+    bad = tmp_path / "bad.parm"
+    bad.write_text("WP_SPEED fast\n")
+    p = subprocess.run([sys.executable, "-m", "gateways.mavlink.standin", "--tcp", "127.0.0.1:0", "--home", "1,2,3,0",
+                        "--defaults", str(bad)], capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and "--defaults" in p.stderr and "bad.parm:1" in p.stderr, p.stderr

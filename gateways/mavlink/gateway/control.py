@@ -5,6 +5,7 @@ lost), and releasing control."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import math
 import time
@@ -34,6 +35,15 @@ class _SetpointTag:
 
 
 FUTURE_STAMP_TOLERANCE_S = 0.05
+REFUSAL_TEXT_WAIT_S = 1.0
+"""How long a refusal waits for the vehicle's STATUSTEXT saying why (they follow the COMMAND_ACK)."""
+PREARM_LOOKBACK_S = 35.0
+"""Periodic "PreArm: …" texts this recent are part of a refusal's reasons (ArduPilot: every 30 s)."""
+
+
+def _is_reason(text: str) -> bool:
+    """A STATUSTEXT that explains a refused arm or mode change (AP_Arming::check_failed, Rover::set_mode)."""
+    return text.startswith(("Arm:", "PreArm:")) or "mode change failed" in text.lower() or "mode change to" in text.lower()
 
 
 class ControlMixin:
@@ -101,7 +111,7 @@ class ControlMixin:
             )
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 raise GatewayError(
-                    f"the vehicle refused GUIDED ({_result_name(result)}){self._texts_since(mark)}",
+                    f"the vehicle refused GUIDED ({_result_name(result)}){await self._refusal_reasons(mark)}",
                     operation=op,
                 )
             # ArduPilot acks after the mode changed, and sends in order: HEARTBEATs from now on show it
@@ -111,7 +121,7 @@ class ControlMixin:
             result = await self._command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0), op)
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 raise GatewayError(
-                    f"the vehicle refused to arm ({_result_name(result)}){self._texts_since(mark)}",
+                    f"the vehicle refused to arm ({_result_name(result)}){await self._refusal_reasons(mark)}",
                     operation=op,
                 )
             self._vehicle = dataclasses.replace(self._vehicle, armed=True)
@@ -119,6 +129,22 @@ class ControlMixin:
         self._state = GatewayState.CONTROLLING
         self._emit(EventKind.CONTROL_TAKEN, "GUIDED and armed; streaming setpoints")
         self._poke_stream()
+
+    async def _refusal_reasons(self, mark_s: float) -> str:
+        """ArduPilot's own reasons for a refusal of a command sent at ``mark_s``: ": text; text…" or "".
+
+        ArduPilot queues its STATUSTEXTs, so the ones a refused arm produces ("Arm: 3D Accel calibration
+        needed") arrive *after* the COMMAND_ACK (seen on SITL): wait up to :data:`REFUSAL_TEXT_WAIT_S`
+        for one. Also the periodic "PreArm: …" reports of the last :data:`PREARM_LOOKBACK_S` (ArduPilot
+        repeats them every 30 s while disarmed), each text once, oldest first."""
+        def after() -> list[str]:
+            return [text for t, text in self._statustexts if t >= mark_s]
+
+        with contextlib.suppress(GatewayError):  # no text: the refusal is reported without one
+            await self._wait_until(lambda: any(_is_reason(text) for text in after()), REFUSAL_TEXT_WAIT_S, "", "")
+        before = [text for t, text in self._statustexts if mark_s - PREARM_LOOKBACK_S <= t < mark_s and text.startswith("PreArm:")]
+        texts = list(dict.fromkeys([*before, *after()]))
+        return (": " + "; ".join(texts)) if texts else ""
 
     async def release_control(self, *, set_hold: bool = False) -> None:
         """Stop commanding: a few stop setpoints, then silence (and HOLD if ``set_hold``)."""

@@ -52,6 +52,8 @@ class LinkEventsMixin:
             reconnects=counts.get("reconnects", 0),
             connect_failures=link.connect_failures if link is not None else 0,
             messages_received=counts.get("messages_received", 0),
+            latency_p99_ms=_percentile(latencies, 0.99) * 1e3 if latencies else None,
+            poses_without_location=counts.get("poses_without_location", 0),
         )
 
     def backoff_history_s(self) -> list[float]:
@@ -185,6 +187,12 @@ class LinkEventsMixin:
 
     def _on_global_position_int(self, msg: mavlink2.MAVLink_message, rx_s: float) -> None:
         cfg = self.config
+        if msg.lat == 0 and msg.lon == 0:
+            # ArduPilot streams GLOBAL_POSITION_INT before it has a location, all zeros (SITL: the first
+            # ~8 s, before GPS); 0°N 0°E is not a place a rover of this swarm is, but "no position yet"
+            with self._lock:
+                self._counts["poses_without_location"] += 1
+            return
         lat, lon, alt = msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3
         east, north, up = (float(c) for c in convert.geodetic_to_enu(lat, lon, alt, cfg.anchor_lat_deg, cfg.anchor_lon_deg, cfg.anchor_alt_m))
         attitude = self._attitude

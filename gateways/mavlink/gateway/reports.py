@@ -59,6 +59,8 @@ class GatewayStats(_Struct):
     reconnects: int
     connect_failures: int
     messages_received: int
+    latency_p99_ms: float | None = None
+    poses_without_location: int = 0  # GLOBAL_POSITION_INT at lat = lon = 0: the vehicle has no position yet
 
 
 class GatewayState(enum.StrEnum):

@@ -8,7 +8,7 @@ import signal
 import sys
 
 from gateways.mavlink.convert import RoverMode
-from gateways.mavlink.standin.config import StandinConfig
+from gateways.mavlink.standin.config import StandinConfig, _param_table
 from gateways.mavlink.standin.server import StandinRover
 from swarm.errors import ConfigError
 
@@ -66,6 +66,40 @@ def _param_entry(text: str) -> tuple[str, float]:
         raise ConfigError(f"value must be a number, got {value!r}", field="--param") from None
 
 
+def _defaults_entries(text: str, frame: str, sysid: int) -> tuple[list[tuple[str, float]], list[str]]:
+    """The parameters of ``--defaults FILE[,FILE]`` (ArduPilot's format: ``NAME VALUE`` per line, also
+    ``NAME,VALUE``; ``#`` starts a comment line; later files win), split into those the stand-in
+    models and the names it does not (ignored, as SITL ignores names its firmware lacks)."""
+    from pathlib import Path
+
+    table = _param_table(frame, sysid)
+    known: list[tuple[str, float]] = []
+    unknown: list[str] = []
+    for item in text.split(","):
+        path = Path(item.strip())
+        try:
+            lines = path.read_text().splitlines()
+        except OSError as exc:
+            raise ConfigError(f"cannot read {path}: {exc.strerror}", field="--defaults") from None
+        for number, line in enumerate(lines, 1):
+            words = line.replace(",", " ").replace("=", " ").split()
+            if not words or words[0].startswith("#"):
+                continue
+            name = words[0].upper()
+            try:
+                value = float(words[1])
+            except (IndexError, ValueError):
+                raise ConfigError(f"{path}:{number}: expected NAME VALUE, got {line.strip()!r}", field="--defaults") from None
+            spec = table.get(name)
+            if spec is None:
+                unknown.append(name)
+            elif not (math.isfinite(value) and spec.minimum <= value <= spec.maximum):
+                raise ConfigError(f"{path}:{number}: {name}={value} outside [{spec.minimum}, {spec.maximum}]", field="--defaults")
+            else:
+                known.append((name, value))
+    return known, unknown
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m gateways.mavlink.standin", description=DESCRIPTION)
     where = p.add_mutually_exclusive_group(required=True)
@@ -95,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=VALUE",
         help="parameter default, e.g. WP_SPEED=1.5; repeatable",
     )
+    p.add_argument("--defaults", metavar="FILE[,FILE]",
+                   help="ArduPilot parameter files (NAME VALUE lines) applied before --param; names not modelled are ignored")
     p.add_argument(
         "--debug-telemetry",
         action="store_true",
@@ -112,6 +148,11 @@ def config_from_args(argv: list[str] | None = None) -> StandinConfig:
     else:
         transport, (host, port) = "udp-out", _host_port(args.udp_out, "--udp-out")
     lat, lon, alt, heading = _floats(args.home, 4, "--home")
+    defaults: list[tuple[str, float]] = []
+    if args.defaults:
+        defaults, ignored = _defaults_entries(args.defaults, args.frame, args.sysid)
+        if ignored:
+            print(f"standin[{args.sysid}]: --defaults: not modelled, ignored: {' '.join(sorted(set(ignored)))}", file=sys.stderr)
     return StandinConfig(
         transport=transport,
         host=host,
@@ -129,7 +170,7 @@ def config_from_args(argv: list[str] | None = None) -> StandinConfig:
         rate_hz=args.rate_hz,
         actuator_tau_s=args.actuator_tau_s,
         pilot_schedule=tuple(_pilot_entry(e) for e in args.pilot_mode_at_s),
-        param_overrides=tuple(_param_entry(e) for e in args.param),
+        param_overrides=(*defaults, *(_param_entry(e) for e in args.param)),
         debug_telemetry=args.debug_telemetry,
     )
 

@@ -48,6 +48,12 @@ def _param_table(frame: str, sysid: int) -> dict[str, ParamSpec]:
         "FRAME_CLASS": ParamSpec(1.0, int8, 0.0, 3.0),
         "FRAME_TYPE": ParamSpec(0.0, int8, 0.0, 3.0),
         "SYSID_THISMAV": ParamSpec(float(sysid), int16, 1.0, 255.0),
+        # AP_Arming's CHECK bitmask (1: all) and the accelerometer offsets its INS check reads (exactly 0
+        # on every axis: never calibrated). The stand-in starts calibrated, as SITL with rover.parm does.
+        "ARMING_CHECK": ParamSpec(1.0, mavlink2.MAV_PARAM_TYPE_INT32, 0.0, 2.0**31 - 1.0),
+        "INS_ACCOFFS_X": ParamSpec(0.001, real, -3.5, 3.5),
+        "INS_ACCOFFS_Y": ParamSpec(0.001, real, -3.5, 3.5),
+        "INS_ACCOFFS_Z": ParamSpec(0.001, real, -3.5, 3.5),
     }
     if frame == "skid":
         outputs = {1: SERVO_FUNCTION_THROTTLE_LEFT, 3: SERVO_FUNCTION_THROTTLE_RIGHT}

@@ -55,7 +55,11 @@ class ProtocolMixin:
             return mavlink2.MAVLink_attitude_message(self._boot_ms(), 0.0, 0.0, yaw, 0.0, 0.0, self._yaw_rate_ned_rad_s)
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             if not self.gps_fix:
-                return None
+                # no location yet: ArduPilot still streams it, all zeros (GCS_MAVLINK::send_global_position_int
+                # sends the Location that AHRS::get_location left untouched; seen on SITL for the first ~8 s)
+                return mavlink2.MAVLink_global_position_int_message(
+                    self._boot_ms(), 0, 0, 0, 0, 0, 0, 0, convert.math_heading_to_hdg_cdeg(float(self._psi))
+                )
             return mavlink2.MAVLink_global_position_int_message(
                 self._boot_ms(),
                 round(lat * 1e7),
@@ -194,6 +198,9 @@ class ProtocolMixin:
                 peer.send(msg)
             return
         peer.send(mavlink2.MAVLink_command_ack_message(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+        texts, self._after_ack = self._after_ack, []
+        for severity, text in texts:
+            self._statustext(severity, text)
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
         if msg_id not in DEFAULT_INTERVALS_S or not math.isfinite(interval_us):

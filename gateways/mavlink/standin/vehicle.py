@@ -25,6 +25,7 @@ from gateways.mavlink.standin.config import (
 from swarm.sim.plant import step_actuator_lag, step_unicycle
 
 FORCE_ARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that skips the arming checks
+PREARM_DISPLAY_PERIOD_S = 30.0  # AP_Arming.cpp PREARM_DISPLAY_PERIOD: failing checks reported this often
 
 REQUIRES_POSITION = frozenset({RoverMode.LOITER, RoverMode.AUTO, RoverMode.RTL, RoverMode.SMART_RTL, RoverMode.GUIDED})
 HAS_MANUAL_INPUT = frozenset({RoverMode.MANUAL, RoverMode.ACRO, RoverMode.STEERING})
@@ -101,6 +102,8 @@ class VehicleModel:
         self._intervals = dict(DEFAULT_INTERVALS_S)
         self._next_due: dict[int, float] = {}
         self._sim_s = 0.0  # stand-in time, s
+        self._next_prearm_report_s = PREARM_DISPLAY_PERIOD_S  # AP_Arming::update: the first report 30 s after boot
+        self._after_ack: list[tuple[int, str]] = []  # STATUSTEXTs that follow the COMMAND_ACK being answered
 
     def _coerce(self, name: str, value: float) -> float:
         spec = self._specs[name]
@@ -138,15 +141,31 @@ class VehicleModel:
         return bool(flags & horiz) and not flags & mavlink2.EKF_CONST_POS_MODE
 
     def _prearm_failure(self) -> str | None:
+        """The first failing arming check, in AP_Arming::pre_arm_checks order (INS before GPS), or None.
+
+        ArduPilot prefixes it "PreArm: " in the periodic report and "Arm: " when an arm command runs
+        the checks (AP_Arming::check_failed, ``running_arming_checks``)."""
+        offsets = [self.params[f"INS_ACCOFFS_{axis}"] for axis in "XYZ"]
+        if self.params["ARMING_CHECK"] != 0 and all(x == 0.0 for x in offsets):
+            return "3D Accel calibration needed"  # AP_InertialSensor::accel_calibrated_ok_all: offset exactly 0
         if not self.gps_fix:
-            return "PreArm: GPS 1: Bad fix"
+            return "GPS 1: Bad fix"
         if self._origin is None:
-            return "PreArm: AHRS: waiting for home"
+            return "AHRS: waiting for home"
         if not self.ekf_using_gps:
-            return "PreArm: Need Position Estimate"
+            return "Need Position Estimate"
         if self.params["WP_SPEED"] <= 0.0:
-            return "PreArm: WP_SPEED too low"
+            return "WP_SPEED too low"
         return None
+
+    def _report_prearm(self) -> None:
+        """AP_Arming::update: while disarmed, the failing check as "PreArm: …" every 30 s."""
+        if self.armed or self._sim_s < self._next_prearm_report_s:
+            return
+        self._next_prearm_report_s = self._sim_s + PREARM_DISPLAY_PERIOD_S
+        failure = self._prearm_failure()
+        if failure is not None:
+            self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, f"PreArm: {failure}")
 
     def _update_stages(self) -> None:
         if self.gps_fix and "gps" not in self._stage_announced:
@@ -160,6 +179,7 @@ class VehicleModel:
         if self.ekf_using_gps and "ekf" not in self._stage_announced:
             self._stage_announced.add("ekf")
             self._statustext(mavlink2.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
+        self._report_prearm()
 
     def set_mode(self, mode_number: int, reason: str) -> bool:
         """Rover::set_mode: unknown modes fail; modes needing a position fail while armed without one."""
@@ -181,12 +201,14 @@ class VehicleModel:
         return True
 
     def arm(self, force: bool) -> bool:
+        """AP_Arming::arm. A refusal's reason goes out as "Arm: …" *after* the COMMAND_ACK, as
+        ArduPilot's queued STATUSTEXTs do (seen on SITL: the ACK, then the text)."""
         if self.armed:
             return True
         if not force:
             failure = self._prearm_failure()
             if failure is not None:
-                self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, failure)
+                self._after_ack.append((mavlink2.MAV_SEVERITY_CRITICAL, f"Arm: {failure}"))
                 self._log(f"arming refused: {failure}")
                 return False
         self.armed = True
