@@ -272,7 +272,7 @@ class BridgeSettings:
     pinned: tuple[bool, ...]
     sensing_range_m: float
     reference_offset_m: complex
-    epoch: float
+    epoch: float | None  # Unix time of t = 0; None: not known yet (``--epoch-stdin``: set_epoch() later)
     take_control: bool
     graph: object = None  # swarm.sim.graphs.SwitchingGraphs for a switching schedule, else None
 
@@ -287,8 +287,12 @@ def resolve(
     epoch: float | None = None,
     name: str | None = None,
     overrides: Sequence[str] = (),
+    epoch_later: bool = False,
 ) -> BridgeSettings:
-    """Load the scenario (as ``swarm agent`` does) and build agent k's bridge settings (ConfigError)."""
+    """Load the scenario (as ``swarm agent`` does) and build agent k's bridge settings (ConfigError).
+
+    ``epoch``: t = 0 of the swarm (Unix s); without one the gateway's own start is t = 0, unless
+    ``epoch_later`` (the launcher hands it over once chosen: :meth:`Bridge.set_epoch`)."""
     from swarm.proc.common import load, swarm_name
     from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 
@@ -359,7 +363,7 @@ def resolve(
         pinned=pinned,
         sensing_range_m=table.sensing_range_m if table.sensing_range_m is not None else default_range,
         reference_offset_m=offset,
-        epoch=time.time() if epoch is None else float(epoch),
+        epoch=float(epoch) if epoch is not None else (None if epoch_later else time.time()),
         take_control=take_control,
         graph=schedule,
     )
@@ -406,7 +410,7 @@ class Bridge:
         self.gw = gateway
         self.bus = bus
         self.keys = settings.keys
-        self.validator = Validator(settings.keys, silence_s=2.0)
+        self.validator = Validator(settings.keys, silence_s=2.0, on_first_reject=_log_first_reject)
         self.counters: dict[str, int] = {
             "commands_received": 0,
             "commands_forwarded": 0,
@@ -417,9 +421,11 @@ class Bridge:
             "agent_lost": 0,
             "agent_token_lost": 0,
             "commands_while_agent_absent": 0,
+            "poses_held_before_epoch": 0,
         }
         base = int(time.time() * 1000)
         self._seq = {"sensing": base, "pose": base, "status": base}
+        self.epoch: float | None = settings.epoch
         self.own: _Track | None = None
         self.others: dict[int, _Track] = {}
         self.reference: tuple[ReferenceState, float] | None = None
@@ -431,7 +437,14 @@ class Bridge:
 
     # ---- clock ----
     def t_s(self) -> float:
-        return max(0.0, time.time() - self.s.epoch)
+        """Swarm time now (0 until the epoch is known or reached)."""
+        return 0.0 if self.epoch is None else max(0.0, time.time() - self.epoch)
+
+    def set_epoch(self, epoch: float) -> None:
+        """The swarm's epoch, handed over once chosen (``--epoch-stdin``): from now on Pose and Sensing
+        are published, stamped on it. Only the first call counts."""
+        if self.epoch is None:
+            self.epoch = float(epoch)
 
     def _next(self, stream: str) -> int:
         self._seq[stream] += 1
@@ -499,6 +512,9 @@ class Bridge:
         now = time.monotonic()
         age = max(0.0, now - pose.stamp_monotonic_s)
         self.own = _Track(complex(pose.east_m, pose.north_m), pose.heading_rad, pose.speed_m_s, pose.yaw_rate_rad_s, pose.stamp_monotonic_s)
+        if self.epoch is None:  # no swarm time yet: nothing goes on the bus that would need one
+            self.counters["poses_held_before_epoch"] += 1
+            return
         self.bus.publish(
             self.keys.pose(self.k),
             Pose(
@@ -597,6 +613,8 @@ class Bridge:
                 "link_lost_stops": st.link_lost_stops,
                 "commands_clipped": st.commands_clipped,
                 "gateway_rejected_stale": st.commands_rejected_stale,
+                "latency_p99_us": round((st.latency_p99_ms or 0.0) * 1000.0),
+                "poses_without_location": st.poses_without_location,
                 "neighbours_tracked": len(self.others),
             }
         )
@@ -626,9 +644,10 @@ class Bridge:
         period = 1.0 / self.s.table.sensing_rate_hz
         next_t = time.monotonic()
         while not stop.is_set():
-            msg = self.sensing(time.monotonic())
+            msg = self.sensing(time.monotonic()) if self.epoch is not None else None
             if msg is None:
-                self.counters["sensing_skipped_no_pose"] += 1
+                if self.epoch is not None:
+                    self.counters["sensing_skipped_no_pose"] += 1
             else:
                 self.bus.publish(self.keys.sensing(self.k), msg)
                 self.last_sensing = msg
@@ -689,6 +708,11 @@ class Bridge:
         finally:
             for sub in subs:
                 sub.undeclare()
+
+
+def _log_first_reject(key: str, error: MessageError) -> None:
+    """The first rejected message of each reason, with its key and the field that failed (once per reason)."""
+    log.warning("rejected (%s) %s: %s (logged once per reason; counted as reject_%s)", error.reason, key, error, error.reason)
 
 
 async def _wait(event: asyncio.Event, timeout_s: float) -> bool:

@@ -3,7 +3,7 @@
 ```
 swarm gateway mavlink --id K --config FILE --connect URL
                       [--router tcp/HOST:PORT | --zenoh-config FILE] [--take-control] [--limits refuse|lower]
-                      [--epoch UNIX_S] [--name SWARM] [--set KEY=VALUE]
+                      [--epoch UNIX_S | --epoch-stdin] [--name SWARM] [--set KEY=VALUE]
 ```
 
 URL: ``tcp:HOST:PORT`` (SITL: 5760 + 10·i), ``udp:HOST:PORT`` (listen, e.g. mavlink-router's UDP out),
@@ -64,7 +64,8 @@ def cmd_gateway_mavlink(args: argparse.Namespace) -> int:
     if args.epoch is not None and not math.isfinite(args.epoch):
         raise ConfigError("must be a finite Unix time", "--epoch")
     settings = resolve(args.config, args.id, connect=args.connect, limit_policy=args.limits,
-                       take_control=args.take_control, epoch=args.epoch, name=args.name, overrides=args.set)
+                       take_control=args.take_control, epoch=args.epoch, name=args.name, overrides=args.set,
+                       epoch_later=args.epoch_stdin)
     zconf = zenoh_config(args.router, args.zenoh_config, settings.runtime.router)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s gateway-{args.id} %(name)s %(levelname)s: %(message)s")
@@ -89,7 +90,10 @@ def add_subcommands(sub) -> None:
     where.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (e.g. deploy/zenoh/peer-lan.json5)")
     mav.add_argument("--take-control", action="store_true", help="after preflight: GUIDED, arm, stream setpoints")
     mav.add_argument("--limits", choices=["refuse", "lower"], help="bounds wider than the vehicle: refuse (default) or lower")
-    mav.add_argument("--epoch", type=float, help="wall-clock time (Unix s) of t = 0 for message stamps (default: start)")
+    when = mav.add_mutually_exclusive_group()
+    when.add_argument("--epoch", type=float, help="wall-clock time (Unix s) of t = 0 for message stamps (default: start)")
+    when.add_argument("--epoch-stdin", action="store_true",
+                      help='wait for a line {"epoch": UNIX_S} on stdin (swarm sitl up); no Pose/Sensing until then')
     mav.add_argument("--name", help="swarm name in the keys (default runtime.name or the scenario id)")
     mav.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
     mav.set_defaults(func=cmd_gateway_mavlink)

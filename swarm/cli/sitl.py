@@ -1,7 +1,8 @@
 """``swarm sitl up|down``: N ArduPilot SITL (or stand-in) rovers, their gateways, agents and reference.
 
 ```
-swarm sitl up   --config FILE (--ardurover PATH | --standin) [--count N] [--run-dir DIR] [--duration S] …
+swarm sitl up   --config FILE (--ardurover PATH | --standin) [--count N] [--run-dir DIR] [--duration S]
+                [--defaults FILES] [--sitl-preload LIB] …
 swarm sitl down --run-dir DIR
 ```
 
@@ -48,13 +49,17 @@ def add_subcommands(sub) -> None:
     vehicle.add_argument("--standin", action="store_true", help="the MAVLink stand-in instead of SITL")
     up.add_argument("--count", type=int, help="rovers to start (default: every [[gateway.rovers]] entry)")
     up.add_argument("--run-dir", help="logs and pids.json (default runs/sitl-<scenario>-<time>)")
-    up.add_argument("--duration", type=positive_number("--duration"), help="stop after this many seconds of control "
-                                                                          "(default: the scenario's duration_s)")
+    up.add_argument("--duration", type=positive_number("--duration"), help="stop when swarm time reaches this many "
+                                                                          "seconds (default: the scenario's duration_s)")
     up.add_argument("--router-port", type=int, default=0, help="Zenoh router port on 127.0.0.1 (0 = free port)")
     up.add_argument("--base-port", type=int, default=5760, help="stand-in i listens on base + 10·i (0: free ports; SITL always uses 5760 + 10·i)")
     up.add_argument("--model", default="rover-skid", help="SITL --model (default rover-skid)")
-    up.add_argument("--defaults", help="SITL --defaults parameter file(s), comma separated "
-                                       "(e.g. Tools/autotest/default_params/rover.parm,…/rover-skid.parm)")
+    up.add_argument("--defaults", help="SITL --defaults parameter file(s), comma separated (default: the launcher's own "
+                                       "for --model, deploy/sitl/rover-skid.parm); the stand-ins read them too")
+    up.add_argument("--sitl-preload", metavar="LIB", help="LD_PRELOAD for the SITL processes, e.g. a shim that binds "
+                                                          "127.0.0.1 only (SITL listens on every interface otherwise)")
+    up.add_argument("--standin-arg", action="append", default=[], metavar="ARG",
+                    help="one more argument for every stand-in, e.g. --standin-arg=--gps-delay-s=2 (repeatable)")
     up.add_argument("--speedup", type=positive_number("--speedup"), default=1.0, help="SITL --speedup (keep 1: agents run in real time)")
     up.add_argument("--ready-timeout", type=positive_number("--ready-timeout"), default=None,
                     help="seconds for every gateway to take control (default 30 stand-in, 180 SITL)")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -47,6 +48,9 @@ WATCH_PERIOD_S = 0.1
 
 STOP_GRACE_S = 5.0
 
+POSE_GAP_S = 1.0
+""":attr:`Recorder.pose_grid_s`: poses further apart than this are not interpolated across."""
+
 
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
@@ -55,9 +59,18 @@ def free_port() -> int:
 
 
 class Recorder:
-    """Everything a run directory needs, gathered from the bus (on the launcher's event loop)."""
+    """Everything a run directory needs, gathered from the bus (on the launcher's event loop).
 
-    def __init__(self, loaded: Loaded, keys: SwarmKeys, clock: str) -> None:
+    ``pose_grid_s``: real-time poses from senders that do not publish in rounds (rover gateways, each
+    at its vehicle's telemetry instants) are interpolated onto the grid t = i·pose_grid_s of swarm
+    time, each agent between its two poses around the instant (never across a gap over
+    :data:`POSE_GAP_S`); a grid instant every agent reached is a record. Without it a real-time round
+    is the world's: one ``seq`` shared by every agent's pose."""
+
+    def __init__(self, loaded: Loaded, keys: SwarmKeys, clock: str, pose_grid_s: float | None = None) -> None:
+        self.pose_grid_s = pose_grid_s
+        self.t_end_s: float | None = None  # pose_grid_s: no grid instant after this swarm time is recorded
+        self._last_pose: dict[int, tuple] = {}
         self.loaded = loaded
         self.N = loaded.setup.d_star.shape[0]
         self.keys = keys
@@ -98,6 +111,9 @@ class Recorder:
             return
         m = got[1]
         self.counts[("pose", m.agent)] += 1
+        if self.pose_grid_s is not None and m.step < 0:
+            self._on_pose_grid(m)
+            return
         idx = m.step if m.step >= 0 else m.seq
         if m.step < 0 or m.step % self.record_every == 0 or m.step == self._last_step():
             poses = self.poses[idx]
@@ -112,6 +128,45 @@ class Recorder:
         if m.step >= 0:
             self.world_step = max(self.world_step, m.step)
         self.world_t = max(self.world_t, m.t_s)
+
+    def _on_pose_grid(self, m) -> None:
+        """:attr:`pose_grid_s`: interpolate agent k's motion between its last pose and this one onto
+        every grid instant in between (positions and speeds linearly, the heading along the shorter arc)."""
+        k = m.agent
+        if not 1 <= k <= self.N:
+            return
+        new = (m.t_s, *m.r_world_m, m.psi_world_rad, m.v_m_s, m.omega_rad_s)
+        prev = self._last_pose.get(k)
+        if prev is not None and new[0] <= prev[0]:
+            return  # a telemetry sample not newer than the last one
+        self._last_pose[k] = new
+        self.world_t = max(self.world_t, m.t_s)
+        g = self.pose_grid_s
+        if prev is None:
+            if new[0] < g:  # the first pose after the epoch stands for t = 0 (it is less than a grid step later)
+                prev = (0.0, *new[1:])
+            else:
+                return
+        if new[0] - prev[0] > POSE_GAP_S:
+            return
+        span = new[0] - prev[0]
+        dpsi = math.remainder(new[3] - prev[3], 2.0 * math.pi)
+        first = math.ceil(prev[0] / g) if prev[0] == 0.0 else math.floor(prev[0] / g) + 1
+        last = math.floor(new[0] / g)
+        if self.t_end_s is not None:
+            last = min(last, math.floor(self.t_end_s / g + 1e-9))
+        for i in range(first, last + 1):
+            a = (i * g - prev[0]) / span if span > 0 else 1.0
+            sample = (i * g, prev[1] + a * (new[1] - prev[1]), prev[2] + a * (new[2] - prev[2]), prev[3] + a * dpsi,
+                      prev[4] + a * (new[4] - prev[4]), prev[5] + a * (new[5] - prev[5]))
+            poses = self.poses[i]
+            fresh = k not in poses
+            poses[k] = sample
+            if fresh and len(poses) == self.N:
+                self.complete.append(i)
+                self.states[i] = dict(self.state_latest)
+                self.nn[i] = dict(self.nn_latest)
+                self.cmds[i] = dict(self.cmd_latest)
 
     def _last_step(self) -> int:
         return round(self.loaded.setup.duration / self.loaded.setup.dt)
@@ -318,7 +373,11 @@ class Recorder:
                 "rejects": rejects,
                 "rates_hz": {kind: self.counts[(kind, k)] / wall_s for kind in ("state", "cmd", "sensing", "pose") if wall_s > 0},
             }
-        for who in ("world", "reference"):
+        gateways = {}
+        for who, m in sorted(self.statuses.items()):
+            if who.startswith("gateway-"):
+                gateways[who[len("gateway-"):]] = {"last_status": m.state, "detail": m.detail, **dict(m.counters)}
+        for who in ("world", "reference", *(f"gateway-{k}" for k in gateways)):
             m = self.statuses.get(who)
             if m is not None:
                 total_rejects.update({key[len("reject_"):]: n for key, n in m.counters.items() if key.startswith("reject_")})
@@ -342,7 +401,100 @@ class Recorder:
             },
             "world": dict(self.statuses["world"].counters) if "world" in self.statuses else None,
             "reference": dict(self.statuses["reference"].counters) if "reference" in self.statuses else None,
+            **({"gateways": gateways} if gateways else {}),
         }
+
+
+def write_recorded_run(out: Path, loaded: Loaded, rec: Recorder, clock: str, interrupted: bool, wall: float, extra: dict,
+                       overrides: list[str], *, epoch: float, source: str) -> dict:
+    """The run directory of a recorded process run (``swarm run``, ``swarm sitl up``): the record
+    analysed as ``swarm sim``'s, ``extra`` added to summary.json, run.mcap on the swarm's epoch. A
+    record that cannot be analysed still leaves summary.json, with ``failure`` saying why."""
+    try:
+        record = rec.record()
+        setup = loaded.setup
+        if clock == "realtime" or interrupted:
+            import dataclasses
+
+            setup = dataclasses.replace(setup, duration=float(record.t[-1]))
+        result = analyse(loaded.scenario, setup, loaded.bounds, record, [loaded.seed], wall)
+        if "process_run" in extra:
+            extra["process_run"]["sim_seconds_per_wall_second"] = float(record.t[-1]) / wall if wall > 0 else None
+        return write_run_dir(out, result, loaded.text, overrides, extra=extra,
+                             mcap=True, epoch_ns=round(epoch * 1e9), source=source)  # run.mcap on the swarm's epoch
+    except Exception as exc:  # a failed run still leaves what it has: the config, the counters and why
+        return write_failure(out, loaded, exc, extra)
+
+
+def write_failure(out: Path, loaded: Loaded, exc: Exception, extra: dict) -> dict:
+    """summary.json of a run whose record could not be analysed: ``failure`` says why (docs/results.md)."""
+    import traceback
+
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    (out / "logs" / "launcher-error.log").write_text("".join(traceback.format_exception(exc)))
+    (out / "config.toml").write_text(loaded.text)
+    reason = f"{type(exc).__name__}: {exc}" if not isinstance(exc, SwarmError) else str(exc)
+    summary = {
+        "scenario": loaded.scenario.scenario,
+        "title": loaded.scenario.title,
+        "mode": loaded.scenario.mode,
+        "seed": loaded.seed,
+        "failure": "; ".join(x for x in (extra.get("failure"), f"no result: {reason}") if x),
+        "diverged": None,
+        "settle_time_0p5_s": None,
+        "settle_time_0p1_s": None,
+        "final_error_m": None,
+        "bounds_respected": None,
+        **{k: v for k, v in extra.items() if k != "failure"},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str, allow_nan=False))
+    return summary
+
+
+class BackgroundRecorder:
+    """A :class:`Recorder` on a thread of its own (its own event loop and Zenoh client session), for a
+    launcher that is not asyncio (``swarm sitl up``). :meth:`start` subscribes and returns once it
+    listens; :meth:`stop` drains what arrived and returns the recorder."""
+
+    def __init__(self, loaded: Loaded, keys: SwarmKeys, zconf, *, pose_grid_s: float | None = None) -> None:
+        import threading
+
+        self.recorder = Recorder(loaded, keys, "realtime", pose_grid_s=pose_grid_s)
+        self._zconf = zconf
+        self._ready = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._main, name="recorder", daemon=True)
+        self.error: BaseException | None = None
+        self.dropped: dict[str, int] = {}
+
+    def start(self, timeout_s: float = 15.0) -> None:
+        self._thread.start()
+        if not self._ready.wait(timeout_s) or self.error is not None:
+            raise SwarmError(f"the recorder did not start: {self.error or 'timed out'}")
+
+    def stop(self, timeout_s: float = 15.0) -> Recorder:
+        self._stop.set()
+        self._thread.join(timeout_s)
+        return self.recorder
+
+    def _main(self) -> None:
+        try:
+            asyncio.run(self._run())
+        except BaseException as exc:  # reported by start() / the caller
+            self.error = exc
+            self._ready.set()
+
+    async def _run(self) -> None:
+        rec = self.recorder
+        with Bus(self._zconf) as bus:
+            rec.subscribe(bus)
+            self._ready.set()
+            while not self._stop.is_set():
+                rec.drain()
+                await asyncio.sleep(WATCH_PERIOD_S)
+            await asyncio.sleep(WATCH_PERIOD_S)  # the last statuses in flight
+            rec.drain()
+            self.dropped = {s.key_expr: s.dropped for s in bus._subscriptions if s.dropped}
 
 
 def _fraction(part: int, whole: int) -> float | None:
@@ -488,42 +640,8 @@ class Launcher:
         }
         if faults is not None:
             extra["faults"] = faults
-        try:
-            record = rec.record()
-            setup = self.loaded.setup
-            if self.clock == "realtime" or interrupted:
-                import dataclasses
-
-                setup = dataclasses.replace(setup, duration=float(record.t[-1]))
-            result = analyse(self.loaded.scenario, setup, self.loaded.bounds, record, [self.loaded.seed], wall)
-            extra["process_run"]["sim_seconds_per_wall_second"] = float(record.t[-1]) / wall if wall > 0 else None  # type: ignore[index]
-            return write_run_dir(self.out, result, self.loaded.text, self.overrides, extra=extra,
-                                 mcap=True, epoch_ns=round(self.epoch * 1e9), source="run")  # run.mcap on the swarm's epoch
-        except Exception as exc:  # a failed run still leaves what it has: the config, the counters and why
-            return self._write_failure(exc, extra)
-
-    def _write_failure(self, exc: Exception, extra: dict) -> dict:
-        """summary.json of a run whose record could not be analysed: ``failure`` says why (docs/results.md)."""
-        import traceback
-
-        (self.out / "logs" / "launcher-error.log").write_text("".join(traceback.format_exception(exc)))
-        (self.out / "config.toml").write_text(self.loaded.text)
-        reason = f"{type(exc).__name__}: {exc}" if not isinstance(exc, SwarmError) else str(exc)
-        summary = {
-            "scenario": self.loaded.scenario.scenario,
-            "title": self.loaded.scenario.title,
-            "mode": self.loaded.scenario.mode,
-            "seed": self.loaded.seed,
-            "failure": "; ".join(x for x in (self.failure, f"no result: {reason}") if x),
-            "diverged": None,
-            "settle_time_0p5_s": None,
-            "settle_time_0p1_s": None,
-            "final_error_m": None,
-            "bounds_respected": None,
-            **{k: v for k, v in extra.items() if k != "failure"},
-        }
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=str, allow_nan=False))
-        return summary
+        return write_recorded_run(self.out, self.loaded, rec, self.clock, interrupted, wall, extra, self.overrides,
+                                  epoch=self.epoch, source="run")
 
     def _child_names(self) -> list[str]:
         N = self.loaded.setup.d_star.shape[0]
