@@ -391,6 +391,8 @@ def up(args: argparse.Namespace) -> int:
     try:
         launch.spawn("router", "router", [py, str(Path(__file__).resolve()), "router", "--listen", router])
         launch.wait_for(f"the Zenoh router on {router}", lambda: port_open(router_port), ROUTER_READY_TIMEOUT_S)
+        (run_dir / "router.txt").write_text(router + "\n")  # for `swarm reshape --run-dir` and observers
+        (run_dir / "swarm_name.txt").write_text(name + "\n")
         for v in vehicles:
             if sitl:
                 argv = sitl_argv(ardurover, model=args.model, index=v.index, home=v.home, sysid=v.sysid, defaults=defaults,
@@ -461,8 +463,6 @@ def up(args: argparse.Namespace) -> int:
             launch.stop_requested.wait(-late)  # hold "up" until t = 0 (or a stop request)
         if len(vehicles) < n_agents:
             launch.events.append(f"only agents 1..{len(vehicles)} of {n_agents} run (--count)")
-        (run_dir / "router.txt").write_text(router + "\n")
-        (run_dir / "swarm_name.txt").write_text(name + "\n")
         print(json.dumps({"event": "up", "run_dir": str(run_dir), "router": router, "epoch": epoch,
                           "pids": {c.name: c.pid for c in launch.children}}), flush=True)
         deadline = time.monotonic() + (epoch + duration - time.time())  # swarm time t = duration

@@ -441,10 +441,16 @@ class Bridge:
         return 0.0 if self.epoch is None else max(0.0, time.time() - self.epoch)
 
     def set_epoch(self, epoch: float) -> None:
-        """The swarm's epoch, handed over once chosen (``--epoch-stdin``): from now on Pose and Sensing
+        """The swarm's epoch, handed over once chosen (``--epoch-stdin``): from t = 0 on, Pose and Sensing
         are published, stamped on it. Only the first call counts."""
         if self.epoch is None:
             self.epoch = float(epoch)
+
+    def started(self) -> bool:
+        """Swarm time has begun: the epoch is known and reached. Before it no Pose or Sensing is
+        published (nothing could be stamped, and the agents hold, so the rovers stay at their homes
+        until t = 0, as in ``swarm sim``)."""
+        return self.epoch is not None and time.time() >= self.epoch
 
     def _next(self, stream: str) -> int:
         self._seq[stream] += 1
@@ -512,7 +518,7 @@ class Bridge:
         now = time.monotonic()
         age = max(0.0, now - pose.stamp_monotonic_s)
         self.own = _Track(complex(pose.east_m, pose.north_m), pose.heading_rad, pose.speed_m_s, pose.yaw_rate_rad_s, pose.stamp_monotonic_s)
-        if self.epoch is None:  # no swarm time yet: nothing goes on the bus that would need one
+        if not self.started():  # no swarm time yet: nothing goes on the bus that would need one
             self.counters["poses_held_before_epoch"] += 1
             return
         self.bus.publish(
@@ -644,9 +650,10 @@ class Bridge:
         period = 1.0 / self.s.table.sensing_rate_hz
         next_t = time.monotonic()
         while not stop.is_set():
-            msg = self.sensing(time.monotonic()) if self.epoch is not None else None
+            started = self.started()
+            msg = self.sensing(time.monotonic()) if started else None
             if msg is None:
-                if self.epoch is not None:
+                if started:
                     self.counters["sensing_skipped_no_pose"] += 1
             else:
                 self.bus.publish(self.keys.sensing(self.k), msg)

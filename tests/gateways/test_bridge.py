@@ -471,3 +471,15 @@ def test_when_commands_stop_the_rover_is_stopped_within_stale_after(rig):
 
     run(scenario())
 
+
+
+def test_the_epoch_line_on_stdin_is_parsed_never_evaluated():
+    """``swarm gateway mavlink --epoch-stdin``: one JSON line ``{"epoch": UNIX_S}`` (issue 12, item 7)."""
+    from gateways.mavlink.process import parse_epoch_line
+
+    now = 1.8e9
+    assert parse_epoch_line('{"epoch": 1800000012.5}\n', now) == 1800000012.5
+    for bad in ('{"epoch": "1800000000"}', '{"epoch": NaN}', '{"epoch": true}', "1800000000", '{"t": 1}', "__import__('os')",
+                '{"epoch": 1.0}'):
+        with pytest.raises(ValueError):
+            parse_epoch_line(bad, now)

@@ -32,9 +32,9 @@ def alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-def start_launcher(run_dir: Path, *extra: str) -> subprocess.Popen:
+def start_launcher(run_dir: Path, *extra: str, config: Path = CONFIG) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    args = [sys.executable, "-m", "swarm", "sitl", "up", "--config", str(CONFIG), "--run-dir", str(run_dir), "--json", *extra]
+    args = [sys.executable, "-m", "swarm", "sitl", "up", "--config", str(config), "--run-dir", str(run_dir), "--json", *extra]
     return subprocess.Popen(args, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -139,3 +139,137 @@ def test_real_sitl_launch_comes_up_and_goes_down_cleanly(tmp_path):
         process.kill()
         raise
     stop_and_check(process, pids, run_dir, "sigint")
+
+
+# --- issue 15: a run record on swarm time, with no rejects, and refusals that say why ---------------------
+ROVERS2 = Path(__file__).resolve().parent / "rovers2.toml"
+LATE_GPS = ["--standin-arg=--gps-delay-s=6", "--standin-arg=--origin-delay-s=6.5", "--standin-arg=--ekf-delay-s=7"]
+"""Stand-ins that, like SITL, stream GLOBAL_POSITION_INT at lat = lon = 0 until their GPS fix (issue 12, item 8)."""
+
+
+class BusTap:
+    """Every sample of one swarm on the launcher's router, with its arrival (wall clock), on Zenoh's thread."""
+
+    def __init__(self, router: str, name: str) -> None:
+        from swarm.proc.common import router_endpoint
+        from swarm.transport.session import client_config, open_session
+
+        host, port = router_endpoint(router)
+        self._cm = open_session(client_config(port, host))
+        self.session = self._cm.__enter__()
+        self.samples: list[tuple[float, str, bytes]] = []
+        self._sub = self.session.declare_subscriber(f"swarm/{name}/**", self._on)
+
+    def _on(self, sample) -> None:
+        self.samples.append((time.time(), str(sample.key_expr), bytes(sample.payload.to_bytes())))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._cm.__exit__(None, None, None)
+
+
+def _clock_offsets(samples, epoch: float) -> dict[str, list[float]]:
+    """Per message kind: (swarm time at arrival − t_s) of each sample (≥ 0 by the transport's delay)."""
+    from swarm.transport.codec import decode_any
+    from swarm.transport.messages import AgentState, Pose, ReferenceState, Sensing
+
+    kinds = {Pose: "pose", Sensing: "sensing", ReferenceState: "reference", AgentState: "state"}
+    out: dict[str, list[float]] = {k: [] for k in kinds.values()}
+    for arrived, _key, payload in samples:
+        msg = decode_any(payload)
+        kind = kinds.get(type(msg))
+        if kind is not None:
+            out[kind].append((arrived - epoch) - msg.t_s)
+    return out
+
+
+@pytest.mark.processes
+def test_standin_sitl_up_records_the_run_on_swarm_time_with_no_rejects(tmp_path):
+    """`swarm sitl up` leaves `swarm run`'s run directory (issue 15, item 2); every Pose, Sensing,
+    ReferenceState and AgentState is stamped on the swarm's epoch (issue 12, item 7: the gateways got
+    it on stdin, and published nothing before it); and no process rejects anything, although the
+    stand-ins stream lat = lon = 0 before their GPS fix, as SITL does (issue 12, item 8)."""
+    from statistics import median
+
+    import numpy as np
+
+    run_dir = tmp_path / "run"
+    process = start_launcher(run_dir, "--standin", "--base-port", "0", "--lead", "8", "--duration", "25",
+                             "--ready-timeout", "150", *LATE_GPS, config=ROVERS2)
+    tap = None
+    try:
+        deadline = time.monotonic() + UP_TIMEOUT_S
+        while not (run_dir / "router.txt").is_file():  # written once the router listens, before any vehicle
+            assert process.poll() is None and time.monotonic() < deadline, "no router.txt"
+            time.sleep(0.05)
+        tap = BusTap((run_dir / "router.txt").read_text().strip(), "rovers2")
+        up = read_event(process, "up", 240.0)
+        down = read_event(process, "down", 120.0)
+        process.wait(30)
+    finally:
+        if tap is not None:
+            tap.close()
+        if process.poll() is None:
+            process.kill()
+            process.wait(10)
+    assert process.returncode == 0, process.stderr.read()[-3000:] if process.stderr else ""
+    epoch = up["epoch"]
+    # --- clocks: nothing swarm-timed before the epoch, and every kind on it
+    early = [key for arrived, key, _ in tap.samples if arrived < epoch and ("/pose" in key or "/sensing" in key)]
+    assert not early, f"published before the epoch: {early[:5]}"
+    offsets = _clock_offsets([s for s in tap.samples if epoch + 2.0 <= s[0] <= epoch + 20.0], epoch)
+    assert all(len(v) > 20 for v in offsets.values()), {k: len(v) for k, v in offsets.items()}
+    medians = {k: median(v) for k, v in offsets.items()}
+    tick = 1.0 / 20.0
+    assert all(-0.02 <= m <= 2 * tick for m in medians.values()), medians  # swarm time at arrival, less the transport
+    assert max(medians.values()) - min(medians.values()) <= 2 * tick, medians
+    worst = {k: (min(v), max(v)) for k, v in offsets.items()}
+    assert all(lo > -0.05 and hi < 1.0 for lo, hi in worst.values()), worst  # no message on another time base
+    # --- the run directory of `swarm run`
+    for name in ("config.toml", "config.resolved.json", "trajectories.npz", "summary.json", "run.mcap",
+                 "trajectories.png", "error.png", "inputs.png", "launch.json", "pids.json"):
+        assert (run_dir / name).is_file(), name
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert down["summary"]["final_error_m"] == s["final_error_m"]
+    assert s["scenario"] == "rovers2" and s["failure"] is None and s["diverged"] is False
+    assert isinstance(s["final_error_m"], float) and s["final_error_m"] < 5.0
+    assert s["bounds_respected"] is True and s["v_bounds"] == [-1.0, 1.0]
+    assert s["max_abs_v_m_s"] > 0.1  # the rovers were driven
+    assert s["recording"]["epoch_ns"] == round(epoch * 1e9)
+    z = np.load(run_dir / "trajectories.npz")
+    t = z["t"]
+    assert t[0] == 0.0 and np.allclose(np.diff(t), 0.1) and 24.0 <= t[-1] <= 25.0 + 1e-9, (t[:3], t[-3:])
+    assert z["r"].shape == (len(t), 1, 2, 2) and np.isfinite(z["r"]).all()
+    assert np.abs(z["r"][0, 0] - [[-5.0, -3.0], [5.0, -3.0]]).max() < 0.5  # the homes, in the anchored plane
+    assert z["error"][0, 0] > 2.0 and z["error"][-1, 0] < z["error"][0, 0]  # the formation forms
+    # --- every reject counter is 0, and the stand-ins' zeros did reach the gateways (and were dropped)
+    msgs = s["messages"]
+    assert msgs["total"]["rejects"] == {} and msgs["total"]["recorder_rejects"] == {}, msgs["total"]
+    gws = msgs["gateways"]
+    assert set(gws) == {"1", "2"}
+    for k, g in gws.items():
+        assert {c: n for c, n in g.items() if c.startswith("reject_") and n} == {}, (k, g)
+        assert g["commands_rejected"] == 0 and g["commands_forwarded"] > 100 and g["setpoints_sent"] > 100
+        assert g["poses_without_location"] > 0, "the stand-in's pre-fix zeros did not reach the gateway"
+        assert g["latency_samples"] > 0
+    assert all(a["rejects"] == {} for a in msgs["per_agent"].values()), msgs["per_agent"]
+
+
+@pytest.mark.processes
+def test_a_refused_arm_stops_the_launch_with_ardupilots_reason(tmp_path):
+    """An uncalibrated IMU: the gateway's error, the launcher's output and summary.json say why, in
+    ArduPilot's words (issue 15, item 1)."""
+    run_dir = tmp_path / "run"
+    uncalibrated = [f"--standin-arg=--param=INS_ACCOFFS_{axis}=0" for axis in "XYZ"]
+    process = start_launcher(run_dir, "--standin", "--base-port", "0", "--ready-timeout", "150", *uncalibrated, config=ROVERS2)
+    try:
+        _out, err = process.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise
+    assert process.returncode == 1, err[-3000:]
+    assert "refused to arm (MAV_RESULT_FAILED): Arm: 3D Accel calibration needed" in err, err[-3000:]
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert "Arm: 3D Accel calibration needed" in s["failure"] and s["final_error_m"] is None
+    left = [c["name"] for c in json.loads((run_dir / "pids.json").read_text())["children"] if alive(c["pid"])]
+    assert not left, left

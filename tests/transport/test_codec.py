@@ -17,6 +17,7 @@ from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import (
     AgentState,
     Command,
+    Pose,
     ReferenceState,
     Relative,
     Reshape,
@@ -323,3 +324,19 @@ def test_validator_liveliness_arms_the_restart_rule() -> None:
     validator.note_alive(KEYS.alive(3), alive=True)  # back: it may count from 0 again
     validator(KEYS.state(3), codec.encode(agent_state(seq=0)))
     validator(KEYS.status(3), codec.encode(Status(who="agent/3", seq=0, t_s=0.0, state="starting")))
+
+
+def test_a_reject_names_the_field_and_the_first_of_each_reason_is_kept() -> None:
+    """Issue 12, item 8: "750 reject_magnitude" must say what was rejected. msgspec reports an array
+    message's element by index; the error names the field, and the Validator keeps (and reports once)
+    the first reject of each reason with its key."""
+    keys = SwarmKeys("s")
+    seen: list[tuple[str, str]] = []
+    v = codec.Validator(keys, on_first_reject=lambda key, error: seen.append((key, str(error))))
+    far = Pose(agent=1, seq=0, t_s=1.0, step=-1, r_world_m=(-1.4e7, 0.0), psi_world_rad=0.0)  # lat = lon = 0 about an anchor
+    for seq in range(3):
+        with pytest.raises(MessageError, match=r"field r_world_m of pose"):
+            v(keys.pose(1), codec.encode(msgspec.structs.replace(far, seq=seq)))
+    assert v.counter["magnitude"] == 3
+    assert seen == [(keys.pose(1), v.first_rejects["magnitude"].split(": ", 1)[1])]
+    assert "r_world_m" in v.first_rejects["magnitude"] and v.first_rejects["magnitude"].startswith(keys.pose(1))
