@@ -1,18 +1,20 @@
 """The gateway against real ArduPilot SITL (``ardurover``), run only when ARDUPILOT_SITL names the binary.
 
     ARDUPILOT_SITL=$HOME/ardupilot/build/sitl/bin/ardurover \\
-    ARDUPILOT_SITL_DEFAULTS=$HOME/ardupilot/Tools/autotest/default_params/rover.parm,$HOME/ardupilot/Tools/autotest/default_params/rover-skid.parm \\
+    ARDUPILOT_SITL_PRELOAD=/path/to/bind_loopback.so \\
     .venv/bin/pytest tests/gateways/test_real_sitl.py -s
 
-The SITL command line follows libraries/AP_HAL_SITL/SITL_cmdline.cpp: ``--model rover-skid`` (SimRover,
-skid-steered), ``-I N`` (every port + 10·N, so SERIAL0 is TCP 5760 + 10·N), ``--home LAT,LON,ALT,YAW``,
-``--defaults FILE[,FILE]``, ``--speedup``, ``-w`` (wipe the stored parameters so the defaults apply).
-Without ARDUPILOT_SITL_DEFAULTS a minimal defaults file is written: the skid-steer outputs of
-Tools/autotest/default_params/rover-skid.parm (SERVO1_FUNCTION 73, SERVO3_FUNCTION 74) and the small
-accelerometer offsets rover.parm sets so the INS counts as calibrated.
+The SITL command line is the launcher's (``deploy/sitl/launch.py`` ``sitl_argv``, after
+libraries/AP_HAL_SITL/SITL_cmdline.cpp): ``--model rover-skid`` (SimRover, skid-steered), ``-I N``
+(every port + 10·N, so SERIAL0 is TCP 5760 + 10·N), ``--home LAT,LON,ALT,YAW``, ``--defaults
+FILE[,FILE]``, ``--speedup``, ``-w`` (wipe the stored parameters so the defaults apply). The defaults
+are the project's own ``deploy/sitl/rover-skid.parm`` (what ``swarm sitl up`` passes), or
+ARDUPILOT_SITL_DEFAULTS (comma-separated files). SITL binds every interface: ARDUPILOT_SITL_PRELOAD
+names an ``LD_PRELOAD`` library for it (a shim that rewrites wildcard binds to 127.0.0.1); each test
+prints a warning when its SITL listens beyond loopback.
 
-SITL's EKF needs about 40 s before it can arm (ARDUPILOT_SITL_SPEEDUP shortens the wall time), so this
-test takes about a minute at speed-up 1: it is the one test here that is not "well under 30 s".
+SITL's EKF needs about 40 s before it can arm (ARDUPILOT_SITL_SPEEDUP shortens the wall time), so each
+test takes about a minute at speed-up 1.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ import pytest
 from conftest import HOME
 
 from gateways.mavlink.gateway import GatewayConfig, LimitPolicy, RoverGateway, SaturationBounds
+from swarm.cli.sitl import load_launcher
+from swarm.errors import GatewayError
 
 SITL = os.environ.get("ARDUPILOT_SITL")
 pytestmark = [
@@ -37,23 +41,11 @@ pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(not SITL, reason="set ARDUPILOT_SITL to the path of an ardurover SITL binary"),
 ]
+LAUNCH = load_launcher()
 
-MINIMAL_DEFAULTS = """\
-SERVO1_FUNCTION 73
-SERVO3_FUNCTION 74
-INS_ACCOFFS_X 0.001
-INS_ACCOFFS_Y 0.001
-INS_ACCOFFS_Z 0.001
-INS_ACCSCAL_X 1.001
-INS_ACCSCAL_Y 1.001
-INS_ACCSCAL_Z 1.001
-INS_ACC2OFFS_X 0.001
-INS_ACC2OFFS_Y 0.001
-INS_ACC2OFFS_Z 0.001
-INS_ACC2SCAL_X 1.001
-INS_ACC2SCAL_Y 1.001
-INS_ACC2SCAL_Z 1.001
-"""
+
+def _defaults() -> str:
+    return os.environ.get("ARDUPILOT_SITL_DEFAULTS") or str(LAUNCH.default_params_file("rover-skid"))
 
 
 def _free_instance() -> int:
@@ -69,38 +61,77 @@ def _free_instance() -> int:
     raise AssertionError("no free SITL instance")
 
 
-def test_sitl_turns_counter_clockwise_at_the_commanded_rate(tmp_path: Path):
+def _start_sitl(tmp_path: Path, defaults: str) -> tuple[subprocess.Popen, int, float, Path]:
     binary = Path(SITL or "")
     if not (binary.is_file() and os.access(binary, os.X_OK)):
         pytest.fail(f"ARDUPILOT_SITL={SITL!r} is not an executable file")
-    defaults = os.environ.get("ARDUPILOT_SITL_DEFAULTS")
-    if not defaults:
-        path = tmp_path / "rover-skid-minimal.parm"
-        path.write_text(MINIMAL_DEFAULTS)
-        defaults = str(path)
     speedup = float(os.environ.get("ARDUPILOT_SITL_SPEEDUP", "1"))
     instance = _free_instance()
     home = f"{HOME[0]},{HOME[1]},{HOME[2]},0"
+    cmd = LAUNCH.sitl_argv(binary, model="rover-skid", index=instance, home=home, sysid=1, defaults=defaults.split(","),
+                           speedup=speedup)
+    env = dict(os.environ)
+    if os.environ.get("ARDUPILOT_SITL_PRELOAD"):
+        env["LD_PRELOAD"] = os.environ["ARDUPILOT_SITL_PRELOAD"]
     log_path = tmp_path / "sitl.log"
-    cmd = [str(binary), "--model", "rover-skid", "-I", str(instance), "--home", home, "--defaults", defaults, "--speedup", str(speedup), "-w"]
     with log_path.open("w") as log:
-        process = subprocess.Popen(cmd, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT)
+        process = subprocess.Popen(cmd, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, env=env)
+    port = 5760 + 10 * instance
+    deadline = time.monotonic() + 30.0
+    while not LAUNCH.port_open(port) and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)  # waiting for another process to listen: nothing to wait on but the port
+    wide = LAUNCH.listening_beyond_loopback(process.pid)
+    if wide:
+        print(f"warning: SITL listens beyond loopback: {wide} (set ARDUPILOT_SITL_PRELOAD)")
+    return process, port, speedup, log_path
+
+
+def _stop(process: subprocess.Popen) -> None:
+    process.terminate()
     try:
-        asyncio.run(_drive(5760 + 10 * instance, speedup))
+        process.wait(10)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(10)
+
+
+def test_sitl_turns_counter_clockwise_at_the_commanded_rate(tmp_path: Path):
+    process, port, speedup, log_path = _start_sitl(tmp_path, _defaults())
+    try:
+        asyncio.run(_drive(port, speedup))
     except BaseException:
         print(log_path.read_text()[-4000:])
         raise
     finally:
-        process.terminate()
-        try:
-            process.wait(10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(10)
+        _stop(process)
 
 
-async def _drive(port: int, speedup: float) -> None:
-    config = GatewayConfig(
+def test_a_refused_arm_carries_ardupilots_own_reason(tmp_path: Path):
+    """Without the accelerometer calibration of the project's defaults, SITL refuses to arm and says why
+    ("Arm: 3D Accel calibration needed", after the ACK): the gateway's error carries it (issue 15)."""
+    skid_only = tmp_path / "skid-only.parm"
+    skid_only.write_text("SERVO1_FUNCTION 73\nSERVO3_FUNCTION 74\n")
+    process, port, speedup, log_path = _start_sitl(tmp_path, str(skid_only))
+    try:
+        async def refused() -> str:
+            async with asyncio.timeout(240.0), RoverGateway(_config(port, speedup)) as gw:
+                await gw.preflight()
+                with pytest.raises(GatewayError) as info:
+                    await gw.take_control()
+                return str(info.value)
+
+        text = asyncio.run(refused())
+        print(f"\n{text}")
+        assert "refused to arm" in text and "Arm: 3D Accel calibration needed" in text
+    except BaseException:
+        print(log_path.read_text()[-4000:])
+        raise
+    finally:
+        _stop(process)
+
+
+def _config(port: int, speedup: float) -> GatewayConfig:
+    return GatewayConfig(
         endpoint=f"tcp:127.0.0.1:{port}",
         vehicle_sysid=1,
         bounds=SaturationBounds(v_min_m_s=-1.0, v_max_m_s=1.5, omega_min_rad_s=-1.0, omega_max_rad_s=1.0),
@@ -114,6 +145,10 @@ async def _drive(port: int, speedup: float) -> None:
         backoff_initial_s=0.2,
         backoff_max_s=2.0,
     )
+
+
+async def _drive(port: int, speedup: float) -> None:
+    config = _config(port, speedup)
     async with asyncio.timeout(240.0), RoverGateway(config) as gw:
         await gw.preflight()
         await gw.take_control()

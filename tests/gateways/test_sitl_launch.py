@@ -121,24 +121,22 @@ SITL = os.environ.get("ARDUPILOT_SITL")
 @pytest.mark.processes
 @pytest.mark.skipif(not SITL, reason="set ARDUPILOT_SITL to an ardurover SITL binary (e.g. ardupilot/build/sitl/bin/ardurover) "
                                    "to run the launcher against real ArduPilot SITL")
-def test_real_sitl_launch_comes_up_and_goes_down_cleanly(tmp_path):
+def test_real_sitl_launch_records_the_run_and_goes_down_cleanly(tmp_path):
+    """The README's command on real SITL (two rovers): the project's defaults arm them, the record, the
+    clocks and zero rejects as with the stand-in; ARDUPILOT_SITL_PRELOAD is passed as --sitl-preload
+    (SITL listens on every interface otherwise). SITL streams lat = lon = 0 for its first seconds."""
     assert SITL is not None
     if not (Path(SITL).is_file() and os.access(SITL, os.X_OK)):
         pytest.skip(f"ARDUPILOT_SITL={SITL} is not an executable file")
-    run_dir = tmp_path / "run"
-    extra = ["--ardurover", SITL, "--count", "2", "--duration", "600", "--ready-timeout", "240"]
+    extra = ["--ardurover", SITL, "--ready-timeout", "240", "--lead", "10"]
     if os.environ.get("ARDUPILOT_SITL_DEFAULTS"):
         extra += ["--defaults", os.environ["ARDUPILOT_SITL_DEFAULTS"]]
-    process = start_launcher(run_dir, *extra)
-    try:
-        up = read_event(process, "up", 300.0)
-        pids = up["pids"]
-        assert {"sitl-1", "sitl-2", "gateway-1", "gateway-2"} <= set(pids)
-        assert all(alive(pid) for pid in pids.values())
-    except BaseException:
-        process.kill()
-        raise
-    stop_and_check(process, pids, run_dir, "sigint")
+    if os.environ.get("ARDUPILOT_SITL_PRELOAD"):
+        extra += ["--sitl-preload", os.environ["ARDUPILOT_SITL_PRELOAD"]]
+    s = run_and_check_record(tmp_path / "run", extra, 40.0, up_timeout_s=300.0, homes=[[-5.0, -3.0], [5.0, -3.0]])
+    events = s["process_run"]["events"]
+    assert not [e for e in events if "beyond loopback" in e] or not os.environ.get("ARDUPILOT_SITL_PRELOAD"), events
+    print(f"SITL run: settle 0.1 m {s['settle_time_0p1_s']}, final error {s['final_error_m']:.3f} m; events {events}")
 
 
 # --- issue 15: a run record on swarm time, with no rejects, and refusals that say why ---------------------
@@ -183,19 +181,14 @@ def _clock_offsets(samples, epoch: float) -> dict[str, list[float]]:
     return out
 
 
-@pytest.mark.processes
-def test_standin_sitl_up_records_the_run_on_swarm_time_with_no_rejects(tmp_path):
-    """`swarm sitl up` leaves `swarm run`'s run directory (issue 15, item 2); every Pose, Sensing,
-    ReferenceState and AgentState is stamped on the swarm's epoch (issue 12, item 7: the gateways got
-    it on stdin, and published nothing before it); and no process rejects anything, although the
-    stand-ins stream lat = lon = 0 before their GPS fix, as SITL does (issue 12, item 8)."""
+def run_and_check_record(run_dir: Path, extra: list[str], duration_s: float, *, up_timeout_s: float, homes) -> dict:
+    """Run ``swarm sitl up --config rovers2.toml`` to the end and check the run record, the clocks and
+    the reject counters (shared by the stand-in and the real-SITL test); the summary."""
     from statistics import median
 
     import numpy as np
 
-    run_dir = tmp_path / "run"
-    process = start_launcher(run_dir, "--standin", "--base-port", "0", "--lead", "8", "--duration", "25",
-                             "--ready-timeout", "150", *LATE_GPS, config=ROVERS2)
+    process = start_launcher(run_dir, *extra, "--duration", f"{duration_s:g}", config=ROVERS2)
     tap = None
     try:
         deadline = time.monotonic() + UP_TIMEOUT_S
@@ -203,8 +196,8 @@ def test_standin_sitl_up_records_the_run_on_swarm_time_with_no_rejects(tmp_path)
             assert process.poll() is None and time.monotonic() < deadline, "no router.txt"
             time.sleep(0.05)
         tap = BusTap((run_dir / "router.txt").read_text().strip(), "rovers2")
-        up = read_event(process, "up", 240.0)
-        down = read_event(process, "down", 120.0)
+        up = read_event(process, "up", up_timeout_s)
+        down = read_event(process, "down", duration_s + 120.0)
         process.wait(30)
     finally:
         if tap is not None:
@@ -214,10 +207,10 @@ def test_standin_sitl_up_records_the_run_on_swarm_time_with_no_rejects(tmp_path)
             process.wait(10)
     assert process.returncode == 0, process.stderr.read()[-3000:] if process.stderr else ""
     epoch = up["epoch"]
-    # --- clocks: nothing swarm-timed before the epoch, and every kind on it
+    # --- clocks: nothing swarm-timed before t = 0, and every kind on the swarm's epoch
     early = [key for arrived, key, _ in tap.samples if arrived < epoch and ("/pose" in key or "/sensing" in key)]
     assert not early, f"published before the epoch: {early[:5]}"
-    offsets = _clock_offsets([s for s in tap.samples if epoch + 2.0 <= s[0] <= epoch + 20.0], epoch)
+    offsets = _clock_offsets([s for s in tap.samples if epoch + 2.0 <= s[0] <= epoch + duration_s - 2.0], epoch)
     assert all(len(v) > 20 for v in offsets.values()), {k: len(v) for k, v in offsets.items()}
     medians = {k: median(v) for k, v in offsets.items()}
     tick = 1.0 / 20.0
@@ -225,6 +218,8 @@ def test_standin_sitl_up_records_the_run_on_swarm_time_with_no_rejects(tmp_path)
     assert max(medians.values()) - min(medians.values()) <= 2 * tick, medians
     worst = {k: (min(v), max(v)) for k, v in offsets.items()}
     assert all(lo > -0.05 and hi < 1.0 for lo, hi in worst.values()), worst  # no message on another time base
+    print("\nclock offsets (arrival − t_s) median/min/max ms: "
+          + ", ".join(f"{k} {1e3 * medians[k]:.1f}/{1e3 * lo:.1f}/{1e3 * hi:.1f}" for k, (lo, hi) in worst.items()))
     # --- the run directory of `swarm run`
     for name in ("config.toml", "config.resolved.json", "trajectories.npz", "summary.json", "run.mcap",
                  "trajectories.png", "error.png", "inputs.png", "launch.json", "pids.json"):
@@ -238,11 +233,11 @@ def test_standin_sitl_up_records_the_run_on_swarm_time_with_no_rejects(tmp_path)
     assert s["recording"]["epoch_ns"] == round(epoch * 1e9)
     z = np.load(run_dir / "trajectories.npz")
     t = z["t"]
-    assert t[0] == 0.0 and np.allclose(np.diff(t), 0.1) and 24.0 <= t[-1] <= 25.0 + 1e-9, (t[:3], t[-3:])
+    assert t[0] == 0.0 and np.allclose(np.diff(t), 0.1) and duration_s - 1.0 <= t[-1] <= duration_s + 1e-9, (t[:3], t[-3:])
     assert z["r"].shape == (len(t), 1, 2, 2) and np.isfinite(z["r"]).all()
-    assert np.abs(z["r"][0, 0] - [[-5.0, -3.0], [5.0, -3.0]]).max() < 0.5  # the homes, in the anchored plane
+    assert np.abs(z["r"][0, 0] - np.asarray(homes)).max() < 0.5, z["r"][0, 0]  # the homes, in the anchored plane
     assert z["error"][0, 0] > 2.0 and z["error"][-1, 0] < z["error"][0, 0]  # the formation forms
-    # --- every reject counter is 0, and the stand-ins' zeros did reach the gateways (and were dropped)
+    # --- every reject counter is 0, and the vehicles' pre-fix zeros did reach the gateways (and were dropped)
     msgs = s["messages"]
     assert msgs["total"]["rejects"] == {} and msgs["total"]["recorder_rejects"] == {}, msgs["total"]
     gws = msgs["gateways"]
@@ -250,9 +245,20 @@ def test_standin_sitl_up_records_the_run_on_swarm_time_with_no_rejects(tmp_path)
     for k, g in gws.items():
         assert {c: n for c, n in g.items() if c.startswith("reject_") and n} == {}, (k, g)
         assert g["commands_rejected"] == 0 and g["commands_forwarded"] > 100 and g["setpoints_sent"] > 100
-        assert g["poses_without_location"] > 0, "the stand-in's pre-fix zeros did not reach the gateway"
+        assert g["poses_without_location"] > 0, "the vehicle's pre-fix zeros did not reach the gateway"
         assert g["latency_samples"] > 0
     assert all(a["rejects"] == {} for a in msgs["per_agent"].values()), msgs["per_agent"]
+    return s
+
+
+@pytest.mark.processes
+def test_standin_sitl_up_records_the_run_on_swarm_time_with_no_rejects(tmp_path):
+    """`swarm sitl up` leaves `swarm run`'s run directory (issue 15, item 2); every Pose, Sensing,
+    ReferenceState and AgentState is stamped on the swarm's epoch (issue 12, item 7: the gateways got
+    it on stdin, and published nothing before it); and no process rejects anything, although the
+    stand-ins stream lat = lon = 0 before their GPS fix, as SITL does (issue 12, item 8)."""
+    extra = ["--standin", "--base-port", "0", "--lead", "8", "--ready-timeout", "150", *LATE_GPS]
+    run_and_check_record(tmp_path / "run", extra, 25.0, up_timeout_s=240.0, homes=[[-5.0, -3.0], [5.0, -3.0]])
 
 
 @pytest.mark.processes
