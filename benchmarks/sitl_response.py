@@ -43,6 +43,8 @@ RATE_HZ = 20.0
 PROFILES = {
     "default": [(4, 0.0, 0.0), (8, 0.4, 0.0), (8, 0.8, 0.0), (8, 0.4, 0.0), (8, 0.4, 0.3), (8, 0.4, -0.3), (6, 0.0, 0.5), (6, 0.0, 0.0)],
     "speed": [(4, 0.0, 0.0), (8, 0.2, 0.0), (8, 0.4, 0.0), (8, 0.6, 0.0), (8, 1.0, 0.0), (8, 0.4, 0.0), (6, 0.0, 0.0)],
+    "straight": [(4, 0.0, 0.0), (30, 0.4, 0.0), (4, 0.0, 0.0)],
+    "circle": [(4, 0.0, 0.0), (70, 0.4, 0.1), (4, 0.0, 0.0)],
     "turn": [(4, 0.0, 0.0), (8, 0.4, 0.1), (8, 0.4, 0.3), (8, 0.4, 0.6), (8, 0.4, -0.3), (8, 0.0, 0.3), (6, 0.0, 0.0)],
 }
 
@@ -103,7 +105,7 @@ async def _collect(stream, samples: list, t0: float) -> None:
     async for pose in stream:
         samples.append({"t_s": pose.stamp_monotonic_s - t0, "boot_ms": pose.time_boot_ms, "east_m": pose.east_m,
                         "north_m": pose.north_m, "heading_rad": pose.heading_rad, "speed_m_s": pose.speed_m_s,
-                        "yaw_rate_rad_s": pose.yaw_rate_rad_s})
+                        "yaw_rate_rad_s": pose.yaw_rate_rad_s, "ekf_east_m": pose.ekf_east_m, "ekf_north_m": pose.ekf_north_m})
 
 
 def analyse(run: dict) -> list[dict]:

@@ -120,6 +120,7 @@ class GatewayTable(_Table):
     pose_max_age_s: float = 1.0
     limit_policy: Literal["refuse", "lower"] = "refuse"
     setpoint_message: Literal["position_target", "attitude_target"] = "position_target"
+    course_alignment_tau_s: float = 10.0  # the gateway's heading follows the GNSS course (gateway/course.py); 0: off
     reference_origin_lat_deg: float | None = None  # the reference's frame, if not anchored at the anchor
     reference_origin_lon_deg: float | None = None
     rovers: list[RoverEntry] = []
@@ -168,6 +169,7 @@ def parse_gateway_table(doc: dict, n_agents: int) -> GatewayTable:
     _finite(table.sensing_rate_hz, 1.0, 100.0, p + "sensing_rate_hz")
     _finite(table.agent_lost_after_s, 0.05, 60.0, p + "agent_lost_after_s")
     _finite(table.pose_max_age_s, 0.05, 10.0, p + "pose_max_age_s")
+    _finite(table.course_alignment_tau_s, 0.0, 3600.0, p + "course_alignment_tau_s")
     if (table.reference_origin_lat_deg is None) != (table.reference_origin_lon_deg is None):
         raise ConfigError("give both reference_origin_lat_deg and reference_origin_lon_deg, or neither", p + "reference_origin_lat_deg")
     _finite(table.reference_origin_lat_deg, -90.0, 90.0, p + "reference_origin_lat_deg")
@@ -329,6 +331,7 @@ def resolve(
         max_rate_hz=max(50.0, table.setpoint_rate_hz),
         stale_after_s=table.stale_after_s,
         telemetry_rates=TelemetryRates(attitude_hz=min(50.0, 2.0 * rate), global_position_int_hz=min(50.0, rate)),
+        course_alignment_tau_s=table.course_alignment_tau_s,
     )
     g = st.graph
     if isinstance(g, RangeGraph):
@@ -621,6 +624,8 @@ class Bridge:
                 "gateway_rejected_stale": st.commands_rejected_stale,
                 "latency_p99_us": round((st.latency_p99_ms or 0.0) * 1000.0),
                 "poses_without_location": st.poses_without_location,
+                "heading_offset_ccw_mdeg": round(max(0.0, st.heading_offset_deg) * 1000.0),
+                "heading_offset_cw_mdeg": round(max(0.0, -st.heading_offset_deg) * 1000.0),
                 "neighbours_tracked": len(self.others),
             }
         )

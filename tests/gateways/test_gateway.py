@@ -680,3 +680,25 @@ def test_global_position_before_a_gps_fix_is_no_pose(standin_factory):
             assert all(abs(p.east_m) < 100.0 and abs(p.north_m) < 100.0 for p in poses), [(p.east_m, p.north_m) for p in poses[:3]]
 
     run(scenario())
+
+
+@pytest.mark.processes
+def test_a_compass_offset_is_removed_by_course_alignment(standin_factory):
+    """A vehicle whose reported yaw is 2° clockwise of its true one (SITL's EKF: 1.7°) drives straight:
+    the gateway's heading converges on the GNSS course (gateway/course.py), so the controller steers the
+    direction the rover actually moves."""
+    s = standin_factory(extra=["--yaw-bias-deg", "2.0"])
+
+    async def scenario():
+        async with RoverGateway(make_config(s.port, course_alignment_tau_s=1.5)) as gw:
+            await gw.preflight()
+            await gw.take_control()
+            with Driver(gw, 0.8, 0.0, rate_hz=20.0):
+                await until(lambda: gw.stats().heading_offset_deg > 1.8, 15.0, "the offset learnt")
+                pose = gw.latest_pose
+            true_heading = math.pi / 2  # the stand-in starts north (home heading 0) and drives straight
+            assert math.degrees(math.remainder(pose.heading_rad - true_heading, 2 * math.pi)) == pytest.approx(0.0, abs=0.3)
+            assert math.degrees(pose.heading_offset_rad) == pytest.approx(2.0, abs=0.3)
+            await gw.release_control()
+
+    run(scenario())

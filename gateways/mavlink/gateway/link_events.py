@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -14,6 +15,7 @@ from gateways.mavlink import convert
 from gateways.mavlink.convert import RoverMode, mode_name
 from gateways.mavlink.gateway.config import AUTOPILOT_COMPONENT_ID
 from gateways.mavlink.gateway.control import _SetpointTag
+from gateways.mavlink.gateway.course import CourseSample
 from gateways.mavlink.gateway.reports import EventKind, GatewayState, GatewayStats, RoverPose, _percentile
 from gateways.mavlink.link import Outgoing
 
@@ -54,6 +56,8 @@ class LinkEventsMixin:
             messages_received=counts.get("messages_received", 0),
             latency_p99_ms=_percentile(latencies, 0.99) * 1e3 if latencies else None,
             poses_without_location=counts.get("poses_without_location", 0),
+            heading_offset_deg=math.degrees(self._course.offset_rad) if self._course is not None else 0.0,
+            heading_offset_clamped=bool(self._course is not None and self._course.clamped),
         )
 
     def backoff_history_s(self) -> list[float]:
@@ -206,6 +210,12 @@ class LinkEventsMixin:
                 return
             heading, yaw_rate, age = heading_or_none, 0.0, None
             yaw = float(convert.math_heading_to_ned_yaw(heading))
+        offset = 0.0
+        if self._course is not None:  # the direction the rover moves, not where its compass says it points
+            raw_speed = float(convert.forward_speed_from_ned(msg.vx / 100.0, msg.vy / 100.0, yaw))
+            offset = self._course.update(CourseSample(msg.time_boot_ms / 1000.0, east, north, heading, raw_speed))
+            heading = math.remainder(heading + offset, 2.0 * math.pi)
+            yaw = float(convert.math_heading_to_ned_yaw(heading))
         speed = float(convert.forward_speed_from_ned(msg.vx / 100.0, msg.vy / 100.0, yaw))
         ekf = self._ekf_local if self._ekf_local is not None and rx_s - self._ekf_local[2] <= 1.0 else None
         pose = RoverPose(
@@ -223,6 +233,7 @@ class LinkEventsMixin:
             attitude_age_s=age,
             ekf_east_m=ekf[0] if ekf else None,
             ekf_north_m=ekf[1] if ekf else None,
+            heading_offset_rad=offset,
         )
         self._latest_pose = pose
         if self._on_pose is not None:

@@ -39,6 +39,7 @@ class RoverPose(_Struct):
     attitude_age_s: float | None  # None: heading from GLOBAL_POSITION_INT.hdg, yaw rate unknown (0)
     ekf_east_m: float | None = None  # LOCAL_POSITION_NED: about the vehicle's own EKF origin
     ekf_north_m: float | None = None
+    heading_offset_rad: float = 0.0  # course alignment (course.py) already added to heading_rad
 
 
 class GatewayStats(_Struct):
@@ -61,6 +62,8 @@ class GatewayStats(_Struct):
     messages_received: int
     latency_p99_ms: float | None = None
     poses_without_location: int = 0  # GLOBAL_POSITION_INT at lat = lon = 0: the vehicle has no position yet
+    heading_offset_deg: float = 0.0  # course alignment: GNSS course − the vehicle's heading, CCW (course.py)
+    heading_offset_clamped: bool = False
 
 
 class GatewayState(enum.StrEnum):

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gateways.mavlink.gateway.config import GatewayConfig, SaturationBounds
 from gateways.mavlink.gateway.control import ControlMixin, _Command
+from gateways.mavlink.gateway.course import CourseAligner
 from gateways.mavlink.gateway.limits import VehicleLimits
 from gateways.mavlink.gateway.link_events import LinkEventsMixin
 from gateways.mavlink.gateway.preflight import PreflightMixin
@@ -67,6 +68,7 @@ class RoverGateway(PreflightMixin, ControlMixin, WatchdogMixin, LinkEventsMixin)
         self._latest_pose: RoverPose | None = None
         self._attitude: tuple[float, float, float] | None = None  # yaw, yawspeed (NED), rx time
         self._ekf_local: tuple[float, float, float] | None = None  # east, north, rx time
+        self._course = CourseAligner(tau_s=config.course_alignment_tau_s) if config.course_alignment_tau_s > 0 else None
         self._statustexts: collections.deque[tuple[float, str]] = collections.deque(maxlen=50)
         self._text_chunks: dict[int, list[str]] = {}
         self._event_subs: set[_Subscription] = set()

@@ -115,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed-up", type=float, default=1.0, help="stand-in time / wall time")
     p.add_argument("--rate-hz", type=float, default=50.0, help="physics and scheduling rate")
     p.add_argument("--actuator-tau-s", type=float, default=0.15, help="first-order actuator lag")
+    p.add_argument("--yaw-bias-deg", type=float, default=0.0,
+                   help="the reported yaw is this much clockwise of the true one (an EKF/compass offset; SITL: ~1.7)")
     p.add_argument(
         "--pilot-mode-at-s",
         action="append",
@@ -169,6 +171,7 @@ def config_from_args(argv: list[str] | None = None) -> StandinConfig:
         speed_up=args.speed_up,
         rate_hz=args.rate_hz,
         actuator_tau_s=args.actuator_tau_s,
+        yaw_bias_deg=args.yaw_bias_deg,
         pilot_schedule=tuple(_pilot_entry(e) for e in args.pilot_mode_at_s),
         param_overrides=(*defaults, *(_param_entry(e) for e in args.param)),
         debug_telemetry=args.debug_telemetry,

@@ -83,6 +83,7 @@ class StandinConfig:
     speed_up: float = 1.0
     rate_hz: float = 50.0
     actuator_tau_s: float = 0.15
+    yaw_bias_deg: float = 0.0  # the reported yaw (ATTITUDE, hdg) is this much clockwise of the true one
     pilot_schedule: tuple[tuple[float, RoverMode], ...] = ()
     param_overrides: tuple[tuple[str, float], ...] = ()
     debug_telemetry: bool = False
@@ -107,6 +108,7 @@ class StandinConfig:
             "speed_up",
             "rate_hz",
             "actuator_tau_s",
+            "yaw_bias_deg",
         ):
             if not math.isfinite(getattr(self, name)):
                 raise ConfigError(f"{name} must be finite", field=_option_of(name))
@@ -126,6 +128,8 @@ class StandinConfig:
             raise ConfigError(f"speed-up must be in [0.01, 100], got {self.speed_up}", field="--speed-up")
         if not 5.0 <= self.rate_hz <= 400.0:
             raise ConfigError(f"rate must be in [5, 400] Hz, got {self.rate_hz}", field="--rate-hz")
+        if not -30.0 <= self.yaw_bias_deg <= 30.0:
+            raise ConfigError("yaw bias must be in [-30, 30] deg", field="--yaw-bias-deg")
         if not 0.0 <= self.actuator_tau_s <= 5.0:
             raise ConfigError("actuator lag must be in [0, 5] s", field="--actuator-tau-s")
         table = _param_table(self.frame, self.sysid)

@@ -50,7 +50,8 @@ class ProtocolMixin:
     def _telemetry_msg(self, msg_id: int) -> mavlink2.MAVLink_message | None:
         lat, lon, alt = self.location()
         v_north, v_east = self._velocity_ned()
-        yaw = self.yaw_ned_rad()
+        yaw = self.yaw_ned_rad() + math.radians(self.cfg.yaw_bias_deg)  # the estimate: --yaw-bias-deg off the truth
+        psi_reported = float(convert.ned_yaw_to_math_heading(yaw))
         if msg_id == mavlink2.MAVLINK_MSG_ID_ATTITUDE:
             return mavlink2.MAVLink_attitude_message(self._boot_ms(), 0.0, 0.0, yaw, 0.0, 0.0, self._yaw_rate_ned_rad_s)
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
@@ -58,7 +59,7 @@ class ProtocolMixin:
                 # no location yet: ArduPilot still streams it, all zeros (GCS_MAVLINK::send_global_position_int
                 # sends the Location that AHRS::get_location left untouched; seen on SITL for the first ~8 s)
                 return mavlink2.MAVLink_global_position_int_message(
-                    self._boot_ms(), 0, 0, 0, 0, 0, 0, 0, convert.math_heading_to_hdg_cdeg(float(self._psi))
+                    self._boot_ms(), 0, 0, 0, 0, 0, 0, 0, convert.math_heading_to_hdg_cdeg(psi_reported)
                 )
             return mavlink2.MAVLink_global_position_int_message(
                 self._boot_ms(),
@@ -69,7 +70,7 @@ class ProtocolMixin:
                 round(v_north * 100.0),
                 round(v_east * 100.0),
                 0,
-                convert.math_heading_to_hdg_cdeg(float(self._psi)),
+                convert.math_heading_to_hdg_cdeg(psi_reported),
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if self._origin is None:
