@@ -121,6 +121,7 @@ class GatewayTable(_Table):
     pose_max_age_s: float = 1.0
     limit_policy: Literal["refuse", "lower"] = "refuse"
     setpoint_message: Literal["position_target", "attitude_target"] = "position_target"
+    course_alignment_tau_s: float = 10.0  # the gateway's heading follows the GNSS course (gateway/course.py); 0: off
     reference_origin_lat_deg: float | None = None  # the reference's frame, if not anchored at the anchor
     reference_origin_lon_deg: float | None = None
     rovers: list[RoverEntry] = []
@@ -170,6 +171,7 @@ def parse_gateway_table(doc: dict, n_agents: int) -> GatewayTable:
     _finite(table.sensing_rate_hz, 1.0, 100.0, p + "sensing_rate_hz")
     _finite(table.agent_lost_after_s, 0.05, 60.0, p + "agent_lost_after_s")
     _finite(table.pose_max_age_s, 0.05, 10.0, p + "pose_max_age_s")
+    _finite(table.course_alignment_tau_s, 0.0, 3600.0, p + "course_alignment_tau_s")
     if (table.reference_origin_lat_deg is None) != (table.reference_origin_lon_deg is None):
         raise ConfigError("give both reference_origin_lat_deg and reference_origin_lon_deg, or neither", p + "reference_origin_lat_deg")
     _finite(table.reference_origin_lat_deg, -90.0, 90.0, p + "reference_origin_lat_deg")
@@ -274,7 +276,7 @@ class BridgeSettings:
     pinned: tuple[bool, ...]
     sensing_range_m: float
     reference_offset_m: complex
-    epoch: float
+    epoch: float | None  # Unix time of t = 0; None: not known yet (``--epoch-stdin``: set_epoch() later)
     take_control: bool
     graph: object = None  # swarm.sim.graphs.SwitchingGraphs for a switching schedule, else None
 
@@ -289,8 +291,12 @@ def resolve(
     epoch: float | None = None,
     name: str | None = None,
     overrides: Sequence[str] = (),
+    epoch_later: bool = False,
 ) -> BridgeSettings:
-    """Load the scenario (as ``swarm agent`` does) and build agent k's bridge settings (ConfigError)."""
+    """Load the scenario (as ``swarm agent`` does) and build agent k's bridge settings (ConfigError).
+
+    ``epoch``: t = 0 of the swarm (Unix s); without one the gateway's own start is t = 0, unless
+    ``epoch_later`` (the launcher hands it over once chosen: :meth:`Bridge.set_epoch`)."""
     from swarm.proc.common import load, swarm_name
     from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 
@@ -327,6 +333,7 @@ def resolve(
         max_rate_hz=max(50.0, table.setpoint_rate_hz),
         stale_after_s=table.stale_after_s,
         telemetry_rates=TelemetryRates(attitude_hz=min(50.0, 2.0 * rate), global_position_int_hz=min(50.0, rate)),
+        course_alignment_tau_s=table.course_alignment_tau_s,
     )
     g = st.graph
     if isinstance(g, RangeGraph):
@@ -361,7 +368,7 @@ def resolve(
         pinned=pinned,
         sensing_range_m=table.sensing_range_m if table.sensing_range_m is not None else default_range,
         reference_offset_m=offset,
-        epoch=time.time() if epoch is None else float(epoch),
+        epoch=float(epoch) if epoch is not None else (None if epoch_later else time.time()),
         take_control=take_control,
         graph=schedule,
     )
@@ -408,7 +415,7 @@ class Bridge:
         self.gw = gateway
         self.bus = bus
         self.keys = settings.keys
-        self.validator = Validator(settings.keys, silence_s=2.0)
+        self.validator = Validator(settings.keys, silence_s=2.0, on_first_reject=_log_first_reject)
         self.counters: dict[str, int] = {
             "commands_received": 0,
             "commands_forwarded": 0,
@@ -419,9 +426,11 @@ class Bridge:
             "agent_lost": 0,
             "agent_token_lost": 0,
             "commands_while_agent_absent": 0,
+            "poses_held_before_epoch": 0,
         }
         base = int(time.time() * 1000)
         self._seq = {"sensing": base, "pose": base, "status": base}
+        self.epoch: float | None = settings.epoch
         self.own: _Track | None = None
         self.others: dict[int, _Track] = {}
         self.reference: tuple[ReferenceState, float] | None = None
@@ -433,7 +442,20 @@ class Bridge:
 
     # ---- clock ----
     def t_s(self) -> float:
-        return max(0.0, time.time() - self.s.epoch)
+        """Swarm time now (0 until the epoch is known or reached)."""
+        return 0.0 if self.epoch is None else max(0.0, time.time() - self.epoch)
+
+    def set_epoch(self, epoch: float) -> None:
+        """The swarm's epoch, handed over once chosen (``--epoch-stdin``): from t = 0 on, Pose and Sensing
+        are published, stamped on it. Only the first call counts."""
+        if self.epoch is None:
+            self.epoch = float(epoch)
+
+    def started(self) -> bool:
+        """Swarm time has begun: the epoch is known and reached. Before it no Pose or Sensing is
+        published (nothing could be stamped, and the agents hold, so the rovers stay at their homes
+        until t = 0, as in ``swarm sim``)."""
+        return self.epoch is not None and time.time() >= self.epoch
 
     def _next(self, stream: str) -> int:
         self._seq[stream] += 1
@@ -501,6 +523,9 @@ class Bridge:
         now = time.monotonic()
         age = max(0.0, now - pose.stamp_monotonic_s)
         self.own = _Track(complex(pose.east_m, pose.north_m), pose.heading_rad, pose.speed_m_s, pose.yaw_rate_rad_s, pose.stamp_monotonic_s)
+        if not self.started():  # no swarm time yet: nothing goes on the bus that would need one
+            self.counters["poses_held_before_epoch"] += 1
+            return
         self.bus.publish(
             self.keys.pose(self.k),
             Pose(
@@ -601,6 +626,10 @@ class Bridge:
                 "link_lost_stops": st.link_lost_stops,
                 "commands_clipped": st.commands_clipped,
                 "gateway_rejected_stale": st.commands_rejected_stale,
+                "latency_p99_us": round((st.latency_p99_ms or 0.0) * 1000.0),
+                "poses_without_location": st.poses_without_location,
+                "heading_offset_ccw_mdeg": round(max(0.0, st.heading_offset_deg) * 1000.0),
+                "heading_offset_cw_mdeg": round(max(0.0, -st.heading_offset_deg) * 1000.0),
                 "neighbours_tracked": len(self.others),
             }
         )
@@ -631,9 +660,11 @@ class Bridge:
         period = 1.0 / self.s.table.sensing_rate_hz
         next_t = time.monotonic()
         while not stop.is_set():
-            msg = self.sensing(time.monotonic())
+            started = self.started()
+            msg = self.sensing(time.monotonic()) if started else None
             if msg is None:
-                self.counters["sensing_skipped_no_pose"] += 1
+                if started:
+                    self.counters["sensing_skipped_no_pose"] += 1
             else:
                 self.bus.publish(self.keys.sensing(self.k), msg)
                 self.last_sensing = msg
@@ -694,6 +725,11 @@ class Bridge:
         finally:
             for sub in subs:
                 sub.undeclare()
+
+
+def _log_first_reject(key: str, error: MessageError) -> None:
+    """The first rejected message of each reason, with its key and the field that failed (once per reason)."""
+    log.warning("rejected (%s) %s: %s (logged once per reason; counted as reject_%s)", error.reason, key, error, error.reason)
 
 
 async def _wait(event: asyncio.Event, timeout_s: float) -> bool:

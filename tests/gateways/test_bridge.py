@@ -608,3 +608,15 @@ def test_with_security_on_a_spoofers_commands_never_reach_the_gateway(tmp_path):
     finally:
         codes = secured.close()
     assert all(c == 0 for c in codes.values()), f"gateway exit codes {codes}"
+
+
+def test_the_epoch_line_on_stdin_is_parsed_never_evaluated():
+    """``swarm gateway mavlink --epoch-stdin``: one JSON line ``{"epoch": UNIX_S}`` (issue 12, item 7)."""
+    from gateways.mavlink.process import parse_epoch_line
+
+    now = 1.8e9
+    assert parse_epoch_line('{"epoch": 1800000012.5}\n', now) == 1800000012.5
+    for bad in ('{"epoch": "1800000000"}', '{"epoch": NaN}', '{"epoch": true}', "1800000000", '{"t": 1}', "__import__('os')",
+                '{"epoch": 1.0}'):
+        with pytest.raises(ValueError):
+            parse_epoch_line(bad, now)

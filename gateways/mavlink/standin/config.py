@@ -48,6 +48,12 @@ def _param_table(frame: str, sysid: int) -> dict[str, ParamSpec]:
         "FRAME_CLASS": ParamSpec(1.0, int8, 0.0, 3.0),
         "FRAME_TYPE": ParamSpec(0.0, int8, 0.0, 3.0),
         "SYSID_THISMAV": ParamSpec(float(sysid), int16, 1.0, 255.0),
+        # AP_Arming's CHECK bitmask (1: all) and the accelerometer offsets its INS check reads (exactly 0
+        # on every axis: never calibrated). The stand-in starts calibrated, as SITL with rover.parm does.
+        "ARMING_CHECK": ParamSpec(1.0, mavlink2.MAV_PARAM_TYPE_INT32, 0.0, 2.0**31 - 1.0),
+        "INS_ACCOFFS_X": ParamSpec(0.001, real, -3.5, 3.5),
+        "INS_ACCOFFS_Y": ParamSpec(0.001, real, -3.5, 3.5),
+        "INS_ACCOFFS_Z": ParamSpec(0.001, real, -3.5, 3.5),
     }
     if frame == "skid":
         outputs = {1: SERVO_FUNCTION_THROTTLE_LEFT, 3: SERVO_FUNCTION_THROTTLE_RIGHT}
@@ -77,6 +83,7 @@ class StandinConfig:
     speed_up: float = 1.0
     rate_hz: float = 50.0
     actuator_tau_s: float = 0.15
+    yaw_bias_deg: float = 0.0  # the reported yaw (ATTITUDE, hdg) is this much clockwise of the true one
     pilot_schedule: tuple[tuple[float, RoverMode], ...] = ()
     param_overrides: tuple[tuple[str, float], ...] = ()
     debug_telemetry: bool = False
@@ -101,6 +108,7 @@ class StandinConfig:
             "speed_up",
             "rate_hz",
             "actuator_tau_s",
+            "yaw_bias_deg",
         ):
             if not math.isfinite(getattr(self, name)):
                 raise ConfigError(f"{name} must be finite", field=_option_of(name))
@@ -120,6 +128,8 @@ class StandinConfig:
             raise ConfigError(f"speed-up must be in [0.01, 100], got {self.speed_up}", field="--speed-up")
         if not 5.0 <= self.rate_hz <= 400.0:
             raise ConfigError(f"rate must be in [5, 400] Hz, got {self.rate_hz}", field="--rate-hz")
+        if not -30.0 <= self.yaw_bias_deg <= 30.0:
+            raise ConfigError("yaw bias must be in [-30, 30] deg", field="--yaw-bias-deg")
         if not 0.0 <= self.actuator_tau_s <= 5.0:
             raise ConfigError("actuator lag must be in [0, 5] s", field="--actuator-tau-s")
         table = _param_table(self.frame, self.sysid)
