@@ -26,7 +26,7 @@ def case(radius_m: float) -> tuple:
     """Arguments of :func:`filter_one`: nominal (1 m/s, 0.3 rad/s), neighbours at ``radius_m`` facing this agent."""
     rx, ry = radius_m * np.cos(_ANGLES), radius_m * np.sin(_ANGLES)
     z = np.zeros(M)
-    return (1.0, 0.3, 0.1, rx, ry, _ANGLES + math.pi, z, z.copy(), np.zeros(M, bool), M, _PAR, -2.0, 2.0, -2.0, 2.0)
+    return (1.0, 0.3, 0.1, rx, ry, _ANGLES + math.pi, z, z.copy(), np.zeros(M, bool), M, _PAR, -2.0, 2.0, -2.0, 2.0, 0.0, 0.0)
 
 
 NOMINAL, MODIFIED, DEADLOCK, INFEASIBLE = case(6.0), case(2.0), case(1.6), case(1.0)

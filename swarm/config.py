@@ -25,6 +25,7 @@ from swarm.core.bounds import DerivedBounds, derive_intervals
 from swarm.core.expr import Signal
 from swarm.core.geometry import mat
 from swarm.core.reference import ReferenceSpec, ReshapeEvent, first_non_finite, reference_on_grid
+from swarm.core.safety import SafetyParams, default_range, required_margin, required_range
 from swarm.core.state import EstimatorState, LawParams
 from swarm.errors import ConfigError, SwarmError
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs, strongly_connected
@@ -157,6 +158,23 @@ class Sensing(Base):
     noise_angle_rad: NonNeg = 0.0
 
 
+class Safety(Base):
+    """The collision safety filter (swarm.core.safety, docs/safety.md). ``margin_m`` and ``range_m``
+    default to values derived from the limits and the tick (:func:`safety_params`)."""
+
+    enabled: bool = False
+    radius_m: Pos = 0.4
+    margin_m: NonNeg | None = None
+    lookahead_m: Pos = 0.2
+    gamma: Pos = 2.0
+    range_m: Pos | None = None
+    max_neighbours: Annotated[int, msgspec.Meta(ge=1, le=1024)] = 8
+    speed_weight: Pos = 1.0
+    turn_weight_m2: Pos | None = None
+    deadlock_ratio: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.2
+    deadlock_turn_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi / 2)] = math.pi / 2
+
+
 class Scenario(Base):
     scenario: str
     mode: Literal["tracking", "rotating"]
@@ -176,6 +194,7 @@ class Scenario(Base):
     order: Order = msgspec.field(default_factory=Order)
     initial: Initial = msgspec.field(default_factory=Initial)
     sensing: Sensing = msgspec.field(default_factory=Sensing)
+    safety: Safety = msgspec.field(default_factory=Safety)
     # Tables a process-swarm run reads; ignored by `swarm sim`. Free-form here, validated by their consumers.
     runtime: dict[str, object] = {}
     gateway: dict[str, object] = {}
@@ -503,11 +522,40 @@ def switching_schedule(sc: Scenario) -> SwitchingGraphs:
     return SwitchingGraphs(graphs=[[list(nk) for nk in gr] for gr in g.graphs], times_s=times, sequence=order)
 
 
-def initial_conditions(sc: Scenario, seeds: list[int]) -> InitialConditions:
+MAX_PLACEMENT_DRAWS = 100_000
+"""Most redraws of one agent's drawn position before the box is declared too small for the separation."""
+
+
+def _separated_positions(xs: np.ndarray, ys: np.ndarray, gx: np.random.Generator, gy: np.random.Generator,
+                         box: tuple[float, float, float, float], separation_m: float) -> np.ndarray:
+    """Drawn positions (n, 2) with every pair at least ``separation_m`` apart: agent k keeps its first
+    draw (xs[k], ys[k]) unless it is too close to an agent placed before it; then it takes the next
+    draws of the same two streams until it fits (deterministic in the seed; without a conflict the
+    positions are the plain draws)."""
+    x0, x1, y0, y1 = box
+    placed: list[complex] = []
+    for x, y in zip(xs.tolist(), ys.tolist(), strict=True):
+        z = complex(x, y)
+        draws = 0
+        while any(abs(z - q) < separation_m for q in placed):
+            draws += 1
+            if draws > MAX_PLACEMENT_DRAWS:
+                raise ConfigError(
+                    f"cannot place agent {len(placed) + 1} of {len(xs)} at least {separation_m:.3g} m from the others in the box "
+                    f"{list(box)} after {MAX_PLACEMENT_DRAWS} draws (safety: centres ≥ D + 2l apart so every pair starts outside "
+                    f"the inflated disc); enlarge the box or give initial.positions", "$.initial.box_m")
+            z = complex(gx.uniform(x0, x1), gy.uniform(y0, y1))
+        placed.append(z)
+    return np.array([[z.real, z.imag] for z in placed])
+
+
+def initial_conditions(sc: Scenario, seeds: list[int], separation_m: float = 0.0) -> InitialConditions:
     """Initial values for each seed (S = len(seeds)); what the file leaves out is drawn from the seed.
 
     Independent random streams per quantity, so that e.g. changing only the frames O_k leaves every
-    other draw as it was (the frame-invariance test relies on it).
+    other draw as it was (the frame-invariance test relies on it). ``separation_m`` > 0 (the safety
+    filter is on): drawn positions keep every pair at least that far apart
+    (:func:`_separated_positions`, continuing streams 1 and 2); 0 leaves the draws as they are.
     """
     n = len(sc.pattern.d_star)
     ini = sc.initial
@@ -530,6 +578,9 @@ def initial_conditions(sc: Scenario, seeds: list[int]) -> InitialConditions:
 
         if ini.positions is not None:
             r[i] = np.asarray(ini.positions)
+        elif separation_m > 0.0:
+            gx, gy = rng(1), rng(2)
+            r[i] = _separated_positions(gx.uniform(x0, x1, n), gy.uniform(y0, y1, n), gx, gy, (x0, x1, y0, y1), separation_m)
         else:
             r[i] = np.stack((rng(1).uniform(x0, x1, n), rng(2).uniform(y0, y1, n)), -1)
         psi[i] = ini.headings if ini.headings is not None else rng(3).uniform(-np.pi, np.pi, n)
@@ -572,6 +623,42 @@ def initial_conditions(sc: Scenario, seeds: list[int]) -> InitialConditions:
         w=w,
     )
     return InitialConditions(r=r, psi=psi, O=O, state_world=state)
+
+
+def safety_params(sc: Scenario, bounds: DerivedBounds, tick_s: float | None = None) -> SafetyParams:
+    """The ``[safety]`` table resolved for a tick of ``tick_s`` (default ``dt_s``; a real-time agent
+    passes its period), with the derived defaults of docs/safety.md:
+
+    - ``margin_m``: :func:`swarm.core.safety.required_margin` for one tick of delay (τ = dt = the tick)
+      at the speeds of the box, v̄ = max(|v−|, v+), ω̄ = max(|ω−|, ω+) (S8);
+    - ``range_m``: :func:`swarm.core.safety.default_range` (beyond it no constraint is active).
+
+    With the filter on, refuses (ConfigError naming the field) γ·tick > 1 (the discrete-time lemma
+    needs γ dt ≤ 1), a range below :func:`swarm.core.safety.required_range`, and a controller
+    without the box (``baseline.saturate = false`` or the integrator baseline)."""
+    t = sc.safety
+    h = sc.dt_s if tick_s is None else tick_s
+    iv = bounds.intervals
+    v_max, omega_max = max(-iv.v_lo, iv.v_hi), max(-iv.omega_lo, iv.omega_hi)
+    margin = t.margin_m if t.margin_m is not None else required_margin(h, h, v_max, omega_max, t.lookahead_m)
+    distance = 2.0 * t.radius_m + 2.0 * t.lookahead_m + margin
+    range_m = t.range_m if t.range_m is not None else default_range(distance, t.gamma, v_max, omega_max, t.lookahead_m)
+    out = SafetyParams(enabled=t.enabled, radius_m=t.radius_m, lookahead_m=t.lookahead_m, margin_m=margin, gamma=t.gamma,
+                       speed_weight=t.speed_weight, turn_weight_m2=t.turn_weight_m2, deadlock_ratio=t.deadlock_ratio,
+                       deadlock_turn_rad=t.deadlock_turn_rad, range_m=range_m, max_neighbours=t.max_neighbours)
+    if not t.enabled:
+        return out
+    if t.gamma * h > 1.0:
+        raise ConfigError(f"safety.gamma = {t.gamma:g}/s with a tick of {h:g} s gives γ·dt = {t.gamma * h:.3g} > 1: the barrier "
+                          f"lemma (S8) needs γ·dt ≤ 1; lower gamma to at most {1.0 / h:.3g}", "$.safety.gamma")
+    least = required_range(distance, h, h, v_max, omega_max, t.lookahead_m)
+    if range_m < least:
+        raise ConfigError(f"safety.range_m = {range_m:g} m is below the least safety sensing range {least:.3g} m (D + 2l + 2 s̄ (τ + dt), "
+                          "docs/safety.md): a pair could reach the inflated disc between two samples unseen", "$.safety.range_m")
+    if not sc.baseline.saturate or sc.baseline.controller != "thesis":
+        raise ConfigError("the safety filter keeps the command in the box [v−, v+] × [ω−, ω+] of (3.19); it runs with the saturated "
+                          "thesis controller only (baseline.saturate = true, controller = 'thesis')", "$.safety.enabled")
+    return out
 
 
 def check_tick_stability(sc: Scenario, dt_s: float, field: str = "$.dt_s") -> None:
@@ -663,6 +750,12 @@ def build_setup(
         graph = RangeGraph(len(sc.pattern.d_star), g.r_in_m, g.r_out_m, g.max_neighbours, list(g.pinned))
     every = max(1, round(sc.graph.update_every_s / sc.dt_s)) if sc.graph.kind == "range" else 1
     phi_r = sc.pattern.phi_r if sc.pattern.phi_r is not None else sc.pattern.phi_star  # tracking: unused, φ* stands in
+    guard = safety_params(sc, bounds)
+    # with the filter on, every pair starts outside its inflated disc whatever the headings: centres ≥ D + 2l
+    separation = guard.distance_m + 2.0 * guard.lookahead_m if guard.enabled else 0.0
+    initial = initial_conditions(sc, seeds, separation)
+    if guard.enabled and sc.initial.positions is not None:
+        _warn_close_start(np.asarray(sc.initial.positions, dtype=float), separation, bounds)
     setup = SimSetup(
         params=params,
         reference=spec,
@@ -672,7 +765,7 @@ def build_setup(
         graph=graph,
         dt=sc.dt_s,
         duration=duration,
-        initial=initial_conditions(sc, seeds),
+        initial=initial,
         record_dt=sc.record_dt_s,
         discretisation=discretisation or sc.discretisation,
         graph_update_every=every,
@@ -683,8 +776,22 @@ def build_setup(
         split_period_s=sc.order.split_period_s,
         seeds=list(seeds),
         engine=engine or sc.engine,
+        safety=guard,
     )
     return setup, bounds
+
+
+def _warn_close_start(positions: np.ndarray, separation_m: float, bounds: DerivedBounds) -> None:
+    """A warning (in the summary's ``warnings``) for given initial positions closer than D + 2l: such a
+    pair may start inside its inflated disc, where the filter can only push apart (status infeasible)."""
+    z = positions[:, 0] + 1j * positions[:, 1]
+    d = np.abs(z[:, None] - z[None, :])
+    np.fill_diagonal(d, np.inf)
+    if d.size and float(d.min()) < separation_m:
+        a, b = np.unravel_index(int(np.argmin(d)), d.shape)
+        bounds.warnings.append(f"safety: agents {int(a) + 1} and {int(b) + 1} start {float(d.min()):.3g} m apart, closer than "
+                               f"D + 2l = {separation_m:.3g} m: the pair may start inside its inflated disc (the filter's status "
+                               "is then infeasible until it is out)")
 
 
 __all__ = ["ConfigError", "Scenario", "SwarmError", "build_setup", "derive_bounds", "load_scenario", "parse_scenario"]

@@ -9,6 +9,7 @@
 | ``inputs.png``     | v(t) and ω(t) of every agent with the input bounds                           |
 | ``phases.png``     | rotating runs only: θ̂_k − θ̂_1 (wrapped) vs φ^r_k − φ^r_1, and weights w_k   |
 | ``neighbours.png`` | neighbour count per agent (step plot): switching graphs and holds           |
+| ``safety.png``     | closest pair's centre distance over time, the safety distance 2R, the closest approach (N ≥ 2) |
 
 Only matplotlib's non-interactive Agg backend is used; every figure is closed after saving. Long
 series are decimated to at most :data:`MAX_POINTS` points per line (piecewise-constant series such
@@ -43,6 +44,7 @@ ERROR = "error.png"
 INPUTS = "inputs.png"
 PHASES = "phases.png"
 NEIGHBOURS = "neighbours.png"
+SAFETY = "safety.png"
 
 
 # -- helpers ------------------------------------------------------------------------------------------
@@ -391,6 +393,49 @@ def _plot_neighbours(
     return _save(fig, path)
 
 
+def _closest_pair_series(r: np.ndarray) -> np.ndarray:
+    """The smallest centre distance over all pairs at each instant: ``r`` (T, N, 2) → (T,) m."""
+    i, j = np.triu_indices(r.shape[1], 1)
+    d = np.sqrt(((r[:, i, :] - r[:, j, :]) ** 2).sum(-1))
+    return np.where(np.isnan(d), np.inf, d).min(-1)
+
+
+def _plot_safety(
+    path: pathlib.Path, data: Mapping[str, np.ndarray], summary: Mapping[str, object]
+) -> pathlib.Path:
+    t = np.asarray(data["t"], dtype=float)
+    d = _closest_pair_series(np.asarray(data["r"], dtype=float))
+    safety = summary.get("safety") or {}
+    assert isinstance(safety, Mapping)
+    fig, ax = plt.subplots(figsize=(8.5, 4.5))
+    try:
+        idx = _stride_index(len(t))
+        ax.plot(t[idx], np.where(np.isfinite(d[idx]), d[idx], np.nan), color="C0", lw=1.2, label="closest pair (recorded instants)")
+        two_r = safety.get("safety_distance_m")
+        if isinstance(two_r, float | int):
+            ax.axhline(float(two_r), color="C3", ls="--", lw=1.0, label=f"safety distance 2R = {float(two_r):.3g} m")
+        low, at, pair = safety.get("min_pair_distance_m"), safety.get("min_pair_t_s"), safety.get("min_pair")
+        if isinstance(low, float | int) and isinstance(at, float | int):
+            where = str(safety.get("min_pair_source", ""))
+            ax.plot([float(at)], [float(low)], "v", color="k", ms=7,
+                    label=f"closest approach {float(low):.3g} m, agents {pair} at t = {float(at):.1f} s ({where})")
+        on = safety.get("enabled")
+        ax.set_xlabel("time t [s]")
+        ax.set_ylabel("closest pair, centre to centre [m]")
+        finite = d[np.isfinite(d)]
+        top = max(float(finite.max()) if finite.size else 1.0, float(two_r) if isinstance(two_r, float | int) else 0.0)
+        ax.set_ylim(0.0, 1.05 * top if top > 0 else 1.0)
+        if len(t):
+            ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+        ax.set_title(_title(summary, f"closest pair of agents (safety filter {'on' if on else 'off'})"))
+    except BaseException:
+        plt.close(fig)
+        raise
+    return _save(fig, path)
+
+
 # -- entry point ---------------------------------------------------------------------------------------
 
 
@@ -414,6 +459,8 @@ def write_plots(
     if "theta_hat" in data and summary.get("mode") != "tracking":
         written.append(_plot_phases(out_dir / PHASES, data, summary))
     written.append(_plot_neighbours(out_dir / NEIGHBOURS, data, summary))
+    if np.shape(data["r"])[1] >= 2:
+        written.append(_plot_safety(out_dir / SAFETY, data, summary))
     return written
 
 
@@ -423,4 +470,6 @@ def expected_files(data: Mapping[str, np.ndarray], summary: Mapping[str, object]
     if "theta_hat" in data and summary.get("mode") != "tracking":
         names.append(PHASES)
     names.append(NEIGHBOURS)
+    if np.shape(data["r"])[1] >= 2:
+        names.append(SAFETY)
     return names

@@ -8,6 +8,7 @@ plots. ``summary.json`` fields are documented in ``docs/results.md``.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -135,6 +136,7 @@ def analyse(
             "wall_time_s": wall,
             "sim_seconds_per_wall_second": setup.duration * len(seeds) / wall if wall > 0 else None,
         }
+        summary["safety"] = safety_summary(setup, rec, i)
         if engine is not None:
             summary["engine"] = engine
         if sc.mode == "rotating":
@@ -144,6 +146,88 @@ def analyse(
             summary.update(order=order, desired_order=want, order_correct=order == want, phi_r=list(map(float, setup.phi_r)))
         summaries.append(summary)
     return RunResult(sc, setup, bounds, rec, seeds, wall, err, targets, summaries)
+
+
+def safety_summary(setup: SimSetup, rec: SimRecord, i: int) -> dict[str, object]:
+    """Seed ``i``'s ``safety`` entry of summary.json (docs/results.md): the filter's parameters, the
+    closest approach of any pair (centre to centre) over the run, and the filter's status counts.
+
+    The closest approach is taken over every recorded instant and, where the engine measured it
+    (``rec.pair_min_m``), over the start of every tick; ``min_pair_source`` says which."""
+    from swarm.core.safety import DEADLOCK_BREAK, INFEASIBLE, MODIFIED
+
+    g = setup.safety
+    out: dict[str, object] = {
+        "enabled": bool(g.enabled),
+        "radius_m": g.radius_m,
+        "safety_distance_m": 2.0 * g.radius_m,
+        "lookahead_m": g.lookahead_m,
+        "margin_m": g.margin_m,
+        "keep_out_distance_m": g.distance_m,
+        "gamma": g.gamma,
+        "range_m": g.range_m,
+        "max_neighbours": g.max_neighbours,
+    }
+    N = rec.r.shape[2]
+    best = (math.inf, None, None)
+    rec_entry: dict[str, object] = {"min_pair_distance_recorded_m": None, "min_pair_recorded": None, "min_pair_recorded_t_s": None}
+    if N >= 2:
+        d, a, b = metrics.closest_pair(rec.r[:, i])
+        d = np.where(np.isfinite(d), d, np.inf)
+        at = int(np.argmin(d))
+        if np.isfinite(d[at]):
+            pair = [int(a[at]) + 1, int(b[at]) + 1]
+            best = (float(d[at]), pair, float(rec.t[at]))
+            rec_entry = {"min_pair_distance_recorded_m": best[0], "min_pair_recorded": pair, "min_pair_recorded_t_s": best[2]}
+    source = "recorded instants (every record_dt_s)"
+    ticks = None
+    if rec.pair_min_m.size and N >= 2:
+        ticks = _finite(rec.pair_min_m[i])
+        source = f"{rec.pair_min_source} and recorded instants"
+        if ticks is not None and ticks < best[0]:
+            best = (ticks, [int(x) for x in rec.pair_min_pair[i]], float(rec.pair_min_t_s[i]))
+    counts = rec.safety_counts[i] if rec.safety_counts.size else np.zeros(4, dtype=np.int64)
+    changed = int(counts[MODIFIED] + counts[INFEASIBLE] + counts[DEADLOCK_BREAK])
+    out.update(
+        min_pair_distance_m=_finite(best[0]),
+        min_pair=best[1],
+        min_pair_t_s=best[2],
+        min_pair_source=source,
+        min_pair_distance_ticks_m=ticks,
+        **rec_entry,
+        kept_safety_distance=bool(best[0] >= 2.0 * g.radius_m) if best[1] is not None else None,
+        filtered_steps=int(counts.sum()),
+        changed_steps=changed,
+        modified_steps=int(counts[MODIFIED]),
+        infeasible_steps=int(counts[INFEASIBLE]),
+        deadlock_break_steps=int(counts[DEADLOCK_BREAK]),
+    )
+    return out
+
+
+def aggregate_safety(summaries: list[dict]) -> dict[str, object]:
+    """The ``safety`` entry of a sweep's summary: the first seed's parameters, the worst (smallest)
+    closest approach over the seeds with its seed, pair and time, how many seeds kept 2R, the sums of
+    the status counts, and per-seed values."""
+    per = [x["safety"] for x in summaries]
+    out = {k: per[0][k] for k in ("enabled", "radius_m", "safety_distance_m", "lookahead_m", "margin_m", "keep_out_distance_m", "gamma",
+                                  "range_m", "max_neighbours")}
+    out["min_pair_source"] = per[0]["min_pair_source"]
+    known = [(x["safety"]["min_pair_distance_m"], i) for i, x in enumerate(summaries) if x["safety"]["min_pair_distance_m"] is not None]
+    if known:
+        worst, i = min(known)
+        w = summaries[i]["safety"]
+        out.update(min_pair_distance_m=worst, min_pair_seed=summaries[i]["seed"], min_pair=w["min_pair"], min_pair_t_s=w["min_pair_t_s"])
+    else:
+        out.update(min_pair_distance_m=None, min_pair_seed=None, min_pair=None, min_pair_t_s=None)
+    out["kept_safety_distance"] = all(x["kept_safety_distance"] is True for x in per)
+    out["kept_safety_distance_seeds"] = sum(1 for x in per if x["kept_safety_distance"] is True)
+    for key in ("filtered_steps", "changed_steps", "modified_steps", "infeasible_steps", "deadlock_break_steps"):
+        out[key] = sum(int(x[key]) for x in per)
+    out["per_seed"] = [{"seed": s["seed"], **{k: s["safety"][k] for k in ("min_pair_distance_m", "min_pair", "min_pair_t_s",
+                                                                          "changed_steps", "infeasible_steps", "deadlock_break_steps")}}
+                       for s in summaries]
+    return out
 
 
 def _finite(x: float) -> float | None:
@@ -204,6 +288,7 @@ def aggregate(result: RunResult) -> dict[str, object]:
         max_abs_omega_rad_s=_worst([x["max_abs_omega_rad_s"] for x in s]),
         bounds_respected=all(bool(x["bounds_respected"]) for x in s),
         converged_0p1=sum(1 for x in s if x["settle_time_0p1_s"] is not None and not x["diverged"]),
+        safety=aggregate_safety(s),
         per_seed=[{k: x[k] for k in ("seed", "diverged", "collapsed", "settle_time_0p1_s", "final_error_m", "bounds_respected", "order",
                                      "order_correct")} for x in s],
     )

@@ -27,6 +27,11 @@ p_j the world-frame positions and O_k the (configured) orientation of agent k's 
 With ENU-aligned agent frames (``initial.frames = "aligned"``) O_k = 0, so O_rel = 0, but the
 rotation is kept so frames configured otherwise stay consistent with what agent k was started with.
 
+With the collision filter on (``[safety] enabled``), each Sensing also lists in ``safety`` every
+rover whose fresh pose is within ``safety.range_m``, whatever the communication graph (no
+switching-schedule filter: bodies collide whether or not they talk), with its dead-reckoned heading
+in k's frame ψ_j − O_k (docs/safety.md).
+
 Positions are dead-reckoned from the sample's time to the publishing instant along the measured
 speed and heading (at most ``MAX_EXTRAPOLATION_S``), with ages measured on this host's monotonic
 clock at receipt, so wall-clock skew between machines does not enter. A neighbour whose pose is
@@ -275,6 +280,7 @@ class BridgeSettings:
     epoch: float
     take_control: bool
     graph: object = None  # swarm.sim.graphs.SwitchingGraphs for a switching schedule, else None
+    safety_range_m: float | None = None  # the collision filter on: report every rover this close in Sensing.safety
 
 
 def resolve(
@@ -362,6 +368,7 @@ def resolve(
         epoch=time.time() if epoch is None else float(epoch),
         take_control=take_control,
         graph=schedule,
+        safety_range_m=float(st.safety.range_m) if st.safety.enabled else None,
     )
 
 
@@ -375,11 +382,13 @@ def dead_reckon(position: complex, heading_rad: float, speed_m_s: float, yaw_rat
     return position + speed_m_s / yaw_rate_rad_s * (-1j) * (cmath.exp(1j * (heading_rad + yaw_rate_rad_s * tau)) - cmath.exp(1j * heading_rad))
 
 
-def relative(j: int, p_j: complex, p_k: complex, O_k: float, O_j: float) -> Relative:
-    """Neighbour j as agent k senses it: r_rel = R(−O_k)(p_j − p_k), O_rel = O_k − O_j, range |p_j − p_k|."""
+def relative(j: int, p_j: complex, p_k: complex, O_k: float, O_j: float, psi_j: float | None = None) -> Relative:
+    """Neighbour j as agent k senses it: r_rel = R(−O_k)(p_j − p_k), O_rel = O_k − O_j, range |p_j − p_k|;
+    ``psi_j``: j's world heading if known, reported as ψ_j − O_k (read by the collision filter; else 0)."""
     w = p_j - p_k
     x = cmath.exp(-1j * O_k) * w
-    return Relative(id=j, r_rel=(float(x.real), float(x.imag)), O_rel=float(O_k - O_j), range_m=float(abs(w)))
+    return Relative(id=j, r_rel=(float(x.real), float(x.imag)), O_rel=float(O_k - O_j), range_m=float(abs(w)),
+                    psi_rel_rad=0.0 if psi_j is None else float(psi_j - O_k))
 
 
 @dataclass
@@ -394,6 +403,10 @@ class _Track:
 
     def at(self, now_s: float) -> complex:
         return dead_reckon(self.position, self.heading_rad, self.speed_m_s, self.yaw_rate_rad_s, now_s - self.received_s)
+
+    def heading_at(self, now_s: float) -> float:
+        """The heading carried forward as :meth:`at` carries the position (ψ + ω τ, τ clipped the same way)."""
+        return self.heading_rad + self.yaw_rate_rad_s * min(max(now_s - self.received_s, 0.0), MAX_EXTRAPOLATION_S)
 
 
 # --- the bridge -------------------------------------------------------------------------------------------
@@ -550,13 +563,18 @@ class Bridge:
         t = self.t_s()
         allowed = self.scheduled_neighbours(t)
         rels = []
+        bodies = []
+        guard = self.s.safety_range_m
         for j, track in self.others.items():
-            if now_s - track.received_s > max_age or (allowed is not None and j not in allowed):
+            if now_s - track.received_s > max_age:
                 continue
-            rel = relative(j, track.at(now_s), p_k, O_k, O[j])
-            if rel.range_m <= self.s.sensing_range_m:
+            rel = relative(j, track.at(now_s), p_k, O_k, O[j], track.heading_at(now_s))
+            if guard is not None and rel.range_m <= guard:  # collision safety: every rover this close, whatever the graph
+                bodies.append(rel)
+            if (allowed is None or j in allowed) and rel.range_m <= self.s.sensing_range_m:
                 rels.append(rel)
         rels.sort(key=lambda r: r.range_m)
+        bodies.sort(key=lambda r: (r.range_m, r.id))
         reference = None
         if self.reference is not None and self.pinned_now(t):
             ref, received = self.reference
@@ -575,6 +593,7 @@ class Bridge:
             neighbours=tuple(rels),
             reference=reference,
             dt_s=0.0,
+            safety=tuple(bodies),
         )
 
     def status_counters(self) -> dict[str, int]:

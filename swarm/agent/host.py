@@ -31,6 +31,7 @@ import numpy as np
 from swarm.agent.runtime import DT_MAX_FACTOR, NO_ROW, PERCENTILES_EVERY, AgentOptions, AgentProcess, TickResult
 from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, limits, order
+from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData
 from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_state, swarm_name
@@ -280,7 +281,7 @@ class AgentHost:
         state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
         own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))
         view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in)
-        u = laws.agent_update(first.p, own, state, view, split)
+        u = laws.agent_update(first.p, own, state, view, split, self._guard(first, [t for _, t, _, _ in todo]))
         dt = np.array([d for _, _, d, _ in todo])
         moved = type(state)(*(x + dt.reshape((-1,) + (1,) * (x.ndim - 1)) * d for x, d in zip(state, u.deriv, strict=True)))
         ks = np.array([a.k for a, _, _, _ in todo])
@@ -288,13 +289,29 @@ class AgentHost:
         new = laws.finish_step(first.p, moved, order.reset_draw(first.seed, ks, draws))
         published = laws.pack_published(first.p, own, new, u)
         sane = limits.sane_rows(published, new.varpi_hat)  # every state field is in the row, but ϖ̂_k
-        few = TickResult(u.v, u.omega, u.holding, u.clamped, u.flows_out)
+        few = TickResult(u.v, u.omega, u.holding, u.clamped, u.flows_out, u.safety_status)
         share = int(1e6 * (time.thread_time() - cpu0) / n)
         for i, (a, t, _, _) in enumerate(todo):
             c0 = time.thread_time()
             a.complete(t, _take(few, i), _take(new, i), -1, bool(sane[i]), published[i].copy())
             a.counters["tick_cpu_us"] = a.counters.get("tick_cpu_us", 0) + share + int(1e6 * (time.thread_time() - c0))
         self.counters["batched_ticks"] = self.counters.get("batched_ticks", 0) + n
+
+    @staticmethod
+    def _guard(first: AgentProcess, tins: list) -> SafetyInput | None:
+        """The collision filter's input for a batch of agents (padded to the most safety neighbours), or None when it is off."""
+        if not first.guard.enabled:
+            return None
+        n, width = len(tins), max(len(t.guard_rel) for t in tins)
+        rel = np.zeros((n, width), complex)
+        psi = np.zeros((n, width))
+        mask = np.zeros((n, width), bool)
+        for i, t in enumerate(tins):
+            m = len(t.guard_rel)
+            rel[i, :m] = t.guard_rel
+            psi[i, :m] = t.guard_psi
+            mask[i, :m] = True
+        return SafetyInput(first.guard, rel, psi, mask)
 
     async def lockstep(self) -> None:
         async with asyncio.TaskGroup() as tg:

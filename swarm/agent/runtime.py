@@ -2,7 +2,8 @@
 
 Per tick (the ``distributed`` branch of :meth:`swarm.sim.simulator.Simulator.run`, for one agent):
 sensing at t_n, the reference row at t_n, each neighbour's row published for t_n (its state at t_n
-with the derivatives of its tick n−1) → :func:`swarm.core.laws.agent_update` → forward Euler by dt →
+with the derivatives of its tick n−1) → :func:`swarm.core.laws.agent_update` (with the collision
+filter on the K nearest agents of ``Sensing.safety`` when ``[safety]`` is on) → forward Euler by dt →
 :func:`swarm.core.laws.finish_step` with :func:`swarm.core.order.reset_draw` → publish the
 Command (v, ω) and the new AgentState (state at t_{n+1}, this tick's derivatives, flows f_kj).
 
@@ -22,12 +23,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import msgspec
 import numpy as np
 
 from swarm.agent.phases import PHASE_MODES, tick_phase
 from swarm.agent.table import NeighbourTable
 from swarm.compiled import choose_engine, compiled_laws_unsupported
+from swarm.config import safety_params
 from swarm.core import laws, limits, order
+from swarm.core import safety as core_safety
+from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData, euler_advance
 from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_reference, state_message, swarm_name
@@ -114,6 +119,18 @@ class TickInputs(NamedTuple):
     """(M,): fractions partitioning Φ_k over the slots (rotating with random flow splits), else None: all ones."""
     shift: list[float] | None = None
     """Real time: seconds to move each slot's row by before the laws (:func:`laws.advance_rows`), else None."""
+    guard_rel: list[complex] | None = None
+    """The collision filter on: the sensed r_jk^k of the K nearest agents of ``Sensing.safety``, nearest first; else None."""
+    guard_psi: list[float] | None = None
+    """Their headings in own frame, ψ_j − O_k (with :attr:`guard_rel`)."""
+
+    def guard(self, params) -> SafetyInput | None:
+        """The filter's input, leading axis 1 (None when the filter is off)."""
+        if self.guard_rel is None:
+            return None
+        K = len(self.guard_rel)
+        return SafetyInput(params, np.array([self.guard_rel], complex).reshape(1, K), np.array([self.guard_psi], float).reshape(1, K),
+                           np.ones((1, K), bool))
 
     def law_rows(self) -> np.ndarray:
         """The rows (M, WIDTH) the laws read: as published, or moved by :attr:`shift`."""
@@ -130,6 +147,13 @@ class TickResult(NamedTuple):
     clamped: np.ndarray | tuple[bool]
     flows_out: np.ndarray | None
     """Read only where flows are handed out (rotating with flow exchange)."""
+    safety_status: np.ndarray | tuple[int] | None = None
+    """The collision filter's status (:data:`swarm.core.safety.STATUS_NAMES`), None when it is off."""
+
+
+SAFETY_REASONS = ("", "safety filter: command modified", "safety filter: infeasible, pushing apart",
+                  "safety filter: deadlock, keeping right")
+"""``Command.reason`` for each status of the collision filter (:data:`swarm.core.safety.STATUS_NAMES`)."""
 
 
 NO_ROW = np.zeros(laws.WIDTH)
@@ -162,15 +186,17 @@ def pick_engine(p, engine: str) -> str:
     return choose_engine(engine, why, "--engine", "agent")
 
 
-def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None) -> None:
+def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: core_safety.SafetyParams | None = None) -> None:
     """Load :func:`swarm.compiled.laws.agent_tick` from numba's cache, compiling it first if the cache has
     none (~8 s). ``swarm run`` calls this once before it starts the agents, so a fresh checkout does not
     compile in every agent process at once."""
     from swarm.compiled import laws as compiled_laws
 
+    g = guard if guard is not None else core_safety.SafetyParams()
     x = np.zeros(compiled_laws.N_STATE) if state is None else state
     compiled_laws.agent_tick(np.zeros((1, laws.WIDTH)), np.zeros(1), np.zeros(1, complex), np.zeros(1, bool), 1.0, 0.0, 0.0, x, dt,
-                             compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator")
+                             compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", bool(g.enabled), g.vector(),
+                             np.full(1, 10.0 + 0j), np.zeros(1))
 
 
 class AgentProcess:
@@ -255,6 +281,15 @@ class AgentProcess:
         iv = self.p.intervals
         self.v_lim = (iv.v_lo, iv.v_hi)
         self.om_lim = (iv.omega_lo, iv.omega_hi)
+        self.guard = st.safety
+        if self.guard.enabled and opts.clock == "realtime" and loaded.scenario.safety.margin_m is None:
+            # the default margin is one tick of delay: in real time the tick is the period, not dt_s
+            # (the sensing range stays the scenario's, the one the world and the gateways report)
+            sc = loaded.scenario
+            fixed = msgspec.structs.replace(sc, safety=msgspec.structs.replace(sc.safety, range_m=self.guard.range_m))
+            self.guard = safety_params(fixed, loaded.bounds, tick_s=1.0 / opts.rate_hz)
+        if self.guard.enabled:
+            self.counters.update(safety_ticks=0, safety_modified=0, safety_infeasible=0, safety_deadlock=0)
         self.engine = pick_engine(self.p, opts.engine)
         if self.engine == "compiled":
             from swarm.compiled import laws as compiled_laws  # imports numba: only here
@@ -265,7 +300,8 @@ class AgentProcess:
             self._integrator = self.p.controller == "integrator"
             self._d_star0, self._phi0 = float(self.d_star[0]), float(self.phi[0])
             self._flat: tuple[object, np.ndarray] | None = None  # (state, its flat vector) of the last compiled tick
-            warm_compiled_tick(self.p, self.dt, _flat_state(self.state))  # load (or compile) now, not in the first tick
+            self._guard_vector = self.guard.vector()
+            warm_compiled_tick(self.p, self.dt, _flat_state(self.state), self.guard)  # load (or compile) now, not in the first tick
 
     # ---- inputs (on the event loop, via the Bus inboxes) -----------------------------------------------------
     def _validated(self, key: str, payload: bytes):
@@ -411,7 +447,8 @@ class AgentProcess:
             phase[0, 0] = False
             flow_in = np.zeros((1, M)) if tin.flow_in is None else np.array([tin.flow_in])
             view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
-            u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None])
+            u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None],
+                                  tin.guard(self.guard))
             new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt),
                                          order.reset_draw(self.seed, np.array([self.k]), draw_step))
             self.complete(tin, u, new_state, step)
@@ -421,10 +458,13 @@ class AgentProcess:
         """The laws, Euler step and published row of :meth:`tick` in :func:`swarm.compiled.laws.agent_tick`
         (tracking: :func:`laws.finish_step` is the identity)."""
         flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
-        new, row, v, om, holding, clamped, finite = self._laws.agent_tick(
+        on = tin.guard_rel is not None
+        g_rel = np.array(tin.guard_rel if on else (), complex)
+        g_psi = np.array(tin.guard_psi if on else (), float)
+        new, row, v, om, holding, clamped, finite, status = self._laws.agent_tick(
             tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
-            flat, float(dt), self._law_vector, self._saturate, self._integrator)
-        few = TickResult((v,), (om,), (holding,), (clamped,), None)  # tracking: no flows
+            flat, float(dt), self._law_vector, self._saturate, self._integrator, on, self._guard_vector, g_rel, g_psi)
+        few = TickResult((v,), (om,), (holding,), (clamped,), None, (status,) if on else None)  # tracking: no flows
         sane = finite and bool(limits.sane_rows(row, self.state.varpi_hat[0]))
         new_state = _state_of_flat(new, self.state)
         self.complete(tin, few, new_state, step, sane, row)
@@ -477,7 +517,14 @@ class AgentProcess:
         if self.flow_random:  # one random partition per split period of swarm time (order.split_index)
             t = step * self.dt if step >= 0 else time.time() - self.epoch
             split = order.split_fractions(self.seed, np.array([k]), order.split_index(t, self.split_period_s), np.array([ids]))[0]
-        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift)
+        guard_rel = guard_psi = None
+        if self.guard.enabled:  # the K nearest sensed bodies, nearest first, ties by id (as swarm sim picks them)
+            g = self.guard
+            near = sorted((b for b in s.safety if b.id != k and b.id != 0 and b.range_m <= g.range_m), key=lambda b: (b.range_m, b.id))
+            near = near[:g.max_neighbours]
+            guard_rel = [complex(*b.r_rel) for b in near]
+            guard_psi = [b.psi_rel_rad for b in near]
+        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift, guard_rel, guard_psi)
 
     def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, sane: bool | None = None,
                  row: np.ndarray | None = None) -> None:
@@ -512,6 +559,15 @@ class AgentProcess:
             reason = ""
             if holding:
                 reason = "no neighbours sensed" if not tin.any_selected and s.reference is None else "neighbour data stale or missing"
+            if tin.guard_rel is not None and u.safety_status is not None:  # the filter ran in the laws (before Euler: ê saw its v)
+                status = int(u.safety_status[0])
+                c = self.counters
+                c["safety_ticks"] += 1
+                c["safety_modified"] += status == core_safety.MODIFIED
+                c["safety_infeasible"] += status == core_safety.INFEASIBLE
+                c["safety_deadlock"] += status == core_safety.DEADLOCK_BREAK
+                if status != core_safety.NOMINAL:
+                    reason = f"{reason}; {SAFETY_REASONS[status]}" if reason else SAFETY_REASONS[status]
         v = min(max(v, self.v_lim[0]), self.v_lim[1])
         om = min(max(om, self.om_lim[0]), self.om_lim[1])
         self.holding = holding

@@ -14,6 +14,7 @@
 | integrator baseline (Sim VIII)                | :func:`integrator_control` | ``control.integrator_control``   | [16, 17]    |
 | holding (no neighbours), Euler step           | :func:`agent_step`         | ``laws.agent_update``, ``state.euler_advance`` | — |
 | published row: new state, this tick's rates   | :func:`publish_row`        | ``laws.pack_published``          | —           |
+| collision safety filter (applied v to (3.31)) | :func:`agent_step`         | ``safety.safety_filter`` in ``laws.agent_update`` | (S4)-(S7) |
 
 :func:`agent_tick` is an agent process's tick on a flat state vector (:mod:`swarm.agent.runtime`);
 :func:`swarm.sim.kernel.run_block` calls :func:`agent_step` for every seed and agent of a simulated
@@ -29,12 +30,15 @@ layout (indices ``R_*``), ``par`` the float parameters of :func:`law_vector` (in
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 from numba import njit
 
 from swarm import compiled
+from swarm.compiled.safety import filter_one
 from swarm.core import laws
+from swarm.core import safety as core_safety
 from swarm.core.state import LawParams
 
 # row layout of swarm.core.laws (checked at import: the compiled laws index rows by these numbers)
@@ -323,12 +327,18 @@ def publish_row(out, d_k, phi_k, theta_k, w_k, c, z, z_dot, v, v_dot, p, psi_dot
 def agent_step(
     rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, e_k, theta_k, w_k,
     dt, par, saturate, integrator, out, t_v, t_psi, t_c, t_e,
+    guard_on, g_par, g_x, g_y, g_psi, g_count, g_pdx, g_pdy, g_vel,
 ):  # fmt: skip
-    """One agent's tick (tracking): laws, holding, Euler step; the published row into ``out`` (WIDTH,).
+    """One agent's tick (tracking): laws, holding, the safety filter, Euler step; the published row into ``out`` (WIDTH,).
 
     Slots as in :func:`consensus_terms`; ``psi_own``: own heading in own frame; ``integrator``: the Sim
-    VIII baseline instead of (3.19). ``t_v`` .. ``t_e`` (≥ M): scratch for the per-slot terms. Returns
-    the new ĉ, ẑ, v̂, ψ̂, Ĝ (α, β), Ĝ̇ (α, β), ê, then v, ω, holding, clamp active.
+    VIII baseline instead of (3.19). ``t_v`` .. ``t_e`` (≥ M): scratch for the per-slot terms.
+    ``guard_on``: run the collision filter :func:`swarm.core.safety.filter_one` with ``g_par``
+    (:meth:`swarm.core.safety.SafetyParams.vector`) on the first ``g_count`` sensed agents: r_jk^k
+    (``g_x``, ``g_y``, m), their headings in own frame ``g_psi``, look-ahead velocities ``g_pdx``,
+    ``g_pdy`` where ``g_vel``; the observer (3.31) then uses the filtered v, as
+    :func:`swarm.core.laws.agent_update` does. Returns the new ĉ, ẑ, v̂, ψ̂, Ĝ (α, β), Ĝ̇ (α, β), ê,
+    then v, ω, holding, clamp active, the filter's status (0 when off).
     """
     M = mask.shape[0]
     eps = par[P_EPS]
@@ -346,9 +356,21 @@ def agent_step(
         v, omega = integrator_control(w, w_dot, e_k, e_dot_free, psi_own, u_own, par, eps2)
     else:
         v, omega, clamped = constrained_control(e_k, psi_own, v_check, omega_check, psi_check, par, saturate)
+    if holding:  # no neighbours: the nominal is to stand still
+        v = 0.0
+        omega = 0.0
+    status = 0
+    if guard_on:  # (S4)-(S7) in the box of (3.19); the observer below sees the command applied
+        q_ref = 0j  # (S7): the look-ahead velocity on the target, (sat v̌ + i l sat ω̌) e^{iψ̌} (0 while holding)
+        if not holding:
+            sv = min(max(v_check, par[P_VV_LO]), par[P_VV_HI])
+            sw = min(max(omega_check, par[P_W_LO]), par[P_W_HI])
+            q_ref = complex(sv, g_par[core_safety.P_LOOK] * sw) * complex(math.cos(psi_check), math.sin(psi_check))
+        v, omega, status = filter_one(v, omega, psi_own, g_x, g_y, g_psi, g_pdx, g_pdy, g_vel, g_count, g_par,
+                                      par[P_V_LO], par[P_V_HI], par[P_OM_LO], par[P_OM_HI], q_ref.real, q_ref.imag)
     e_dot = e_dot_free - v * u_own  # (3.31): its −v_k u(ψ_k) term
 
-    # -- holding: no neighbours ⇒ frozen estimates and v = ω = 0 --
+    # -- holding: no neighbours ⇒ frozen estimates --
     c_dot = z_k
     z_dot_state = z_dot
     Gd_a, Gd_b = Gda_k, Gdb_k
@@ -362,8 +384,6 @@ def agent_step(
         Gdd_a = 0j
         Gdd_b = 0j
         e_dot = 0j
-        v = 0.0
-        omega = 0.0
 
     # -- Euler step of the estimates (θ̂, ϖ̂, w have zero rates in tracking) --
     c_new = c_k + dt * c_dot
@@ -378,20 +398,30 @@ def agent_step(
 
     publish_row(out, d_k, phi_k, theta_k, w_k, c_new, z_new, z_dot, v_new, v_dot, p_new, psi_dot, e_new,
                 Ga_new, Gb_new, Gda_new, Gdb_new, Gdd_a, Gdd_b)
-    return c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, v, omega, holding, clamped
+    return c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, v, omega, holding, clamped, status
 
 
 @njit(cache=True)
-def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator):
+def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator, guard_on, g_par, g_rel, g_psi):
     """One agent process's tick (tracking), as :meth:`swarm.agent.runtime.AgentProcess.tick` runs it on numpy.
 
     ``rows`` (M, WIDTH): the packed rows of the slots, each in its sender's frame; ``O_rel`` (M) O_kj;
     ``r_rel`` (M) ℂ sensed relative positions in own frame; ``mask`` (M) bool. ``d_star``, ``phi_star``:
     own pattern values; ``psi``: own heading in own frame; ``state`` (N_STATE,): the flat state
-    (indices ``ST_*``). Returns (new state (N_STATE,), published row (WIDTH,) as
-    :func:`swarm.core.laws.pack_published` packs it, v, ω, holding, clamp active, new state finite).
+    (indices ``ST_*``). ``guard_on``: the collision filter with ``g_par`` on the sensed agents
+    ``g_rel`` (K) ℂ r_jk^k and ``g_psi`` (K) their headings in own frame. Returns (new state
+    (N_STATE,), published row (WIDTH,) as :func:`swarm.core.laws.pack_published` packs it, v, ω,
+    holding, clamp active, new state finite, the filter's status).
     """
     M = mask.shape[0]
+    K = g_rel.shape[0]
+    g_x = np.empty(max(K, 1))
+    g_y = np.empty(max(K, 1))
+    for i in range(K):
+        g_x[i] = g_rel[i].real
+        g_y[i] = g_rel[i].imag
+    g_pd = np.zeros(max(K, 1))
+    g_vel = np.zeros(max(K, 1), dtype=np.bool_)
     idx = np.arange(M)
     t_v = np.zeros(M)
     t_psi = np.zeros(M)
@@ -399,13 +429,14 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     t_e = np.zeros(M, dtype=np.complex128)
     x = state
     row = np.empty(WIDTH)
-    c, z, vh, ph, Ga, Gb, Gda, Gdb, e, v, omega, holding, clamped = agent_step(
+    c, z, vh, ph, Ga, Gb, Gda, Gdb, e, v, omega, holding, clamped, status = agent_step(
         rows, idx, O_rel, r_rel, mask, d_star, phi_star, psi,
         complex(x[ST_C], x[ST_C + 1]), complex(x[ST_Z], x[ST_Z + 1]), x[ST_V], x[ST_PSI],
         complex(x[ST_G], x[ST_G + 1]), complex(x[ST_G + 2], x[ST_G + 3]),
         complex(x[ST_GD], x[ST_GD + 1]), complex(x[ST_GD + 2], x[ST_GD + 3]),
         complex(x[ST_E], x[ST_E + 1]), x[ST_THETA], x[ST_W],
         dt, par, saturate, integrator, row, t_v, t_psi, t_c, t_e,
+        guard_on, g_par, g_x, g_y, g_psi, K, g_pd, g_pd, g_vel,
     )  # fmt: skip
     new = np.empty(N_STATE)
     new[ST_C], new[ST_C + 1], new[ST_Z], new[ST_Z + 1] = c.real, c.imag, z.real, z.imag
@@ -418,7 +449,7 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     for i in range(N_STATE):
         if not math.isfinite(new[i]):
             finite = False
-    return new, row, v, omega, holding, clamped, finite
+    return new, row, v, omega, holding, clamped, finite, status
 
 
 def compiled_functions() -> dict[str, object]:
@@ -429,3 +460,7 @@ def compiled_functions() -> dict[str, object]:
 def pure_python():
     """A context manager: within it, every compiled function of this module is its Python original (no JIT)."""
     return compiled.pure_python(globals())
+
+
+# agent_step inlines the collision filter of swarm/core/safety.py: numba's cache must notice when it changes
+compiled.key_cache_on_sources(compiled_functions().values(), (Path(core_safety.__file__),))

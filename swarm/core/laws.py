@@ -7,6 +7,7 @@
 | flow exchange + order (rotating)  | (4.4), (4.5), (4.13) | :func:`agent_update`       |
 | controller                        | (3.19)/(4.14)        | :func:`agent_update`       |
 | observer                          | (3.31)/(4.12)        | :func:`agent_update`       |
+| collision safety filter           | (S4)-(S7)            | :func:`agent_update` (:mod:`~swarm.core.safety`) |
 | what neighbours need, packed      | —                    | :func:`pack_published`     |
 | neighbour data into own frame     | Remark 3.5           | :func:`unpack_neighbours`  |
 
@@ -23,7 +24,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from swarm.core import control, estimators, order
+from swarm.core import control, estimators, order, safety
+from swarm.core.geometry import sat
 from swarm.core.state import Derivatives, EstimatorState, LawParams, NeighbourView, OwnData
 
 
@@ -35,6 +37,9 @@ class Update(NamedTuple):
     θ̂_k by (4.13)). ``flows_out`` (..., M): f_kj handed to each neighbour slot. ``holding``: no
     neighbours, so the agent holds (v = ω = 0) and freezes its estimates. ``clamped``: the final
     [v±]×[ω±] clamp was active. ``v_check``, ``omega_check``, ``zeta``: diagnostics.
+    ``safety_status``: the collision filter's status (:data:`swarm.core.safety.STATUS_NAMES`;
+    :data:`~swarm.core.safety.NOMINAL` everywhere when it is off). ``v``, ``omega`` are the command
+    after the filter, the one applied, and the observer (3.31) is fed with it.
     """
 
     deriv: Derivatives
@@ -49,13 +54,20 @@ class Update(NamedTuple):
     v_check: np.ndarray
     omega_check: np.ndarray
     zeta: np.ndarray
+    safety_status: np.ndarray | None = None
 
 
-def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourView, flow_split: np.ndarray) -> Update:
+def agent_update(
+    p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourView, flow_split: np.ndarray, guard: safety.SafetyInput | None = None
+) -> Update:
     """Compute agent k's derivatives and saturated command from its state and neighbour view.
 
     ``flow_split`` (..., M): fractions used to partition Φ_k over N_k (drawn by the caller, at random
-    per the thesis; ignored for tracking or without flow exchange).
+    per the thesis; ignored for tracking or without flow exchange). ``guard``: the agents sensed for
+    collision safety (:class:`swarm.core.safety.SafetyInput`); when given and its params are enabled,
+    the nominal command of (3.19) (0 for a holding agent) goes through
+    :func:`swarm.core.safety.safety_filter` in the box [v−, v+] × [ω−, ω+], and the observer (3.31)
+    uses the filtered v, the one the plant receives. The estimators (3.27)-(3.30) do not see it.
     """
     mask = nbr.mask
     n = mask.sum(axis=-1)
@@ -124,6 +136,18 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
         v, omega, clamped = control.constrained_control(
             v_check, omega_check, x_t, y_t, psi_t, p.gamma1, p.gamma2, p.gamma3, p.intervals, p.saturate
         )
+    if np.any(holding):
+        v = np.where(holding, 0.0, v)
+        omega = np.where(holding, 0.0, omega)
+    status = np.zeros(np.shape(v), dtype=np.int64)
+    if guard is not None and guard.params.enabled:
+        iv = p.intervals
+        # (S7)'s q_ref: the look-ahead velocity on the target, (sat v̌ + i l sat ω̌) e^{iψ̌} (0 while holding)
+        q_ref = (sat(v_check, iv.V_lo, iv.V_hi) + 1j * guard.params.lookahead_m * sat(omega_check, iv.W_lo, iv.W_hi)) * np.exp(1j * psi_check)
+        q_ref = np.where(holding, 0j, q_ref)
+        res = safety.safety_filter(guard.params, v, omega, own.psi, guard.r_rel, guard.psi_nbr, guard.mask,
+                                   (iv.v_lo, iv.v_hi, iv.omega_lo, iv.omega_hi), q_ref=q_ref)
+        v, omega, status = res.v, res.omega, res.status
     e_dot = e_dot_free - v * np.exp(1j * own.psi)
 
     deriv = Derivatives(
@@ -141,9 +165,7 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
     if np.any(holding):
         hold = holding
         deriv = Derivatives(*(np.where(hold.reshape(hold.shape + (1,) * (d.ndim - hold.ndim)), 0.0, d) for d in deriv))
-        v = np.where(hold, 0.0, v)
-        omega = np.where(hold, 0.0, omega)
-    return Update(deriv, v, omega, c_used, z_used, z_dot, flows_out, holding, clamped, v_check, omega_check, zeta)
+    return Update(deriv, v, omega, c_used, z_used, z_dot, flows_out, holding, clamped, v_check, omega_check, zeta, status)
 
 
 def finish_step(p: LawParams, s: EstimatorState, w_reset_draw: np.ndarray | None) -> EstimatorState:

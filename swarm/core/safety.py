@@ -62,12 +62,18 @@ normalised to m/s, (a·x − b)/(2|d|) (an LP in (v, ω, t), solved exactly by v
 :func:`maxmin_on_box`), status :data:`INFEASIBLE`.                                         (S6)
 
 **Deadlock** (two agents head-on, a ring pushing through its centre: the half-planes cancel the
-nominal exactly and everyone stops): when the filter has cut the nominal look-ahead velocity q_nom
-to less than ``deadlock_ratio`` of its length along itself, and a neighbour ahead of q_nom is one
-that cut it, agent k rotates q_nom to its right by ``deadlock_turn_rad`` and solves (S5) again
-(status :data:`DEADLOCK_BREAK`). Deterministic in k's own frame, no messages: every agent keeps right,
-so a head-on pair passes left side to left side and a ring turns into a roundabout (the right-hand
-rule of Zhou, Wang, Bandyopadhyay, Schwager, IEEE RA-L 2017).                               (S7)
+nominal exactly and everyone stops): the test and the turn act on the nominal's motion *relative to
+the formation*, ρ_nom = q_nom − q_ref, where q_ref is the look-ahead velocity k would have exactly
+on its target (:func:`swarm.core.laws.agent_update` passes (sat v̌ + i l sat ω̌) e^{iψ̌} of (3.19);
+0 for a fixed goal). When the filter has cut ρ_nom to less than ``deadlock_ratio`` of its length
+along itself, and a neighbour ahead of ρ_nom is one that cut it, agent k rotates ρ_nom to its right
+by ``deadlock_turn_rad``, adds q_ref back and solves (S5) again (status :data:`DEADLOCK_BREAK`).
+Deterministic in k's own frame, no messages: every agent keeps right, so a head-on pair passes left
+side to left side and a ring turns into a roundabout (the right-hand rule of Zhou, Wang,
+Bandyopadhyay, Schwager, IEEE RA-L 2017). Relative to the formation, because two agents that swap
+places inside a moving formation both keep its velocity: measured on q_nom the cut is small (only
+the part toward each other goes), so no deadlock would be seen while the pair drives side by side
+for good (configs/crossing.toml did, with q_ref = 0).                                      (S7)
 
 **Discrete time** (:func:`required_margin`, docs/safety.md): with data τ old and the command held
 for dt, a tick whose sample has h ≥ 0 keeps |p_k − p_j| ≥ D − m_req over its whole application when
@@ -125,7 +131,10 @@ class SafetyParams:
     what discrete time and delay may eat (S8). ``gamma``: γ > 0, barrier rate, 1/s (a pair may close
     its barrier h at most at rate γh). ``speed_weight``: w_v, ``turn_weight_m2``: w_ω in m² (None: l²,
     the look-ahead metric). ``deadlock_ratio``: progress below which a cut counts as a deadlock (0: no tie-break),
-    ``deadlock_turn_rad``: how far the right-hand rule rotates the nominal (S7).
+    ``deadlock_turn_rad``: how far the right-hand rule rotates the nominal (S7). ``range_m``: the
+    safety sensing range, m: every agent within it (centre to centre) is a safety neighbour, whatever
+    the communication graph (:func:`required_range` is the least that keeps (S8) meaningful).
+    ``max_neighbours``: at most this many of them, the nearest, enter the filter.
     """
 
     enabled: bool = False
@@ -137,6 +146,8 @@ class SafetyParams:
     turn_weight_m2: float | None = None
     deadlock_ratio: float = 0.2
     deadlock_turn_rad: float = math.pi / 2
+    range_m: float = 6.0
+    max_neighbours: int = 8
 
     def __post_init__(self) -> None:
         checks = (
@@ -148,6 +159,8 @@ class SafetyParams:
             ("turn_weight_m2", self.turn_weight_m2 is None or self.turn_weight_m2 > 0.0, "must be > 0"),
             ("deadlock_ratio", 0.0 <= self.deadlock_ratio < 1.0, "must be in [0, 1)"),
             ("deadlock_turn_rad", 0.0 < self.deadlock_turn_rad <= math.pi / 2, "must be in (0, π/2]"),
+            ("range_m", self.range_m > 0.0, "must be > 0"),
+            ("max_neighbours", self.max_neighbours >= 1, "must be ≥ 1"),
         )
         for name, ok, why in checks:
             value = getattr(self, name)
@@ -192,6 +205,39 @@ def required_margin(dt: float, age_s: float, v_max: float, omega_max: float, loo
     """
     s_max = math.hypot(v_max, lookahead_m * omega_max)
     return 2.0 * s_max * age_s + s_max * omega_max * dt * (2.0 * age_s + dt)
+
+
+def required_range(distance_m: float, dt: float, age_s: float, v_max: float, omega_max: float, lookahead_m: float) -> float:
+    """The least safety sensing range, m (centre to centre): D + 2l + 2 s_max (τ + dt).
+
+    A pair farther apart than this cannot reach the inflated disc within one sample's age and one
+    held tick (each look-ahead point moves at most s_max = sqrt(v̄² + l² ω̄²) per second, and the
+    look-ahead points are within l of the centres), so an agent that senses every other agent
+    within it has every constraint of (S4) that can become active before its next sample.
+    """
+    s_max = math.hypot(v_max, lookahead_m * omega_max)
+    return distance_m + 2.0 * lookahead_m + 2.0 * s_max * (age_s + dt)
+
+
+def default_range(distance_m: float, gamma: float, v_max: float, omega_max: float, lookahead_m: float) -> float:
+    """The default safety sensing range, m: D + 2l + 4 s_max/γ (docs/safety.md).
+
+    Beyond it the half-constraint (S4) lets the pair close at full speed (2 (p_k − p_j)·ṗ_k ≥
+    −(γ/2) h is slack for |ṗ_k| ≤ s_max once |d| ≥ D + 4 s_max/γ), so sensing a neighbour only there
+    changes no command: a neighbour entering the range never cuts the command abruptly.
+    """
+    return distance_m + 2.0 * lookahead_m + 4.0 * math.hypot(v_max, lookahead_m * omega_max) / gamma
+
+
+class SafetyInput(NamedTuple):
+    """What the filter senses (leading shape …, K slots): ``r_rel`` complex r_jk^k, m, k's frame;
+    ``psi_nbr`` the neighbours' headings in k's frame (ψ_j − O_k), rad; ``mask`` bool, which slots
+    are sensed agents. :func:`swarm.core.laws.agent_update` runs the filter with ``params`` on it."""
+
+    params: SafetyParams
+    r_rel: np.ndarray
+    psi_nbr: np.ndarray
+    mask: np.ndarray
 
 
 def lookahead_velocity(v: np.ndarray, omega: np.ndarray, psi: np.ndarray, lookahead_m: float) -> np.ndarray:
@@ -403,6 +449,7 @@ def filter_one(
     rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray,
     pdot_x: np.ndarray, pdot_y: np.ndarray, vel_known: np.ndarray, count: int,
     par: np.ndarray, v_lo: float, v_hi: float, omega_lo: float, omega_hi: float,
+    ref_x: float, ref_y: float,
 ) -> tuple[float, float, int]:
     """The filter for one agent: (S4)-(S7). Returns (v, ω, status).
 
@@ -411,6 +458,8 @@ def filter_one(
     ``pdot_x``, ``pdot_y``: their look-ahead velocities ṗ_j in k's frame, m/s, used where
     ``vel_known`` (bool). ``count``: the first ``count`` slots are neighbours. ``par``:
     :meth:`SafetyParams.vector`. [v_lo, v_hi] × [omega_lo, omega_hi]: the box of (3.19).
+    ``ref_x``, ``ref_y``: q_ref of (S7), the formation's look-ahead velocity at k, own frame, m/s
+    (0, 0 for a fixed goal: then the tie-break acts on the nominal itself).
     """
     dist = par[P_DIST]
     look = par[P_LOOK]
@@ -465,25 +514,28 @@ def filter_one(
     # back from the scaled coordinates; the clamp only removes the rounding of that division (≤ 1 ulp)
     v = min(max(x / swv, v_lo), v_hi)
     w = min(max(y / sww, omega_lo), omega_hi)
-    # (S7): the nominal look-ahead velocity q0 (body frame: v + i l ω) against the filtered one
-    q0x = v_nom
-    q0y = look * omega_nom
+    # (S7): the nominal's look-ahead velocity relative to the formation, ρ0 = q_nom − q_ref (body
+    # frame: q = v + i l ω), against the filtered one's, ρ = q − q_ref
+    qrx = ref_x * c + ref_y * s  # q_ref in the body frame
+    qry = ref_y * c - ref_x * s
+    q0x = v_nom - qrx
+    q0y = look * omega_nom - qry
     q0n = q0x * q0x + q0y * q0y
     ratio = par[P_DEAD_RATIO]
-    if ratio > 0.0 and q0n > _MIN_SPEED * _MIN_SPEED and v * q0x + look * w * q0y < ratio * q0n:
-        q0wx = q0x * c - q0y * s  # q0 in k's frame
+    if ratio > 0.0 and q0n > _MIN_SPEED * _MIN_SPEED and (v - qrx) * q0x + (look * w - qry) * q0y < ratio * q0n:
+        q0wx = q0x * c - q0y * s  # ρ0 in k's frame
         q0wy = q0x * s + q0y * c
         blocked = False
         for j in range(count):
-            ahead = -(dxs[j] * q0wx + dys[j] * q0wy) > 0.0  # p_j − p_k has a component along q0
+            ahead = -(dxs[j] * q0wx + dys[j] * q0wy) > 0.0  # p_j − p_k has a component along ρ0
             if ahead and not satisfies(nx[j:], ny[j:], nb[j:], 1, x0, y0):
                 blocked = True
                 break
         if blocked:
             cb = par[P_DEAD_COS]
             sb = par[P_DEAD_SIN]
-            v_rot = q0x * cb + q0y * sb  # q0 e^{−iβ}: turned right
-            w_rot = (q0y * cb - q0x * sb) / look
+            v_rot = qrx + (q0x * cb + q0y * sb)  # q_ref + ρ0 e^{−iβ}: the relative motion turned right
+            w_rot = (qry + (q0y * cb - q0x * sb)) / look
             x, y, ok = qp_on_lines(nx, ny, nb, n_lines, swv * v_rot, sww * w_rot)  # feasible: same constraints
             return min(max(x / swv, v_lo), v_hi), min(max(y / sww, omega_lo), omega_hi), DEADLOCK_BREAK
     return v, w, MODIFIED
@@ -615,12 +667,14 @@ def safety_filter(
     limits: tuple[float, float, float, float],
     p_dot_nbr: np.ndarray | None = None,
     vel_mask: np.ndarray | None = None,
+    q_ref: np.ndarray | None = None,
 ) -> SafetyResult:
     """The filter (S4)-(S7) for every agent of a leading shape (…): :func:`filter_one`, vectorised.
 
     ``v_nom``, ``omega_nom``, ``psi`` (…); ``r_rel`` (…, M) complex r_jk^k; ``psi_nbr`` (…, M)
     neighbours' headings in k's frame; ``mask`` (…, M) which slots are sensed neighbours; ``limits``
-    (v−, v+, ω−, ω+) of (3.19); ``p_dot_nbr`` (…, M) complex, ``vel_mask`` (…, M): estimated ṗ_j.
+    (v−, v+, ω−, ω+) of (3.19); ``p_dot_nbr`` (…, M) complex, ``vel_mask`` (…, M): estimated ṗ_j;
+    ``q_ref`` (…) complex, own frame: the formation's look-ahead velocity of (S7) (None: 0).
     """
     v_lo, v_hi, w_lo, w_hi = (float(x) for x in limits)
     v_nom = np.asarray(v_nom, dtype=float)
@@ -652,13 +706,18 @@ def safety_filter(
         w[q] = np.clip(y / sww, w_lo, w_hi)
         status[q] = np.where(ok, MODIFIED, INFEASIBLE)
 
-        # (S7) deadlock: progress along the nominal look-ahead velocity, blocked by a violated row ahead
+        # (S7) deadlock: progress of the motion relative to the formation, blocked by a violated row ahead
         look = p.lookahead_m
-        q0x, q0y = v0[q], look * w0[q]
+        c, s = np.cos(c_psi[q]), np.sin(c_psi[q])
+        if q_ref is None:
+            qrx = qry = np.zeros(q.size)
+        else:
+            ref = np.broadcast_to(np.asarray(q_ref, dtype=complex), lead).reshape(K)[q]
+            qrx, qry = ref.real * c + ref.imag * s, ref.imag * c - ref.real * s  # body frame
+        q0x, q0y = v0[q] - qrx, look * w0[q] - qry
         q0n = q0x * q0x + q0y * q0y
         slow = ok & (p.deadlock_ratio > 0.0) & (q0n > _MIN_SPEED * _MIN_SPEED)
-        slow &= v[q] * q0x + look * w[q] * q0y < p.deadlock_ratio * q0n
-        c, s = np.cos(c_psi[q]), np.sin(c_psi[q])
+        slow &= (v[q] - qrx) * q0x + (look * w[q] - qry) * q0y < p.deadlock_ratio * q0n
         q0wx, q0wy = q0x * c - q0y * s, q0x * s + q0y * c
         ahead = -(flat.d_x[q] * q0wx[:, None] + flat.d_y[q] * q0wy[:, None]) > 0.0
         tx, ty, b = nx[q, :n_slots] * x0[q, None], ny[q, :n_slots] * y0[q, None], flat.b[q]
@@ -667,8 +726,8 @@ def safety_filter(
         if np.any(dead):
             d, qd = np.flatnonzero(dead), q[dead]
             cb, sb = math.cos(p.deadlock_turn_rad), math.sin(p.deadlock_turn_rad)
-            v_rot = q0x[d] * cb + q0y[d] * sb
-            w_rot = (q0y[d] * cb - q0x[d] * sb) / look
+            v_rot = qrx[d] + (q0x[d] * cb + q0y[d] * sb)
+            w_rot = (qry[d] + (q0y[d] * cb - q0x[d] * sb)) / look
             xr, yr, _ = qp_on_lines_batch(nx[qd], ny[qd], nb[qd], swv * v_rot, sww * w_rot)
             v[qd] = np.clip(xr / swv, v_lo, v_hi)
             w[qd] = np.clip(yr / sww, w_lo, w_hi)

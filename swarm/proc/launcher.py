@@ -274,11 +274,26 @@ class Recorder:
             m = self.statuses.get(f"agent/{k}")
             if m is not None and m.counters.get("diverged"):
                 diverged[0, k - 1] = round(m.counters.get("diverged_at_ms", 0) / 1000.0 / st.dt)
+        # the collision filter's statuses, as the agents counted them; the closest pair at every step, as the world measured it
+        counts = np.zeros((1, 4), dtype=np.int64)
+        for who, m in self.statuses.items():
+            if who.startswith("agent/"):
+                c = m.counters
+                counts[0] += (c.get("safety_ticks", 0) - c.get("safety_modified", 0) - c.get("safety_infeasible", 0)
+                              - c.get("safety_deadlock", 0), c.get("safety_modified", 0), c.get("safety_infeasible", 0),
+                              c.get("safety_deadlock", 0))
+        world = self.statuses.get("world")
+        pair: dict[str, np.ndarray | str] = {}
+        if world is not None and "safety_min_pair_um" in world.counters:
+            c = world.counters
+            where = "every world step" if self.clock == "lockstep" else "every physics step of the world"
+            pair = dict(pair_min_m=np.array([c["safety_min_pair_um"] / 1e6]), pair_min_t_s=np.array([c["safety_min_pair_t_ms"] / 1e3]),
+                        pair_min_pair=np.array([[c["safety_min_pair_a"], c["safety_min_pair_b"]]]), pair_min_source=where)
         return SimRecord(
             t=t, r=r[:, None], psi=psi[:, None], v=v[:, None], omega=om[:, None], theta_hat=theta[:, None], w=w[:, None],
             holding=hold[:, None], clamped=np.zeros((T, 1, N), bool), r0=r0, psi0=psi0, psi_c=psi_c, G0=G0,
             n_neighbours=nn[:, None], v_extreme=self.v_ext[None], omega_extreme=self.om_ext[None], clamped_steps=clamped_steps,
-            diverged_step=diverged,
+            diverged_step=diverged, safety_counts=counts, **pair,  # type: ignore[arg-type]
         )
 
     def _neighbour_counts(self, t: float, r: np.ndarray) -> list[int]:

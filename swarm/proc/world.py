@@ -7,6 +7,8 @@ Integrates every unicycle exactly over each step with the (v, ω) its agent comm
   (switching schedule; or, for a range graph, every agent within the sensing range ``r_out_m``, the
   agent applies the hysteresis itself), r_jk^k = R(−O_k)(r_j − r_k), O_kj = O_k − O_j, range; and
   the reference relative to it (from r0 in the ReferenceState) when it is pinned;
+- with the collision filter on (``[safety] enabled``), in every Sensing also ``safety``: every other
+  agent within ``safety.range_m`` whatever the graph, with its heading ψ_j − O_k (docs/safety.md);
 - a world-frame :class:`Pose` per agent (recording only);
 - in lockstep, the step tick: a Sensing addressed to agent 0 (the reference) carrying step n.
 
@@ -14,12 +16,18 @@ Lockstep: step n = tick → (ReferenceState n) → Pose n, Sensing n → wait fo
 Command n (deadline) → integrate. An agent whose liveliness token is gone is excluded (its vehicle
 holds) and reported. Real time: physics at ``physics_hz`` with wall-clock dt, sensing at
 ``rate_hz``; a command older than ``cmd_timeout_s`` counts as zero.
+
+Every step (lockstep) or physics step (real time) the world also measures the closest pair of
+agents, centre to centre, and reports the smallest so far in its Status counters
+(``safety_min_pair_um``, ``safety_min_pair_a``/``_b``, ``safety_min_pair_t_ms``): the launcher's
+``summary.json`` takes the run's closest approach from them (docs/results.md).
 """
 
 from __future__ import annotations
 
 import asyncio
 import cmath
+import math
 import os
 import sys
 import time
@@ -73,6 +81,8 @@ class WorldProcess:
         self.record_every = max(1, round(st.record_dt / st.dt))
         self.t_start = 0.0  # real time: when everyone was up (t since the epoch)
         self.subs = []
+        self.guard = st.safety
+        self.pair_min = (np.inf, 0, 0, 0.0)  # the closest approach so far: (distance m, agent a, agent b, t s)
 
     # ---- inputs -------------------------------------------------------------------------------------------
     def on_cmd(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
@@ -139,9 +149,30 @@ class WorldProcess:
             sets.append((near[np.argsort(row[near], kind="stable")] + 1).tolist())
         return sets, [bool(x) for x in g.pinned]
 
+    def safety_sets(self) -> list[list[int]]:
+        """Agent ids within ``safety.range_m`` of each agent (centre to centre, ≤), whatever the graph
+        (empty lists when the filter is off): who goes into ``Sensing.safety``."""
+        if not self.guard.enabled:
+            return [[] for _ in range(self.N)]
+        d = np.abs(self.r[None, :] - self.r[:, None])
+        np.fill_diagonal(d, np.inf)
+        return [(np.flatnonzero(row <= self.guard.range_m) + 1).tolist() for row in d]
+
+    def note_closest_pair(self, t: float) -> None:
+        """Fold the current closest pair (centre to centre) into :attr:`pair_min` (reported in the Status)."""
+        if self.N < 2:
+            return
+        d = np.abs(self.r[None, :] - self.r[:, None])
+        np.fill_diagonal(d, np.inf)
+        i = int(np.argmin(d))
+        a, b = divmod(i, self.N)
+        if d[a, b] < self.pair_min[0]:
+            self.pair_min = (float(d[a, b]), min(a, b) + 1, max(a, b) + 1, t)
+
     def sensing_for(self, k: int, nbrs: list[int], pinned: bool, r0: complex | None, t: float, step: int, dt: float,
-                    snap: tuple[list, list, list, list, list] | None = None) -> Sensing:
-        """Agent k's Sensing; ``snap``: this step's (r, O, ψ, v, ω) as Python lists (one conversion for all agents)."""
+                    snap: tuple[list, list, list, list, list] | None = None, near: list[int] | None = None) -> Sensing:
+        """Agent k's Sensing; ``snap``: this step's (r, O, ψ, v, ω) as Python lists (one conversion for all agents);
+        ``near``: the agents of ``Sensing.safety`` (:meth:`safety_sets`), none if not given."""
         r, O, psi, v, om = snap if snap is not None else self._snapshot()
         i = k - 1
         r_k, O_k = r[i], O[i]
@@ -159,10 +190,16 @@ class WorldProcess:
             x = rot * w
             return Relative(id=j, r_rel=(x.real, x.imag), O_rel=O_rel, range_m=abs(w))
 
+        def body(j: int) -> Relative:  # a safety neighbour: exact geometry and its heading ψ_j − O_k
+            w = r[j - 1] - r_k
+            x = rot * w
+            return Relative(id=j, r_rel=(x.real, x.imag), O_rel=O_k - O[j - 1], range_m=abs(w), psi_rel_rad=psi[j - 1] - O_k)
+
         others = tuple(rel(j, r[j - 1], O[j - 1]) for j in nbrs)
         reference = rel(0, complex(r0), 0.0) if pinned and r0 is not None else None
+        safety = tuple(body(j) for j in near) if near else ()
         msg = Sensing(agent=k, seq=self.seq["sensing"], t_s=max(0.0, t), step=step, psi=psi[i] - O_k,
-                      v_meas=v[i], omega_meas=om[i], neighbours=others, reference=reference, dt_s=dt)
+                      v_meas=v[i], omega_meas=om[i], neighbours=others, reference=reference, dt_s=dt, safety=safety)
         self.seq["sensing"] += 1
         return msg
 
@@ -171,9 +208,10 @@ class WorldProcess:
 
     def publish_sensing(self, t: float, step: int, dt: float, r0: complex | None, only: list[int]) -> None:
         sets, pinned = self.neighbour_sets(t, step)
+        near = self.safety_sets()
         snap = self._snapshot()
         for k in only:
-            self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt, snap))
+            self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt, snap, near[k - 1]))
 
     def publish_poses(self, t: float, step: int) -> None:
         for k in range(1, self.N + 1):
@@ -188,6 +226,9 @@ class WorldProcess:
         c = dict(self.counters)
         c["step"] = self.step
         c["live_agents"] = len(self.live())
+        d, a, b, t = self.pair_min
+        if math.isfinite(d):
+            c.update(safety_min_pair_um=round(1e6 * d), safety_min_pair_a=a, safety_min_pair_b=b, safety_min_pair_t_ms=round(1e3 * t))
         c.update(self.validator.counter.as_status_counters())
         self.bus.publish(self.keys.proc_status("world"), Status(
             who="world", seq=self.seq["status"], t_s=max(0.0, time.time() - self.epoch), state=state,
@@ -241,6 +282,8 @@ class WorldProcess:
                 self.publish_poses(t, n)
             live = self.live()
             self.publish_sensing(t, n, dt, r0, live)
+            if n < steps:  # the closest pair at every step the plant takes (as swarm sim measures its ticks)
+                self.note_closest_pair(t)
             if _TRACE and n % 50 == 0:
                 print(f"step {n} sensing published at {time.time() % 100:.4f}", file=sys.stderr)
             self._t_pub = time.monotonic()
@@ -290,6 +333,7 @@ class WorldProcess:
                 self.r, self.psi = step_unicycle_complex(self.r, self.psi, self.v, self.om, dt)
                 self.counters["steps"] += 1
             t = time.time() - self.epoch
+            self.note_closest_pair(t)
             if i % sense_every == 0:
                 ref = self.ref_latest
                 r0 = None

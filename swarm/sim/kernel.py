@@ -7,7 +7,8 @@ what :meth:`swarm.sim.simulator.Simulator.run` does with numpy in its distribute
 | step                                           | here                          | numpy reference                      | equations |
 |------------------------------------------------|-------------------------------|--------------------------------------|-----------|
 | sensed relative positions r_jk^k, O_kj         | :func:`run_block`             | ``Simulator._view``                  | Remark 3.5 |
-| each agent's laws, Euler step, published row | :func:`~swarm.compiled.laws.agent_step` | ``swarm.core.laws.agent_update`` | (3.19), (3.27)-(3.31) |
+| safety neighbours (K nearest in range), closest pair | :func:`run_block` | ``simulator.nearest_within`` | docs/safety.md |
+| laws, safety filter, Euler step, published row | :func:`~swarm.compiled.laws.agent_step` | ``laws.agent_update`` | (3.19), (3.27)-(3.31), (S4)-(S7)|
 | exact unicycle step                            | :func:`unicycle_step`         | ``plant.step_unicycle_complex``      | (3.1)     |
 | everyone's rows go out together                | :func:`run_block`             | the Jacobi step of ``Simulator.run`` | —         |
 
@@ -35,6 +36,7 @@ from numba import njit
 from swarm import compiled
 from swarm.compiled import laws
 from swarm.compiled.laws import R_THETA, R_W, WIDTH, agent_step, law_vector
+from swarm.core import safety as core_safety
 
 __all__ = ["WIDTH", "compiled_functions", "law_vector", "pure_python", "run_block", "unicycle_step"]
 
@@ -86,6 +88,13 @@ def run_block(
     extremes,
     row_limits,
     diverged,
+    guard_on,
+    g_par,
+    g_range,
+    g_max,
+    safety_counts,
+    pair_min,
+    pair_at,
 ):
     """Advance ticks ``n0 .. n1−1`` in place; return the number of (tick, seed, agent) with the final clamp active.
 
@@ -101,8 +110,24 @@ def run_block(
     :mod:`swarm.core.limits`: ``row_limits`` (WIDTH,) is :data:`swarm.core.limits.ROW_LIMITS`;
     ``diverged`` (S, N) int the tick each agent diverged at (−1: sane), updated in place. A diverged
     agent holds (v = ω = 0) and keeps, and publishes, its last sane state.
+
+    Collision safety (docs/safety.md): at every tick each agent's safety neighbours are the
+    K = min(``g_max``, N − 1) nearest other agents within ``g_range`` (centre to centre), nearest first
+    and ties by index, whatever the graph (:func:`swarm.sim.simulator.nearest_within`); with
+    ``guard_on`` the filter (``g_par``: :meth:`swarm.core.safety.SafetyParams.vector`) runs on them
+    inside :func:`~swarm.compiled.laws.agent_step` and ``safety_counts`` (S, 4) counts its statuses.
+    Always: ``pair_min`` (S,) the smallest centre distance of any pair at a tick's start and
+    ``pair_at`` (S, 3) where (tick, agent a, agent b; 1-based, a < b), updated in place.
     """
     S, N, M = nbr.shape
+    K = max(0, min(g_max, N - 1))
+    g_d = np.empty(max(K, 1))  # the agent being ticked's safety neighbours: distance, index, then own-frame data
+    g_j = np.empty(max(K, 1), dtype=np.int64)
+    g_x = np.empty(max(K, 1))
+    g_y = np.empty(max(K, 1))
+    g_psi = np.empty(max(K, 1))
+    g_pd = np.zeros(max(K, 1))  # no neighbour velocities: every agent takes its half (S4)
+    g_vel = np.zeros(max(K, 1), dtype=np.bool_)
     new_rows = np.empty((S, N, WIDTH))
     t_v = np.zeros(M)  # per-slot terms of the masked means, summed in numpy's order
     t_psi = np.zeros(M)
@@ -130,13 +155,44 @@ def run_block(
                         else:
                             O_buf[m] = O_k - O[s, j - 1]
                             r_buf[m] = to_own * (r[s, j - 1] - r_k)
+                # every other agent: the closest pair, and the K nearest within range (stable insertion by distance)
+                count = 0
+                for j in range(N):
+                    if j == k:
+                        continue
+                    dz = r[s, j] - r_k
+                    dist = abs(dz)
+                    if j > k and dist < pair_min[s]:
+                        pair_min[s] = dist
+                        pair_at[s, 0] = n
+                        pair_at[s, 1] = k + 1
+                        pair_at[s, 2] = j + 1
+                    if guard_on and K > 0 and dist <= g_range and (count < K or dist < g_d[K - 1]):
+                        pos = count if count < K else K - 1
+                        while pos > 0 and g_d[pos - 1] > dist:
+                            g_d[pos] = g_d[pos - 1]
+                            g_j[pos] = g_j[pos - 1]
+                            pos -= 1
+                        g_d[pos] = dist
+                        g_j[pos] = j
+                        if count < K:
+                            count += 1
+                for m in range(count):
+                    j = g_j[m]
+                    rel = to_own * (r[s, j] - r_k)  # r_jk^k = R(−O_k)(r_j − r_k)
+                    g_x[m] = rel.real
+                    g_y[m] = rel.imag
+                    g_psi[m] = psi[s, j] - O_k  # ψ_j in k's frame
                 old = pub[s, k + 1]
-                c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, v, omega, holding, clamped = agent_step(
+                c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, v, omega, holding, clamped, status = agent_step(
                     rows, nbr[s, k], O_buf, r_buf, mask[s, k], d_star[s, k], phi_law[s, k], psi[s, k] - O_k,
                     c_hat[s, k], z_hat[s, k], v_hat[s, k], psi_hat[s, k],
                     G_hat[s, k, 0], G_hat[s, k, 1], G_hat_dot[s, k, 0], G_hat_dot[s, k, 1], e_hat[s, k],
                     old[R_THETA], old[R_W], dt, par, saturate, integrator, new_rows[s, k], t_v, t_psi, t_c, t_e,
+                    guard_on, g_par, g_x, g_y, g_psi, count, g_pd, g_pd, g_vel,
                 )  # fmt: skip
+                if guard_on:
+                    safety_counts[s, status] += 1
                 sane = diverged[s, k] < 0 and math.isfinite(v) and math.isfinite(omega)
                 if sane:  # the row holds the whole new state (and NaN fails every comparison)
                     for i in range(WIDTH):
@@ -201,5 +257,6 @@ def pure_python():
     return compiled.pure_python(globals(), vars(laws))
 
 
-# run_block inlines the laws from swarm/compiled/laws.py: numba's cache must notice when they change
-compiled.key_cache_on_sources((run_block, unicycle_step), (Path(laws.__file__),))
+# run_block inlines the laws of swarm/compiled/laws.py and the filter of swarm/core/safety.py: numba's
+# cache must notice when they change
+compiled.key_cache_on_sources((run_block, unicycle_step), (Path(laws.__file__), Path(core_safety.__file__)))

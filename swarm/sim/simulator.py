@@ -29,6 +29,7 @@ from swarm.compiled import choose_engine, compiled_laws_unsupported
 from swarm.core import coupling, laws, limits, order
 from swarm.core.geometry import conjugate, real_vec, rotate, vec
 from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
+from swarm.core.safety import SafetyInput, SafetyParams
 from swarm.core.state import Derivatives, EstimatorState, LawParams, OwnData, euler_advance
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 from swarm.sim.plant import step_unicycle_complex
@@ -68,6 +69,7 @@ class SimSetup:
     split_period_s: float = 1.0  # the random flow partition is redrawn this often (order.split_index)
     seeds: list[int] = field(default_factory=list)
     engine: str = "auto"  # "auto" | "numpy" | "compiled" (see the module docstring)
+    safety: SafetyParams = field(default_factory=SafetyParams)  # the collision filter ([safety], docs/safety.md)
 
 
 def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
@@ -112,6 +114,45 @@ class SimRecord:
     clamped_steps: int = 0
     diverged_step: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     """(S, N) the tick at which each agent diverged (:mod:`swarm.core.limits`), −1 if it never did."""
+    safety_counts: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=np.int64))
+    """(S, 4) how many (tick, agent) the collision filter returned each status of
+    :data:`swarm.core.safety.STATUS_NAMES` (all zero when the filter is off)."""
+    pair_min_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(S,) the smallest centre-to-centre distance of any pair at any tick's start (inf: one agent);
+    empty when the engine did not measure it at every tick (then only the recorded instants count)."""
+    pair_min_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(S,) when :attr:`pair_min_m` happened (the tick's start), s."""
+    pair_min_pair: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    """(S, 2) which pair: agents a < b, 1-based."""
+    pair_min_source: str = ""
+    """What :attr:`pair_min_m` was taken over (e.g. "every tick (numpy engine)"); "" if not measured."""
+
+
+def nearest_within(r: np.ndarray, range_m: float, k_max: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every agent's safety neighbours: the K = min(k_max, N − 1) nearest other agents within
+    ``range_m`` (centre to centre, ≤), whatever the communication graph, nearest first and ties by id.
+
+    ``r`` (S, N) complex world positions. Returns ``idx`` (S, N, K) agent indices (0-based), ``mask``
+    (S, N, K) which slots hold one, and the distances ``d`` (S, N, N), d[s, k, j] = |r_j − r_k|
+    (inf on the diagonal). The compiled kernel selects the same agents in the same order.
+    """
+    N = r.shape[1]
+    d = np.abs(r[:, None, :] - r[:, :, None])
+    d[:, np.arange(N), np.arange(N)] = np.inf
+    K = max(0, min(k_max, N - 1))
+    within = np.where(d <= range_m, d, np.inf)
+    idx = np.argsort(within, axis=-1, kind="stable")[..., :K]
+    mask = np.isfinite(np.take_along_axis(within, idx, -1))
+    return idx, mask, d
+
+
+def closest_pairs(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The closest pair per seed of distances ``d`` (S, N, N) (inf on the diagonal): (distance (S,),
+    a (S,), b (S,)) with 0-based a < b, the first such pair in (a, b) order on a tie."""
+    S, N = d.shape[:2]
+    flat = d.reshape(S, N * N)
+    i = np.argmin(flat, -1)
+    return flat[np.arange(S), i], i // N, i % N
 
 
 def state_to_local(s: EstimatorState, O: np.ndarray) -> EstimatorState:
@@ -184,6 +225,30 @@ class Simulator:
     def _own(self, psi):
         return OwnData(d_star=self.d_star, phi_star=self.phi_law, psi=psi - self.O)
 
+    def _guard_view(self, r, psi) -> tuple[SafetyInput | None, np.ndarray]:
+        """The collision filter's input from world positions ``r`` (S, N) ℂ and headings ``psi``: the
+        nearest agents within ``safety.range_m`` (:func:`nearest_within`) as r_jk^k = R(−O_k)(r_j − r_k)
+        and ψ_j − O_k, each agent's own frame (None when the filter is off); and the distances (S, N, N)."""
+        g = self.setup.safety
+        if not g.enabled:
+            d = np.abs(r[:, None, :] - r[:, :, None])
+            d[:, np.arange(self.N), np.arange(self.N)] = np.inf
+            return None, d
+        idx, mask, d = nearest_within(r, g.range_m, g.max_neighbours)
+        s_ix = self.s_ix
+        O_k = self.O[:, :, None]
+        r_rel = np.exp(-1j * O_k) * (r[s_ix, idx] - r[:, :, None])
+        return SafetyInput(g, r_rel, psi[s_ix, idx] - O_k, mask), d
+
+    def _count_pairs(self, d, n, pair_min, pair_at) -> None:
+        """Fold tick ``n``'s closest pair per seed into the running minimum (``pair_min`` (S,), ``pair_at`` (S, 3))."""
+        if self.N < 2:
+            return
+        dist, a, b = closest_pairs(d)
+        better = dist < pair_min
+        pair_min[better] = dist[better]
+        pair_at[better] = np.stack((np.full(self.S, n), a + 1, b + 1), -1)[better]
+
     def _split(self, nbr, step):
         """Flow partition weights (S, N, M) for tick ``step`` (counter-based, per seed/agent/neighbour,
         redrawn every ``split_period_s``)."""
@@ -244,6 +309,9 @@ class Simulator:
         last_hold = np.zeros((S, N), dtype=bool)
         last_clamp = np.zeros((S, N), dtype=bool)
         diverged_step = np.full((S, N), -1, dtype=np.int64)  # the tick each agent diverged at, −1 if never
+        safety_counts = np.zeros((S, 4), dtype=np.int64)
+        pair_min = np.full(S, np.inf)
+        pair_at = np.zeros((S, 3), dtype=np.int64)
         report_every = max(1, steps // 200)
         for n in range(steps + 1):
             t = n * st.dt
@@ -259,6 +327,7 @@ class Simulator:
             if n == steps:
                 break
             if exact:
+                self._count_pairs(self._guard_view(r, psi)[1], n, pair_min, pair_at)
                 with np.errstate(all="ignore"):
                     new_state, r_new, psi_new, u = self._rk4_step(state, r, psi, ref, ref_rows, n, nbr, mask, phase)
                     rows = laws.pack_published(self.p, self._own(psi), new_state, u)
@@ -272,8 +341,10 @@ class Simulator:
                 published[:, 0] = ref_rows[n]
                 own = self._own(psi)
                 view, _ = self._view(published, r, ref.r0[n], nbr, mask, phase, flow_table)
+                guard, dist = self._guard_view(r, psi)
+                self._count_pairs(dist, n, pair_min, pair_at)
                 with np.errstate(all="ignore"):  # an overflow is caught by the divergence guard below
-                    u = laws.agent_update(self.p, own, state, view, self._split(nbr, n))
+                    u = laws.agent_update(self.p, own, state, view, self._split(nbr, n), guard)
                     new_state = laws.finish_step(self.p, euler_advance(state, u.deriv, st.dt), self._reset(n))
                     rows = laws.pack_published(self.p, own, new_state, u)
                     sane = limits.sane_rows(rows, new_state.varpi_hat) & np.isfinite(u.v) & np.isfinite(u.omega)
@@ -290,6 +361,8 @@ class Simulator:
             om_ext = np.maximum(om_ext, u.omega)
             om_min = np.minimum(om_min, u.omega)
             clamped_steps += int(np.count_nonzero(u.clamped))
+            if st.safety.enabled:
+                safety_counts += np.stack([np.count_nonzero(u.safety_status == c, axis=-1) for c in range(4)], -1)
             if n % every == 0:
                 rec["v"].append(u.v.copy())
                 rec["omega"].append(u.omega.copy())
@@ -326,6 +399,11 @@ class Simulator:
             omega_extreme=np.stack([om_min, om_ext], -1),
             clamped_steps=clamped_steps,
             diverged_step=diverged_step,
+            safety_counts=safety_counts,
+            pair_min_m=pair_min,
+            pair_min_t_s=pair_at[:, 0] * st.dt,
+            pair_min_pair=pair_at[:, 1:].copy(),
+            pair_min_source="every tick (numpy engine)",
         )
 
     @staticmethod
@@ -405,6 +483,11 @@ class Simulator:
         extremes = np.zeros((4, S, N))  # min v, max v, min ω, max ω (from 0, as the numpy loop)
         clamped_steps = 0
         diverged_step = np.full((S, N), -1, dtype=np.int64)
+        guard = st.safety
+        g_par = guard.vector()
+        safety_counts = np.zeros((S, 4), dtype=np.int64)
+        pair_min = np.full(S, np.inf)
+        pair_at = np.zeros((S, 3), dtype=np.int64)
         report_every = max(1, steps // 200)
 
         starts = self._block_starts(steps, every).tolist()
@@ -423,6 +506,7 @@ class Simulator:
                 n0, n1, st.dt, _kernel_array(nbr, owned), _kernel_array(mask, owned), ref_rows, ref_r0, O, d_star, phi_law,
                 par, saturate, integrator, pub, c_hat, z_hat, v_hat, psi_hat, G_hat, G_hat_dot, e_hat, r, psi,
                 cmd, flags, extremes, limits.ROW_LIMITS, diverged_step,
+                bool(guard.enabled), g_par, float(guard.range_m), int(guard.max_neighbours), safety_counts, pair_min, pair_at,
             )  # fmt: skip
             if record:  # the command of tick n0
                 rec_v[i], rec_om[i], rec_hold[i], rec_clamp[i] = cmd[0, 0], cmd[0, 1], flags[0, 0], flags[0, 1]
@@ -454,6 +538,11 @@ class Simulator:
             omega_extreme=np.stack([extremes[2], extremes[3]], -1),
             clamped_steps=clamped_steps,
             diverged_step=diverged_step,
+            safety_counts=safety_counts,
+            pair_min_m=pair_min,
+            pair_min_t_s=pair_at[:, 0] * st.dt,
+            pair_min_pair=pair_at[:, 1:].copy(),
+            pair_min_source="every tick (compiled engine)",
         )
 
     # -- exact validation path -------------------------------------------------------------------------
@@ -465,7 +554,8 @@ class Simulator:
         zero = (np.zeros((S, N), complex), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2), complex))
         table[:, 1:] = laws.pack_rows(self.p, own, state, *zero)
         view, O_rel = self._view(table, r, ref.r0[i], nbr, mask, phase, None)
-        u0 = laws.agent_update(self.p, own, state, view, split)
+        guard, _ = self._guard_view(r, psi)
+        u0 = laws.agent_update(self.p, own, state, view, split, guard)
         n = mask.sum(-1, keepdims=True)
         weight = np.where(mask, 1.0 / np.maximum(n, 1), 0.0)
         weight[:, :, 0] = 0.0  # the reference's derivatives are known, already in g
@@ -487,7 +577,7 @@ class Simulator:
         flow_table = np.zeros((S, N + 1, N + 1))
         flow_table[self.s_ix, self.k_ix, nbr] = np.where(phase, u0.flows_out, 0.0)
         view, _ = self._view(table, r, ref.r0[i], nbr, mask, phase, flow_table)
-        return laws.agent_update(self.p, own, state, view, split)
+        return laws.agent_update(self.p, own, state, view, split, guard)
 
     def _rk4_step(self, state, r, psi, ref, ref_rows, n, nbr, mask, phase):
         h = self.setup.dt

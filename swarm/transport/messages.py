@@ -10,7 +10,8 @@
 | reshape   | :class:`Reshape`     | map      | ``reference/reshape``                  | rare      |
 | status    | :class:`Status`      | map      | ``agent/<k>/status``, ``proc/<p>/status`` | ~1 Hz  |
 
-Every struct starts with ``v``, the schema revision of that message type (1 today). Fields are only
+Every struct starts with ``v``, the schema revision of that message type (1 today; Sensing 2: revision
+2 appended ``safety``, and :class:`Relative` its last field ``psi_rel_rad``). Fields are only
 ever *appended*, each with a default, and ``v`` is bumped; a breaking change gets a new tag. The
 high-rate (array) structs accept trailing elements they do not know (a newer sender's appended
 fields) and fill missing trailing ones with defaults (an older sender); Reshape forbids unknown
@@ -89,13 +90,16 @@ class Relative(Struct, array_like=True, frozen=True, gc=False):
 
     ``id``: neighbour j (0 = the reference). ``r_rel``: (2,) r_j − r_k, m, agent k's frame.
     ``O_rel``: relative orientation O_k − O_j, rad (rotate j's vectors by R(−O_kj), Remark 3.5).
-    ``range_m``: |r_rel| as measured, m.
+    ``range_m``: |r_rel| as measured, m. ``psi_rel_rad``: j's heading in k's frame, ψ_j − O_k, rad
+    (appended in Sensing revision 2 for the collision filter; filled in ``Sensing.safety``, 0 where
+    the sender does not measure it).
     """
 
     id: AgentId
     r_rel: Vec2
     O_rel: Radians
     range_m: NonNegMetres
+    psi_rel_rad: Radians = 0.0
 
 
 class AgentState(Struct, tag="state", **_FAST):
@@ -171,10 +175,12 @@ class Sensing(Struct, tag="sensing", **_FAST):
 
     ``psi``: own heading in own frame, rad. ``v_meas`` m/s, ``omega_meas`` rad/s: measured inputs.
     ``neighbours``: agents within sensing range. ``reference``: agent 0 (id 0) when k is pinned,
-    else None. ``dt_s``: lockstep step length, 0 in real time.
+    else None. ``dt_s``: lockstep step length, 0 in real time. ``safety`` (revision 2): every agent
+    within the safety range (``[safety] range_m``), whatever the communication graph, with its
+    heading ``psi_rel_rad``, for the collision filter (docs/safety.md); empty when the filter is off.
     """
 
-    v: Version = 1
+    v: Version = 2
     agent: AgentId
     seq: Seq
     t_s: TimeS
@@ -185,6 +191,7 @@ class Sensing(Struct, tag="sensing", **_FAST):
     neighbours: Annotated[tuple[Relative, ...], Meta(max_length=MAX_LIST)] = ()
     reference: Relative | None = None
     dt_s: StepS = 0.0
+    safety: Annotated[tuple[Relative, ...], Meta(max_length=MAX_LIST)] = ()
 
 
 class Command(Struct, tag="command", **_FAST):

@@ -16,6 +16,7 @@ import pytest
 from swarm.agent.runtime import AgentOptions, AgentProcess, _flat_state, _state_of_flat, pick_engine
 from swarm.compiled import laws as kernel
 from swarm.core import laws
+from swarm.core.safety import MODIFIED, NOMINAL, SafetyInput, SafetyParams
 from swarm.core.state import EstimatorState, OwnData, euler_advance
 from swarm.errors import ConfigError
 from swarm.proc.common import Lifecycle, load
@@ -50,24 +51,32 @@ def random_case(rng: np.random.Generator, M: int, reference: bool, holes: bool):
     return rows, O_rel, r_rel, mask, own, state
 
 
-def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt):
+OFF = SafetyParams()
+NO_BODIES = (np.zeros(0, complex), np.zeros(0))
+
+
+def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt, guard=OFF, bodies=NO_BODIES):
     M = mask.size
     own = OwnData(np.array([own_vals[0]]), np.array([own_vals[1]]), np.array([own_vals[2]]))
     phase = mask[None].copy()
     phase[0, 0] = False
     view = laws.unpack_neighbours(rows[None], O_rel[None], r_rel[None], mask[None], phase, np.zeros((1, M)))
-    u = laws.agent_update(p, own, state, view, np.ones((1, M)))
+    K = bodies[0].size
+    u = laws.agent_update(p, own, state, view, np.ones((1, M)),
+                          SafetyInput(guard, bodies[0][None], bodies[1][None], np.ones((1, K), bool)))
     new = laws.finish_step(p, euler_advance(state, u.deriv, dt), None)
     return new, laws.pack_published(p, own, new, u)[0], u
 
 
-def check_case(p, case, dt, fn) -> tuple[bool, bool]:
+def check_case(p, case, dt, fn, guard=OFF, bodies=NO_BODIES) -> tuple[bool, bool, int]:
     rows, O_rel, r_rel, mask, own, state = case
-    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt)
-    new, row, v, om, holding, clamped, finite = fn(
-        rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(p), bool(p.saturate), p.controller == "integrator"
+    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt, guard, bodies)
+    new, row, v, om, holding, clamped, finite, status = fn(
+        rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(p), bool(p.saturate), p.controller == "integrator",
+        guard.enabled, guard.vector(), *bodies,
     )
     assert finite
+    assert status == int(u.safety_status[0])
     assert holding == bool(u.holding[0]) == (not mask.any())
     assert clamped == bool(u.clamped[0])
     np.testing.assert_allclose([v, om], [u.v[0], u.omega[0]], rtol=TOL, atol=TOL)
@@ -76,7 +85,7 @@ def check_case(p, case, dt, fn) -> tuple[bool, bool]:
     for name, a, b in zip(EstimatorState._fields, got, ref_state, strict=True):
         assert a.shape == b.shape and a.dtype == b.dtype, name
         np.testing.assert_allclose(a, b, rtol=TOL, atol=TOL, err_msg=name)
-    return bool(holding), bool(clamped)
+    return bool(holding), bool(clamped), int(status)
 
 
 VARIANTS = {
@@ -97,12 +106,58 @@ def test_agent_tick_matches_numpy_chain(params, variant: str) -> None:
         for M in range(1, 7):
             for reference in (True, False):
                 for holes in (False, True):
-                    holding, clamped = check_case(p, random_case(rng, M, reference, holes), 0.05, kernel.agent_tick)
+                    holding, clamped, _ = check_case(p, random_case(rng, M, reference, holes), 0.05, kernel.agent_tick)
                     seen_holding += holding
                     seen_clamped += clamped
     assert seen_holding >= 4  # M = 1 without the reference slot: no neighbours
     if variant == "thesis":
         assert seen_clamped > 0  # the final clamp was exercised
+
+
+def random_bodies(rng: np.random.Generator, K: int) -> tuple[np.ndarray, np.ndarray]:
+    """K sensed bodies 0.9-4 m away (own frame), many close enough to cut the command."""
+    ang = rng.uniform(-np.pi, np.pi, K)
+    return rng.uniform(0.9, 4.0, K) * np.exp(1j * ang), rng.uniform(-np.pi, np.pi, K)
+
+
+def test_agent_tick_with_the_safety_filter_matches_numpy_chain(params) -> None:
+    """The filter inside the compiled tick (filter_one, jitted) against agent_update's batched filter:
+    command, status, and the observer's state, which must integrate the filtered v (both)."""
+    guard = SafetyParams(enabled=True, radius_m=0.4, margin_m=0.05, range_m=6.0)
+    statuses = set()
+    for seed in range(6):
+        rng = np.random.default_rng([seed, 13])
+        for K in (0, 1, 3, 6):
+            for M, reference in ((1, False), (3, True), (5, False)):
+                _, _, status = check_case(params, random_case(rng, M, reference, False), 0.05, kernel.agent_tick, guard,
+                                          random_bodies(rng, K))
+                statuses.add(status)
+    assert {NOMINAL, MODIFIED} <= statuses  # both branches ran (INFEASIBLE and the tie-break: tests/core/test_safety.py)
+
+
+def test_the_observer_integrates_the_applied_command(params) -> None:
+    """(3.31) with the filter: ê advances by dt (ê̇_free − v u(ψ)) with v the FILTERED command, not the nominal."""
+    guard = SafetyParams(enabled=True, radius_m=0.4, margin_m=0.05, range_m=6.0)
+    rng = np.random.default_rng(5)
+    dt = 0.05
+    for _ in range(50):
+        rows, O_rel, r_rel, mask, own, state = random_case(rng, 3, True, False)
+        bodies = random_bodies(rng, 4)
+        free, _, u_free = numpy_tick(params, rows, O_rel, r_rel, mask, own, state, dt)
+        on, _, u_on = numpy_tick(params, rows, O_rel, r_rel, mask, own, state, dt, guard, bodies)
+        if int(u_on.safety_status[0]) == NOMINAL:
+            continue
+        assert u_on.v[0] != u_free.v[0] or u_on.omega[0] != u_free.omega[0]
+        u_psi = np.exp(1j * own[2])
+        # the only difference of the two observers is the −v u(ψ) term, with each run's applied v
+        np.testing.assert_allclose(on.e_hat - free.e_hat, -dt * (u_on.v - u_free.v) * u_psi, rtol=1e-12, atol=1e-12)
+        for name in ("c_hat", "z_hat", "v_hat", "psi_hat", "G_hat", "G_hat_dot"):  # the estimators do not see the filter
+            assert np.array_equal(getattr(on, name), getattr(free, name)), name
+        c_on = kernel.agent_tick(rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(params), True, False, True,
+                                 guard.vector(), *bodies)
+        np.testing.assert_allclose(_state_of_flat(c_on[0], state).e_hat, on.e_hat, rtol=TOL, atol=TOL)
+        return
+    pytest.fail("no random case was cut by the filter")
 
 
 def test_agent_tick_as_plain_python(params) -> None:

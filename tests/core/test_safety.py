@@ -18,8 +18,9 @@ BOX = (-2.0, 2.0, -2.5, 1.5)  # (v−, v+, ω−, ω+): asymmetric on purpose
 M = 8
 
 
-def random_case(rng: np.random.Generator, count: int, near: float = 0.8, far: float = 4.0, vel: float = 0.0) -> dict:
-    """One agent's inputs with ``count`` neighbours between ``near`` and ``far`` metres (own frame)."""
+def random_case(rng: np.random.Generator, count: int, near: float = 0.8, far: float = 4.0, vel: float = 0.0, ref: float = 0.0) -> dict:
+    """One agent's inputs with ``count`` neighbours between ``near`` and ``far`` metres (own frame); with
+    probability ``ref`` a random formation velocity q_ref of (S7), else 0."""
     ang = rng.uniform(-np.pi, np.pi, M)
     rad = rng.uniform(near, far, M)
     return dict(
@@ -33,13 +34,14 @@ def random_case(rng: np.random.Generator, count: int, near: float = 0.8, far: fl
         pdot_y=rng.normal(0.0, 1.0, M),
         vel_known=rng.random(M) < vel,
         count=count,
+        q_ref=complex(*rng.normal(0.0, 0.5, 2)) if ref > 0.0 and rng.random() < ref else 0j,  # no draw when ref = 0
     )
 
 
 def call_one(p: sf.SafetyParams, c: dict) -> tuple[float, float, int]:
     return sf.filter_one(
         c["v_nom"], c["omega_nom"], c["psi"], c["rel_x"], c["rel_y"], c["psi_nbr"], c["pdot_x"], c["pdot_y"],
-        c["vel_known"], c["count"], p.vector(), *BOX,
+        c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag,
     )  # fmt: skip
 
 
@@ -262,7 +264,8 @@ def test_params_are_validated_with_the_field():
 
 def _mixed_cases(seed: int, n: int) -> list[dict]:
     rng = np.random.default_rng(seed)
-    return [random_case(rng, M if i % 3 else int(rng.integers(0, M + 1)), near=rng.choice([0.3, 1.0, 1.6]), far=3.5, vel=0.3) for i in range(n)]
+    return [random_case(rng, M if i % 3 else int(rng.integers(0, M + 1)), near=rng.choice([0.3, 1.0, 1.6]), far=3.5, vel=0.3, ref=0.5)
+            for i in range(n)]
 
 
 def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | None = None) -> sf.SafetyResult:
@@ -274,7 +277,8 @@ def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | Non
     st["vel_mask"] = st["vel_known"] & st["mask"]
     shape = shape or (len(cases),)
     a = {k: x.reshape(shape + x.shape[1:]) for k, x in st.items()}
-    return sf.safety_filter(p, a["v_nom"], a["omega_nom"], a["psi"], a["r_rel"], a["psi_nbr"], a["mask"], BOX, a["p_dot"], a["vel_mask"])
+    return sf.safety_filter(p, a["v_nom"], a["omega_nom"], a["psi"], a["r_rel"], a["psi_nbr"], a["mask"], BOX, a["p_dot"], a["vel_mask"],
+                            a["q_ref"])
 
 
 @pytest.mark.parametrize("params", [sf.SafetyParams(enabled=True), NO_TIE_BREAK], ids=["tie-break", "no-tie-break"])
@@ -305,7 +309,7 @@ def test_numba_compiles_the_scalar_filter_unchanged():
     for c in _mixed_cases(8, 400):
         a = call_one(p, c)
         b = compiled(c["v_nom"], c["omega_nom"], c["psi"], c["rel_x"], c["rel_y"], c["psi_nbr"], c["pdot_x"], c["pdot_y"],
-                     c["vel_known"], c["count"], p.vector(), *BOX)  # fmt: skip
+                     c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag)  # fmt: skip
         assert a[2] == b[2]
         assert a[:2] == pytest.approx(b[:2], abs=1e-12)
 

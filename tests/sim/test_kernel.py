@@ -20,8 +20,9 @@ from swarm.errors import ConfigError
 from swarm.sim import kernel
 from swarm.sim.simulator import SimRecord, Simulator, compiled_unsupported
 
-FLOAT_FIELDS = ("t", "r", "psi", "v", "omega", "theta_hat", "w", "r0", "psi0", "psi_c", "G0", "v_extreme", "omega_extreme")
-EXACT_FIELDS = ("holding", "clamped", "n_neighbours")
+FLOAT_FIELDS = ("t", "r", "psi", "v", "omega", "theta_hat", "w", "r0", "psi0", "psi_c", "G0", "v_extreme", "omega_extreme", "pair_min_m",
+                "pair_min_t_s")
+EXACT_FIELDS = ("holding", "clamped", "n_neighbours", "safety_counts", "pair_min_pair")
 RTOL = 1e-9
 
 
@@ -128,9 +129,36 @@ def test_range_graph_with_a_holding_agent_matches_numpy() -> None:
     assert np.array_equal(compiled.r[:, :, -1], np.broadcast_to(compiled.r[0, :, -1], compiled.r[:, :, -1].shape))
 
 
+SAFETY_ON = ("safety.enabled=true", "safety.radius_m=0.4")
+
+
+@pytest.mark.parametrize(("name", "overrides", "duration"), [
+    ("crossing.toml", (), 25.0),  # eight rovers through the centre: cuts and right-hand-rule turns
+    ("sim1_natural_tracking.toml", SAFETY_ON, 15.0),
+    ("sim4_affine.toml", (*SAFETY_ON, "safety.max_neighbours=2"), 12.0),  # fewer slots than agents in range
+], ids=["crossing", "sim1", "sim4-k2"])
+def test_compiled_matches_numpy_with_the_safety_filter(name: str, overrides: tuple[str, ...], duration: float) -> None:
+    """The filter on: filter_one jitted inside the kernel against safety_filter in agent_update, with the
+    same safety neighbours (the K nearest within range, whatever the graph), statuses counted alike."""
+    _, reference = compare(load(name, overrides), duration, seeds=[1, 2])
+    counts = reference.safety_counts.sum(0)
+    assert counts[1] > 0  # the filter changed commands, in both engines alike (compared exactly above)
+    if name == "crossing.toml":
+        assert counts[3] > 0  # and the right-hand rule fired
+    assert np.all(reference.pair_min_m >= 0.8)  # and kept the bodies apart
+
+
+def test_range_graph_crowd_with_the_safety_filter_matches_numpy() -> None:
+    """Eleven agents on a 4 m ring (the crowd): up to 10 others within range, the K = 3 nearest taken."""
+    sc = msgspec.structs.replace(crowd(), safety=msgspec.convert({"enabled": True, "max_neighbours": 3, "range_m": 6.0},
+                                                                type=type(crowd().safety)))
+    _, reference = compare(sc, 6.0, seeds=[2, 9])
+    assert reference.safety_counts.sum(0)[1] > 0
+
+
 def test_kernel_as_plain_python_matches_numpy() -> None:
     """The kernel's Python originals (``py_func``), no JIT: the law code itself against swarm/core."""
-    cases = [(load("sim1_natural_tracking.toml"), 0.6, None), (crowd(duration_s=0.3), 0.3, None)]
+    cases = [(load("sim1_natural_tracking.toml"), 0.6, None), (crowd(duration_s=0.3), 0.3, None), (load("crossing.toml"), 0.5, None)]
     for sc, duration, seeds in cases:
         reference = run(sc, "numpy", duration, seeds)
         with kernel.pure_python():

@@ -114,10 +114,13 @@ def test_every_float_is_bounded_on_both_sides(cls: type) -> None:
         assert math.isfinite(low) and math.isfinite(high), path
 
 
+REVISIONS = {Sensing: 2}  # revision 2 of Sensing appended `safety` (and Relative.psi_rel_rad); the others are at 1
+
+
 @pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
-def test_version_comes_first_and_defaults_to_1(cls: type) -> None:
+def test_version_comes_first_and_defaults_to_the_current_revision(cls: type) -> None:
     first = mi.type_info(cls).fields[0]
-    assert first.name == "v" and first.default == 1
+    assert first.name == "v" and first.default == REVISIONS.get(cls, 1)
 
 
 def test_tags_are_unique_across_both_encodings() -> None:
@@ -178,3 +181,18 @@ def test_sensing_with_reference_round_trips() -> None:
         dt_s=0.05,
     )
     assert codec.decode(codec.encode(sensing), Sensing, 4) == sensing
+
+
+def test_sensing_revision_2_carries_the_safety_neighbours_and_a_revision_1_sender_still_decodes() -> None:
+    near = Relative(id=3, r_rel=(0.5, 1.0), O_rel=0.2, range_m=math.hypot(0.5, 1.0), psi_rel_rad=-2.5)
+    sensing = Sensing(agent=4, seq=1, t_s=0.5, step=5, psi=0.3, v_meas=0.0, omega_meas=0.0, dt_s=0.01, safety=(near,))
+    got = codec.decode(codec.encode(sensing), Sensing, 4)
+    assert got == sensing and got.v == 2 and got.safety[0].psi_rel_rad == -2.5
+    # a revision-1 sender: no `safety`, Relatives of four elements
+    raw = msgspec.msgpack.decode(codec.encode(Sensing(agent=4, seq=1, t_s=0.5, step=5, psi=0.3, v_meas=0.0, omega_meas=0.0,
+                                                      neighbours=(Relative(id=2, r_rel=(1.0, 0.0), O_rel=0.0, range_m=1.0),))))
+    raw[1] = 1
+    raw = raw[:-1]
+    raw[9] = [r[:4] for r in raw[9]]
+    old = codec.decode(msgspec.msgpack.encode(raw), Sensing, 4)
+    assert old.v == 1 and old.safety == () and old.neighbours[0].psi_rel_rad == 0.0
