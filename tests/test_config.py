@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import msgspec
+import numpy as np
 import pytest
 
 from swarm.config import Scenario, build_setup, load_scenario, load_scenario_with, parse_scenario
@@ -662,3 +663,97 @@ def test_docs_state_the_k_d_tree_threshold_of_the_code() -> None:
     pyproject = (root / "pyproject.toml").read_text()
     line = next(x for x in pyproject.splitlines() if x.strip().startswith('"scipy'))
     assert f"more than {limit} agents" in line
+
+
+# ---- [safety]: the collision filter's table -------------------------------------------------------------------
+
+
+def test_safety_defaults_derive_the_margin_and_the_range_from_the_limits_and_the_tick() -> None:
+    from swarm.core.safety import default_range, required_margin
+
+    sc = parse_scenario(SIM1, overrides=["safety.enabled=true"])
+    setup, bounds = build_setup(sc)
+    g, iv = setup.safety, bounds.intervals
+    v_max, w_max = max(-iv.v_lo, iv.v_hi), max(-iv.omega_lo, iv.omega_hi)
+    assert g.enabled and g.radius_m == 0.4 and g.lookahead_m == 0.2 and g.gamma == 2.0 and g.max_neighbours == 8
+    assert g.margin_m == required_margin(sc.dt_s, sc.dt_s, v_max, w_max, 0.2)  # one tick of delay (S8)
+    assert g.distance_m == pytest.approx(0.8 + 0.4 + g.margin_m)
+    assert g.range_m == default_range(g.distance_m, 2.0, v_max, w_max, 0.2)
+    given = build_setup(parse_scenario(SIM1, overrides=["safety.enabled=true", "safety.margin_m=0.3", "safety.range_m=9.0"]))[0].safety
+    assert given.margin_m == 0.3 and given.range_m == 9.0
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.toml")))
+def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name: str) -> None:
+    sc = load_scenario(CONFIGS / name)
+    assert sc.safety.enabled == (name in ("rovers5.toml", "crossing.toml", "range20.toml")), name
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        (["safety.radius_m=-0.4"], "$.safety.radius_m"),
+        (["safety.radius_m=nan"], "$.safety.radius_m"),
+        (["safety.lookahead_m=0.0"], "$.safety.lookahead_m"),
+        (["safety.margin_m=-0.1"], "$.safety.margin_m"),
+        (["safety.max_neighbours=0"], "$.safety.max_neighbours"),
+        (["safety.deadlock_ratio=1.0"], "$.safety.deadlock_ratio"),
+        (["safety.deadlock_turn_rad=2.0"], "$.safety.deadlock_turn_rad"),
+        (["safety.radius=0.4"], "$.safety"),
+        (["safety.enabled=true", "safety.gamma=150.0"], "$.safety.gamma"),  # γ dt = 1.5 > 1
+        (["safety.enabled=true", "safety.range_m=1.5"], "$.safety.range_m"),  # below D + 2l + 2 s̄ (τ + dt)
+        (["safety.enabled=true", "baseline.saturate=false"], "$.safety.enabled"),  # no box to keep
+        (["safety.enabled=true", "baseline.controller='integrator'"], "$.safety.enabled"),
+    ],
+)
+def test_bad_safety_values_name_the_field(overrides: list[str], field: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        resolve(SIM1, *overrides)
+    assert exc.value.field == field, str(exc.value)
+
+
+def _pair_distances(r: np.ndarray) -> np.ndarray:
+    z = r[..., 0] + 1j * r[..., 1]
+    d = np.abs(z[..., :, None] - z[..., None, :])
+    n = d.shape[-1]
+    d[..., np.arange(n), np.arange(n)] = np.inf
+    return d.min(axis=(-1, -2))
+
+
+def test_drawn_starts_are_separated_with_the_filter_on_and_unchanged_with_it_off() -> None:
+    """20 agents drawn in the default box: off, the plain draws of streams 1 and 2 (most seeds put a pair
+    closer than 2R); on, every pair at least D + 2l apart (h ≥ 0 whatever the headings), each agent keeping
+    its plain draw unless it is too close to one placed before it, the same again for the same seed."""
+    seeds = list(range(50))
+    on_sc = load_scenario(CONFIGS / "range20.toml")
+    off_sc = parse_scenario((CONFIGS / "range20.toml").read_text(), overrides=["safety.enabled=false"])
+    on, _ = build_setup(on_sc, seeds=seeds, duration_s=1.0)
+    off, _ = build_setup(off_sc, seeds=seeds, duration_s=1.0)
+    g = on.safety
+    separation = g.distance_m + 2.0 * g.lookahead_m
+    n = len(on_sc.pattern.d_star)
+    x0, x1, y0, y1 = on_sc.initial.box_m
+    plain = np.stack([np.stack((np.random.default_rng([s, 1]).uniform(x0, x1, n), np.random.default_rng([s, 2]).uniform(y0, y1, n)), -1)
+                      for s in seeds])
+    assert np.array_equal(off.initial.r, plain)
+    assert int((_pair_distances(plain) < 2 * g.radius_m).sum()) >= 25  # the plain draws overlap on most seeds (32/50)
+    assert np.all(_pair_distances(on.initial.r) >= separation)
+    kept = 0
+    for i in range(len(seeds)):
+        for k in range(n):
+            earlier = on.initial.r[i, :k]
+            fits = np.all(np.linalg.norm(earlier - plain[i, k], axis=-1) >= separation)
+            if fits and np.array_equal(on.initial.r[i, :k], plain[i, :k]):
+                assert np.array_equal(on.initial.r[i, k], plain[i, k]), (seeds[i], k)  # nothing to move: the plain draw
+                kept += 1
+    assert kept >= 50  # (the first agent of every seed at least)
+    again, _ = build_setup(on_sc, seeds=seeds, duration_s=1.0)
+    assert np.array_equal(again.initial.r, on.initial.r)
+    for name in ("psi", "O"):  # the other draws do not move
+        assert np.array_equal(getattr(on.initial, name), getattr(off.initial, name))
+
+
+def test_a_box_too_small_for_the_bodies_is_refused_naming_it() -> None:
+    with pytest.raises(ConfigError, match="cannot place agent") as exc:
+        build_setup(parse_scenario((CONFIGS / "range20.toml").read_text(), overrides=["initial.box_m=[0, 3, 0, 3]"]), duration_s=1.0)
+    assert exc.value.field == "$.initial.box_m"

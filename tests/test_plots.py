@@ -12,7 +12,7 @@ import pytest
 from swarm import plots
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-BASE_FILES = {"trajectories.png", "error.png", "inputs.png", "neighbours.png"}
+BASE_FILES = {"trajectories.png", "error.png", "inputs.png", "neighbours.png", "safety.png"}
 
 
 def synthetic_run(mode: str, T: int = 501, N: int = 4, duration: float = 50.0, seed: int = 0):
@@ -113,9 +113,26 @@ def test_minimal_summary_and_unsaturated_baseline(tmp_path: pathlib.Path) -> Non
 def test_many_agents_long_run(tmp_path: pathlib.Path) -> None:
     data, summary = synthetic_run("rotating", T=20_000, N=8, duration=200.0)
     written = plots.write_plots(tmp_path, data, summary)
-    assert len(written) == 5
+    assert len(written) == 6  # with phases.png and safety.png
     for p in written:
         check_png(p)
+
+
+def test_safety_plot_draws_the_safety_distance_and_the_closest_approach(tmp_path: pathlib.Path) -> None:
+    """safety.png: the closest pair over the recorded instants, 2R and the run's closest approach."""
+    data, summary = synthetic_run("tracking")
+    summary["safety"] = {"enabled": True, "safety_distance_m": 0.8, "min_pair_distance_m": 0.93, "min_pair": [1, 2],
+                         "min_pair_t_s": 3.0, "min_pair_source": "every tick (compiled engine) and recorded instants"}
+    written = plots.write_plots(tmp_path, data, summary)
+    assert (tmp_path / "safety.png") in written
+    check_png(tmp_path / "safety.png")
+    series = plots._closest_pair_series(np.asarray(data["r"]))
+    r = np.asarray(data["r"])
+    brute = np.array([min(np.linalg.norm(r[t, a] - r[t, b]) for a in range(r.shape[1]) for b in range(a)) for t in range(0, len(r), 97)])
+    assert np.allclose(series[::97], brute)
+    one = dict(data, r=np.asarray(data["r"])[:, :1])  # one agent: no pair, no safety plot
+    assert "safety.png" not in plots.expected_files(one, summary)
+    assert plt.get_fignums() == []
 
 
 @pytest.mark.parametrize("n", [1, 10, 3999, 4000, 4001, 20_000, 123_457])

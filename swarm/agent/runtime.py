@@ -282,6 +282,7 @@ class AgentProcess:
         self.v_lim = (iv.v_lo, iv.v_hi)
         self.om_lim = (iv.omega_lo, iv.omega_hi)
         self.guard = st.safety
+        self.last_step = round(st.duration / st.dt)  # lockstep: the world's final step, whose command it never applies
         if self.guard.enabled and opts.clock == "realtime" and loaded.scenario.safety.margin_m is None:
             # the default margin is one tick of delay: in real time the tick is the period, not dt_s
             # (the sensing range stays the scenario's, the one the world and the gateways report)
@@ -559,7 +560,8 @@ class AgentProcess:
             reason = ""
             if holding:
                 reason = "no neighbours sensed" if not tin.any_selected and s.reference is None else "neighbour data stale or missing"
-            if tin.guard_rel is not None and u.safety_status is not None:  # the filter ran in the laws (before Euler: ê saw its v)
+            applied = step < 0 or step < self.last_step  # lockstep: the world never applies the answer to its final sensing
+            if tin.guard_rel is not None and u.safety_status is not None and applied:  # the filter ran in the laws (ê saw its v)
                 status = int(u.safety_status[0])
                 c = self.counters
                 c["safety_ticks"] += 1

@@ -67,9 +67,9 @@ def start_standin(tmp_path: Path, *, sysid: int, home: tuple[float, float, float
 class GatewayProc:
     """A ``swarm gateway mavlink`` process; its JSON stdout lines are read on a thread."""
 
-    def __init__(self, k: int, vehicle_port: int, router_port: int, log_dir: Path, *extra: str) -> None:
+    def __init__(self, k: int, vehicle_port: int, router_port: int, log_dir: Path, *extra: str, config: Path = CONFIG) -> None:
         self.k = k
-        args = [sys.executable, "-m", "swarm", "gateway", "mavlink", "--id", str(k), "--config", str(CONFIG),
+        args = [sys.executable, "-m", "swarm", "gateway", "mavlink", "--id", str(k), "--config", str(config),
                 "--connect", f"tcp:127.0.0.1:{vehicle_port}", "--router", f"tcp/127.0.0.1:{router_port}", *extra]
         self.log_path = log_dir / f"gateway-{k}-{time.monotonic_ns()}.log"
         env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -116,11 +116,12 @@ class GatewayProc:
 class Rig:
     """Router + stand-ins + gateways + observers of one test, all stopped by :meth:`close`."""
 
-    def __init__(self, tmp_path: Path) -> None:
+    def __init__(self, tmp_path: Path, config: Path = CONFIG) -> None:
         self.tmp_path = tmp_path
+        self.config = config
         self.router_port = free_port()
         self.router = Bus(router_config(self.router_port))
-        self.table = parse_gateway_table(dict(load_scenario(CONFIG).gateway), 5)
+        self.table = parse_gateway_table(dict(load_scenario(config).gateway), 5)
         self.standins: dict[int, object] = {}
         self.gateways: dict[int, GatewayProc] = {}
         self.observers: dict[int, Observer] = {}
@@ -136,7 +137,7 @@ class Rig:
             obs = Observer(s.port)
             obs.client.target_system = k
             self.observers[k] = obs
-        g = GatewayProc(k, s.port, self.router_port, self.tmp_path, *gateway_args)
+        g = GatewayProc(k, s.port, self.router_port, self.tmp_path, *gateway_args, config=self.config)
         self.gateways[k] = g
         return g
 
@@ -471,3 +472,57 @@ def test_when_commands_stop_the_rover_is_stopped_within_stale_after(rig):
 
     run(scenario())
 
+
+
+def close_pair_config(tmp_path: Path) -> Path:
+    """rovers5 with rover 2's home 2.5 m east of rover 1's and a fixed switching graph in which 1 and 2
+    are not neighbours (everyone else is): bodies that do not talk."""
+    text = CONFIG.read_text()
+    graph = text[text.index("\n[graph]"):text.index("\n[initial]")]
+    text = text.replace(graph, '\n[graph]\nkind = "switching"\ngraphs = [[[0, 3, 4, 5], [3, 4, 5], [1, 2, 4, 5], [1, 2, 3, 5], [1, 2, 3, 4]]]\n')
+    text = text.replace("[5.0, -13.0], [-5.0, -13.0]", "[2.5, 2.0], [-5.0, -13.0]")  # initial.positions of rover 2
+    text = text.replace("id = 2\nsysid = 2\neast_m = 5.0\nnorth_m = -13.0", "id = 2\nsysid = 2\neast_m = 2.5\nnorth_m = 2.0")
+    text = text.replace("\n[safety]", "\n[safety]\nrange_m = 5.0", 1)
+    path = tmp_path / "close_pair.toml"
+    path.write_text(text)
+    sc = load_scenario(path)  # the edits took
+    assert sc.graph.kind == "switching" and sc.initial.positions[1] == [2.5, 2.0] and sc.safety.range_m == 5.0
+    assert next(r for r in sc.gateway["rovers"] if r["id"] == 2)["east_m"] == 2.5
+    return path
+
+
+@pytest.mark.processes
+def test_sensing_safety_lists_every_rover_in_range_whatever_the_graph(tmp_path):
+    """Two stand-in rovers 2.5 m apart that are not neighbours in the communication graph: each one's
+    Sensing leaves the other out of ``neighbours`` (the schedule) and lists it in ``safety`` (the
+    collision filter's range), at the geodetic difference, with its heading in the agent's frame."""
+    rig = Rig(tmp_path, close_pair_config(tmp_path))
+    try:
+        g1, g2 = rig.rover(1), rig.rover(2)
+        g1.wait_event("preflight")
+        g2.wait_event("preflight")
+
+        async def scenario():
+            client = Client(rig.router_port)
+            for k in (1, 2):
+                client.record(KEYS.sensing(k))
+
+            def body(k: int, j: int):
+                m = client.latest(KEYS.sensing(k))
+                return next((r for r in m.safety if r.id == j), None) if m else None
+
+            b12 = await until(lambda: body(1, 2), 15.0, "agent 1 senses rover 2's body")
+            b21 = await until(lambda: body(2, 1), 5.0, "agent 2 senses rover 1's body")
+            s1, s2 = client.latest(KEYS.sensing(1)), client.latest(KEYS.sensing(2))
+            assert s1.v == 2 and s2.v == 2
+            assert all(r.id != 2 for r in s1.neighbours) and all(r.id != 1 for r in s2.neighbours)  # not scheduled
+            assert b12.r_rel == pytest.approx((2.5, 0.0), abs=0.1) and b21.r_rel == pytest.approx((-2.5, 0.0), abs=0.1)
+            assert b12.range_m == pytest.approx(2.5, abs=0.1)
+            # both head north (ψ = π/2), ENU-aligned frames (O = 0): the other's heading in own frame
+            assert b12.psi_rel_rad == pytest.approx(math.pi / 2, abs=0.02) and b21.psi_rel_rad == pytest.approx(math.pi / 2, abs=0.02)
+            client.bus.close()
+
+        run(scenario())
+    finally:
+        codes = rig.close()
+    assert all(c == 0 for c in codes.values()), f"gateway exit codes {codes}"

@@ -65,3 +65,29 @@ def test_a_diverging_pair_is_held_and_reported_by_the_agents_as_by_the_simulator
     for k in (5, 6):
         assert s_run["messages"]["per_agent"][str(k)]["holding_ticks"] > 100
     json.loads((run_out / "summary.json").read_text())
+
+
+@pytest.mark.parametrize("hosts", [0, 1], ids=["one-process-per-agent", "one-host"])
+def test_lockstep_run_with_the_safety_filter_matches_the_simulator(tmp_path, hosts):
+    """The collision filter in the agents (compiled tick, fed Sensing.safety by the world: every agent
+    within range, whatever the graph) reproduces `swarm sim`'s filter in the kernel: eight rovers
+    crossing through the centre, the same paths, the same closest approach and the same filter actions."""
+    cfg = str(CONFIGS / "crossing.toml")
+    duration = "30"
+    sim_out, run_out = tmp_path / "sim", tmp_path / "run"
+    run_ok(swarm("sim", cfg, "--duration", duration, "--out", str(sim_out), "--no-plots"), 300)
+    run_ok(swarm("run", cfg, "--clock", "lockstep", "--duration", duration, "--hosts", str(hosts), "--out", str(run_out), "--json"), 900)
+    a, b = trajectories(run_out), trajectories(sim_out)
+    assert a["r"].shape == b["r"].shape
+    assert np.abs(a["r"] - b["r"]).max() < 1e-6  # the same paths, every recorded instant
+    s_run, s_sim = summary(run_out)["safety"], summary(sim_out)["safety"]
+    assert s_run["enabled"] and s_sim["enabled"]
+    assert s_run["min_pair_source"].startswith("every world step")
+    assert s_run["min_pair"] == s_sim["min_pair"] and s_run["min_pair_t_s"] == pytest.approx(s_sim["min_pair_t_s"])
+    assert s_run["min_pair_distance_m"] == pytest.approx(s_sim["min_pair_distance_m"], abs=2e-6)  # the world reports µm
+    assert s_sim["min_pair_distance_m"] >= s_sim["safety_distance_m"]
+    assert s_sim["changed_steps"] > 100 and s_sim["deadlock_break_steps"] > 0
+    for key in ("filtered_steps", "changed_steps", "modified_steps", "deadlock_break_steps", "infeasible_steps"):
+        assert s_run[key] == s_sim[key], key  # the agents' counts (their answers to the final sensing, never applied, left out)
+    msgs = summary(run_out)["messages"]["total"]
+    assert msgs["missed_ticks"] == 0 and not msgs["rejects"]

@@ -26,3 +26,19 @@ def test_realtime_sim1_converges_and_respects_bounds(tmp_path):
         assert a["age_at_use_p99_ms"] < 300.0, (k, a)  # 50 ms nominal; the machine is shared (p99 measured 106-178 ms)
         assert a["missed_ticks"] <= 0.05 * a["ticks"], (k, a)
     assert not s["messages"]["total"]["rejects"]
+
+
+def test_realtime_crossing_keeps_the_bodies_apart(tmp_path):
+    """Eight rovers crossing through the centre in real time (20 Hz agents hosted in one process, whose
+    real-time rounds run the batched numpy filter; sensing up to a period old): the world, which
+    measures every physics step, never sees two centres closer than 2R."""
+    out = tmp_path / "rt"
+    run_ok(swarm("run", str(CONFIGS / "crossing.toml"), "--clock", "realtime", "--duration", "40", "--hosts", "1",
+                 "--out", str(out), "--json"), 240)
+    s = summary(out)
+    g = s["safety"]
+    assert g["enabled"] and g["min_pair_source"].startswith("every physics step of the world")
+    assert g["min_pair_distance_m"] is not None and g["min_pair_distance_m"] >= g["safety_distance_m"], g
+    assert g["changed_steps"] > 100, g  # they did meet: the filter changed commands
+    assert s["bounds_respected"]
+    # the same start without the filter drives them through each other (tests/sim/test_safety_runs.py)

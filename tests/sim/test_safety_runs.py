@@ -1,0 +1,94 @@
+"""The collision filter in whole simulated runs (issue 13): crossing rovers collide without it and keep
+their bodies apart with it, summary.json's ``safety`` entry is what the run did, sweeps aggregate it,
+and the filter off leaves a run exactly as it was."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from sim_helpers import load
+
+from swarm.config import build_setup
+from swarm.core import laws
+from swarm.run import simulate, write_run_dir
+from swarm.sim.simulator import Simulator
+
+
+def closest_pairs_of(rec) -> np.ndarray:
+    """The smallest centre distance at every recorded instant, per seed (T, S), by brute force."""
+    z = rec.r[..., 0] + 1j * rec.r[..., 1]
+    n = z.shape[-1]
+    return np.min([np.abs(z[..., a] - z[..., b]) for a in range(n) for b in range(a)], axis=0)
+
+
+@pytest.fixture(scope="module")
+def crossing():
+    return {on: simulate(load("crossing.toml", (f"safety.enabled={'true' if on else 'false'}",))) for on in (True, False)}
+
+
+def test_crossing_rovers_collide_without_the_filter_and_keep_2r_with_it(crossing):
+    off, on = crossing[False].summaries[0], crossing[True].summaries[0]
+    assert off["safety"]["min_pair_distance_m"] < 0.1  # eight paths through the centre: the bodies overlap
+    assert off["settle_time_0p1_s"] is not None  # ... and the formation is reached, through each other
+    g = on["safety"]
+    assert g["enabled"] and g["safety_distance_m"] == 0.8
+    assert g["min_pair_distance_m"] >= 0.8, g  # with the filter the centres stay ≥ 2R apart at every tick
+    assert g["min_pair_distance_m"] >= g["keep_out_distance_m"] - 2 * g["lookahead_m"] - g["margin_m"]  # (S8): ≥ 2R + m − m
+    assert on["settle_time_0p1_s"] is not None, on["final_error_m"]  # and they still get there, by the right-hand rule
+    assert on["bounds_respected"] and g["infeasible_steps"] == 0
+    assert g["changed_steps"] > 500 and g["deadlock_break_steps"] > 0
+
+
+def test_the_safety_summary_is_what_the_run_did(crossing):
+    res = crossing[True]
+    rec, g = res.record, res.summaries[0]["safety"]
+    recorded = closest_pairs_of(rec)[:, 0]
+    assert g["min_pair_distance_recorded_m"] == pytest.approx(recorded.min(), abs=1e-12)
+    assert g["min_pair_recorded_t_s"] == pytest.approx(rec.t[int(np.argmin(recorded))])
+    assert g["min_pair_source"] == "every tick (compiled engine) and recorded instants"
+    assert g["min_pair_distance_ticks_m"] <= g["min_pair_distance_recorded_m"] + 1e-12  # the ticks include the recorded ones
+    assert g["min_pair_distance_m"] == min(g["min_pair_distance_ticks_m"], g["min_pair_distance_recorded_m"])
+    a, b = g["min_pair"]
+    assert 1 <= a < b <= 8
+    steps = round(res.setup.duration / res.setup.dt)
+    assert g["filtered_steps"] == steps * 8  # every agent, every tick
+    assert g["changed_steps"] == g["modified_steps"] + g["infeasible_steps"] + g["deadlock_break_steps"]
+    assert g["kept_safety_distance"] is True
+
+
+def test_sweeps_aggregate_the_worst_approach_and_the_sums(tmp_path):
+    sc = load("sim1_natural_tracking.toml", ("safety.enabled=true", "safety.radius_m=0.4"))
+    res = simulate(sc, seeds=[3, 4, 5], duration_s=25.0)
+    summary = write_run_dir(tmp_path / "run", res, "", [], plots=True)
+    g = summary["safety"]
+    per = [s["safety"] for s in res.summaries]
+    worst = min(range(3), key=lambda i: per[i]["min_pair_distance_m"])
+    assert g["min_pair_distance_m"] == per[worst]["min_pair_distance_m"] and g["min_pair_seed"] == [3, 4, 5][worst]
+    for key in ("filtered_steps", "changed_steps", "modified_steps", "infeasible_steps", "deadlock_break_steps"):
+        assert g[key] == sum(p[key] for p in per), key
+    assert [x["seed"] for x in g["per_seed"]] == [3, 4, 5]
+    assert g["kept_safety_distance_seeds"] == sum(1 for p in per if p["kept_safety_distance"])
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["safety"] == json.loads(json.dumps(g))
+    assert (tmp_path / "run" / "safety.png").is_file()
+
+
+def test_the_filter_off_leaves_the_laws_as_they_were():
+    """``guard`` None, or given but off: the same Update, bit for bit (thesis configs reproduce exactly)."""
+    sc = load("sim1_natural_tracking.toml")
+    setup, _ = build_setup(sc, seeds=[1, 2], duration_s=3.0, engine="numpy")
+    recs = []
+    original = laws.agent_update
+    for strip in (False, True):
+        def no_guard(p, own, s, nbr, split, guard=None, strip=strip):
+            return original(p, own, s, nbr, split, None if strip else guard)
+
+        laws.agent_update = no_guard
+        try:
+            recs.append(Simulator(setup).run())
+        finally:
+            laws.agent_update = original
+    for name in ("r", "psi", "v", "omega"):
+        assert np.array_equal(getattr(recs[0], name), getattr(recs[1], name)), name
+    assert not recs[0].safety_counts.any()
