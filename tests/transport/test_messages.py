@@ -114,17 +114,23 @@ def test_every_float_is_bounded_on_both_sides(cls: type) -> None:
         assert math.isfinite(low) and math.isfinite(high), path
 
 
+REVISIONS = {Sensing: 3}  # revision 2 appended `boot` to every message; Sensing's 3 `safety` (and Relative.psi_rel_rad)
+
+
 @pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
-def test_version_comes_first_and_defaults_to_2(cls: type) -> None:
+def test_version_comes_first_and_defaults_to_the_current_revision(cls: type) -> None:
     first = mi.type_info(cls).fields[0]
-    assert first.name == "v" and first.default == 2
+    assert first.name == "v" and first.default == REVISIONS.get(cls, 2)
 
 
 @pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
-def test_the_boot_id_is_the_last_field_and_defaults_to_0(cls: type) -> None:
-    """Revision 2 appended ``boot``: last, so a revision-1 array decodes with boot 0."""
-    last = mi.type_info(cls).fields[-1]
-    assert last.name == "boot" and last.default == 0
+def test_the_boot_id_is_the_field_revision_2_appended_and_defaults_to_0(cls: type) -> None:
+    """Revision 2 appended ``boot``: last of the revision-2 fields, so a revision-1 array decodes with
+    boot 0 (Sensing's revision 3 appended ``safety`` after it)."""
+    names = [f.name for f in mi.type_info(cls).fields]
+    later = ["safety"] if cls is Sensing else []
+    assert names[len(names) - 1 - len(later):] == ["boot", *later]
+    assert mi.type_info(cls).fields[names.index("boot")].default == 0
 
 
 def test_tags_are_unique_across_both_encodings() -> None:
@@ -205,3 +211,18 @@ def test_the_boot_id_is_random_per_process_and_stable_within_it() -> None:
     os.close(read)
     os.waitpid(pid, 0)
     assert child != mine and 0 < child <= MAX_SEQ and boot_id() == mine
+
+
+def test_sensing_revision_3_carries_the_safety_neighbours_and_a_revision_1_sender_still_decodes() -> None:
+    near = Relative(id=3, r_rel=(0.5, 1.0), O_rel=0.2, range_m=math.hypot(0.5, 1.0), psi_rel_rad=-2.5)
+    sensing = Sensing(agent=4, seq=1, t_s=0.5, step=5, psi=0.3, v_meas=0.0, omega_meas=0.0, dt_s=0.01, safety=(near,))
+    got = codec.decode(codec.encode(sensing), Sensing, 4)
+    assert got == sensing and got.v == 3 and got.safety[0].psi_rel_rad == -2.5
+    # a revision-1 sender: no `boot` nor `safety`, Relatives of four elements
+    raw = msgspec.msgpack.decode(codec.encode(Sensing(agent=4, seq=1, t_s=0.5, step=5, psi=0.3, v_meas=0.0, omega_meas=0.0,
+                                                      neighbours=(Relative(id=2, r_rel=(1.0, 0.0), O_rel=0.0, range_m=1.0),))))
+    raw[1] = 1
+    raw = raw[:-2]
+    raw[9] = [r[:4] for r in raw[9]]
+    old = codec.decode(msgspec.msgpack.encode(raw), Sensing, 4)
+    assert old.v == 1 and old.safety == () and old.neighbours[0].psi_rel_rad == 0.0
