@@ -383,6 +383,10 @@ def up(args: argparse.Namespace) -> int:
     vehicles, (sc, runtime) = plan_vehicles(config, args.count, args.base_port, sitl)
     if args.router_port and not 0 < args.router_port <= 65535:
         raise ConfigError(f"port {args.router_port} must be in 1..65535", "--router-port")
+    if args.live is not None:
+        from swarm.record.live import parse_live
+
+        parse_live(args.live)  # a bad --live is refused before anything starts (ConfigError naming it)
     loaded = load(str(config))  # the scenario as `swarm sim` builds it: the record is analysed against it
     duration = args.duration if args.duration is not None else float(sc.duration_s)
     n_agents = len(sc.pattern.d_star)
@@ -463,6 +467,14 @@ def up(args: argparse.Namespace) -> int:
         # r0(0) until the epoch); every gateway gets it on stdin (no Pose/Sensing before it) and says so
         epoch = time.time() + args.lead
         recorder.recorder.epoch = epoch  # when the reshapes it sees arrived, in swarm time
+        if args.live is not None:  # the same channels as run.mcap, served to Foxglove while the rovers drive
+            from swarm.record.live import LiveView, parse_live
+
+            view = LiveView(loaded, "realtime", epoch, *parse_live(args.live))
+            (run_dir / "live.txt").write_text(view.url + "\n")
+            launch.events.append(f"live view for Foxglove on {view.url}")
+            print(f"live view for Foxglove on {view.url}", file=sys.stderr, flush=True)
+            recorder.view = view
         launch.events.append(f"all {len(gateways)} gateways in control after {time.time() - started_at:.1f} s; "
                              f"epoch {epoch:.3f} (+{args.lead:g} s)")
         line = (json.dumps({"epoch": epoch}) + "\n").encode()
@@ -514,6 +526,8 @@ def up(args: argparse.Namespace) -> int:
             nonlocal recorded
             if recorder is not None:
                 recorded = recorder.stop()
+                if recorder.view is not None:
+                    recorder.view.close()
 
         codes = launch.stop_all(after={"gateway": stop_recorder})
         for sig, handler in previous.items():

@@ -68,6 +68,9 @@ def add_subcommands(sub) -> None:
     up.add_argument("--limits", choices=["refuse", "lower"])
     up.add_argument("--rate-hz", type=positive_number("--rate-hz"), help="agent tick rate (default runtime.rate_hz)")
     up.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    up.add_argument("--live", nargs="?", const="", metavar="[HOST:]PORT",
+                    help="serve the run live to Foxglove over its WebSocket protocol from t = 0 (default 127.0.0.1:8765; "
+                         "RUN/live.txt has the address bound)")
     up.add_argument("--keys", metavar="DIR", help="secure every session with this key directory (missing certificates are "
                                                   "issued where its CA key is); [runtime.security] without keys: a fresh CA in RUN/keys")
     up.set_defaults(func=cmd_sitl)

@@ -608,6 +608,7 @@ class BackgroundRecorder:
         self._thread = threading.Thread(target=self._main, name="recorder", daemon=True)
         self.error: BaseException | None = None
         self.dropped: dict[str, int] = {}
+        self.view = None  # a swarm.record.live.LiveView (set by the launcher once the epoch is known): fed on every drain
 
     def start(self, timeout_s: float = 15.0) -> None:
         self._thread.start()
@@ -633,9 +634,13 @@ class BackgroundRecorder:
             self._ready.set()
             while not self._stop.is_set():
                 rec.drain()
+                if self.view is not None:
+                    self.view.update(rec)
                 await asyncio.sleep(WATCH_PERIOD_S)
             await asyncio.sleep(WATCH_PERIOD_S)  # the last statuses in flight
             rec.drain()
+            if self.view is not None:
+                self.view.update(rec)
             self.dropped = {s.key_expr: s.dropped for s in bus._subscriptions if s.dropped}
 
 

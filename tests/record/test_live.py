@@ -149,3 +149,32 @@ def test_parse_live():
     for bad in ("host:", "x:y", "127.0.0.1:70000", ":80"):
         with pytest.raises(ConfigError, match="--live"):
             parse_live(bad)
+
+
+def test_sitl_up_serves_the_rovers_live(tmp_path, reap):
+    """`swarm sitl up --live` on two stand-in rovers: from t = 0 the rovers' channels are served while
+    they drive, and what arrived live is what the run directory recorded (trajectories.npz from the
+    vehicles' poses)."""
+    rovers2 = ROOT / "tests" / "gateways" / "rovers2.toml"
+    out = tmp_path / "sitl"
+    proc = subprocess.Popen([sys.executable, "-m", "swarm", "sitl", "up", "--config", str(rovers2), "--standin", "--base-port", "0",
+                             "--run-dir", str(out), "--duration", "15", "--lead", "3", "--live", "127.0.0.1:0", "--json"],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    reap.append(proc)
+    deadline = time.monotonic() + 240
+    while not (out / "live.txt").exists() or not (out / "live.txt").read_text().strip():
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.monotonic() < deadline, "no live.txt"
+        time.sleep(0.05)  # a poll interval, not a wait for an outcome
+    url = (out / "live.txt").read_text().strip()
+    assert url.startswith("ws://127.0.0.1:")
+    channels, got, _times = asyncio.run(watch(url, [chn.TF, chn.ROVERS_STATE], want=5, timeout_s=120))
+    assert channels[chn.TF]["schemaName"] == "foxglove.FrameTransforms"
+    assert proc.wait(300) == 0, proc.stderr.read()[-3000:]
+    z = npz(out)
+    epoch_ns = json.loads((out / "summary.json").read_text())["recording"]["epoch_ns"]
+    for ns, row in got[chn.ROVERS_STATE]:
+        assert ns == epoch_ns + round(row["t_s"] * 1e9)
+        a = int(np.flatnonzero(np.isclose(z["t"], row["t_s"], rtol=0, atol=1e-9))[0])
+        assert row["agent"] == [1, 2]
+        np.testing.assert_allclose(np.stack((row["x_m"], row["y_m"]), -1), z["r"][a, 0], rtol=1e-9)

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from swarm.compiled import laws
+from swarm.core import safety as core_safety
 from swarm.sim import kernel
 
 CALLEE = "from numba import njit\n\n\n@njit(cache=True)\ndef f(x):\n    return x + {k}\n"
@@ -44,8 +45,11 @@ def test_a_keyed_caller_recompiles_when_its_callee_file_changes(tmp_path: Path) 
             assert got == 4.0  # numba's own stamp: the caller's old machine code still runs (why the key exists)
 
 
-def test_the_kernel_cache_is_keyed_on_the_laws() -> None:
-    digest = hashlib.sha256(b"laws.py\0" + Path(laws.__file__).read_bytes()).hexdigest()
+def test_the_kernel_cache_is_keyed_on_the_laws_and_the_filter() -> None:
+    digest = hashlib.sha256()
+    for path in (Path(laws.__file__), Path(core_safety.__file__)):  # the sources the kernel inlines from other files
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    digest = digest.hexdigest()
     for fn in (kernel.run_block, kernel.unicycle_step):
         stamp = fn._cache._cache_file._source_stamp  # numba.core.caching internals: what key_cache_on_sources sets
         assert isinstance(stamp, tuple) and stamp[1] == digest
