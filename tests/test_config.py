@@ -686,7 +686,7 @@ def test_safety_defaults_derive_the_margin_and_the_range_from_the_limits_and_the
 @pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.toml")))
 def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name: str) -> None:
     sc = load_scenario(CONFIGS / name)
-    assert sc.safety.enabled == (name in ("rovers5.toml", "crossing.toml", "range20.toml")), name
+    assert sc.safety.enabled == (name in ("rovers5.toml", "rovers5_turn.toml", "rovers10_turn.toml", "crossing.toml", "range20.toml")), name
 
 
 @pytest.mark.parametrize(
