@@ -7,7 +7,7 @@
 | ``swarm gateway mavlink``                              | :mod:`swarm.cli.gateway` |
 | ``swarm sitl up|down``                                 | :mod:`swarm.cli.sitl`    |
 | ``swarm plot``, ``animate``, ``replay``                | :mod:`swarm.cli.record`  |
-| ``swarm keys init|issue|list|revoke|router-config``    | :mod:`swarm.security.cli` |
+| ``swarm keys init|issue|list|revoke|router-config``    | :mod:`swarm.cli.keys`    |
 
 Every subcommand exits with status 2 and a message naming the field on bad input (a
 :class:`swarm.errors.ConfigError`), never with a traceback. Nothing below the command line imports
@@ -23,8 +23,7 @@ from swarm.errors import ConfigError, SwarmError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from swarm.cli import gateway, procs, record, sim, sitl
-    from swarm.security import cli as keys
+    from swarm.cli import gateway, keys, procs, record, sim, sitl
 
     ap = argparse.ArgumentParser(prog="swarm", description="Distributed saturated formation control of unicycle rovers.")
     sub = ap.add_subparsers(dest="command", required=True)

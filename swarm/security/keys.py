@@ -2,7 +2,7 @@
 
 Everything here uses the ``cryptography`` package (X.509 and ECDSA P-256 with SHA-256); nothing is
 hand-rolled. :class:`KeyDir` is what ``swarm keys init|issue|list|revoke`` wraps
-(:mod:`swarm.security.cli`).
+(:mod:`swarm.cli.keys`).
 
 Layout of a key directory (mode 0700):
 

@@ -10,8 +10,8 @@ import pytest
 import zenoh
 from security_helpers import free_port, repeat_until
 
+from swarm.cli.keys import add_subcommands
 from swarm.errors import ConfigError
-from swarm.security.cli import add_subcommands
 from swarm.security.identity import Role
 from swarm.security.keys import KeyDir
 from swarm.security.settings import SecurityTable, parse_security, process_security, router_security, run_keys
