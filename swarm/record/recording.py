@@ -106,7 +106,8 @@ def run_logs(track: Track, info: RunInfo, summary: Mapping[str, object], graph: 
     """The run's events as (t, level, name, message), sorted by t: the run itself and its warnings (t = 0),
     switches of a switching graph, agents starting / ending a hold, commands outside [v−, v+] × [ω−, ω+]
     at recorded instants, settling below 0.5 m / 0.1 m, the final result, and for a process run its
-    events (lost / rejoined agents), liveliness changes, rejects per reason and exit codes."""
+    events (lost / rejoined agents), liveliness changes, rejects per reason, exit codes and each rover
+    gateway's telemetry counters of its last Status (setpoints, rates, latencies, rejects)."""
     t = np.asarray(track.t, dtype=float)
     if len(t) == 0:
         return []
@@ -163,6 +164,10 @@ def run_logs(track: Track, info: RunInfo, summary: Mapping[str, object], graph: 
         for what in ("rejects", "recorder_rejects"):
             for reason, n in (total.get(what) or {}).items():
                 out.append((t_end, "warning", what, f"{what.replace('_', ' ')}: {reason} × {n}"))
+        for k, g in (msgs.get("gateways") or {}).items():  # rover gateways (swarm sitl up): their last Status
+            if isinstance(g, Mapping):
+                counters = ", ".join(f"{name} {value}" for name, value in g.items() if name not in ("last_status", "detail"))
+                out.append((t_end, "info", f"gateway/{k}", f"gateway {k} ({g.get('last_status')}): {counters}"))
     return sorted(out, key=lambda e: e[0])
 
 

@@ -248,6 +248,15 @@ def run_and_check_record(run_dir: Path, extra: list[str], duration_s: float, *, 
         assert g["poses_without_location"] > 0, "the vehicle's pre-fix zeros did not reach the gateway"
         assert g["latency_samples"] > 0
     assert all(a["rejects"] == {} for a in msgs["per_agent"].values()), msgs["per_agent"]
+    # --- run.mcap carries each gateway's telemetry (its last Status counters) on /log
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(run_dir / "run.mcap", "rb") as f:
+        logs = [d for _, _, _, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/log"])]
+    for k, g in gws.items():
+        line = next(m.message for m in logs if m.name == f"gateway/{k}")
+        assert f"setpoints_sent {g['setpoints_sent']}" in line and f"commands_forwarded {g['commands_forwarded']}" in line, line
     return s
 
 
