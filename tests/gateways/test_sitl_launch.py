@@ -193,7 +193,9 @@ def run_and_check_record(run_dir: Path, extra: list[str], duration_s: float, *, 
     try:
         deadline = time.monotonic() + UP_TIMEOUT_S
         while not (run_dir / "router.txt").is_file():  # written once the router listens, before any vehicle
-            assert process.poll() is None and time.monotonic() < deadline, "no router.txt"
+            if process.poll() is not None:
+                raise AssertionError(f"the launcher exited {process.returncode} before its router listened: {process.stderr.read()[-3000:]}")
+            assert time.monotonic() < deadline, "no router.txt"
             time.sleep(0.05)
         tap = BusTap((run_dir / "router.txt").read_text().strip(), "rovers2")
         up = read_event(process, "up", up_timeout_s)
