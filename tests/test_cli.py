@@ -195,7 +195,7 @@ def test_sim_mcap_then_plot_and_animate_from_the_recording(tmp_path: Path) -> No
     assert not (out / "error.png").exists()
     pngs = tmp_path / "pngs"
     listed = swarm("plot", str(out), "--out", str(pngs)).stdout.split()
-    assert sorted(Path(p).name for p in listed) == ["error.png", "inputs.png", "neighbours.png", "trajectories.png"]
+    assert sorted(Path(p).name for p in listed) == ["error.png", "inputs.png", "neighbours.png", "safety.png", "trajectories.png"]
     assert all((pngs / name).stat().st_size > 1000 for name in ("error.png", "trajectories.png"))
     proc = swarm("animate", str(out), "--every", "10", "--out", str(tmp_path / "f.gif"))
     assert "(7 frames)" in proc.stdout  # 61 instants at 0.1 s, every 10th: ⌈60/10⌉ + 1
