@@ -37,7 +37,7 @@ def test_every_shipped_config_resolves(name: str) -> None:
     setup, bounds = build_setup(sc, duration_s=sc.duration_s)
     iv = bounds.intervals
     assert iv.v_lo < 0 < iv.v_hi and iv.omega_lo < 0 < iv.omega_hi
-    assert setup.d_star.shape[0] == len(sc.pattern.phi_star)
+    assert setup.d_star.shape[0] == len(sc.pattern.phi_star if sc.mode == "tracking" else sc.pattern.phi_r)
 
 
 def test_unknown_key_names_its_table() -> None:
