@@ -166,12 +166,12 @@ class Safety(Base):
     radius_m: Pos = 0.4
     margin_m: NonNeg | None = None
     lookahead_m: Pos = 0.2
-    gamma: Pos = 2.0
+    gamma: Pos = 8.0
     range_m: Pos | None = None
     max_neighbours: Annotated[int, msgspec.Meta(ge=1, le=1024)] = 8
     speed_weight: Pos = 1.0
     turn_weight_m2: Pos | None = None
-    deadlock_ratio: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.2
+    deadlock_ratio: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.1
     deadlock_turn_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi / 2)] = math.pi / 2
 
 

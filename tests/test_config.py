@@ -675,10 +675,10 @@ def test_safety_defaults_derive_the_margin_and_the_range_from_the_limits_and_the
     setup, bounds = build_setup(sc)
     g, iv = setup.safety, bounds.intervals
     v_max, w_max = max(-iv.v_lo, iv.v_hi), max(-iv.omega_lo, iv.omega_hi)
-    assert g.enabled and g.radius_m == 0.4 and g.lookahead_m == 0.2 and g.gamma == 2.0 and g.max_neighbours == 8
+    assert g.enabled and g.radius_m == 0.4 and g.lookahead_m == 0.2 and g.gamma == 8.0 and g.max_neighbours == 8
     assert g.margin_m == required_margin(sc.dt_s, sc.dt_s, v_max, w_max, 0.2)  # one tick of delay (S8)
     assert g.distance_m == pytest.approx(0.8 + 0.4 + g.margin_m)
-    assert g.range_m == default_range(g.distance_m, 2.0, v_max, w_max, 0.2)
+    assert g.range_m == default_range(g.distance_m, 8.0, v_max, w_max, 0.2)
     given = build_setup(parse_scenario(SIM1, overrides=["safety.enabled=true", "safety.margin_m=0.3", "safety.range_m=9.0"]))[0].safety
     assert given.margin_m == 0.3 and given.range_m == 9.0
 

@@ -141,10 +141,10 @@ class SafetyParams:
     radius_m: float = 0.4
     lookahead_m: float = 0.2
     margin_m: float = 0.1
-    gamma: float = 2.0
+    gamma: float = 8.0
     speed_weight: float = 1.0
     turn_weight_m2: float | None = None
-    deadlock_ratio: float = 0.2
+    deadlock_ratio: float = 0.1
     deadlock_turn_rad: float = math.pi / 2
     range_m: float = 6.0
     max_neighbours: int = 8

@@ -239,7 +239,7 @@ def test_frame_rotation_leaves_the_command_unchanged():
 def test_velocity_estimate_never_relaxes_the_half():
     """b_kj = max(own half, all of it given ṗ_j): a neighbour seen moving away changes nothing,
     one seen charging makes k do more."""
-    p = sf.SafetyParams(enabled=True)
+    p = sf.SafetyParams(enabled=True, gamma=2.0)  # the hand numbers below are for γ = 2
     base = dict(psi=0.0, r_rel=np.array([2.0 + 0j]), psi_nbr=np.array([math.pi]), mask=np.array([True]))
     half = sf.barrier_rows(p.distance_m, p.lookahead_m, p.gamma, base["psi"], base["r_rel"], base["psi_nbr"], base["mask"])
     away = sf.barrier_rows(p.distance_m, p.lookahead_m, p.gamma, **base, p_dot_nbr=np.array([1.0 + 0j]), vel_mask=np.array([True]))
