@@ -87,18 +87,24 @@ async def watch(url: str, topics: list[str], want: int, timeout_s: float) -> tup
         return channels, got, times
 
 
-def test_live_view_serves_the_running_swarm(tmp_path, reap):
-    out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-c", LAUNCH, str(CONFIGS / "sim1_natural_tracking.toml"), "20", str(out)], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    reap.append(proc)
-    deadline = time.monotonic() + 120
+def live_url(proc: subprocess.Popen, out, timeout_s: float) -> str:
+    """The live view's URL from RUN_DIR/live.txt, once the launcher has written it."""
+    deadline = time.monotonic() + timeout_s
     while not (out / "live.txt").exists() or not (out / "live.txt").read_text().strip():
         assert proc.poll() is None, proc.stderr.read()
         assert time.monotonic() < deadline, "no live.txt"
         time.sleep(0.05)  # a poll interval, not a wait for an outcome
     url = (out / "live.txt").read_text().strip()
     assert url.startswith("ws://127.0.0.1:")
+    return url
+
+
+def test_live_view_serves_the_running_swarm(tmp_path, reap):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-c", LAUNCH, str(CONFIGS / "sim1_natural_tracking.toml"), "20", str(out)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    reap.append(proc)
+    url = live_url(proc, out, 120.0)
     topics = [chn.TF, chn.ROVERS_STATE, chn.METRICS, chn.GRAPH_SCENE]
     channels, got, times = asyncio.run(watch(url, topics, want=5, timeout_s=120))
     assert channels[chn.TF]["schemaName"] == "foxglove.FrameTransforms" and channels[chn.TF]["encoding"] == "protobuf"
@@ -161,13 +167,7 @@ def test_sitl_up_serves_the_rovers_live(tmp_path, reap):
                              "--run-dir", str(out), "--duration", "15", "--lead", "3", "--live", "127.0.0.1:0", "--json"],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     reap.append(proc)
-    deadline = time.monotonic() + 240
-    while not (out / "live.txt").exists() or not (out / "live.txt").read_text().strip():
-        assert proc.poll() is None, proc.stderr.read()
-        assert time.monotonic() < deadline, "no live.txt"
-        time.sleep(0.05)  # a poll interval, not a wait for an outcome
-    url = (out / "live.txt").read_text().strip()
-    assert url.startswith("ws://127.0.0.1:")
+    url = live_url(proc, out, 240.0)
     channels, got, _times = asyncio.run(watch(url, [chn.TF, chn.ROVERS_STATE], want=5, timeout_s=120))
     assert channels[chn.TF]["schemaName"] == "foxglove.FrameTransforms"
     assert proc.wait(300) == 0, proc.stderr.read()[-3000:]
