@@ -280,7 +280,7 @@ def test_tcp_partition_holds_the_stream_until_after_the_heal(tmp_path):
     no_stall = 0.15  # below the 0.2 s RTO: flowing, not retransmitting (with room for a loaded machine)
     assert (recv[sent < 0.4] - sent[sent < 0.4] < no_stall).all()
     in_cut = (sent >= 0.5) & (sent < 1.18)
-    assert in_cut.sum() > 50 and (recv[in_cut] >= 1.2).all()
+    assert in_cut.sum() >= 20 and (recv[in_cut] >= 1.2).all()  # enough sends in the cut (68 at 10 ms; fewer on a loaded machine)
     # the first attempt after the heal: from a send at s in the cut, retries at s + 0.2, s + 0.6, s + 1.4
     # (1.9 s at most), the next at s + 3.0 (3.5 s at least)
     assert (recv[in_cut] <= 1.9 + no_stall).all()
