@@ -1,4 +1,4 @@
-"""In-process simulator benchmarks: ``python benchmarks/run.py [--quick] [--only first_call,sim1,sweep,scaling]``.
+"""In-process simulator benchmarks: ``python benchmarks/run.py [--quick] [--only first_call,sim1,sweep,scaling,cli,sweeps,exact,modes]``.
 
 Prints a table and writes ``benchmarks/results.json`` (with the load average before each part):
 
@@ -10,6 +10,19 @@ Prints a table and writes ``benchmarks/results.json`` (with the load average bef
   comparison), and the CLI equivalent ``swarm sim configs/sim1_natural_tracking.toml --seeds 0:50 --no-plots``.
 * Agent-steps per second for 5, 50, 500 and 1000 agents on a range graph (a synthetic circle pattern,
   ~4-8 neighbours each, max_neighbours 8, agent 1 pinned): is the cost linear in agents × neighbours?
+* ``cli``: ``swarm sim configs/sim1_natural_tracking.toml --no-plots`` end to end (a fresh process each,
+  what a user waits for), 5 times with the ahead-of-time kernel (built first if missing,
+  :mod:`swarm.compiled.aot`) and 5 times on numba's JIT (``SWARM_AOT=0``, its cache warm), and twice
+  with the plots: wall and CPU (the child's ``getrusage``). The package's bytecode is compiled first
+  (``compileall``: this machine sets PYTHONDONTWRITEBYTECODE, so it would otherwise be compiled anew
+  in every process).
+* ``sweeps``: ``swarm sim <config> --seeds 0:50 --no-plots`` for every thesis config (``configs/sim*``,
+  ``fig4_3_trap``), seeds split over every core (``--workers auto``), and Sim I on one process
+  (``--workers 1``): wall, CPU of all processes, processes used.
+* ``exact``: ``--exact`` (joint RK4) of Sim I, the compiled engine over the whole 200 s against the
+  numpy engine over 5 s: simulated seconds per CPU second of each.
+* ``modes``: one 200-s seed of Sim VI (rotating, flow exchange) and of Sim VIII's integrator baseline,
+  compiled against numpy (numpy over 20 s): simulated seconds per CPU second.
 """
 
 from __future__ import annotations
@@ -18,6 +31,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -209,14 +223,120 @@ def linear_verdict(rows: list[dict]) -> dict:
     }
 
 
-PARTS = ("first_call", "sim1", "sweep", "scaling")
+SWARM = [str(Path(sys.executable).parent / "swarm")]
+THESIS = sorted([p.name for p in (ROOT / "configs").glob("sim*.toml")] + ["fig4_3_trap.toml"])
+
+
+def _child_run(cmd: list[str], env: dict | None = None) -> tuple[float, float, subprocess.CompletedProcess]:
+    """Wall and CPU (user + system of the child and its children) of one command."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode not in (0, 3):
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), proc
+
+
+def bench_cli(repeats: int) -> dict:
+    """``swarm sim`` of Sim I end to end, ahead-of-time kernel and JIT, with and without plots."""
+    from swarm.compiled import aot
+
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "swarm")], check=True, capture_output=True)
+    built_now = False
+    if aot.load("sim") is None:
+        aot.build("sim")
+        built_now = True
+    out: dict = {"aot_built_now": built_now, "aot_module": str(aot.module_path("sim"))}
+    with tempfile.TemporaryDirectory() as tmp:
+        base = [*SWARM, "sim", str(SIM1), "--out", tmp]
+        env_jit = dict(os.environ, SWARM_AOT="0")
+        subprocess.run([*base, "--no-plots"], cwd=ROOT, capture_output=True, env=env_jit, check=True)  # the JIT's cache, warm
+        for key, extra, env, n in (("aot", ["--no-plots"], None, repeats), ("jit", ["--no-plots"], env_jit, repeats),
+                                   ("aot_with_plots", [], None, max(1, repeats // 2))):
+            runs = []
+            for _ in range(n):
+                load0 = os.getloadavg()[0]
+                wall, cpu, proc = _child_run([*base, *extra, "--json"], env)
+                summary = json.loads(proc.stdout)
+                runs.append({"wall_s": wall, "cpu_s": cpu, "kernel": summary.get("kernel"), "load_1min": load0})
+            out[key] = {"runs": runs, "wall_best_s": min(r["wall_s"] for r in runs), "wall_median_s": statistics.median(r["wall_s"] for r in runs),
+                        "cpu_best_s": min(r["cpu_s"] for r in runs), "cpu_median_s": statistics.median(r["cpu_s"] for r in runs)}
+    out["command"] = "swarm sim configs/sim1_natural_tracking.toml --no-plots"
+    out["target"] = "< 0.5 s end to end with a warm cache"
+    out["met"] = out["aot"]["wall_median_s"] < 0.5
+    return out
+
+
+def bench_sweeps(seeds: int, duration: float | None, configs: list[str]) -> dict:
+    """A ``seeds``-seed CLI sweep of each config on every core, and Sim I on one process."""
+    out: dict = {"seeds": seeds, "cores": os.cpu_count(), "configs": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        jobs = [(c, "auto") for c in configs] + [("sim1_natural_tracking.toml", "1")]
+        for name, workers in jobs:
+            cmd = [*SWARM, "sim", str(ROOT / "configs" / name), "--seeds", f"0:{seeds}", "--no-plots", "--json", "--workers", workers,
+                   "--out", f"{tmp}/{name}"]
+            if duration is not None:
+                cmd += ["--duration", str(duration)]
+            load0 = os.getloadavg()
+            wall, cpu, proc = _child_run(cmd)
+            summary = json.loads(proc.stdout)
+            row = {"wall_s": wall, "cpu_s": cpu, "processes": summary.get("processes"), "engine": summary.get("engine"),
+                   "kernel": summary.get("kernel"), "simulator_wall_s": summary.get("wall_time_s"), "load_before": list(load0),
+                   "diverged_seeds": summary.get("diverged_seeds"), "converged_0p1": summary.get("converged_0p1"),
+                   "order_correct_count": summary.get("order_correct_count")}
+            out["configs"][name if workers == "auto" else f"{name} --workers 1"] = row
+    walls = [r["wall_s"] for k, r in out["configs"].items() if "--workers 1" not in k]
+    out["worst_wall_s"] = max(walls)
+    out["target"] = "< 10 s on 2 cores, using both cores"
+    out["met"] = out["worst_wall_s"] < 10.0
+    return out
+
+
+def bench_exact(numpy_s: float) -> dict:
+    """``exact`` Sim I: compiled over the whole run, numpy over ``numpy_s``; simulated s per CPU s."""
+    sc = load_scenario(SIM1)
+    simulate(sc, duration_s=0.1, discretisation="exact")  # kernel loaded
+    out: dict = {}
+    for key, engine, dur in (("compiled", None, sc.duration_s), ("numpy", "numpy", numpy_s)):
+        c0 = time.process_time()
+        res = simulate(sc, duration_s=dur, discretisation="exact", engine=engine)
+        cpu = time.process_time() - c0
+        out[key] = {"duration_s": dur, "cpu_s": cpu, "wall_s": res.wall_time_s, "sim_s_per_cpu_s": dur / cpu,
+                    "engine": res.summaries[0]["engine"], "final_error_m": res.summaries[0]["final_error_m"]}
+    out["speedup"] = out["compiled"]["sim_s_per_cpu_s"] / out["numpy"]["sim_s_per_cpu_s"]
+    out["target"] = ">= 10x faster than the numpy engine (the only --exact before)"
+    out["met"] = out["speedup"] >= 10.0
+    return out
+
+
+def bench_modes(numpy_s: float) -> dict:
+    """One seed of the rotating scenarios, compiled over 200 s against numpy over ``numpy_s``."""
+    out: dict = {}
+    for name in ("sim6_ordered_rotating.toml", "sim8_integrator_baseline.toml"):
+        sc = load_scenario(ROOT / "configs" / name)
+        simulate(sc, duration_s=0.1)
+        row = {}
+        for key, engine, dur in (("compiled", None, sc.duration_s), ("numpy", "numpy", numpy_s)):
+            c0 = time.process_time()
+            res = simulate(sc, duration_s=dur, engine=engine)
+            cpu = time.process_time() - c0
+            row[key] = {"duration_s": dur, "cpu_s": cpu, "sim_s_per_cpu_s": dur / cpu, "engine": res.summaries[0]["engine"]}
+        row["speedup"] = row["compiled"]["sim_s_per_cpu_s"] / row["numpy"]["sim_s_per_cpu_s"]
+        out[name] = row
+    return out
+
+
+PARTS = ("first_call", "sim1", "sweep", "scaling", "cli", "sweeps", "exact", "modes")
+DEFAULT_PARTS = PARTS
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short runs (a smoke test of the benchmark itself)")
     ap.add_argument("--out", default=str(RESULTS), help="where to write the JSON results")
-    ap.add_argument("--only", default=",".join(PARTS), help=f"comma list of parts to run (default all: {','.join(PARTS)})")
+    ap.add_argument("--only", default=",".join(DEFAULT_PARTS), help=f"comma list of parts to run (default all: {','.join(PARTS)})")
     args = ap.parse_args(argv)
     quick = args.quick
     parts = [x.strip() for x in args.only.split(",") if x.strip()]
@@ -254,8 +374,28 @@ def main(argv: list[str] | None = None) -> int:
         out["scaling_update_0p1s"] = bench_scaling(sizes, dur, 0.1, reps)
         out["linear_every_step"] = linear_verdict(out["scaling_every_step"])
         out["linear_update_0p1s"] = linear_verdict(out["scaling_update_0p1s"])
+    if "cli" in parts:
+        print("swarm sim end to end ...", flush=True)
+        loads["cli"] = list(os.getloadavg())
+        out["cli"] = bench_cli(2 if quick else 5)
+    if "sweeps" in parts:
+        print("50-seed sweeps of every thesis config ...", flush=True)
+        loads["sweeps"] = list(os.getloadavg())
+        out["sweeps"] = bench_sweeps(4 if quick else 50, 10.0 if quick else None, THESIS[:2] if quick else THESIS)
+    if "exact" in parts:
+        print("--exact ...", flush=True)
+        loads["exact"] = list(os.getloadavg())
+        out["exact"] = bench_exact(1.0 if quick else 5.0)
+    if "modes" in parts:
+        print("rotating and the integrator baseline, one seed ...", flush=True)
+        loads["modes"] = list(os.getloadavg())
+        out["modes"] = bench_modes(2.0 if quick else 20.0)
     out["load_average_before_part"] = loads
     out["load_average_at_end"] = os.getloadavg()
+    previous = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
+    if isinstance(previous, dict) and set(parts) != set(PARTS):  # a partial run keeps the other parts' results
+        for key in previous:
+            out.setdefault(key, previous[key])
     Path(args.out).write_text(json.dumps(out, indent=2))
 
     def load(key: str) -> str:
@@ -310,6 +450,30 @@ def main(argv: list[str] | None = None) -> int:
             f"N = {v['agents_considered']}): {v['linear']} (worst slowdown {v['worst_slowdown_vs_smaller_n']:.2f}); "
             f"failed sizes: {v['agents_failed']}"
         )
+    if "cli" in parts:
+        c = out["cli"]
+        for key in ("aot", "jit", "aot_with_plots"):
+            r = c[key]
+            loads_1 = ", ".join(f"{x['load_1min']:.1f}" for x in r["runs"])
+            print(f"swarm sim Sim I end to end, {key}: wall best {r['wall_best_s']:.3f} / median {r['wall_median_s']:.3f} s, "
+                  f"CPU best {r['cpu_best_s']:.3f} / median {r['cpu_median_s']:.3f} s  (1-min load {loads_1})")
+        print(f"  target < 0.5 s (no plots, ahead-of-time kernel): {'met' if c['met'] else 'NOT met'}  [load {load('cli')}]")
+    if "sweeps" in parts:
+        sw = out["sweeps"]
+        print(f"\n{sw['seeds']}-seed CLI sweeps  [load {load('sweeps')}]:")
+        for name, r in sw["configs"].items():
+            print(f"  {name:45s} wall {r['wall_s']:6.2f} s  CPU {r['cpu_s']:6.2f} s  processes {r['processes']}  "
+                  f"({r['engine']}, {r['kernel']})  load {r['load_before'][0]:.1f}")
+        print(f"  worst {sw['worst_wall_s']:.2f} s; target < 10 s: {'met' if sw['met'] else 'NOT met'}")
+    if "exact" in parts:
+        e = out["exact"]
+        print(f"\n--exact Sim I: compiled {e['compiled']['sim_s_per_cpu_s']:.1f} sim s per CPU s ({e['compiled']['cpu_s']:.2f} s for "
+              f"{e['compiled']['duration_s']:.0f} s), numpy {e['numpy']['sim_s_per_cpu_s']:.2f} ({e['numpy']['cpu_s']:.2f} s for "
+              f"{e['numpy']['duration_s']:.0f} s): {e['speedup']:.0f}x; target >= 10x: {'met' if e['met'] else 'NOT met'}  [load {load('exact')}]")
+    if "modes" in parts:
+        for name, r in out["modes"].items():
+            print(f"{name}: compiled {r['compiled']['sim_s_per_cpu_s']:.0f} sim s per CPU s, numpy {r['numpy']['sim_s_per_cpu_s']:.1f}: "
+                  f"{r['speedup']:.0f}x  [load {load('modes')}]")
     print(f"\nwrote {args.out}")
     return 0
 

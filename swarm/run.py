@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +20,8 @@ import numpy as np
 from swarm.config import Scenario, build_setup
 from swarm.core import metrics
 from swarm.core.bounds import DerivedBounds
-from swarm.sim.simulator import SimRecord, SimSetup, Simulator
+from swarm.sim import parallel
+from swarm.sim.simulator import SimRecord, SimSetup, compiled_kernel, resolve_engine
 
 BOUND_TOLERANCE = 1e-9
 COLLAPSE_FRACTION = 0.1
@@ -49,16 +51,24 @@ def simulate(
     frames: str | None = None,
     progress: Callable[[float], None] | None = None,
     engine: str | None = None,
+    workers: int | str = "auto",
 ) -> RunResult:
     """Run ``sc`` in-process for each seed (batched) and analyse the result. ``engine`` overrides
-    the scenario's (``auto``, ``numpy`` or ``compiled``; see :mod:`swarm.sim.simulator`)."""
+    the scenario's (``auto``, ``numpy`` or ``compiled``; see :mod:`swarm.sim.simulator`).
+    ``workers``: processes the seeds are split over (:func:`swarm.sim.parallel.run_batch`; ``auto``:
+    every core when the sweep is worth it); the record is the same either way."""
     seeds = seeds if seeds is not None else [sc.seed]
     setup, bounds = build_setup(sc, seeds=seeds, duration_s=duration_s, discretisation=discretisation, frames=frames, engine=engine)
-    sim = Simulator(setup)
+    engine_used = resolve_engine(setup)
     t0 = time.perf_counter()
-    rec = sim.run(progress)
+    kernel = compiled_kernel()[1] if engine_used == "compiled" else None  # loads it: part of the wall time, as before
+    rec, used = parallel.run_batch(setup, workers, progress)
     wall = time.perf_counter() - t0
-    return analyse(sc, setup, bounds, rec, seeds, wall, engine=sim.engine)
+    result = analyse(sc, setup, bounds, rec, seeds, wall, engine=engine_used)
+    for s in result.summaries:
+        s["processes"] = used
+        s["kernel"] = kernel
+    return result
 
 
 def formation_error(sc: Scenario, setup: SimSetup, rec: SimRecord) -> tuple[np.ndarray, np.ndarray]:
@@ -236,8 +246,40 @@ def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: lis
         "frames_O_rad": result.setup.initial.O.tolist(),
     }
     (out / "config.resolved.json").write_text(json.dumps(resolved, indent=2))
+    arrays = run_arrays(result)
+    save_npz(out / "trajectories.npz", arrays)
+    summary = result.summaries[0] if len(result.summaries) == 1 else aggregate(result)
+    if extra:
+        summary.update(extra)
+    if mcap:
+        summary["recording"] = {"file": "run.mcap", "epoch_ns": epoch_ns, "seed": result.seeds[0]}
+    summary_text = json.dumps(summary, indent=2, default=_json_default, allow_nan=False)
+    (out / "summary.json").write_text(summary_text)
+    if mcap:
+        from swarm.record.recording import RECORDING, record_result
+
+        files = {"summary.json": ("application/json", summary_text.encode()), "config.toml": ("application/toml", config_text.encode()),
+                 "config.resolved.json": ("application/json", (out / "config.resolved.json").read_bytes())}
+        if len(result.summaries) > 1:
+            files["seed_summary.json"] = ("application/json", json.dumps(result.summaries[0], default=_json_default).encode())
+        record_result(out / RECORDING, result, summary, epoch_ns=epoch_ns, source=source, attachments=files)
+    if plots:
+        write_plots_of(out, result, arrays)
+    return summary
+
+
+def write_plots_of(out: Path, result: RunResult, arrays: dict[str, np.ndarray] | None = None) -> None:
+    """The PNG plots of a run directory (:func:`swarm.plots.write_plots`) of ``result``'s first seed."""
+    from swarm.plots import write_plots
+
+    arrays = arrays if arrays is not None else run_arrays(result)
+    write_plots(out, plot_data(arrays, result.scenario.mode), result.summaries[0])
+
+
+def run_arrays(result: RunResult) -> dict[str, np.ndarray]:
+    """The arrays of ``trajectories.npz`` (docs/results.md)."""
     rec = result.record
-    arrays = {
+    return {
         "t": rec.t,
         "r": rec.r,
         "psi": rec.psi,
@@ -255,27 +297,19 @@ def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: lis
         "diverged_step": rec.diverged_step,
         "seeds": np.asarray(result.seeds),
     }
-    np.savez_compressed(out / "trajectories.npz", **arrays)
-    summary = result.summaries[0] if len(result.summaries) == 1 else aggregate(result)
-    if extra:
-        summary.update(extra)
-    if mcap:
-        summary["recording"] = {"file": "run.mcap", "epoch_ns": epoch_ns, "seed": result.seeds[0]}
-    summary_text = json.dumps(summary, indent=2, default=_json_default, allow_nan=False)
-    (out / "summary.json").write_text(summary_text)
-    if mcap:
-        from swarm.record.recording import RECORDING, record_result
 
-        files = {"summary.json": ("application/json", summary_text.encode()), "config.toml": ("application/toml", config_text.encode()),
-                 "config.resolved.json": ("application/json", (out / "config.resolved.json").read_bytes())}
-        if len(result.summaries) > 1:
-            files["seed_summary.json"] = ("application/json", json.dumps(result.summaries[0], default=_json_default).encode())
-        record_result(out / RECORDING, result, summary, epoch_ns=epoch_ns, source=source, attachments=files)
-    if plots:
-        from swarm.plots import write_plots
 
-        write_plots(out, plot_data(arrays, result.scenario.mode), result.summaries[0])
-    return summary
+NPZ_LEVEL = 1
+"""zlib level of ``trajectories.npz``: float trajectories compress little at any level (42 → 17.6 MB at 1,
+17.4 MB at numpy's default 6 for a 50-seed Sim I sweep), and level 1 takes two thirds of the time."""
+
+
+def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """``arrays`` as a compressed ``.npz`` (what :func:`numpy.savez_compressed` writes, read by :func:`numpy.load`) at :data:`NPZ_LEVEL`."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL) as z:
+        for name, a in arrays.items():
+            with z.open(name + ".npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
 def plot_data(arrays: dict[str, np.ndarray], mode: str, seed_index: int = 0) -> dict[str, np.ndarray]:

@@ -27,6 +27,7 @@ import numpy as np
 from swarm.agent.phases import PHASE_MODES, tick_phase
 from swarm.agent.table import NeighbourTable
 from swarm.compiled import choose_engine, compiled_laws_unsupported
+from swarm.compiled.layout import law_mode
 from swarm.core import laws, limits, order
 from swarm.core.state import OwnData, euler_advance
 from swarm.errors import ConfigError, MessageError
@@ -138,16 +139,16 @@ NO_ROW.flags.writeable = False
 
 
 def _flat_state(s) -> np.ndarray:
-    """An :class:`EstimatorState` (leading axis 1, tracking) as :func:`swarm.compiled.laws.agent_tick`'s flat vector."""
+    """An :class:`EstimatorState` (leading axis 1) as :func:`swarm.compiled.laws.agent_tick`'s flat vector."""
     return np.concatenate((s.c_hat.view(float), s.z_hat.view(float), s.v_hat, s.psi_hat, s.G_hat.view(float).ravel(),
-                           s.G_hat_dot.view(float).ravel(), s.e_hat.view(float), s.theta_hat, s.w))
+                           s.G_hat_dot.view(float).ravel(), s.e_hat.view(float), s.theta_hat, s.w, s.varpi_hat))
 
 
 def _state_of_flat(x: np.ndarray, old):
-    """The inverse of :func:`_flat_state` (ϖ̂ kept from ``old``: zero rate in tracking)."""
+    """The inverse of :func:`_flat_state` (views of ``x``; ``old`` gives the type)."""
     return type(old)(c_hat=x[0:2].view(complex), z_hat=x[2:4].view(complex), v_hat=x[4:5], psi_hat=x[5:6],
                      G_hat=x[6:10].view(complex).reshape(1, 2), G_hat_dot=x[10:14].view(complex).reshape(1, 2),
-                     e_hat=x[14:16].view(complex), theta_hat=x[16:17], varpi_hat=old.varpi_hat, w=x[17:18])
+                     e_hat=x[14:16].view(complex), theta_hat=x[16:17], varpi_hat=x[18:19], w=x[17:18])
 
 
 def pick_engine(p, engine: str) -> str:
@@ -170,7 +171,8 @@ def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None) -> None:
 
     x = np.zeros(compiled_laws.N_STATE) if state is None else state
     compiled_laws.agent_tick(np.zeros((1, laws.WIDTH)), np.zeros(1), np.zeros(1, complex), np.zeros(1, bool), 1.0, 0.0, 0.0, x, dt,
-                             compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator")
+                             compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", law_mode(p), np.zeros(1),
+                             np.ones(1), 0.0)
 
 
 class AgentProcess:
@@ -264,6 +266,7 @@ class AgentProcess:
             self._saturate = bool(self.p.saturate)
             self._integrator = self.p.controller == "integrator"
             self._d_star0, self._phi0 = float(self.d_star[0]), float(self.phi[0])
+            self._mode = law_mode(self.p)  # a random flow partition comes drawn, in TickInputs.split
             self._flat: tuple[object, np.ndarray] | None = None  # (state, its flat vector) of the last compiled tick
             warm_compiled_tick(self.p, self.dt, _flat_state(self.state))  # load (or compile) now, not in the first tick
 
@@ -403,7 +406,7 @@ class AgentProcess:
         cpu0 = time.thread_time()
         tin = self.prepare(s, ref, step, draw_step)
         if self.engine == "compiled":
-            self._tick_compiled(tin, step, dt)
+            self._tick_compiled(tin, step, draw_step, dt)
         else:
             M = len(tin.ids)
             mask = np.array([tin.mask])
@@ -417,14 +420,18 @@ class AgentProcess:
             self.complete(tin, u, new_state, step)
         self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
 
-    def _tick_compiled(self, tin: TickInputs, step: int, dt: float) -> None:
-        """The laws, Euler step and published row of :meth:`tick` in :func:`swarm.compiled.laws.agent_tick`
-        (tracking: :func:`laws.finish_step` is the identity)."""
+    def _tick_compiled(self, tin: TickInputs, step: int, draw_step: int, dt: float) -> None:
+        """The laws, Euler step, weight reset (:func:`laws.finish_step`) and published row of :meth:`tick` in
+        :func:`swarm.compiled.laws.agent_tick`."""
         flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
-        new, row, v, om, holding, clamped, finite = self._laws.agent_tick(
+        M = len(tin.ids)
+        flow_in = np.zeros(M) if tin.flow_in is None else np.array(tin.flow_in)
+        split = np.ones(M) if tin.split is None else tin.split
+        w_draw = float(order.reset_draw(self.seed, self.k, draw_step)) if self.hands_out_flows else 0.0
+        new, row, v, om, holding, clamped, finite, flows_out = self._laws.agent_tick(
             tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
-            flat, float(dt), self._law_vector, self._saturate, self._integrator)
-        few = TickResult((v,), (om,), (holding,), (clamped,), None)  # tracking: no flows
+            flat, float(dt), self._law_vector, self._saturate, self._integrator, self._mode, flow_in, split, w_draw)
+        few = TickResult((v,), (om,), (holding,), (clamped,), flows_out[None])
         sane = finite and bool(limits.sane_rows(row, self.state.varpi_hat[0]))
         new_state = _state_of_flat(new, self.state)
         self.complete(tin, few, new_state, step, sane, row)

@@ -18,8 +18,6 @@ or Zenoh cannot be opened, 2 on bad input (a ConfigError naming the field).
 from __future__ import annotations
 
 import argparse
-import asyncio
-import logging
 import math
 import sys
 from pathlib import Path
@@ -55,6 +53,9 @@ def zenoh_config(router: str | None, zenoh_config_file: str | None, default_rout
 
 
 def cmd_gateway_mavlink(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+
     from gateways.mavlink.bridge import resolve
     from gateways.mavlink.process import serve_gateway
     from swarm.transport.session import TransportError

@@ -15,7 +15,6 @@ Protocol, deadlines and failure handling: ``docs/runtime.md``.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import sys
 import time
 from pathlib import Path
@@ -66,6 +65,8 @@ def _serve(args: argparse.Namespace, make) -> int:
         from swarm.agent.runtime import pick_engine
 
         pick_engine(loaded.setup.params, args.engine)
+
+    import asyncio
 
     async def main() -> None:
         life = Lifecycle(args.parent_pid)
@@ -138,6 +139,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
     import json
 
     from swarm.proc.common import load

@@ -5,48 +5,86 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from swarm.cli.common import print_summary, run_exit_code, seeds_of, stderr_console
 
 
-def cmd_sim(args: argparse.Namespace) -> int:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+class LazyProgress:
+    """A progress bar (rich) that appears only once a run has taken :attr:`after_s`: a short run, the
+    usual case on the compiled engine, never imports rich nor draws one."""
 
+    after_s = 0.4
+
+    def __init__(self, description: str, disabled: bool) -> None:
+        self.description = description
+        self.disabled = disabled
+        self.t0 = time.monotonic()
+        self.bar = None
+        self.task = None
+
+    def __call__(self, fraction: float) -> None:
+        if self.bar is None:
+            if self.disabled or time.monotonic() - self.t0 < self.after_s:
+                return
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                                TimeElapsedColumn(), transient=True, console=stderr_console())
+            self.bar.start()
+            self.task = self.bar.add_task(self.description, total=1.0)
+        self.bar.update(self.task, completed=fraction)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
     from swarm.config import load_scenario_with
-    from swarm.run import simulate, write_run_dir
+    from swarm.run import simulate, write_plots_of, write_run_dir
 
     sc, text = load_scenario_with(args.config, args.set)
     seeds = seeds_of(args, sc.seed)
     out = Path(args.out) if args.out else Path("runs") / sc.scenario
     disc = "exact" if args.exact else None
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.percentage:>5.1f}%"),
-        TimeElapsedColumn(),
-        transient=True,
-        disable=args.json,
-        console=stderr_console(),
-    ) as bar:
-        task = bar.add_task(f"{sc.scenario} × {len(seeds)} seed(s)", total=1.0)
-        result = simulate(
-            sc,
-            seeds=seeds,
-            duration_s=args.duration,
-            discretisation=disc,
-            frames=args.frames,
-            progress=lambda f: bar.update(task, completed=f),
-            engine=args.engine,
-        )
-    summary = write_run_dir(out, result, text, args.set, plots=not args.no_plots)
+    bar = LazyProgress(f"{sc.scenario} × {len(seeds)} seed(s)", disabled=args.json)
+    try:
+        result = simulate(sc, seeds=seeds, duration_s=args.duration, discretisation=disc, frames=args.frames, progress=bar,
+                          engine=args.engine, workers=args.workers)
+    finally:
+        bar.close()
+    summary = write_run_dir(out, result, text, args.set, plots=False)
     for w in result.bounds.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     else:
         print_summary(summary, out)
+    sys.stdout.flush()
+    if not args.no_plots:  # after the summary: drawing takes longer than the simulation
+        write_plots_of(out, result)
+    if summary.get("kernel") == "jit":  # the next runs start without numba once this is built
+        from swarm.compiled import aot
+
+        pid = aot.build_in_background("sim")
+        if pid is not None:
+            print(f"note: compiling the kernel ahead of time in the background (pid {pid}, ~1 min of CPU at low priority); "
+                  f"later runs start faster ({aot.cache_dir()})", file=sys.stderr)
     return run_exit_code(summary)
+
+
+def _workers(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--workers must be auto or an integer >= 1, got {text!r}")
+    return n
 
 
 def add_subcommands(sub) -> None:
@@ -64,6 +102,12 @@ def add_subcommands(sub) -> None:
         "--engine",
         choices=["auto", "numpy", "compiled"],
         help="override engine: the compiled per-tick kernel (tracking, distributed, no sensing noise), numpy, or auto (default)",
+    )
+    sim.add_argument(
+        "--workers",
+        type=_workers,
+        default="auto",
+        help="processes a sweep's seeds are split over: a number, or auto (default: every core, for sweeps worth it)",
     )
     sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value (repeatable)")
     sim.add_argument("--json", action="store_true", help="print summary.json to stdout")

@@ -28,11 +28,9 @@ ENGINES = ("auto", "numpy", "compiled")
 
 
 def compiled_laws_unsupported(p: LawParams) -> tuple[str, str] | None:
-    """Why the compiled kernel cannot run the laws ``p`` (mode, controller), as (config field, reason);
+    """Why the compiled kernel cannot run the laws ``p`` (the controller), as (config field, reason);
     None if it can. An agent process's tick needs only this part of
     :func:`swarm.sim.simulator.compiled_unsupported`."""
-    if p.mode != "tracking":
-        return "$.mode", f"mode = '{p.mode}' (chapter 4: the order estimator and flow exchange) runs on the numpy engine only"
     if p.controller not in ("thesis", "integrator"):
         return "$.baseline.controller", f"controller = '{p.controller}' is not in the compiled kernel"
     return None

@@ -1,41 +1,90 @@
-"""One agent's compiled tick in tracking mode (``distributed`` discretisation), law by law.
+"""One agent's compiled tick (chapters 3 and 4, the Sim V and VIII baselines), law by law.
 
-:func:`agent_step` composes, per tick of agent k, in scalar code with complex arithmetic:
+:func:`agent_rates` composes, per tick of agent k, in scalar code with complex arithmetic:
 
 | step                                          | function                   | numpy reference (swarm.core)     | equations   |
 |-----------------------------------------------|----------------------------|----------------------------------|-------------|
 | neighbour rows into the receiver's frame      | :func:`neighbour_view`     | ``laws.unpack_neighbours``       | Remark 3.5  |
 | per-slot consensus terms                      | :func:`consensus_terms`    | :mod:`~swarm.core.estimators`    | (3.27)-(3.31) |
 | their means over N̄_k                          | :func:`estimator_rates`    | :mod:`~swarm.core.estimators`    | (3.27)-(3.30) |
+| phase errors, penalty, coupling (rotating)    | :func:`phase_terms`        | ``order.phase_penalty``, ``order_rates`` | Def. 4.1, (4.5) |
+| penalty flow and its random split             | :func:`penalty_flow`       | ``order.penalty_flow``           | Def. 4.2    |
+| weight rate                                   | :func:`weight_rate`        | ``order.weight_rate``            | (4.4)       |
+| centre vector from the phase                  | :func:`center_from_phase`  | ``order.center_from_phase``      | (4.13)      |
+| the rotating part together                    | :func:`order_terms`        | ``laws.agent_update``            | (4.4), (4.5), (4.13) |
 | desired velocity                              | :func:`desired_velocity`   | ``control.desired_velocity``     | sec. 3.4.3  |
 | its unicycle form                             | :func:`unicycle_form`      | ``control.unicycle_form``        | Remark 3.6  |
-| position-error observer                       | :func:`observer_rate`      | ``estimators.error_observer_rate`` | (3.31)    |
-| constrained controller                        | :func:`constrained_control` | ``control.constrained_control`` | (3.17), (3.19) |
+| position-error observer                       | :func:`observer_rate`      | ``estimators.error_observer_rate`` | (3.31), (4.12) |
+| constrained controller                        | :func:`constrained_control` | ``control.constrained_control`` | (3.17), (3.19), (4.14) |
 | integrator baseline (Sim VIII)                | :func:`integrator_control` | ``control.integrator_control``   | [16, 17]    |
-| holding (no neighbours), Euler step           | :func:`agent_step`         | ``laws.agent_update``, ``state.euler_advance`` | — |
+| holding (no neighbours)                       | :func:`agent_rates`        | ``laws.agent_update``            | —           |
+| Euler step, weight reset                      | :func:`agent_step`         | ``euler_advance``, ``order.reset_weights`` | sec. 4.4.2 |
 | published row: new state, this tick's rates   | :func:`publish_row`        | ``laws.pack_published``          | —           |
+| counter-based draws (splits, resets, noise)   | :func:`uniform_draw`, :func:`normal_pair` | ``order.uniform_draw``, ``order.normal_pair`` | — |
 
-:func:`agent_tick` is an agent process's tick on a flat state vector (:mod:`swarm.agent.runtime`);
+:func:`agent_step` is one distributed tick (:func:`agent_rates`, then Euler); :func:`agent_tick` is an
+agent process's tick on a flat state vector (:mod:`swarm.agent.runtime`);
 :func:`swarm.sim.kernel.run_block` calls :func:`agent_step` for every seed and agent of a simulated
-swarm and integrates the plant. The numpy laws in ``swarm.core`` stay the reference; this module
-mirrors their formulas and their order of operations, including numpy's summation order over the
-neighbour axis (:func:`_sum_real`, :func:`_sum_complex`). ``tests/agent/test_compiled_tick.py`` and
-``tests/sim/test_kernel.py`` check it against them, compiled and as plain Python (:func:`pure_python`).
+swarm and integrates the plant, and :func:`swarm.sim.kernel.run_exact_block` calls
+:func:`agent_rates` at every RK4 stage. The numpy laws in ``swarm.core`` stay the reference; this
+module mirrors their formulas and their order of operations, including numpy's summation order over
+the neighbour axis (:func:`_sum_real`, :func:`_sum_complex`), and draws the same random numbers bit
+for bit (SplitMix64 on uint64). ``tests/agent/test_compiled_tick.py`` and ``tests/sim/test_kernel.py``
+check it against them, compiled and as plain Python (:func:`pure_python`).
 
 Vectors are complex, matrices [α, β] complex pairs; ``row`` arrays are the :mod:`swarm.core.laws`
-layout (indices ``R_*``), ``par`` the float parameters of :func:`law_vector` (indices ``P_*``).
+layout (indices ``R_*``), ``par`` the float parameters of :func:`law_vector` (indices ``P_*``,
+:mod:`swarm.compiled.layout`), ``mode`` one of ``MODE_*``.
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 from numba import njit
 
 from swarm import compiled
+from swarm.compiled import layout
+from swarm.compiled.layout import (  # noqa: F401 (law_vector, N_PARAMS, MODE_*: re-exported)
+    MODE_ROTATING,
+    MODE_ROTATING_FLOWS,
+    MODE_TRACKING,
+    N_PARAMS,
+    P_ALPHA1,
+    P_ALPHA2,
+    P_BETA1,
+    P_BETA2,
+    P_BETA3,
+    P_BETA4,
+    P_BETA5,
+    P_C1,
+    P_C2,
+    P_DELTA,
+    P_EPS,
+    P_GAMMA1,
+    P_GAMMA2,
+    P_GAMMA3,
+    P_K_HEAD,
+    P_K_INT,
+    P_OM_HI,
+    P_OM_LO,
+    P_TH_HI,
+    P_V_HI,
+    P_V_LO,
+    P_VARPI0,
+    P_VV_HI,
+    P_VV_LO,
+    P_W_HI,
+    P_W_LO,
+    P_W_LOWER,
+    P_W_UPPER,
+    P_X_HI,
+    P_ZETA_EPS,
+    law_vector,
+)
 from swarm.core import laws
-from swarm.core.state import LawParams
 
 # row layout of swarm.core.laws (checked at import: the compiled laws index rows by these numbers)
 R_D, R_PHI, R_V, R_VD, R_PSI, R_PSID, R_THETA, R_W = range(8)
@@ -50,30 +99,9 @@ if (
 ):  # pragma: no cover - a change of the row layout must be made here too
     raise ImportError("swarm.compiled.laws: the row layout of swarm.core.laws changed; update the row indices R_*")
 
-# the float parameters of the laws, in the order of :func:`law_vector`
-P_ALPHA1, P_ALPHA2, P_BETA1, P_BETA2, P_BETA3, P_BETA4, P_BETA5 = range(7)
-P_GAMMA1, P_GAMMA2, P_GAMMA3, P_K_INT, P_K_HEAD, P_EPS = range(7, 13)
-P_V_LO, P_V_HI, P_OM_LO, P_OM_HI, P_W_LO, P_W_HI, P_VV_LO, P_VV_HI, P_X_HI, P_TH_HI = range(13, 23)
-N_PARAMS = 23
-
-# the flat state vector of :func:`agent_tick`: ĉ, ẑ (re, im); v̂, ψ̂; Ĝ, Ĝ̇ (α re, α im, β re, β im); ê (re, im); θ̂, w
-ST_C, ST_Z, ST_V, ST_PSI, ST_G, ST_GD, ST_E, ST_THETA, ST_W = 0, 2, 4, 5, 6, 10, 14, 16, 17
-N_STATE = 18
-
-
-def law_vector(p: LawParams) -> np.ndarray:
-    """The float gains and saturation intervals of ``p`` as one array (indices ``P_*``)."""
-    iv = p.intervals
-    out = np.array(
-        [
-            p.alpha1, p.alpha2, p.beta1, p.beta2, p.beta3, p.beta4, p.beta5,
-            p.gamma1, p.gamma2, p.gamma3, p.k_integrator, p.k_heading, p.eps_velocity,
-            iv.v_lo, iv.v_hi, iv.omega_lo, iv.omega_hi, iv.W_lo, iv.W_hi, iv.V_lo, iv.V_hi, iv.X_hi, iv.vartheta_hi,
-        ],
-        dtype=np.float64,
-    )  # fmt: skip
-    assert out.shape == (N_PARAMS,)
-    return out
+# the flat state vector of :func:`agent_tick`: ĉ, ẑ (re, im); v̂, ψ̂; Ĝ, Ĝ̇ (α re, α im, β re, β im); ê (re, im); θ̂, w, ϖ̂
+ST_C, ST_Z, ST_V, ST_PSI, ST_G, ST_GD, ST_E, ST_THETA, ST_W, ST_VARPI = 0, 2, 4, 5, 6, 10, 14, 16, 17, 18
+N_STATE = 19
 
 
 @njit(cache=True)
@@ -126,6 +154,128 @@ def _sum_complex(buf, m):
         res += buf[i]
         i += 1
     return res
+
+
+# -- chapter 4 (rotating): counter-based draws, phase penalty and flow exchange, order estimator ----------
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+
+
+@njit(cache=True)
+def _splitmix64(x):
+    """The SplitMix64 finaliser of :func:`swarm.core.order._splitmix64` on one uint64 (wrapping)."""
+    z = x + _GOLDEN
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True)
+def uniform_draw(seed, stream, agent, step, other):
+    """:func:`swarm.core.order.uniform_draw` for one (seed, stream, agent, step, other): the same bits."""
+    h = _splitmix64(np.uint64(seed) ^ (np.uint64(stream) << np.uint64(56)))
+    h = _splitmix64(h ^ np.uint64(agent))
+    h = _splitmix64(h ^ np.uint64(step))
+    h = _splitmix64(h ^ np.uint64(other))
+    return np.float64(h >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True)
+def normal_pair(seed, stream, agent, step, other):
+    """:func:`swarm.core.order.normal_pair`: two independent standard normals (Box-Muller over two draws)."""
+    u1 = uniform_draw(seed, stream, agent, step, 2 * other)
+    u2 = uniform_draw(seed, stream, agent, step, 2 * other + 1)
+    radius = math.sqrt(-2.0 * math.log(1.0 - u1))
+    angle = 2.0 * math.pi * u2
+    return radius * math.cos(angle), radius * math.sin(angle)
+
+
+@njit(cache=True)
+def split_index(t_s, period_s):
+    """:func:`swarm.core.order.split_index`: which random flow partition holds at swarm time ``t_s``."""
+    return np.int64(math.floor(t_s / period_s + 1e-9))
+
+
+@njit(cache=True)
+def phase_terms(rows, idx, O_rel, mask, theta_k, phi_k, w_k, t_cos, t_sin):
+    """Per slot of N_k (not slot 0, the reference; 0 elsewhere): 1 − cos θ̃_kj (Def. 4.1) into ``t_cos`` and
+    (w_k + w_j) sin θ̃_kj (4.5) into ``t_sin``, θ̃_kj = (θ̂_k − (θ̂_j − O_kj)) − (φ*_k − φ*_j) as
+    :func:`swarm.core.order.phase_errors`. Returns ζ_k (Def. 4.1) and the coupling sum of (4.5), summed in numpy's order."""
+    M = mask.shape[0]
+    for m in range(M):
+        if m == 0 or not mask[m]:
+            t_cos[m] = 0.0
+            t_sin[m] = 0.0
+            continue
+        row = rows[idx[m]]
+        tt = (theta_k - (row[R_THETA] - O_rel[m])) - (phi_k - row[R_PHI])
+        t_cos[m] = 1.0 - math.cos(tt)
+        t_sin[m] = (w_k + row[R_W]) * math.sin(tt)
+    return _sum_real(t_cos, M), _sum_real(t_sin, M)
+
+
+@njit(cache=True)
+def penalty_flow(w_k, zeta, w_lower, split, mask, flows_out, t_s):
+    """Def. 4.2 and the exchange (:func:`swarm.core.order.penalty_flow`): Φ_k = max(w_k − w̲, 0) ζ_k,
+    f_kj = Φ_k · s_j / Σ s over N_k (0 if the sum is 0) into ``flows_out``; ``t_s`` scratch. Returns Φ_k."""
+    M = mask.shape[0]
+    d = w_k - w_lower
+    Phi = (d if not d < 0.0 else 0.0) * zeta  # np.maximum: NaN propagates
+    for m in range(M):
+        x = split[m]
+        t_s[m] = (x if not x < 0.0 else 0.0) if (m > 0 and mask[m]) else 0.0
+    total = _sum_real(t_s, M)
+    for m in range(M):
+        flows_out[m] = Phi * (t_s[m] / total if total > 0.0 else 0.0)
+    return Phi
+
+
+@njit(cache=True)
+def weight_rate(zeta, Phi, flow_in, mask, delta, zeta_eps, t_s):
+    """(4.4) (:func:`swarm.core.order.weight_rate`): ẇ_k = δ (Σ_{j∈N_k} f_jk − Φ_k)/ζ_k if ζ_k > ζ_eps, else 0."""
+    M = mask.shape[0]
+    for m in range(M):
+        t_s[m] = flow_in[m] if (m > 0 and mask[m]) else 0.0
+    inflow = _sum_real(t_s, M)
+    if zeta > zeta_eps:
+        return delta * (inflow - Phi) / zeta
+    return 0.0
+
+
+@njit(cache=True)
+def center_from_phase(theta, varpi, varpi_dot):
+    """(4.13) (:func:`swarm.core.order.center_from_phase`): ĉ = u(θ̂), ẑ = iϖ̂ ĉ, ẑ̇ = (iϖ̂̇ − ϖ̂²) ĉ."""
+    c = complex(math.cos(theta), math.sin(theta))
+    return c, complex(0.0, varpi) * c, (complex(0.0, varpi_dot) - varpi * varpi) * c
+
+
+@njit(cache=True)
+def order_terms(rows, idx, O_rel, mask, theta_k, phi_k, varpi_k, w_k, flow_in, split, par, flow_exchange, flows_out, t_rot):
+    """The rotating part of :func:`swarm.core.laws.agent_update` for one agent: ζ_k (Def. 4.1), with
+    ``flow_exchange`` the flows f_kj handed out (into ``flows_out``, Def. 4.2) and ẇ_k (4.4) (else
+    none and 0), the order estimator (4.5) and the centre vector from the phase (4.13). ``t_rot``
+    (3, ≥ M) scratch. Returns θ̂̇_k, ϖ̂̇_k, ẇ_k, then ĉ_k, ẑ_k, ẑ̇_k as the laws use them."""
+    M = mask.shape[0]
+    zeta, coupling = phase_terms(rows, idx, O_rel, mask, theta_k, phi_k, w_k, t_rot[0], t_rot[1])
+    w_dot = 0.0
+    if flow_exchange:
+        Phi = penalty_flow(w_k, zeta, par[P_W_LOWER], split, mask, flows_out, t_rot[2])
+        w_dot = weight_rate(zeta, Phi, flow_in, mask, par[P_DELTA], par[P_ZETA_EPS], t_rot[2])
+    else:
+        for m in range(M):
+            flows_out[m] = 0.0
+    varpi_dot = -par[P_C1] * (varpi_k - par[P_VARPI0]) - par[P_C2] * coupling  # (4.5)
+    c_used, z_used, z_dot = center_from_phase(theta_k, varpi_k, varpi_dot)
+    return varpi_k, varpi_dot, w_dot, c_used, z_used, z_dot
+
+
+@njit(cache=True)
+def reset_weight(w, w_lower, w_upper, draw):
+    """Sec. 4.4.2 (:func:`swarm.core.order.reset_weights`): back to w̲ + draw (w̄ − w̲) at w̄, and at least w̲."""
+    if w >= w_upper:
+        w = w_lower + draw * (w_upper - w_lower)
+    return w if not w < w_lower else w_lower  # np.maximum: NaN propagates
 
 
 @njit(cache=True)
@@ -319,17 +469,25 @@ def publish_row(out, d_k, phi_k, theta_k, w_k, c, z, z_dot, v, v_dot, p, psi_dot
     out[R_GDD], out[R_GDD + 1], out[R_GDD + 2], out[R_GDD + 3] = Gdd_a.real, Gdd_a.imag, Gdd_b.real, Gdd_b.imag
 
 
-@njit(cache=True)
-def agent_step(
-    rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, e_k, theta_k, w_k,
-    dt, par, saturate, integrator, out, t_v, t_psi, t_c, t_e,
-):  # fmt: skip
-    """One agent's tick (tracking): laws, holding, Euler step; the published row into ``out`` (WIDTH,).
+@njit(cache=True, inline="always")
+def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, saturate, integrator, mode, flow, scratch):
+    """One agent's laws, as :func:`swarm.core.laws.agent_update`: every state derivative and the command.
 
-    Slots as in :func:`consensus_terms`; ``psi_own``: own heading in own frame; ``integrator``: the Sim
-    VIII baseline instead of (3.19). ``t_v`` .. ``t_e`` (≥ M): scratch for the per-slot terms. Returns
-    the new ĉ, ẑ, v̂, ψ̂, Ĝ (α, β), Ĝ̇ (α, β), ê, then v, ω, holding, clamp active.
+    Slots as in :func:`consensus_terms`; ``psi_own``: own heading in own frame; ``x``: the agent's state
+    (ĉ, ẑ, v̂, ψ̂, Ĝ α, Ĝ β, Ĝ̇ α, Ĝ̇ β, ê, θ̂, ϖ̂, w); ``integrator``: the Sim VIII baseline instead of
+    (3.19); ``mode``: ``MODE_*``; ``flow`` (chapter 4; tracking reads none): the flows f_jk received
+    (M), the fractions partitioning Φ_k (M), and where the f_kj handed out go (M), (4.4)-(4.5),
+    (4.13); ``scratch``: ``t_v``, ``t_psi`` (M), ``t_c``, ``t_e`` (M) ℂ, ``t_rot`` (3, M). A holding
+    agent (no neighbours) has every rate 0 and v = ω = 0. Returns the rates of v̂, ψ̂, Ĝ (α, β),
+    Ĝ̇ (α, β), ĉ, ẑ, ê, θ̂, ϖ̂, w, then ẑ̇_k as the laws used it (published), v, ω, holding, clamp active.
+
+    Arguments come in tuples: a call of more than 30 arguments is compiled by CPython as a call
+    with ``*args`` (CALL_FUNCTION_EX), which numba executes by building and unpacking a tuple,
+    array references and all, at every call (measured: a quarter more instructions per tick).
     """
+    c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, e_k, theta_k, varpi_k, w_k = x
+    flow_in, split, flows_out = flow
+    t_v, t_psi, t_c, t_e, t_rot = scratch
     M = mask.shape[0]
     eps = par[P_EPS]
     eps2 = eps * eps
@@ -337,9 +495,16 @@ def agent_step(
                                               par, t_v, t_psi, t_c, t_e)
     holding = count == 0
     v_dot, psi_dot, Gdd_a, Gdd_b, z_dot = estimator_rates(count, sum_G_a, sum_G_b, t_v, t_psi, t_c, M)
-    w, w_dot, u, feed_fwd = desired_velocity(d_k, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, z_dot, v_dot, psi_dot, Gdd_a, Gdd_b)
+    c_use, z_use = c_k, z_k  # tracking: the estimates of (3.27)
+    th_dot = 0.0
+    vp_dot = 0.0
+    wt_dot = 0.0
+    if mode != MODE_TRACKING:  # chapter 4: ĉ, ẑ, ẑ̇ from the phase (4.13), not integrated
+        th_dot, vp_dot, wt_dot, c_use, z_use, z_dot = order_terms(rows, idx, O_rel, mask, theta_k, phi_k, varpi_k, w_k, flow_in, split,
+                                                                  par, mode == MODE_ROTATING_FLOWS, flows_out, t_rot)
+    w, w_dot, u, feed_fwd = desired_velocity(d_k, c_use, z_use, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, z_dot, v_dot, psi_dot, Gdd_a, Gdd_b)
     v_check, omega_check, psi_check = unicycle_form(w, w_dot, eps2)
-    e_dot_free = observer_rate(t_e, M, count, d_k, Ga_k, Gb_k, c_k, e_k, v_k, u, feed_fwd, par[P_BETA5])
+    e_dot_free = observer_rate(t_e, M, count, d_k, Ga_k, Gb_k, c_use, e_k, v_k, u, feed_fwd, par[P_BETA5])
     u_own = complex(math.cos(psi_own), math.sin(psi_own))  # u(ψ_k)
     clamped = False
     if integrator:
@@ -351,6 +516,9 @@ def agent_step(
     # -- holding: no neighbours ⇒ frozen estimates and v = ω = 0 --
     c_dot = z_k
     z_dot_state = z_dot
+    if mode != MODE_TRACKING:
+        c_dot = 0j
+        z_dot_state = 0j
     Gd_a, Gd_b = Gda_k, Gdb_k
     if holding:
         c_dot = 0j
@@ -362,10 +530,29 @@ def agent_step(
         Gdd_a = 0j
         Gdd_b = 0j
         e_dot = 0j
+        th_dot = 0.0
+        vp_dot = 0.0
+        wt_dot = 0.0
         v = 0.0
         omega = 0.0
+    return (v_dot, psi_dot, Gd_a, Gd_b, Gdd_a, Gdd_b, c_dot, z_dot_state, e_dot, th_dot, vp_dot, wt_dot, z_dot, v, omega,
+            holding, clamped)
 
-    # -- Euler step of the estimates (θ̂, ϖ̂, w have zero rates in tracking) --
+
+@njit(cache=True)
+def agent_step(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, dt, par, saturate, integrator, mode, w_draw, out, flow, scratch):
+    """One agent's tick: :func:`agent_rates`, the Euler step, the weight reset (chapter 4 with flows,
+    ``w_draw`` its draw), and the published row into ``out`` (WIDTH,).
+
+    Arguments as in :func:`agent_rates`. Returns the new state (the layout of ``x``), then v, ω,
+    holding, clamp active.
+    """
+    c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, e_k, theta_k, varpi_k, w_k = x
+    (v_dot, psi_dot, Gd_a, Gd_b, Gdd_a, Gdd_b, c_dot, z_dot_state, e_dot, th_dot, vp_dot, wt_dot, z_dot, v, omega,
+     holding, clamped) = agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, saturate, integrator, mode, flow,
+                                     scratch)  # fmt: skip
+
+    # -- Euler step of the estimates --
     c_new = c_k + dt * c_dot
     z_new = z_k + dt * z_dot_state
     v_new = v_k + dt * v_dot
@@ -375,21 +562,32 @@ def agent_step(
     Gda_new = Gda_k + dt * Gdd_a
     Gdb_new = Gdb_k + dt * Gdd_b
     e_new = e_k + dt * e_dot
+    theta_new = theta_k + dt * th_dot
+    varpi_new = varpi_k + dt * vp_dot
+    w_new = w_k + dt * wt_dot
+    c_pub, z_pub = c_new, z_new
+    if mode == MODE_ROTATING_FLOWS:
+        w_new = reset_weight(w_new, par[P_W_LOWER], par[P_W_UPPER], w_draw)
+    if mode != MODE_TRACKING:  # what a rotating agent publishes: ĉ, ẑ of its new phase (4.13)
+        c_pub, z_pub, _ = center_from_phase(theta_new, varpi_new, 0.0)
 
-    publish_row(out, d_k, phi_k, theta_k, w_k, c_new, z_new, z_dot, v_new, v_dot, p_new, psi_dot, e_new,
+    publish_row(out, d_k, phi_k, theta_new, w_new, c_pub, z_pub, z_dot, v_new, v_dot, p_new, psi_dot, e_new,
                 Ga_new, Gb_new, Gda_new, Gdb_new, Gdd_a, Gdd_b)
-    return c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, v, omega, holding, clamped
+    x_new = (c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, theta_new, varpi_new, w_new)
+    return x_new, v, omega, holding, clamped
 
 
 @njit(cache=True)
-def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator):
-    """One agent process's tick (tracking), as :meth:`swarm.agent.runtime.AgentProcess.tick` runs it on numpy.
+def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator, mode, flow_in, split, w_draw):
+    """One agent process's tick, as :meth:`swarm.agent.runtime.AgentProcess.tick` runs it on numpy.
 
     ``rows`` (M, WIDTH): the packed rows of the slots, each in its sender's frame; ``O_rel`` (M) O_kj;
     ``r_rel`` (M) ℂ sensed relative positions in own frame; ``mask`` (M) bool. ``d_star``, ``phi_star``:
     own pattern values; ``psi``: own heading in own frame; ``state`` (N_STATE,): the flat state
-    (indices ``ST_*``). Returns (new state (N_STATE,), published row (WIDTH,) as
-    :func:`swarm.core.laws.pack_published` packs it, v, ω, holding, clamp active, new state finite).
+    (indices ``ST_*``). ``mode``: ``MODE_*``; chapter 4 with flows: ``flow_in`` (M) the f_jk received,
+    ``split`` (M) the partition fractions, ``w_draw`` the reset draw (:func:`swarm.core.order.reset_draw`).
+    Returns (new state (N_STATE,), published row (WIDTH,) as :func:`swarm.core.laws.pack_published`
+    packs it, v, ω, holding, clamp active, new state finite, the flows f_kj handed out (M)).
     """
     M = mask.shape[0]
     idx = np.arange(M)
@@ -397,28 +595,29 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     t_psi = np.zeros(M)
     t_c = np.zeros(M, dtype=np.complex128)
     t_e = np.zeros(M, dtype=np.complex128)
+    t_rot = np.zeros((3, M))
+    flows_out = np.zeros(M)
     x = state
     row = np.empty(WIDTH)
-    c, z, vh, ph, Ga, Gb, Gda, Gdb, e, v, omega, holding, clamped = agent_step(
-        rows, idx, O_rel, r_rel, mask, d_star, phi_star, psi,
-        complex(x[ST_C], x[ST_C + 1]), complex(x[ST_Z], x[ST_Z + 1]), x[ST_V], x[ST_PSI],
-        complex(x[ST_G], x[ST_G + 1]), complex(x[ST_G + 2], x[ST_G + 3]),
-        complex(x[ST_GD], x[ST_GD + 1]), complex(x[ST_GD + 2], x[ST_GD + 3]),
-        complex(x[ST_E], x[ST_E + 1]), x[ST_THETA], x[ST_W],
-        dt, par, saturate, integrator, row, t_v, t_psi, t_c, t_e,
-    )  # fmt: skip
+    own = (complex(x[ST_C], x[ST_C + 1]), complex(x[ST_Z], x[ST_Z + 1]), x[ST_V], x[ST_PSI],
+           complex(x[ST_G], x[ST_G + 1]), complex(x[ST_G + 2], x[ST_G + 3]),
+           complex(x[ST_GD], x[ST_GD + 1]), complex(x[ST_GD + 2], x[ST_GD + 3]),
+           complex(x[ST_E], x[ST_E + 1]), x[ST_THETA], x[ST_VARPI], x[ST_W])  # fmt: skip
+    x_new, v, omega, holding, clamped = agent_step(rows, idx, O_rel, r_rel, mask, d_star, phi_star, psi, own, dt, par, saturate, integrator,
+                                                   mode, w_draw, row, (flow_in, split, flows_out), (t_v, t_psi, t_c, t_e, t_rot))
+    c, z, vh, ph, Ga, Gb, Gda, Gdb, e, th, vp, wt = x_new
     new = np.empty(N_STATE)
     new[ST_C], new[ST_C + 1], new[ST_Z], new[ST_Z + 1] = c.real, c.imag, z.real, z.imag
     new[ST_V], new[ST_PSI] = vh, ph
     new[ST_G], new[ST_G + 1], new[ST_G + 2], new[ST_G + 3] = Ga.real, Ga.imag, Gb.real, Gb.imag
     new[ST_GD], new[ST_GD + 1], new[ST_GD + 2], new[ST_GD + 3] = Gda.real, Gda.imag, Gdb.real, Gdb.imag
     new[ST_E], new[ST_E + 1] = e.real, e.imag
-    new[ST_THETA], new[ST_W] = x[ST_THETA], x[ST_W]  # zero rates in tracking
+    new[ST_THETA], new[ST_W], new[ST_VARPI] = th, wt, vp
     finite = True
     for i in range(N_STATE):
         if not math.isfinite(new[i]):
             finite = False
-    return new, row, v, omega, holding, clamped, finite
+    return new, row, v, omega, holding, clamped, finite, flows_out
 
 
 def compiled_functions() -> dict[str, object]:
@@ -429,3 +628,7 @@ def compiled_functions() -> dict[str, object]:
 def pure_python():
     """A context manager: within it, every compiled function of this module is its Python original (no JIT)."""
     return compiled.pure_python(globals())
+
+
+# the laws read the parameter indices of swarm/compiled/layout.py as constants: numba's cache must notice when they change
+compiled.key_cache_on_sources(compiled_functions().values(), (Path(layout.__file__),))

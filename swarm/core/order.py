@@ -108,7 +108,8 @@ def uniform_draw(seed: int, stream: int, agent: np.ndarray, step: np.ndarray | i
 
     Counter-based, so a distributed agent and the in-process simulator draw the same random flow
     partitions and weight resets whatever order they evaluate agents in (the lockstep equivalence
-    test relies on it). ``stream`` separates uses (1: flow split, 2: weight reset).
+    test relies on it). ``stream`` separates uses (1: flow split, 2: weight reset, 3 and 4: the
+    simulator's sensing noise, :func:`normal_pair`).
     """
     a = np.asarray(agent).astype(np.uint64)
     s = np.asarray(step).astype(np.uint64)
@@ -119,6 +120,20 @@ def uniform_draw(seed: int, stream: int, agent: np.ndarray, step: np.ndarray | i
         h = _splitmix64(h ^ s)
         h = _splitmix64(h ^ o)
     return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def normal_pair(seed: int, stream: int, agent: np.ndarray | int, step: np.ndarray | int, other: np.ndarray | int) -> tuple[np.ndarray, np.ndarray]:
+    """Two independent standard normal numbers for (seed, stream, agent, step, other): Box-Muller over
+    the draws of ``other`` 2·other and 2·other + 1 (:func:`uniform_draw`), r = √(−2 ln(1 − u₁)),
+    (r cos 2πu₂, r sin 2πu₂). Counter-based like every draw here, so a run's sensing noise does not
+    depend on how its seeds are batched or on the engine (the simulator's streams: 3 relative
+    positions, 4 relative orientations)."""
+    o = np.asarray(other).astype(np.int64)
+    u1 = uniform_draw(seed, stream, agent, step, 2 * o)
+    u2 = uniform_draw(seed, stream, agent, step, 2 * o + 1)
+    radius = np.sqrt(-2.0 * np.log(1.0 - u1))
+    angle = 2.0 * np.pi * u2
+    return radius * np.cos(angle), radius * np.sin(angle)
 
 
 def split_fractions(seed: int, agent: np.ndarray, draw: int, neighbours: np.ndarray) -> np.ndarray:

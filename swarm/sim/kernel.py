@@ -1,4 +1,4 @@
-"""The compiled tick of the in-process simulator: tracking mode, ``distributed`` discretisation.
+"""The compiled ticks of the in-process simulator: both discretisations, every mode.
 
 :func:`run_block` advances every seed and agent over ticks ``n0 .. n1−1`` on one fixed graph, in
 scalar loops over (seed, agent, neighbour slot) with complex arithmetic. Per tick it does exactly
@@ -6,14 +6,19 @@ what :meth:`swarm.sim.simulator.Simulator.run` does with numpy in its distribute
 
 | step                                           | here                          | numpy reference                      | equations |
 |------------------------------------------------|-------------------------------|--------------------------------------|-----------|
-| sensed relative positions r_jk^k, O_kj         | :func:`run_block`             | ``Simulator._view``                  | Remark 3.5 |
-| each agent's laws, Euler step, published row | :func:`~swarm.compiled.laws.agent_step` | ``swarm.core.laws.agent_update`` | (3.19), (3.27)-(3.31) |
+| sensed relative positions r_jk^k, O_kj (noise) | :func:`run_block`             | ``Simulator._view``                  | Remark 3.5 |
+| flows received, partition fractions, reset draw | :func:`run_block`            | ``Simulator._split``, ``_reset``, the flow table | (4.4) |
+| each agent's laws, Euler step, published row | :func:`~swarm.compiled.laws.agent_step` | ``laws.agent_update`` | (3.19), (3.27)-(3.31), ch. 4 |
 | exact unicycle step                            | :func:`unicycle_step`         | ``plant.step_unicycle_complex``      | (3.1)     |
 | everyone's rows go out together                | :func:`run_block`             | the Jacobi step of ``Simulator.run`` | —         |
 
-The per-agent laws live in :mod:`swarm.compiled.laws`, which an agent process runs too. What the
-compiled code does not cover (rotating mode, sensing noise, the ``exact`` discretisation) runs on
-numpy; :func:`swarm.sim.simulator.compiled_unsupported` says why for a given setup.
+:func:`run_exact_block` is the ``exact`` discretisation (validation): joint RK4 of the laws and the
+plant, the neighbour-derivative terms solved each stage (``Simulator._rk4_step``,
+``Simulator._exact_update``, :mod:`swarm.core.coupling`; :func:`_exact_stage`, :func:`_lu_solve`).
+
+The per-agent laws live in :mod:`swarm.compiled.laws`, which an agent process runs too;
+:func:`swarm.sim.simulator.compiled_unsupported` says what the compiled code does not cover (only a
+controller it does not have).
 
 Array conventions (as in the simulator): leading axes (S, N); ``nbr``/``mask`` (S, N, M) with slot
 values 0..N where 0 is the reference; ``pub`` (S, N+1, WIDTH) the rows agents published at the
@@ -21,7 +26,8 @@ previous tick in the :mod:`swarm.core.laws` layout (row 0 unused: the reference 
 ``ref_rows[n]``). Vectors are complex, matrices [α, β] complex pairs (S, N, 2).
 
 :func:`pure_python` swaps every compiled function of this module and of :mod:`swarm.compiled.laws`
-for its Python original, so the same code can be run (and covered) without JIT.
+for its Python original, so the same code can be run (and covered) without JIT. The simulator runs
+this module through numba's JIT, or an ahead-of-time copy of it (:mod:`swarm.compiled.aot`).
 """
 
 from __future__ import annotations
@@ -33,10 +39,24 @@ import numpy as np
 from numba import njit
 
 from swarm import compiled
-from swarm.compiled import laws
-from swarm.compiled.laws import R_THETA, R_W, WIDTH, agent_step, law_vector
+from swarm.compiled import laws, layout
+from swarm.compiled.laws import (
+    R_THETA,
+    R_W,
+    WIDTH,
+    agent_rates,
+    agent_step,
+    center_from_phase,
+    law_vector,
+    normal_pair,
+    publish_row,
+    reset_weight,
+    split_index,
+    uniform_draw,
+)
+from swarm.compiled.layout import MODE_ROTATING_FLOWS, MODE_TRACKING, P_W_LOWER, P_W_UPPER, RANDOM_SPLIT
 
-__all__ = ["WIDTH", "compiled_functions", "law_vector", "pure_python", "run_block", "unicycle_step"]
+__all__ = ["WIDTH", "compiled_functions", "law_vector", "pure_python", "run_block", "run_exact_block", "unicycle_step"]
 
 
 @njit(cache=True)
@@ -86,6 +106,12 @@ def run_block(
     extremes,
     row_limits,
     diverged,
+    mode,
+    seeds,
+    varpi_hat,
+    flows,
+    flow_ids,
+    sim_par,
 ):
     """Advance ticks ``n0 .. n1−1`` in place; return the number of (tick, seed, agent) with the final clamp active.
 
@@ -98,9 +124,19 @@ def run_block(
     ``cmd`` (2, 2, S, N) the (v, ω) applied at the first [0] and last [1] tick of the block, ``flags``
     (2, 2, S, N) their (holding, clamp active), ``extremes`` (4, S, N) running min v, max v, min ω,
     max ω. Each (seed, agent) tick is :func:`swarm.compiled.laws.agent_step`. The divergence guard of
-    :mod:`swarm.core.limits`: ``row_limits`` (WIDTH,) is :data:`swarm.core.limits.ROW_LIMITS`;
-    ``diverged`` (S, N) int the tick each agent diverged at (−1: sane), updated in place. A diverged
-    agent holds (v = ω = 0) and keeps, and publishes, its last sane state.
+    :mod:`swarm.core.limits`: ``row_limits`` (WIDTH + 1,) is :data:`swarm.core.limits.ROW_LIMITS` then
+    the limit of ϖ̂_k (:data:`~swarm.core.limits.SPEED_LIMIT`); ``diverged`` (S, N) int the tick each
+    agent diverged at (−1: sane), updated in place. A diverged agent holds (v = ω = 0) and keeps, and
+    publishes, its last sane state.
+
+    ``mode``: :func:`swarm.compiled.layout.law_mode` (``MODE_*``), plus
+    :data:`~swarm.compiled.layout.RANDOM_SPLIT` when the flow partition is drawn at random. ``seeds`` (S,) int64 (the bits
+    of each seed): the counter-based draws of :mod:`swarm.core.order` (flow splits, weight resets,
+    sensing noise). Chapter 4: θ̂_k and w_k live in the published rows, ``varpi_hat`` (S, N) holds
+    ϖ̂_k; ``flows`` (2, S, N, M) are the flows f_kj each agent handed its slots at the previous tick
+    [0] and this one [1], ``flow_ids`` (2, S, N, M) the ids of the slots' agents then. ``sim_par``:
+    (split period s, position noise σ m, orientation noise σ rad); noise is added to r_jk (world
+    frame, before the turn into k's frame) and to O_kj as ``Simulator._view`` adds it.
     """
     S, N, M = nbr.shape
     new_rows = np.empty((S, N, WIDTH))
@@ -111,10 +147,21 @@ def run_block(
     O_buf = np.zeros(M)  # per-slot O_kj and r_jk^k of the agent being ticked
     r_buf = np.zeros(M, dtype=np.complex128)
     clamped_count = 0
+    rot_mode = mode & 3
+    random_split = (mode & RANDOM_SPLIT) != 0
+    split_period, noise_pos, noise_ang = sim_par[0], sim_par[1], sim_par[2]
+    t_rot = np.zeros((3, M))  # chapter 4: scratch, flows received, partition fractions, flows handed out
+    flow_in = np.zeros(M)
+    split = np.ones(M)
+    flows_out = np.zeros(M)
+    flow = (flow_in, split, flows_out)
+    scratch = (t_v, t_psi, t_c, t_e, t_rot)
 
     for n in range(n0, n1):
         pos0 = complex(ref_r0[n, 0], ref_r0[n, 1])
+        draw = split_index(n * dt, split_period)
         for s in range(S):
+            seed = seeds[s]
             rows = pub[s]
             rows[0, :] = ref_rows[n]  # slot value 0: the reference
             for k in range(N):
@@ -126,18 +173,38 @@ def run_block(
                         j = nbr[s, k, m]
                         if j == 0:
                             O_buf[m] = O_k - 0.0
-                            r_buf[m] = to_own * (pos0 - r_k)  # r_jk^k = R(−O_k)(r_j − r_k)
+                            rel = pos0 - r_k
                         else:
                             O_buf[m] = O_k - O[s, j - 1]
-                            r_buf[m] = to_own * (r[s, j - 1] - r_k)
+                            rel = r[s, j - 1] - r_k
+                        if noise_pos > 0.0:  # sensing noise, counter-based (swarm.core.order.normal_pair)
+                            nx, ny = normal_pair(seed, 3, k + 1, n, j)
+                            rel = complex(rel.real + noise_pos * nx, rel.imag + noise_pos * ny)
+                        if noise_ang > 0.0:
+                            na, _ = normal_pair(seed, 4, k + 1, n, j)
+                            O_buf[m] = O_buf[m] + noise_ang * na
+                        r_buf[m] = to_own * rel  # r_jk^k = R(−O_k)(r_j − r_k)
+                        if rot_mode == MODE_ROTATING_FLOWS and m > 0:  # the flow f_jk that j handed k at the previous tick
+                            flow_in[m] = 0.0
+                            for i in range(M):
+                                if flow_ids[0, s, j - 1, i] == k + 1:
+                                    flow_in[m] = flows[0, s, j - 1, i]
+                                    break
+                            split[m] = uniform_draw(seed, 1, k + 1, draw, j) if random_split else 1.0
+                w_draw = uniform_draw(seed, 2, k + 1, n, 0) if rot_mode == MODE_ROTATING_FLOWS else 0.0
                 old = pub[s, k + 1]
-                c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, v, omega, holding, clamped = agent_step(
-                    rows, nbr[s, k], O_buf, r_buf, mask[s, k], d_star[s, k], phi_law[s, k], psi[s, k] - O_k,
-                    c_hat[s, k], z_hat[s, k], v_hat[s, k], psi_hat[s, k],
-                    G_hat[s, k, 0], G_hat[s, k, 1], G_hat_dot[s, k, 0], G_hat_dot[s, k, 1], e_hat[s, k],
-                    old[R_THETA], old[R_W], dt, par, saturate, integrator, new_rows[s, k], t_v, t_psi, t_c, t_e,
+                x = (c_hat[s, k], z_hat[s, k], v_hat[s, k], psi_hat[s, k], G_hat[s, k, 0], G_hat[s, k, 1], G_hat_dot[s, k, 0],
+                     G_hat_dot[s, k, 1], e_hat[s, k], old[R_THETA], varpi_hat[s, k], old[R_W])  # θ̂_k, w_k travel in the rows
+                x_new, v, omega, holding, clamped = agent_step(
+                    rows, nbr[s, k], O_buf, r_buf, mask[s, k], d_star[s, k], phi_law[s, k], psi[s, k] - O_k, x,
+                    dt, par, saturate, integrator, rot_mode, w_draw, new_rows[s, k], flow, scratch,
                 )  # fmt: skip
-                sane = diverged[s, k] < 0 and math.isfinite(v) and math.isfinite(omega)
+                c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, _, varpi_new, _ = x_new
+                if rot_mode == MODE_ROTATING_FLOWS:  # handed out whatever the guard says, as the numpy loop does
+                    for m in range(M):
+                        flows[1, s, k, m] = flows_out[m] if (m > 0 and mask[s, k, m]) else 0.0
+                        flow_ids[1, s, k, m] = nbr[s, k, m]
+                sane = diverged[s, k] < 0 and math.isfinite(v) and math.isfinite(omega) and abs(varpi_new) <= row_limits[WIDTH]
                 if sane:  # the row holds the whole new state (and NaN fails every comparison)
                     for i in range(WIDTH):
                         if not abs(new_rows[s, k, i]) <= row_limits[i]:
@@ -153,6 +220,7 @@ def run_block(
                     G_hat_dot[s, k, 0] = Gda_new
                     G_hat_dot[s, k, 1] = Gdb_new
                     e_hat[s, k] = e_new
+                    varpi_hat[s, k] = varpi_new
                 else:
                     if diverged[s, k] < 0:
                         diverged[s, k] = n
@@ -187,6 +255,295 @@ def run_block(
             for k in range(N):
                 r[s, k], psi[s, k] = unicycle_step(r[s, k], psi[s, k], cmd[1, 0, s, k], cmd[1, 1, s, k], dt)
                 pub[s, k + 1, :] = new_rows[s, k, :]
+        if rot_mode == MODE_ROTATING_FLOWS:
+            flows[0, :, :, :] = flows[1, :, :, :]
+            flow_ids[0, :, :, :] = flow_ids[1, :, :, :]
+    return clamped_count
+
+
+# -- the exact discretisation (validation): joint RK4, neighbour-derivative terms solved each stage ---------
+@njit(cache=True)
+def _lu_solve(A, B):
+    """Solve A X = B in place (X into ``B`` (N, K), ``A`` (N, N) overwritten): Gaussian elimination with
+    partial pivoting on |Re| + |Im| (LAPACK's choice for complex matrices, |a| for real ones)."""
+    N = A.shape[0]
+    K = B.shape[1]
+    for col in range(N):
+        piv = col
+        best = abs(A[col, col].real) + abs(A[col, col].imag)
+        for i in range(col + 1, N):
+            mag = abs(A[i, col].real) + abs(A[i, col].imag)
+            if mag > best:
+                best = mag
+                piv = i
+        if piv != col:
+            for c in range(N):
+                A[col, c], A[piv, c] = A[piv, c], A[col, c]
+            for c in range(K):
+                B[col, c], B[piv, c] = B[piv, c], B[col, c]
+        d = A[col, col]
+        for i in range(col + 1, N):
+            f = A[i, col] / d
+            if f != 0:
+                for c in range(col + 1, N):
+                    A[i, c] -= f * A[col, c]
+                for c in range(K):
+                    B[i, c] -= f * B[col, c]
+    for col in range(N - 1, -1, -1):
+        d = A[col, col]
+        for c in range(K):
+            acc = B[col, c]
+            for j in range(col + 1, N):
+                acc -= A[col, j] * B[j, c]
+            B[col, c] = acc / d
+
+
+@njit(cache=True)
+def _zero_rate_row(out, d_k, phi_k, mode, c, z, v, p, Ga, Gb, Gda, Gdb, e, theta, varpi, w, z_dot, v_dot, psi_dot, Gdd_a, Gdd_b):
+    """:func:`swarm.core.laws.pack_rows` of one agent's state with the given derivatives (rotating: ĉ, ẑ of its phase)."""
+    if mode != MODE_TRACKING:
+        c, z, _ = center_from_phase(theta, varpi, 0.0)
+    publish_row(out, d_k, phi_k, theta, w, c, z, z_dot, v, v_dot, p, psi_dot, e, Ga, Gb, Gda, Gdb, Gdd_a, Gdd_b)
+
+
+@njit(cache=True)
+def _exact_stage(
+    n, i, dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator, mode, seeds, sim_par,
+    X, Y, rr, pp, KX, KY, Kr, Kp, u_out,
+):  # fmt: skip
+    """Every agent's rates at one RK4 stage, as ``Simulator._exact_update``: the laws on neighbour rows with
+    zero derivatives, the joint solve of v̂̇, ψ̂̇, Ĝ̈ (and ẑ̇ in tracking) (:mod:`swarm.core.coupling`),
+    then the laws again on rows carrying the solved derivatives and the flows of the first pass.
+
+    Stage state ``X`` (S, N, 7) ℂ: ĉ, ẑ, ê, Ĝ (α, β), Ĝ̇ (α, β); ``Y`` (S, N, 5): v̂, ψ̂, θ̂, ϖ̂, w;
+    positions ``rr`` (S, N) ℂ and headings ``pp``; grid index ``i`` of ``ref_rows`` (half ticks); tick
+    ``n`` (draws and noise, held over the tick). Rates into ``KX``, ``KY`` (same layouts), ``Kr`` (ṙ,
+    world frame) and ``Kp`` (ψ̇); ``u_out`` (S, N, 9): v, ω, holding, clamp active, ẑ̇ used (re, im),
+    then the derivatives published: v̂̇, ψ̂̇ (the rest are in ``KX``).
+    """
+    S, N, M = nbr.shape
+    rot_mode = mode & 3
+    random_split = (mode & RANDOM_SPLIT) != 0
+    split_period, noise_pos, noise_ang = sim_par[0], sim_par[1], sim_par[2]
+    draw = split_index(n * dt, split_period)
+    table = np.empty((N + 1, WIDTH))
+    t_v = np.zeros(M)
+    t_psi = np.zeros(M)
+    t_c = np.zeros(M, dtype=np.complex128)
+    t_e = np.zeros(M, dtype=np.complex128)
+    t_rot = np.zeros((3, M))
+    scratch = (t_v, t_psi, t_c, t_e, t_rot)
+    no_flow = np.zeros(M)
+    flow_in = np.zeros(M)
+    flows_unused = np.zeros(M)  # the second pass's flows: not handed on (numpy's are not either)
+    O_rel = np.zeros((N, M))
+    r_rel = np.zeros((N, M), dtype=np.complex128)
+    split = np.ones((N, M))
+    flows0 = np.zeros((N, M))
+    g_real = np.zeros((N, 4))  # v̂̇, ψ̂̇, Re/Im of Ĝ̈ α: the systems with factor 1
+    g_b = np.zeros((N, 1), dtype=np.complex128)
+    g_z = np.zeros((N, 1), dtype=np.complex128)
+    zd_used = np.zeros(N, dtype=np.complex128)
+    A1 = np.zeros((N, N))
+    A2 = np.zeros((N, N), dtype=np.complex128)
+    A3 = np.zeros((N, N), dtype=np.complex128)
+    for s in range(S):
+        seed = seeds[s]
+        pos0 = complex(ref_r0[i, 0], ref_r0[i, 1])
+        table[0, :] = ref_rows[i]
+        for k in range(N):
+            x, y = X[s, k], Y[s, k]
+            _zero_rate_row(table[k + 1], d_star[s, k], phi_law[s, k], rot_mode, x[0], x[1], y[0], y[1], x[3], x[4], x[5], x[6], x[2],
+                           y[2], y[3], y[4], 0j, 0.0, 0.0, 0j, 0j)
+        # -- first pass: the laws on rows without neighbour derivatives (g of x = W x + g) --
+        for k in range(N):
+            O_k = O[s, k]
+            r_k = rr[s, k]
+            to_own = complex(math.cos(-O_k), math.sin(-O_k))
+            for m in range(M):
+                if mask[s, k, m]:
+                    j = nbr[s, k, m]
+                    if j == 0:
+                        O_rel[k, m] = O_k - 0.0
+                        rel = pos0 - r_k
+                    else:
+                        O_rel[k, m] = O_k - O[s, j - 1]
+                        rel = rr[s, j - 1] - r_k
+                    if noise_pos > 0.0:
+                        nx, ny = normal_pair(seed, 3, k + 1, n, j)
+                        rel = complex(rel.real + noise_pos * nx, rel.imag + noise_pos * ny)
+                    if noise_ang > 0.0:
+                        na, _ = normal_pair(seed, 4, k + 1, n, j)
+                        O_rel[k, m] = O_rel[k, m] + noise_ang * na
+                    r_rel[k, m] = to_own * rel
+                    if random_split and m > 0:
+                        split[k, m] = uniform_draw(seed, 1, k + 1, draw, j)
+            x, y = X[s, k], Y[s, k]
+            own = (x[0], x[1], y[0], y[1], x[3], x[4], x[5], x[6], x[2], y[2], y[3], y[4])
+            rates = agent_rates(table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own,
+                                par, saturate, integrator, rot_mode, (no_flow, split[k], flows0[k]), scratch)
+            g_real[k, 0] = rates[0]
+            g_real[k, 1] = rates[1]
+            g_real[k, 2] = rates[4].real
+            g_real[k, 3] = rates[4].imag
+            g_b[k, 0] = rates[5]
+            g_z[k, 0] = rates[7]  # ẑ̇ as integrated (tracking; 0 for a holding agent)
+            zd_used[k] = rates[12]  # ẑ̇ as used (rotating: from the phase, (4.13))
+        # -- the joint solve: x_k = Σ_m (1/|N̄_k|) T_kj x_j + g_k, the reference slot's terms already in g --
+        A1[:, :] = 0.0
+        A2[:, :] = 0.0
+        A3[:, :] = 0.0
+        for k in range(N):
+            cnt = 0
+            for m in range(M):
+                if mask[s, k, m]:
+                    cnt += 1
+            wgt = 1.0 / max(cnt, 1)
+            for m in range(1, M):
+                j = nbr[s, k, m]
+                if mask[s, k, m] and j >= 1:
+                    o = O_rel[k, m]
+                    A1[k, j - 1] += -wgt * 1.0
+                    A2[k, j - 1] += -wgt * complex(math.cos(-2.0 * o), math.sin(-2.0 * o))
+                    ph = (phi_law[s, k] - phi_law[s, j - 1]) - o
+                    A3[k, j - 1] += -wgt * complex(math.cos(ph), math.sin(ph))
+            A1[k, k] += 1.0
+            A2[k, k] += 1.0
+            A3[k, k] += 1.0
+        _lu_solve(A1, g_real)
+        _lu_solve(A2, g_b)
+        if rot_mode == MODE_TRACKING:
+            _lu_solve(A3, g_z)
+        for k in range(N):
+            x, y = X[s, k], Y[s, k]
+            zd = g_z[k, 0] if rot_mode == MODE_TRACKING else zd_used[k]
+            _zero_rate_row(table[k + 1], d_star[s, k], phi_law[s, k], rot_mode, x[0], x[1], y[0], y[1], x[3], x[4], x[5], x[6], x[2],
+                           y[2], y[3], y[4], zd, g_real[k, 0], g_real[k, 1], complex(g_real[k, 2], g_real[k, 3]), g_b[k, 0])
+        # -- second pass: the laws on rows with the solved derivatives, and the first pass's flows --
+        for k in range(N):
+            O_k = O[s, k]
+            if rot_mode == MODE_ROTATING_FLOWS:
+                for m in range(M):
+                    flow_in[m] = 0.0
+                    j = nbr[s, k, m]
+                    if m > 0 and mask[s, k, m] and j >= 1:
+                        for q in range(1, M):
+                            if mask[s, j - 1, q] and nbr[s, j - 1, q] == k + 1:
+                                flow_in[m] = flows0[j - 1, q]
+                                break
+            x, y = X[s, k], Y[s, k]
+            own = (x[0], x[1], y[0], y[1], x[3], x[4], x[5], x[6], x[2], y[2], y[3], y[4])
+            (v_dot, psi_dot, Gd_a, Gd_b, Gdd_a, Gdd_b, c_dot, z_dot_state, e_dot, th_dot, vp_dot, wt_dot, z_dot, v, omega,
+             holding, clamped) = agent_rates(table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k],
+                                             pp[s, k] - O_k, own, par, saturate, integrator, rot_mode, (flow_in, split[k], flows_unused),
+                                             scratch)  # fmt: skip
+            kx, ky = KX[s, k], KY[s, k]
+            kx[0], kx[1], kx[2], kx[3], kx[4], kx[5], kx[6] = c_dot, z_dot_state, e_dot, Gd_a, Gd_b, Gdd_a, Gdd_b
+            ky[0], ky[1], ky[2], ky[3], ky[4] = v_dot, psi_dot, th_dot, vp_dot, wt_dot
+            Kr[s, k] = v * complex(math.cos(pp[s, k]), math.sin(pp[s, k]))  # (3.1), world frame
+            Kp[s, k] = omega
+            uo = u_out[s, k]
+            uo[0], uo[1], uo[2], uo[3], uo[4], uo[5], uo[6], uo[7] = v, omega, holding, clamped, z_dot.real, z_dot.imag, v_dot, psi_dot
+
+
+@njit(cache=True)
+def run_exact_block(
+    n0, n1, dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator, mode, seeds, sim_par,
+    X, Y, r, psi, cmd, flags, extremes, row_limits, diverged,
+):  # fmt: skip
+    """The ``exact`` discretisation (``Simulator._rk4_step``) over ticks ``n0 .. n1−1`` in place; returns the
+    number of (tick, seed, agent) with the final clamp active.
+
+    State ``X`` (S, N, 7) ℂ (ĉ, ẑ, ê, Ĝ α, Ĝ β, Ĝ̇ α, Ĝ̇ β) and ``Y`` (S, N, 5) (v̂, ψ̂, θ̂, ϖ̂, w), agent
+    frames; ``ref_rows``/``ref_r0`` on the half-tick grid (index 2n at tick n). Each tick: four stages
+    of :func:`_exact_stage`, the RK4 combination of every state and of the plant (3.1), the weight
+    reset (chapter 4 with flows), then the divergence guard on the row the first stage's derivatives
+    publish; the command is the first stage's. Other arguments as in :func:`run_block`.
+    """
+    S, N = nbr.shape[0], nbr.shape[1]
+    h = dt
+    rot_mode = mode & 3
+    KX = np.zeros((4, S, N, 7), dtype=np.complex128)
+    KY = np.zeros((4, S, N, 5))
+    Kr = np.zeros((4, S, N), dtype=np.complex128)
+    Kp = np.zeros((4, S, N))
+    u1 = np.zeros((S, N, 9))
+    u_tmp = np.zeros((S, N, 9))
+    Xs = np.empty_like(X)
+    Ys = np.empty_like(Y)
+    rs = np.empty_like(r)
+    ps = np.empty_like(psi)
+    row = np.empty(WIDTH)
+    clamped_count = 0
+    for n in range(n0, n1):
+        i = 2 * n
+        _exact_stage(n, i, dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator, mode, seeds, sim_par,
+                     X, Y, r, psi, KX[0], KY[0], Kr[0], Kp[0], u1)
+        for st in range(1, 4):
+            a = h / 2 if st < 3 else h
+            for s in range(S):
+                for k in range(N):
+                    for q in range(7):
+                        Xs[s, k, q] = X[s, k, q] + a * KX[st - 1, s, k, q]
+                    for q in range(5):
+                        Ys[s, k, q] = Y[s, k, q] + a * KY[st - 1, s, k, q]
+                    rs[s, k] = r[s, k] + a * Kr[st - 1, s, k]
+                    ps[s, k] = psi[s, k] + a * Kp[st - 1, s, k]
+            _exact_stage(n, i + (1 if st < 3 else 2), dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator,
+                         mode, seeds, sim_par, Xs, Ys, rs, ps, KX[st], KY[st], Kr[st], Kp[st], u_tmp)
+        for s in range(S):
+            seed = seeds[s]
+            for k in range(N):
+                # the RK4 combination: (a + 2b + 2c + d)/6
+                for q in range(7):
+                    Xs[s, k, q] = X[s, k, q] + h * ((KX[0, s, k, q] + 2 * KX[1, s, k, q] + 2 * KX[2, s, k, q] + KX[3, s, k, q]) / 6.0)
+                for q in range(5):
+                    Ys[s, k, q] = Y[s, k, q] + h * ((KY[0, s, k, q] + 2 * KY[1, s, k, q] + 2 * KY[2, s, k, q] + KY[3, s, k, q]) / 6.0)
+                if rot_mode == MODE_ROTATING_FLOWS:
+                    Ys[s, k, 4] = reset_weight(Ys[s, k, 4], par[P_W_LOWER], par[P_W_UPPER], uniform_draw(seed, 2, k + 1, n, 0))
+                rs[s, k] = r[s, k] + h / 6.0 * (Kr[0, s, k] + 2 * Kr[1, s, k] + 2 * Kr[2, s, k] + Kr[3, s, k])
+                ps[s, k] = psi[s, k] + h / 6.0 * (Kp[0, s, k] + 2 * Kp[1, s, k] + 2 * Kp[2, s, k] + Kp[3, s, k])
+                xn, yn, uo, kx = Xs[s, k], Ys[s, k], u1[s, k], KX[0, s, k]
+                _zero_rate_row(row, d_star[s, k], phi_law[s, k], rot_mode, xn[0], xn[1], yn[0], yn[1], xn[3], xn[4], xn[5], xn[6], xn[2],
+                               yn[2], yn[3], yn[4], complex(uo[4], uo[5]), uo[6], uo[7], kx[5], kx[6])
+                v, omega, holding, clamped = uo[0], uo[1], uo[2] != 0.0, uo[3] != 0.0
+                sane = diverged[s, k] < 0 and math.isfinite(v) and math.isfinite(omega) and abs(yn[3]) <= row_limits[WIDTH]
+                if sane:
+                    for q in range(WIDTH):
+                        if not abs(row[q]) <= row_limits[q]:
+                            sane = False
+                            break
+                if sane:
+                    X[s, k, :] = Xs[s, k, :]
+                    Y[s, k, :] = Ys[s, k, :]
+                    r[s, k] = rs[s, k]
+                    psi[s, k] = ps[s, k]
+                else:  # diverged: holds where it is with its last sane state
+                    if diverged[s, k] < 0:
+                        diverged[s, k] = n
+                    v = 0.0
+                    omega = 0.0
+                    holding = True
+                    clamped = False
+                cmd[1, 0, s, k] = v
+                cmd[1, 1, s, k] = omega
+                flags[1, 0, s, k] = holding
+                flags[1, 1, s, k] = clamped
+                if n == n0:
+                    cmd[0, 0, s, k] = v
+                    cmd[0, 1, s, k] = omega
+                    flags[0, 0, s, k] = holding
+                    flags[0, 1, s, k] = clamped
+                if clamped:
+                    clamped_count += 1
+                if v < extremes[0, s, k]:
+                    extremes[0, s, k] = v
+                if v > extremes[1, s, k]:
+                    extremes[1, s, k] = v
+                if omega < extremes[2, s, k]:
+                    extremes[2, s, k] = omega
+                if omega > extremes[3, s, k]:
+                    extremes[3, s, k] = omega
     return clamped_count
 
 
@@ -201,5 +558,7 @@ def pure_python():
     return compiled.pure_python(globals(), vars(laws))
 
 
-# run_block inlines the laws from swarm/compiled/laws.py: numba's cache must notice when they change
-compiled.key_cache_on_sources((run_block, unicycle_step), (Path(laws.__file__),))
+# run_block inlines the laws from swarm/compiled/laws.py (and their parameter indices, layout.py): numba's
+# cache must notice when they change
+SOURCES = (Path(laws.__file__), Path(layout.__file__))
+compiled.key_cache_on_sources((run_block, unicycle_step), SOURCES)

@@ -20,12 +20,15 @@ the reference (agent 0). Every agent's estimates live in its own frame (random O
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 
-from swarm.compiled import choose_engine, compiled_laws_unsupported
+from swarm.compiled import aot, choose_engine, compiled_laws_unsupported
+from swarm.compiled.layout import MODE_ROTATING_FLOWS, RANDOM_SPLIT, law_mode, law_vector
 from swarm.core import coupling, laws, limits, order
 from swarm.core.geometry import conjugate, real_vec, rotate, vec
 from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
@@ -75,18 +78,28 @@ def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
     why = compiled_laws_unsupported(setup.params)
     if why is not None:
         return why
-    if setup.discretisation != "distributed":
-        return "$.discretisation", f"discretisation = '{setup.discretisation}' (joint RK4, the validation path) runs on the numpy engine only"
-    if setup.sensing_noise_pos_m > 0.0:
-        return "$.sensing.noise_pos_m", "sensing noise runs on the numpy engine only (it draws from numpy's generator)"
-    if setup.sensing_noise_angle_rad > 0.0:
-        return "$.sensing.noise_angle_rad", "sensing noise runs on the numpy engine only (it draws from numpy's generator)"
     return None
 
 
 def resolve_engine(setup: SimSetup) -> str:
     """The engine that runs ``setup``: ``numpy`` or ``compiled`` (ConfigError for ``compiled`` where it cannot)."""
     return choose_engine(setup.engine, compiled_unsupported(setup), "$.engine", "scenario")
+
+
+def compiled_kernel() -> tuple[ModuleType, str]:
+    """The compiled engine's kernel and where it comes from: :mod:`swarm.sim.kernel` (numba's JIT, "jit")
+    if this process has imported it already (its functions may be swapped for their Python originals,
+    :func:`swarm.sim.kernel.pure_python`), else the ahead-of-time module built for the current sources
+    ("aot", :mod:`swarm.compiled.aot`: no numba import), else the JIT. Both compute the same bits."""
+    mod = sys.modules.get("swarm.sim.kernel")
+    if mod is not None:
+        return mod, "jit"
+    mod = aot.load("sim")
+    if mod is not None:
+        return mod, "aot"
+    from swarm.sim import kernel
+
+    return kernel, "jit"
 
 
 @dataclass
@@ -153,7 +166,6 @@ class Simulator:
         self.p = setup.params
         self.agent_ids = np.broadcast_to(np.arange(1, self.N + 1), (self.S, self.N))
         self.seeds = np.asarray(setup.seeds if setup.seeds else [setup.rng_seed] * self.S)
-        self.rng_noise = np.random.default_rng([setup.rng_seed, 13])
         self.d_star = np.broadcast_to(setup.d_star, (self.S, self.N)).astype(float)
         self.phi_law = np.broadcast_to(setup.phi_law, (self.S, self.N)).astype(float)
         self.O = ini.O.astype(float)
@@ -161,9 +173,16 @@ class Simulator:
         self.s_ix = np.arange(self.S)[:, None, None]
         self.k_ix = np.arange(1, self.N + 1)[None, :, None]
         self.engine = resolve_engine(setup)
+        self.kernel: ModuleType | None = None  # the compiled engine's kernel; None: compiled_kernel()
 
     # -- sensing and the neighbour view ------------------------------------------------------------
-    def _view(self, rows_table, r, r0, nbr, mask, phase, flow_table):
+    def _noise(self, stream: int, step: int, nbr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Standard normal pairs (S, N, M) for each agent's sensing of each slot's agent at tick ``step``
+        (:func:`swarm.core.order.normal_pair`, stream 3: positions, 4: orientations)."""
+        draws = [order.normal_pair(int(sd), stream, self.agent_ids[i][:, None], step, nbr[i]) for i, sd in enumerate(self.seeds)]
+        return np.stack([d[0] for d in draws]), np.stack([d[1] for d in draws])
+
+    def _view(self, rows_table, r, r0, nbr, mask, phase, flow_table, step):
         s_ix = self.s_ix
         rows = rows_table[s_ix, nbr]
         pos_all = np.empty((self.S, self.N + 1), dtype=complex)
@@ -172,11 +191,12 @@ class Simulator:
         rel_world = pos_all[s_ix, nbr] - r[:, :, None]
         O_k = self.O[:, :, None]
         O_rel = O_k - self.O_all[s_ix, nbr]
-        if self.setup.sensing_noise_pos_m > 0.0:
-            noise = self.rng_noise.normal(0.0, self.setup.sensing_noise_pos_m, (*rel_world.shape, 2))
-            rel_world = rel_world + noise[..., 0] + 1j * noise[..., 1]
-        if self.setup.sensing_noise_angle_rad > 0.0:
-            O_rel = O_rel + self.rng_noise.normal(0.0, self.setup.sensing_noise_angle_rad, O_rel.shape)
+        sig_p, sig_a = self.setup.sensing_noise_pos_m, self.setup.sensing_noise_angle_rad
+        if sig_p > 0.0:  # counter-based (order.normal_pair): the same numbers in any batch and on either engine
+            nx, ny = self._noise(3, step, nbr)
+            rel_world = rel_world + sig_p * nx + 1j * (sig_p * ny)
+        if sig_a > 0.0:
+            O_rel = O_rel + sig_a * self._noise(4, step, nbr)[0]
         r_rel = np.exp(-1j * O_k) * rel_world
         flow_in = flow_table[s_ix, nbr, self.k_ix] if flow_table is not None else np.zeros(nbr.shape)
         return laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in), O_rel
@@ -271,7 +291,7 @@ class Simulator:
             else:
                 published[:, 0] = ref_rows[n]
                 own = self._own(psi)
-                view, _ = self._view(published, r, ref.r0[n], nbr, mask, phase, flow_table)
+                view, _ = self._view(published, r, ref.r0[n], nbr, mask, phase, flow_table, n)
                 with np.errstate(all="ignore"):  # an overflow is caught by the divergence guard below
                     u = laws.agent_update(self.p, own, state, view, self._split(nbr, n))
                     new_state = laws.finish_step(self.p, euler_advance(state, u.deriv, st.dt), self._reset(n))
@@ -354,18 +374,35 @@ class Simulator:
             marks.append(np.arange(0, steps + 1, st.graph_update_every))
         return np.unique(np.concatenate(marks))
 
+    def _compiled_mode(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """The compiled kernel's ``mode`` (:func:`swarm.compiled.layout.law_mode`, plus ``RANDOM_SPLIT``), the
+        seeds as int64 bits (the draws of :mod:`swarm.core.order` mask a seed to 64 bits) and ``sim_par``
+        (split period, sensing noise σ of positions and orientations)."""
+        st = self.setup
+        mode = law_mode(self.p)
+        if mode == MODE_ROTATING_FLOWS and st.flow_split != "equal":
+            mode += RANDOM_SPLIT
+        seeds = np.array([int(x) & 0xFFFFFFFFFFFFFFFF for x in self.seeds], dtype=np.uint64).view(np.int64)
+        sim_par = np.array([st.split_period_s, st.sensing_noise_pos_m, st.sensing_noise_angle_rad], dtype=float)
+        return mode, seeds, sim_par
+
+    def _max_slots(self) -> int:
+        g = self.setup.graph
+        return int(g.max_slots)
+
     def _run_compiled(self, progress: Callable[[float], None] | None) -> SimRecord:
         """The distributed discretisation with :func:`swarm.sim.kernel.run_block` between block starts.
 
         Same ticks, graph calls, recordings and progress calls as the numpy loop of :meth:`run`; state
         lives in flat (S, N) arrays for the whole run and the kernel updates it in place.
         """
-        from swarm.sim import kernel
-
+        kernel = self.kernel if self.kernel is not None else compiled_kernel()[0]
         st = self.setup
         steps = round(st.duration / st.dt)
         every = max(1, round(st.record_dt / st.dt))
-        grid = np.arange(steps + 1) * st.dt
+        exact = st.discretisation == "exact"  # RK4 stages read the reference at half ticks
+        stride = 2 if exact else 1
+        grid = np.arange(stride * steps + 1) * (st.dt / stride) if exact else np.arange(steps + 1) * st.dt
         ref = reference_on_grid(st.reference, grid)
         ref_rows = np.ascontiguousarray(pack_reference(ref))
         ref_r0 = np.ascontiguousarray(ref.r0, dtype=float)
@@ -382,19 +419,28 @@ class Simulator:
         O = np.ascontiguousarray(self.O)
         d_star = np.ascontiguousarray(self.d_star)
         phi_law = np.ascontiguousarray(self.phi_law)
-        par = kernel.law_vector(self.p)
+        par = law_vector(self.p)
         saturate = bool(self.p.saturate)
         integrator = self.p.controller == "integrator"
-        theta_world = state.theta_hat + self.O  # θ̂ and w have zero rates in tracking
-        w_rec = np.array(state.w, dtype=float)
+        varpi_hat = np.array(state.varpi_hat, dtype=float, order="C")
+        mode, seeds, sim_par = self._compiled_mode()
+        M = self._max_slots()
+        flows = np.zeros((2, S, N, M))  # chapter 4: the flows f_kj handed out at the previous tick and this one
+        flow_ids = np.zeros((2, S, N, M), dtype=np.int64)
+        row_limits = np.append(limits.ROW_LIMITS, limits.SPEED_LIMIT)  # the row, then ϖ̂_k
 
         pub = np.zeros((S, N + 1, laws.WIDTH))
         zeros = (np.zeros((S, N), complex), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2), complex))
         pub[:, 1:] = laws.pack_rows(self.p, self._own(psi), state, *zeros)
+        if exact:  # the state as run_exact_block holds it: (ĉ, ẑ, ê, Ĝ, Ĝ̇) and (v̂, ψ̂, θ̂, ϖ̂, w)
+            X = np.ascontiguousarray(np.concatenate([np.stack([c_hat, z_hat, e_hat], -1), G_hat, G_hat_dot], -1))
+            Y = np.ascontiguousarray(np.stack([v_hat, psi_hat, state.theta_hat, varpi_hat, state.w], -1).astype(float))
 
         T = steps // every + 1
         rec_r = np.empty((T, S, N), dtype=complex)
         rec_psi = np.empty((T, S, N))
+        rec_theta = np.empty((T, S, N))
+        rec_w = np.empty((T, S, N))
         rec_nn = np.empty((T, S, N), dtype=np.int64)
         rec_v = np.zeros((T, S, N))
         rec_om = np.zeros((T, S, N))
@@ -416,14 +462,26 @@ class Simulator:
                 i = n0 // every
                 rec_r[i] = r
                 rec_psi[i] = psi
+                if exact:
+                    rec_theta[i] = Y[..., 2] + self.O
+                    rec_w[i] = Y[..., 4]
+                else:
+                    rec_theta[i] = pub[:, 1:, laws.SCALARS.index("theta_hat")] + self.O  # θ̂_k and w_k travel in the rows
+                    rec_w[i] = pub[:, 1:, laws.SCALARS.index("w")]
                 rec_nn[i] = mask.sum(-1)
             if n0 == steps:
                 break
-            clamped_steps += kernel.run_block(
-                n0, n1, st.dt, _kernel_array(nbr, owned), _kernel_array(mask, owned), ref_rows, ref_r0, O, d_star, phi_law,
-                par, saturate, integrator, pub, c_hat, z_hat, v_hat, psi_hat, G_hat, G_hat_dot, e_hat, r, psi,
-                cmd, flags, extremes, limits.ROW_LIMITS, diverged_step,
-            )  # fmt: skip
+            if exact:
+                clamped_steps += kernel.run_exact_block(
+                    n0, n1, st.dt, _kernel_array(nbr, owned), _kernel_array(mask, owned), ref_rows, ref_r0, O, d_star, phi_law,
+                    par, saturate, integrator, mode, seeds, sim_par, X, Y, r, psi, cmd, flags, extremes, row_limits, diverged_step,
+                )  # fmt: skip
+            else:
+                clamped_steps += kernel.run_block(
+                    n0, n1, st.dt, _kernel_array(nbr, owned), _kernel_array(mask, owned), ref_rows, ref_r0, O, d_star, phi_law,
+                    par, saturate, integrator, pub, c_hat, z_hat, v_hat, psi_hat, G_hat, G_hat_dot, e_hat, r, psi,
+                    cmd, flags, extremes, row_limits, diverged_step, mode, seeds, varpi_hat, flows, flow_ids, sim_par,
+                )  # fmt: skip
             if record:  # the command of tick n0
                 rec_v[i], rec_om[i], rec_hold[i], rec_clamp[i] = cmd[0, 0], cmd[0, 1], flags[0, 0], flags[0, 1]
             if progress is not None:
@@ -435,20 +493,21 @@ class Simulator:
         if progress is not None:
             progress(1.0)
         idx = np.arange(T) * every
+        ref_idx = idx * stride
         return SimRecord(
             t=idx * st.dt,
             r=real_vec(rec_r),
             psi=rec_psi,
             v=rec_v,
             omega=rec_om,
-            theta_hat=np.broadcast_to(theta_world, (T, S, N)).copy(),
-            w=np.broadcast_to(w_rec, (T, S, N)).copy(),
+            theta_hat=rec_theta,
+            w=rec_w,
             holding=rec_hold,
             clamped=rec_clamp,
-            r0=ref.r0[idx],
-            psi0=ref.psi0[idx],
-            psi_c=ref.psi_c[idx],
-            G0=ref.G0[idx],
+            r0=ref.r0[ref_idx],
+            psi0=ref.psi0[ref_idx],
+            psi_c=ref.psi_c[ref_idx],
+            G0=ref.G0[ref_idx],
             n_neighbours=rec_nn,
             v_extreme=np.stack([extremes[0], extremes[1]], -1),
             omega_extreme=np.stack([extremes[2], extremes[3]], -1),
@@ -457,14 +516,14 @@ class Simulator:
         )
 
     # -- exact validation path -------------------------------------------------------------------------
-    def _exact_update(self, state, r, psi, ref, ref_rows, i, nbr, mask, phase, split):
+    def _exact_update(self, state, r, psi, ref, ref_rows, i, nbr, mask, phase, split, tick):
         S, N = self.S, self.N
         own = self._own(psi)
         table = np.empty((S, N + 1, laws.WIDTH))
         table[:, 0] = ref_rows[i]
         zero = (np.zeros((S, N), complex), np.zeros((S, N)), np.zeros((S, N)), np.zeros((S, N, 2), complex))
         table[:, 1:] = laws.pack_rows(self.p, own, state, *zero)
-        view, O_rel = self._view(table, r, ref.r0[i], nbr, mask, phase, None)
+        view, O_rel = self._view(table, r, ref.r0[i], nbr, mask, phase, None, tick)  # noise: held over the tick's stages
         u0 = laws.agent_update(self.p, own, state, view, split)
         n = mask.sum(-1, keepdims=True)
         weight = np.where(mask, 1.0 / np.maximum(n, 1), 0.0)
@@ -486,7 +545,7 @@ class Simulator:
         table[:, 1:] = laws.pack_rows(self.p, own, state, z_dot, v_dot, psi_dot, G_ddot)
         flow_table = np.zeros((S, N + 1, N + 1))
         flow_table[self.s_ix, self.k_ix, nbr] = np.where(phase, u0.flows_out, 0.0)
-        view, _ = self._view(table, r, ref.r0[i], nbr, mask, phase, flow_table)
+        view, _ = self._view(table, r, ref.r0[i], nbr, mask, phase, flow_table, tick)
         return laws.agent_update(self.p, own, state, view, split)
 
     def _rk4_step(self, state, r, psi, ref, ref_rows, n, nbr, mask, phase):
@@ -495,7 +554,7 @@ class Simulator:
         split = self._split(nbr, n)
 
         def f(s, rr, pp, j):
-            u = self._exact_update(s, rr, pp, ref, ref_rows, j, nbr, mask, phase, split)
+            u = self._exact_update(s, rr, pp, ref, ref_rows, j, nbr, mask, phase, split, n)
             dr = u.v * np.exp(1j * pp)  # plant (3.1), world frame, complex
             return u, dr, u.omega
 

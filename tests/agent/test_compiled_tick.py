@@ -15,6 +15,7 @@ import pytest
 
 from swarm.agent.runtime import AgentOptions, AgentProcess, _flat_state, _state_of_flat, pick_engine
 from swarm.compiled import laws as kernel
+from swarm.compiled.layout import law_mode
 from swarm.core import laws
 from swarm.core.state import EstimatorState, OwnData, euler_advance
 from swarm.errors import ConfigError
@@ -44,34 +45,40 @@ def random_case(rng: np.random.Generator, M: int, reference: bool, holes: bool):
     c = lambda *shape: rng.normal(size=shape) + 1j * rng.normal(size=shape)  # noqa: E731
     state = EstimatorState(
         c_hat=c(1), z_hat=c(1), v_hat=rng.normal(size=1), psi_hat=rng.uniform(-3, 3, 1), G_hat=c(1, 2),
-        G_hat_dot=0.3 * c(1, 2), e_hat=c(1), theta_hat=rng.normal(size=1), varpi_hat=rng.normal(size=1), w=rng.uniform(0, 1, 1),
+        G_hat_dot=0.3 * c(1, 2), e_hat=c(1), theta_hat=rng.normal(size=1), varpi_hat=rng.normal(size=1),
+        w=rng.uniform(0.5, 5.5, 1),  # below w̲ = 1 and beyond w̄ = 5 at times: the reset of sec. 4.4.2 (rotating)
     )  # fmt: skip
     own = (float(rng.uniform(1, 5)), float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-np.pi, np.pi)))
     return rows, O_rel, r_rel, mask, own, state
 
 
-def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt):
-    M = mask.size
+def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt, flow_in, split, draw):
     own = OwnData(np.array([own_vals[0]]), np.array([own_vals[1]]), np.array([own_vals[2]]))
     phase = mask[None].copy()
     phase[0, 0] = False
-    view = laws.unpack_neighbours(rows[None], O_rel[None], r_rel[None], mask[None], phase, np.zeros((1, M)))
-    u = laws.agent_update(p, own, state, view, np.ones((1, M)))
-    new = laws.finish_step(p, euler_advance(state, u.deriv, dt), None)
+    view = laws.unpack_neighbours(rows[None], O_rel[None], r_rel[None], mask[None], phase, flow_in[None])
+    u = laws.agent_update(p, own, state, view, split[None])
+    new = laws.finish_step(p, euler_advance(state, u.deriv, dt), np.array([draw]))
     return new, laws.pack_published(p, own, new, u)[0], u
 
 
 def check_case(p, case, dt, fn) -> tuple[bool, bool]:
     rows, O_rel, r_rel, mask, own, state = case
-    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt)
-    new, row, v, om, holding, clamped, finite = fn(
-        rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(p), bool(p.saturate), p.controller == "integrator"
+    rng = np.random.default_rng(int(1e6 * abs(O_rel[0])))
+    M = mask.size
+    flow_in, split, draw = rng.uniform(0.0, 2.0, M), rng.uniform(0.0, 1.0, M), float(rng.uniform())
+    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt, flow_in, split, draw)
+    new, row, v, om, holding, clamped, finite, flows = fn(
+        rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(p), bool(p.saturate), p.controller == "integrator",
+        law_mode(p), flow_in, split, draw,
     )
     assert finite
     assert holding == bool(u.holding[0]) == (not mask.any())
     assert clamped == bool(u.clamped[0])
     np.testing.assert_allclose([v, om], [u.v[0], u.omega[0]], rtol=TOL, atol=TOL)
     np.testing.assert_allclose(row, ref_row, rtol=TOL, atol=TOL)
+    if p.mode == "rotating" and p.flow_exchange:
+        np.testing.assert_allclose(flows, u.flows_out[0], rtol=TOL, atol=TOL)
     got = _state_of_flat(new, state)
     for name, a, b in zip(EstimatorState._fields, got, ref_state, strict=True):
         assert a.shape == b.shape and a.dtype == b.dtype, name
@@ -83,6 +90,10 @@ VARIANTS = {
     "thesis": {},
     "no_saturation": {"saturate": False},
     "integrator": {"controller": "integrator", "saturate": False},
+    # chapter 4: the order estimator (4.5), the flow exchange (4.4) with its reset, (4.13)
+    "rotating": {"mode": "rotating", "varpi0": 0.3},
+    "rotating_no_flow_exchange": {"mode": "rotating", "varpi0": 0.3, "flow_exchange": False},
+    "rotating_integrator": {"mode": "rotating", "varpi0": 0.3, "controller": "integrator", "saturate": False},
 }
 
 
@@ -123,8 +134,8 @@ class NullBus:
         self.out[key] = message
 
 
-def agents(engine: str) -> dict[int, AgentProcess]:
-    loaded = load(str(CONFIGS / "rovers5.toml"))
+def agents(engine: str, config: str = "rovers5.toml") -> dict[int, AgentProcess]:
+    loaded = load(str(CONFIGS / config))
     # no shared epoch: the states fed are dated by their (frozen) arrival, the same for both groups
     return {k: AgentProcess(loaded, AgentOptions(k=k, clock="realtime", engine=engine), NullBus(), Lifecycle())
             for k in range(1, 6)}
@@ -145,11 +156,13 @@ def feed_and_tick(group: dict[int, AgentProcess], positions: np.ndarray, now: fl
         assert a.realtime_step(now, 0.05, 0) == 1
 
 
-def test_agent_process_engines_publish_the_same(frozen_clock) -> None:
+@pytest.mark.parametrize("config", ["rovers5.toml", "sim6_ordered_rotating.toml"])
+def test_agent_process_engines_publish_the_same(frozen_clock, config: str) -> None:
     """Both engines, real time: the same publications over three ticks (the clock frozen, so both
-    groups move the neighbour rows by the same ages, laws.advance_rows)."""
+    groups move the neighbour rows by the same ages, laws.advance_rows); tracking on a range graph,
+    and chapter 4 with random flow splits, flows handed on and weight resets."""
     positions = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])
-    compiled, numpy_ = agents("auto"), agents("numpy")
+    compiled, numpy_ = agents("auto", config), agents("numpy", config)
     assert {a.engine for a in compiled.values()} == {"compiled"} and {a.engine for a in numpy_.values()} == {"numpy"}
     for _ in range(3):  # three ticks, each on the other agents' latest publications
         frozen_clock.t += 0.05
@@ -166,16 +179,21 @@ def test_agent_process_engines_publish_the_same(frozen_clock) -> None:
         np.testing.assert_allclose([ca.v_m_s, ca.omega_rad_s], [cb.v_m_s, cb.omega_rad_s], rtol=TOL, atol=TOL)
         assert a.counters["ticks"] == b.counters["ticks"] == 3 and a.counters["neighbours"] == b.counters["neighbours"] >= 2
         assert abs(ca.v_m_s) > 0.0
+        assert [j for j, _ in a.flows] == [j for j, _ in b.flows]
+        np.testing.assert_allclose([f for _, f in a.flows], [f for _, f in b.flows], rtol=TOL, atol=TOL)
+        if a.hands_out_flows:
+            assert any(f > 0.0 for _, f in a.flows)
 
 
 def test_engine_choice() -> None:
     rot = load(str(CONFIGS / "sim6_ordered_rotating.toml")).setup.params
     track = load(str(CONFIGS / "sim1_natural_tracking.toml")).setup.params
     assert pick_engine(track, "auto") == "compiled" and pick_engine(track, "numpy") == "numpy"
-    assert pick_engine(rot, "auto") == "numpy"
+    assert pick_engine(rot, "auto") == "compiled" and pick_engine(rot, "compiled") == "compiled"
     with pytest.raises(ConfigError, match="engine 'compiled' cannot run this agent") as exc:
-        pick_engine(rot, "compiled")
-    assert exc.value.field == "$.mode"
+        pick_engine(dataclasses.replace(rot, controller="other"), "compiled")
+    assert exc.value.field == "$.baseline.controller"
+    assert pick_engine(dataclasses.replace(rot, controller="other"), "auto") == "numpy"
     with pytest.raises(ConfigError):
         pick_engine(track, "fast")
 
@@ -193,13 +211,3 @@ def test_runtime_imports_and_falls_back_without_numba() -> None:
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     assert "numba is not installed" in proc.stdout
-
-
-def test_cli_compiled_on_rotating_exits_2() -> None:
-    entry = Path(sys.executable).parent / "swarm"
-    cmd = [str(entry)] if entry.exists() else [sys.executable, "-m", "swarm.cli"]
-    proc = subprocess.run([*cmd, "agent", "--config", str(CONFIGS / "sim6_ordered_rotating.toml"), "--id", "1", "--engine", "compiled",
-                           "--router", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert proc.returncode == 2, proc.stderr
-    assert "engine 'compiled' cannot run this agent" in proc.stderr and "$.mode" in proc.stderr
-    assert "Traceback" not in proc.stderr

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from swarm.compiled import laws
+from swarm.compiled import laws, layout
 from swarm.sim import kernel
 
 CALLEE = "from numba import njit\n\n\n@njit(cache=True)\ndef f(x):\n    return x + {k}\n"
@@ -44,8 +44,18 @@ def test_a_keyed_caller_recompiles_when_its_callee_file_changes(tmp_path: Path) 
             assert got == 4.0  # numba's own stamp: the caller's old machine code still runs (why the key exists)
 
 
+def _digest(*paths: Path) -> str:
+    h = hashlib.sha256()
+    for path in paths:
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
 def test_the_kernel_cache_is_keyed_on_the_laws() -> None:
-    digest = hashlib.sha256(b"laws.py\0" + Path(laws.__file__).read_bytes()).hexdigest()
+    digest = _digest(Path(laws.__file__), Path(layout.__file__))
     for fn in (kernel.run_block, kernel.unicycle_step):
         stamp = fn._cache._cache_file._source_stamp  # numba.core.caching internals: what key_cache_on_sources sets
         assert isinstance(stamp, tuple) and stamp[1] == digest
+    # the laws themselves read their parameter indices from layout.py
+    stamp = laws.agent_step._cache._cache_file._source_stamp
+    assert isinstance(stamp, tuple) and stamp[-1] == _digest(Path(layout.__file__))

@@ -1,9 +1,11 @@
 """The compiled engine (swarm/sim/kernel.py) against the numpy laws of swarm/core: the same SimRecord
-on short runs of every tracking scenario, on range graphs (with an agent that holds), on seed batches,
-and with the kernel run as plain Python; which scenarios it refuses, and the CLI flag."""
+on short runs of every thesis scenario (tracking and rotating, the baselines, sensing noise, both
+discretisations), on range graphs (with an agent that holds), on seed batches, and with the kernel
+run as plain Python; what it refuses, and the CLI flag."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -73,15 +75,54 @@ TRACKING = [
     ("sim1_natural_tracking.toml", ("graph.period_s=3.337", "record_dt_s=0.07")),
     ("rovers5.toml", ()),
 ]
+NOISE = ("sensing.noise_pos_m=0.05", "sensing.noise_angle_rad=0.02")
+ROTATING = [
+    ("sim6_ordered_rotating.toml", ()),
+    ("sim7_set1.toml", ()),
+    ("sim7_set2.toml", ()),
+    ("sim8_ours.toml", ()),
+    ("sim8_integrator_baseline.toml", ()),
+    ("fig4_3_trap.toml", ()),
+    ("sim6_ordered_rotating.toml", ("order.flow_split='equal'",)),
+    ("sim6_ordered_rotating.toml", ("baseline.flow_exchange=false",)),
+    ("sim6_ordered_rotating.toml", ("order.split_period_s=0.37", "graph.period_s=2.9")),
+    ("sim6_ordered_rotating.toml", NOISE),
+    ("sim1_natural_tracking.toml", NOISE),
+]
+EXACT = [  # the joint RK4 of the validation path (numpy: ~1 s per simulated second)
+    ("sim1_natural_tracking.toml", ("discretisation='exact'",)),
+    ("sim4_affine.toml", ("discretisation='exact'", "baseline.controller='integrator'", "baseline.saturate=false")),
+    ("sim6_ordered_rotating.toml", ("discretisation='exact'",)),
+    ("sim8_integrator_baseline.toml", ("discretisation='exact'",)),
+    ("sim6_ordered_rotating.toml", ("discretisation='exact'", *NOISE)),
+]
+CASES = [(n, o, 12.0) for n, o in TRACKING + ROTATING] + [(n, o, 2.0) for n, o in EXACT]
 
 
-@pytest.mark.parametrize(("name", "overrides"), TRACKING, ids=[f"{n}{'+' if o else ''}{'|'.join(o)}" for n, o in TRACKING])
-def test_compiled_matches_numpy(name: str, overrides: tuple[str, ...]) -> None:
+@pytest.mark.parametrize(("name", "overrides", "duration"), CASES, ids=[f"{n}{'+' if o else ''}{'|'.join(o)}" for n, o, _ in CASES])
+def test_compiled_matches_numpy(name: str, overrides: tuple[str, ...], duration: float) -> None:
     sc = load(name, overrides)
-    _, reference = compare(sc, 12.0)
+    _, reference = compare(sc, duration)
     # the runs did something: the agents moved and (saturated designs) the commands are non-trivial
-    assert float(np.abs(reference.r[-1] - reference.r[0]).max()) > 1.0
+    assert float(np.abs(reference.r[-1] - reference.r[0]).max()) > (1.0 if duration > 5 else 0.1)
     assert float(np.abs(reference.v).max()) > 0.1
+    if sc.mode == "rotating":  # the order estimator moved, and with the flow exchange the weights did
+        assert float(np.abs(np.diff(reference.theta_hat, axis=0)).max()) > 0.0
+        if sc.baseline.flow_exchange:
+            assert float(np.abs(reference.w[-1] - reference.w[0]).max()) > 1e-3
+        else:
+            assert np.array_equal(reference.w[-1], reference.w[0])
+
+
+def test_noise_changes_the_run_and_is_the_same_in_any_batch() -> None:
+    """Sensing noise is drawn per (seed, agent, tick, neighbour), counter-based: seeds 4 and 5 batched
+    together see exactly the noise each sees alone; the noise-free run differs."""
+    sc = load("sim6_ordered_rotating.toml", NOISE)
+    both = run(sc, "numpy", 3.0, [4, 5])
+    alone = run(sc, "numpy", 3.0, [5])
+    assert np.array_equal(both.r[:, 1], alone.r[:, 0])
+    quiet = run(load("sim6_ordered_rotating.toml"), "numpy", 3.0, [5])
+    assert float(np.abs(quiet.r - alone.r).max()) > 1e-3
 
 
 def test_unsaturated_and_saturated_differ_in_the_compiled_engine() -> None:
@@ -128,9 +169,12 @@ def test_range_graph_with_a_holding_agent_matches_numpy() -> None:
     assert np.array_equal(compiled.r[:, :, -1], np.broadcast_to(compiled.r[0, :, -1], compiled.r[:, :, -1].shape))
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # SplitMix64 wraps on purpose (numpy scalars warn)
 def test_kernel_as_plain_python_matches_numpy() -> None:
     """The kernel's Python originals (``py_func``), no JIT: the law code itself against swarm/core."""
-    cases = [(load("sim1_natural_tracking.toml"), 0.6, None), (crowd(duration_s=0.3), 0.3, None)]
+    cases = [(load("sim1_natural_tracking.toml"), 0.6, None), (crowd(duration_s=0.3), 0.3, None),
+             (load("sim6_ordered_rotating.toml", NOISE), 0.3, None), (load("sim1_natural_tracking.toml", ("discretisation='exact'",)), 0.05, None),
+             (load("sim8_ours.toml", ("discretisation='exact'",)), 0.05, None)]
     for sc, duration, seeds in cases:
         reference = run(sc, "numpy", duration, seeds)
         with kernel.pure_python():
@@ -159,31 +203,20 @@ def test_kernel_sums_in_numpys_order() -> None:
             assert fn(z, m) == z.sum(), m
 
 
-@pytest.mark.parametrize(
-    ("name", "overrides", "field"),
-    [
-        ("sim6_ordered_rotating.toml", (), "$.mode"),
-        ("sim8_ours.toml", (), "$.mode"),
-        ("sim8_integrator_baseline.toml", (), "$.mode"),
-        ("sim1_natural_tracking.toml", ("discretisation='exact'",), "$.discretisation"),
-        ("sim1_natural_tracking.toml", ("sensing.noise_pos_m=0.01",), "$.sensing.noise_pos_m"),
-        ("sim1_natural_tracking.toml", ("sensing.noise_angle_rad=0.01",), "$.sensing.noise_angle_rad"),
-    ],
-)
-def test_compiled_refuses_what_it_does_not_cover_and_auto_falls_back(name: str, overrides: tuple[str, ...], field: str) -> None:
-    sc = load(name, overrides)
-    setup, _ = build_setup(sc, duration_s=1.0, engine="compiled")
-    assert compiled_unsupported(setup) is not None
-    with pytest.raises(ConfigError, match="engine 'compiled' cannot run this scenario") as exc:
-        Simulator(setup)
-    assert exc.value.field == field
-    auto, _ = build_setup(sc, duration_s=1.0)
-    assert auto.engine == "auto" and Simulator(auto).engine == "numpy"
-
-
-def test_auto_picks_compiled_for_tracking() -> None:
-    setup, _ = build_setup(load("sim1_natural_tracking.toml"), duration_s=1.0)
+@pytest.mark.parametrize(("name", "overrides", "_d"), CASES[:: 3], ids=[f"{n}{'+' if o else ''}{'|'.join(o)}" for n, o, _ in CASES[:: 3]])
+def test_auto_picks_compiled_everywhere(name: str, overrides: tuple[str, ...], _d: float) -> None:
+    setup, _ = build_setup(load(name, overrides), duration_s=1.0)
+    assert compiled_unsupported(setup) is None
     assert setup.engine == "auto" and Simulator(setup).engine == "compiled"
+
+
+def test_compiled_refuses_a_controller_it_does_not_have() -> None:
+    setup, _ = build_setup(load("sim1_natural_tracking.toml"), duration_s=1.0, engine="compiled")
+    odd = dataclasses.replace(setup, params=dataclasses.replace(setup.params, controller="other"))
+    with pytest.raises(ConfigError, match="engine 'compiled' cannot run this scenario") as exc:
+        Simulator(odd)
+    assert exc.value.field == "$.baseline.controller"
+    assert Simulator(dataclasses.replace(odd, engine="auto")).engine == "numpy"
 
 
 def test_engine_field_is_validated() -> None:
@@ -213,9 +246,11 @@ def test_cli_engine_flag(tmp_path: Path) -> None:
         assert summary["engine"] == engine
         finals[engine] = summary["final_error_m"]
     assert finals["compiled"] == pytest.approx(finals["numpy"], rel=1e-9)
-    proc = swarm(
-        "sim", str(CONFIGS / "sim6_ordered_rotating.toml"), "--engine", "compiled", "--duration", "1", "--no-plots", "--out", str(tmp_path / "rot")
-    )
-    assert proc.returncode == 2
-    assert "engine 'compiled' cannot run this scenario" in proc.stderr and "$.mode" in proc.stderr
-    assert "Traceback" not in proc.stderr
+    rot = {}
+    for engine in ("compiled", "numpy"):
+        proc = swarm("sim", str(CONFIGS / "sim6_ordered_rotating.toml"), "--engine", engine, "--duration", "2", "--no-plots", "--json",
+                     "--out", str(tmp_path / f"rot-{engine}"))
+        assert proc.returncode == 0, proc.stderr
+        rot[engine] = json.loads(proc.stdout)
+    assert rot["compiled"]["engine"] == "compiled" and rot["numpy"]["engine"] == "numpy"
+    assert rot["compiled"]["final_error_m"] == pytest.approx(rot["numpy"]["final_error_m"], rel=1e-9)
