@@ -27,6 +27,11 @@ p_j the world-frame positions and O_k the (configured) orientation of agent k's 
 With ENU-aligned agent frames (``initial.frames = "aligned"``) O_k = 0, so O_rel = 0, but the
 rotation is kept so frames configured otherwise stay consistent with what agent k was started with.
 
+With the collision filter on (``[safety] enabled``), each Sensing also lists in ``safety`` every
+rover whose fresh pose is within ``safety.range_m``, whatever the communication graph (no
+switching-schedule filter: bodies collide whether or not they talk), with its dead-reckoned heading
+in k's frame ψ_j − O_k (docs/safety.md).
+
 Positions are dead-reckoned from the sample's time to the publishing instant along the measured
 speed and heading (at most ``MAX_EXTRAPOLATION_S``), with ages measured on this host's monotonic
 clock at receipt, so wall-clock skew between machines does not enter. A neighbour whose pose is
@@ -38,8 +43,9 @@ Commands: every sample on ``agent/k/cmd`` goes through :class:`swarm.transport.c
 counted per reason and never reaches the vehicle. An accepted one is stamped with its receipt time
 on this host's monotonic clock (the gateway's staleness clock).
 
-Sequence numbers start at the Unix time in milliseconds, so a restarted gateway (systemd) keeps
-increasing ``seq`` and its messages are accepted at once by the agents' sequence trackers.
+Every message carries this process's boot id (:func:`swarm.transport.messages.boot_id`), so a
+restarted gateway (systemd) starts a new sequence stream that the agents' trackers accept at once;
+sequence numbers still start at the Unix time in milliseconds, for receivers that predate boot ids.
 """
 
 from __future__ import annotations
@@ -71,7 +77,7 @@ from gateways.mavlink.gateway import (
 from swarm.errors import ConfigError, MessageError
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
-from swarm.transport.messages import Command, Pose, ReferenceState, Relative, Sensing, Status
+from swarm.transport.messages import Command, Pose, ReferenceState, Relative, Sensing, Status, boot_id
 from swarm.transport.session import Bus
 
 log = logging.getLogger("gateways.mavlink.bridge")
@@ -120,6 +126,7 @@ class GatewayTable(_Table):
     pose_max_age_s: float = 1.0
     limit_policy: Literal["refuse", "lower"] = "refuse"
     setpoint_message: Literal["position_target", "attitude_target"] = "position_target"
+    course_alignment_tau_s: float = 10.0  # the gateway's heading follows the GNSS course (gateway/course.py); 0: off
     reference_origin_lat_deg: float | None = None  # the reference's frame, if not anchored at the anchor
     reference_origin_lon_deg: float | None = None
     rovers: list[RoverEntry] = []
@@ -131,7 +138,8 @@ class RuntimeTable(_Table):
     name: str | None = None  # swarm name in the keys (swarm/<name>/…)
     clock: Literal["realtime", "lockstep"] = "realtime"
     rate_hz: float = 20.0  # the agents' tick rate
-    router: str | None = None  # default Zenoh router endpoint, tcp/HOST:PORT
+    router: str | None = None  # default Zenoh router endpoint, tcp/HOST:PORT (tls/HOST:PORT when secured)
+    security: dict[str, object] | None = None  # [runtime.security], validated by swarm.security.settings.parse_security
 
 
 def _convert(doc: dict, kind: type, path: str) -> object:
@@ -168,6 +176,7 @@ def parse_gateway_table(doc: dict, n_agents: int) -> GatewayTable:
     _finite(table.sensing_rate_hz, 1.0, 100.0, p + "sensing_rate_hz")
     _finite(table.agent_lost_after_s, 0.05, 60.0, p + "agent_lost_after_s")
     _finite(table.pose_max_age_s, 0.05, 10.0, p + "pose_max_age_s")
+    _finite(table.course_alignment_tau_s, 0.0, 3600.0, p + "course_alignment_tau_s")
     if (table.reference_origin_lat_deg is None) != (table.reference_origin_lon_deg is None):
         raise ConfigError("give both reference_origin_lat_deg and reference_origin_lon_deg, or neither", p + "reference_origin_lat_deg")
     _finite(table.reference_origin_lat_deg, -90.0, 90.0, p + "reference_origin_lat_deg")
@@ -272,9 +281,10 @@ class BridgeSettings:
     pinned: tuple[bool, ...]
     sensing_range_m: float
     reference_offset_m: complex
-    epoch: float
+    epoch: float | None  # Unix time of t = 0; None: not known yet (``--epoch-stdin``: set_epoch() later)
     take_control: bool
     graph: object = None  # swarm.sim.graphs.SwitchingGraphs for a switching schedule, else None
+    safety_range_m: float | None = None  # the collision filter on: report every rover this close in Sensing.safety
 
 
 def resolve(
@@ -287,8 +297,12 @@ def resolve(
     epoch: float | None = None,
     name: str | None = None,
     overrides: Sequence[str] = (),
+    epoch_later: bool = False,
 ) -> BridgeSettings:
-    """Load the scenario (as ``swarm agent`` does) and build agent k's bridge settings (ConfigError)."""
+    """Load the scenario (as ``swarm agent`` does) and build agent k's bridge settings (ConfigError).
+
+    ``epoch``: t = 0 of the swarm (Unix s); without one the gateway's own start is t = 0, unless
+    ``epoch_later`` (the launcher hands it over once chosen: :meth:`Bridge.set_epoch`)."""
     from swarm.proc.common import load, swarm_name
     from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 
@@ -325,6 +339,7 @@ def resolve(
         max_rate_hz=max(50.0, table.setpoint_rate_hz),
         stale_after_s=table.stale_after_s,
         telemetry_rates=TelemetryRates(attitude_hz=min(50.0, 2.0 * rate), global_position_int_hz=min(50.0, rate)),
+        course_alignment_tau_s=table.course_alignment_tau_s,
     )
     g = st.graph
     if isinstance(g, RangeGraph):
@@ -359,9 +374,10 @@ def resolve(
         pinned=pinned,
         sensing_range_m=table.sensing_range_m if table.sensing_range_m is not None else default_range,
         reference_offset_m=offset,
-        epoch=time.time() if epoch is None else float(epoch),
+        epoch=float(epoch) if epoch is not None else (None if epoch_later else time.time()),
         take_control=take_control,
         graph=schedule,
+        safety_range_m=float(st.safety.range_m) if st.safety.enabled else None,
     )
 
 
@@ -375,11 +391,13 @@ def dead_reckon(position: complex, heading_rad: float, speed_m_s: float, yaw_rat
     return position + speed_m_s / yaw_rate_rad_s * (-1j) * (cmath.exp(1j * (heading_rad + yaw_rate_rad_s * tau)) - cmath.exp(1j * heading_rad))
 
 
-def relative(j: int, p_j: complex, p_k: complex, O_k: float, O_j: float) -> Relative:
-    """Neighbour j as agent k senses it: r_rel = R(−O_k)(p_j − p_k), O_rel = O_k − O_j, range |p_j − p_k|."""
+def relative(j: int, p_j: complex, p_k: complex, O_k: float, O_j: float, psi_j: float | None = None) -> Relative:
+    """Neighbour j as agent k senses it: r_rel = R(−O_k)(p_j − p_k), O_rel = O_k − O_j, range |p_j − p_k|;
+    ``psi_j``: j's world heading if known, reported as ψ_j − O_k (read by the collision filter; else 0)."""
     w = p_j - p_k
     x = cmath.exp(-1j * O_k) * w
-    return Relative(id=j, r_rel=(float(x.real), float(x.imag)), O_rel=float(O_k - O_j), range_m=float(abs(w)))
+    return Relative(id=j, r_rel=(float(x.real), float(x.imag)), O_rel=float(O_k - O_j), range_m=float(abs(w)),
+                    psi_rel_rad=0.0 if psi_j is None else float(psi_j - O_k))
 
 
 @dataclass
@@ -395,6 +413,10 @@ class _Track:
     def at(self, now_s: float) -> complex:
         return dead_reckon(self.position, self.heading_rad, self.speed_m_s, self.yaw_rate_rad_s, now_s - self.received_s)
 
+    def heading_at(self, now_s: float) -> float:
+        """The heading carried forward as :meth:`at` carries the position (ψ + ω τ, τ clipped the same way)."""
+        return self.heading_rad + self.yaw_rate_rad_s * min(max(now_s - self.received_s, 0.0), MAX_EXTRAPOLATION_S)
+
 
 # --- the bridge -------------------------------------------------------------------------------------------
 class Bridge:
@@ -406,7 +428,7 @@ class Bridge:
         self.gw = gateway
         self.bus = bus
         self.keys = settings.keys
-        self.validator = Validator(settings.keys, silence_s=2.0)
+        self.validator = Validator(settings.keys, silence_s=2.0, on_first_reject=_log_first_reject)
         self.counters: dict[str, int] = {
             "commands_received": 0,
             "commands_forwarded": 0,
@@ -417,9 +439,11 @@ class Bridge:
             "agent_lost": 0,
             "agent_token_lost": 0,
             "commands_while_agent_absent": 0,
+            "poses_held_before_epoch": 0,
         }
         base = int(time.time() * 1000)
         self._seq = {"sensing": base, "pose": base, "status": base}
+        self.epoch: float | None = settings.epoch
         self.own: _Track | None = None
         self.others: dict[int, _Track] = {}
         self.reference: tuple[ReferenceState, float] | None = None
@@ -431,7 +455,20 @@ class Bridge:
 
     # ---- clock ----
     def t_s(self) -> float:
-        return max(0.0, time.time() - self.s.epoch)
+        """Swarm time now (0 until the epoch is known or reached)."""
+        return 0.0 if self.epoch is None else max(0.0, time.time() - self.epoch)
+
+    def set_epoch(self, epoch: float) -> None:
+        """The swarm's epoch, handed over once chosen (``--epoch-stdin``): from t = 0 on, Pose and Sensing
+        are published, stamped on it. Only the first call counts."""
+        if self.epoch is None:
+            self.epoch = float(epoch)
+
+    def started(self) -> bool:
+        """Swarm time has begun: the epoch is known and reached. Before it no Pose or Sensing is
+        published (nothing could be stamped, and the agents hold, so the rovers stay at their homes
+        until t = 0, as in ``swarm sim``)."""
+        return self.epoch is not None and time.time() >= self.epoch
 
     def _next(self, stream: str) -> int:
         self._seq[stream] += 1
@@ -499,6 +536,9 @@ class Bridge:
         now = time.monotonic()
         age = max(0.0, now - pose.stamp_monotonic_s)
         self.own = _Track(complex(pose.east_m, pose.north_m), pose.heading_rad, pose.speed_m_s, pose.yaw_rate_rad_s, pose.stamp_monotonic_s)
+        if not self.started():  # no swarm time yet: nothing goes on the bus that would need one
+            self.counters["poses_held_before_epoch"] += 1
+            return
         self.bus.publish(
             self.keys.pose(self.k),
             Pose(
@@ -510,6 +550,7 @@ class Bridge:
                 psi_world_rad=pose.heading_rad,
                 v_m_s=pose.speed_m_s,
                 omega_rad_s=pose.yaw_rate_rad_s,
+                boot=boot_id(),
             ),
         )
         self.counters["poses_published"] += 1
@@ -550,13 +591,18 @@ class Bridge:
         t = self.t_s()
         allowed = self.scheduled_neighbours(t)
         rels = []
+        bodies = []
+        guard = self.s.safety_range_m
         for j, track in self.others.items():
-            if now_s - track.received_s > max_age or (allowed is not None and j not in allowed):
+            if now_s - track.received_s > max_age:
                 continue
-            rel = relative(j, track.at(now_s), p_k, O_k, O[j])
-            if rel.range_m <= self.s.sensing_range_m:
+            rel = relative(j, track.at(now_s), p_k, O_k, O[j], track.heading_at(now_s))
+            if guard is not None and rel.range_m <= guard:  # collision safety: every rover this close, whatever the graph
+                bodies.append(rel)
+            if (allowed is None or j in allowed) and rel.range_m <= self.s.sensing_range_m:
                 rels.append(rel)
         rels.sort(key=lambda r: r.range_m)
+        bodies.sort(key=lambda r: (r.range_m, r.id))
         reference = None
         if self.reference is not None and self.pinned_now(t):
             ref, received = self.reference
@@ -575,6 +621,8 @@ class Bridge:
             neighbours=tuple(rels),
             reference=reference,
             dt_s=0.0,
+            boot=boot_id(),
+            safety=tuple(bodies),
         )
 
     def status_counters(self) -> dict[str, int]:
@@ -597,6 +645,10 @@ class Bridge:
                 "link_lost_stops": st.link_lost_stops,
                 "commands_clipped": st.commands_clipped,
                 "gateway_rejected_stale": st.commands_rejected_stale,
+                "latency_p99_us": round((st.latency_p99_ms or 0.0) * 1000.0),
+                "poses_without_location": st.poses_without_location,
+                "heading_offset_ccw_mdeg": round(max(0.0, st.heading_offset_deg) * 1000.0),
+                "heading_offset_cw_mdeg": round(max(0.0, -st.heading_offset_deg) * 1000.0),
                 "neighbours_tracked": len(self.others),
             }
         )
@@ -613,6 +665,7 @@ class Bridge:
                 state=state or self.gw.state.value,
                 detail=self.last_event[:1024],
                 counters=self.status_counters(),
+                boot=boot_id(),
             ),
         )
 
@@ -626,9 +679,11 @@ class Bridge:
         period = 1.0 / self.s.table.sensing_rate_hz
         next_t = time.monotonic()
         while not stop.is_set():
-            msg = self.sensing(time.monotonic())
+            started = self.started()
+            msg = self.sensing(time.monotonic()) if started else None
             if msg is None:
-                self.counters["sensing_skipped_no_pose"] += 1
+                if started:
+                    self.counters["sensing_skipped_no_pose"] += 1
             else:
                 self.bus.publish(self.keys.sensing(self.k), msg)
                 self.last_sensing = msg
@@ -689,6 +744,11 @@ class Bridge:
         finally:
             for sub in subs:
                 sub.undeclare()
+
+
+def _log_first_reject(key: str, error: MessageError) -> None:
+    """The first rejected message of each reason, with its key and the field that failed (once per reason)."""
+    log.warning("rejected (%s) %s: %s (logged once per reason; counted as reject_%s)", error.reason, key, error, error.reason)
 
 
 async def _wait(event: asyncio.Event, timeout_s: float) -> bool:

@@ -2,7 +2,8 @@
 
 Per tick (the ``distributed`` branch of :meth:`swarm.sim.simulator.Simulator.run`, for one agent):
 sensing at t_n, the reference row at t_n, each neighbour's row published for t_n (its state at t_n
-with the derivatives of its tick n−1) → :func:`swarm.core.laws.agent_update` → forward Euler by dt →
+with the derivatives of its tick n−1) → :func:`swarm.core.laws.agent_update` (with the collision
+filter on the K nearest agents of ``Sensing.safety`` when ``[safety]`` is on) → forward Euler by dt →
 :func:`swarm.core.laws.finish_step` with :func:`swarm.core.order.reset_draw` → publish the
 Command (v, ω) and the new AgentState (state at t_{n+1}, this tick's derivatives, flows f_kj).
 
@@ -22,13 +23,17 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import msgspec
 import numpy as np
 
 from swarm.agent.phases import PHASE_MODES, tick_phase
 from swarm.agent.table import NeighbourTable
 from swarm.compiled import choose_engine, compiled_laws_unsupported
 from swarm.compiled.layout import law_mode
+from swarm.config import safety_params
 from swarm.core import laws, limits, order
+from swarm.core import safety as core_safety
+from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData, euler_advance
 from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_reference, state_message, swarm_name
@@ -36,7 +41,7 @@ from swarm.sim.graphs import RangeGraph
 from swarm.sim.simulator import state_to_local
 from swarm.transport.codec import Validator
 from swarm.transport.keys import Kind, SwarmKeys
-from swarm.transport.messages import AgentState, Command, ReferenceState, Sensing, Status, agent_who
+from swarm.transport.messages import AgentState, Command, ReferenceState, Sensing, Status, agent_who, boot_id
 from swarm.transport.session import Bus, Subscription
 
 DT_MAX_FACTOR = 5.0
@@ -115,6 +120,18 @@ class TickInputs(NamedTuple):
     """(M,): fractions partitioning Φ_k over the slots (rotating with random flow splits), else None: all ones."""
     shift: list[float] | None = None
     """Real time: seconds to move each slot's row by before the laws (:func:`laws.advance_rows`), else None."""
+    guard_rel: list[complex] | None = None
+    """The collision filter on: the sensed r_jk^k of the K nearest agents of ``Sensing.safety``, nearest first; else None."""
+    guard_psi: list[float] | None = None
+    """Their headings in own frame, ψ_j − O_k (with :attr:`guard_rel`)."""
+
+    def guard(self, params) -> SafetyInput | None:
+        """The filter's input, leading axis 1 (None when the filter is off)."""
+        if self.guard_rel is None:
+            return None
+        K = len(self.guard_rel)
+        return SafetyInput(params, np.array([self.guard_rel], complex).reshape(1, K), np.array([self.guard_psi], float).reshape(1, K),
+                           np.ones((1, K), bool))
 
     def law_rows(self) -> np.ndarray:
         """The rows (M, WIDTH) the laws read: as published, or moved by :attr:`shift`."""
@@ -131,6 +148,13 @@ class TickResult(NamedTuple):
     clamped: np.ndarray | tuple[bool]
     flows_out: np.ndarray | None
     """Read only where flows are handed out (rotating with flow exchange)."""
+    safety_status: np.ndarray | tuple[int] | None = None
+    """The collision filter's status (:data:`swarm.core.safety.STATUS_NAMES`), None when it is off."""
+
+
+SAFETY_REASONS = ("", "safety filter: command modified", "safety filter: infeasible, pushing apart",
+                  "safety filter: deadlock, keeping right")
+"""``Command.reason`` for each status of the collision filter (:data:`swarm.core.safety.STATUS_NAMES`)."""
 
 
 NO_ROW = np.zeros(laws.WIDTH)
@@ -163,16 +187,17 @@ def pick_engine(p, engine: str) -> str:
     return choose_engine(engine, why, "--engine", "agent")
 
 
-def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None) -> None:
+def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: core_safety.SafetyParams | None = None) -> None:
     """Load :func:`swarm.compiled.laws.agent_tick` from numba's cache, compiling it first if the cache has
     none (~8 s). ``swarm run`` calls this once before it starts the agents, so a fresh checkout does not
     compile in every agent process at once."""
     from swarm.compiled import laws as compiled_laws
 
+    g = guard if guard is not None else core_safety.SafetyParams()
     x = np.zeros(compiled_laws.N_STATE) if state is None else state
     compiled_laws.agent_tick(np.zeros((1, laws.WIDTH)), np.zeros(1), np.zeros(1, complex), np.zeros(1, bool), 1.0, 0.0, 0.0, x, dt,
                              compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", law_mode(p), np.zeros(1),
-                             np.ones(1), 0.0)
+                             np.ones(1), 0.0, bool(g.enabled), g.vector(), np.full(1, 10.0 + 0j), np.zeros(1))
 
 
 class AgentProcess:
@@ -257,6 +282,16 @@ class AgentProcess:
         iv = self.p.intervals
         self.v_lim = (iv.v_lo, iv.v_hi)
         self.om_lim = (iv.omega_lo, iv.omega_hi)
+        self.guard = st.safety
+        self.last_step = round(st.duration / st.dt)  # lockstep: the world's final step, whose command it never applies
+        if self.guard.enabled and opts.clock == "realtime" and loaded.scenario.safety.margin_m is None:
+            # the default margin is one tick of delay: in real time the tick is the period, not dt_s
+            # (the sensing range stays the scenario's, the one the world and the gateways report)
+            sc = loaded.scenario
+            fixed = msgspec.structs.replace(sc, safety=msgspec.structs.replace(sc.safety, range_m=self.guard.range_m))
+            self.guard = safety_params(fixed, loaded.bounds, tick_s=1.0 / opts.rate_hz)
+        if self.guard.enabled:
+            self.counters.update(safety_ticks=0, safety_modified=0, safety_infeasible=0, safety_deadlock=0)
         self.engine = pick_engine(self.p, opts.engine)
         if self.engine == "compiled":
             from swarm.compiled import laws as compiled_laws  # imports numba: only here
@@ -268,7 +303,8 @@ class AgentProcess:
             self._d_star0, self._phi0 = float(self.d_star[0]), float(self.phi[0])
             self._mode = law_mode(self.p)  # a random flow partition comes drawn, in TickInputs.split
             self._flat: tuple[object, np.ndarray] | None = None  # (state, its flat vector) of the last compiled tick
-            warm_compiled_tick(self.p, self.dt, _flat_state(self.state))  # load (or compile) now, not in the first tick
+            self._guard_vector = self.guard.vector()
+            warm_compiled_tick(self.p, self.dt, _flat_state(self.state), self.guard)  # load (or compile) now, not in the first tick
 
     # ---- inputs (on the event loop, via the Bus inboxes) -----------------------------------------------------
     def _validated(self, key: str, payload: bytes):
@@ -414,7 +450,8 @@ class AgentProcess:
             phase[0, 0] = False
             flow_in = np.zeros((1, M)) if tin.flow_in is None else np.array([tin.flow_in])
             view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
-            u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None])
+            u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None],
+                                  tin.guard(self.guard))
             new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt),
                                          order.reset_draw(self.seed, np.array([self.k]), draw_step))
             self.complete(tin, u, new_state, step)
@@ -428,10 +465,14 @@ class AgentProcess:
         flow_in = np.zeros(M) if tin.flow_in is None else np.array(tin.flow_in)
         split = np.ones(M) if tin.split is None else tin.split
         w_draw = float(order.reset_draw(self.seed, self.k, draw_step)) if self.hands_out_flows else 0.0
-        new, row, v, om, holding, clamped, finite, flows_out = self._laws.agent_tick(
+        on = tin.guard_rel is not None
+        g_rel = np.array(tin.guard_rel if on else (), complex)
+        g_psi = np.array(tin.guard_psi if on else (), float)
+        new, row, v, om, holding, clamped, finite, flows_out, status = self._laws.agent_tick(
             tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
-            flat, float(dt), self._law_vector, self._saturate, self._integrator, self._mode, flow_in, split, w_draw)
-        few = TickResult((v,), (om,), (holding,), (clamped,), flows_out[None])
+            flat, float(dt), self._law_vector, self._saturate, self._integrator, self._mode, flow_in, split, w_draw,
+            on, self._guard_vector, g_rel, g_psi)  # fmt: skip
+        few = TickResult((v,), (om,), (holding,), (clamped,), flows_out[None], (status,) if on else None)
         sane = finite and bool(limits.sane_rows(row, self.state.varpi_hat[0]))
         new_state = _state_of_flat(new, self.state)
         self.complete(tin, few, new_state, step, sane, row)
@@ -484,7 +525,14 @@ class AgentProcess:
         if self.flow_random:  # one random partition per split period of swarm time (order.split_index)
             t = step * self.dt if step >= 0 else time.time() - self.epoch
             split = order.split_fractions(self.seed, np.array([k]), order.split_index(t, self.split_period_s), np.array([ids]))[0]
-        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift)
+        guard_rel = guard_psi = None
+        if self.guard.enabled:  # the K nearest sensed bodies, nearest first, ties by id (as swarm sim picks them)
+            g = self.guard
+            near = sorted((b for b in s.safety if b.id != k and b.id != 0 and b.range_m <= g.range_m), key=lambda b: (b.range_m, b.id))
+            near = near[:g.max_neighbours]
+            guard_rel = [complex(*b.r_rel) for b in near]
+            guard_psi = [b.psi_rel_rad for b in near]
+        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift, guard_rel, guard_psi)
 
     def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, sane: bool | None = None,
                  row: np.ndarray | None = None) -> None:
@@ -519,6 +567,16 @@ class AgentProcess:
             reason = ""
             if holding:
                 reason = "no neighbours sensed" if not tin.any_selected and s.reference is None else "neighbour data stale or missing"
+            applied = step < 0 or step < self.last_step  # lockstep: the world never applies the answer to its final sensing
+            if tin.guard_rel is not None and u.safety_status is not None and applied:  # the filter ran in the laws (ê saw its v)
+                status = int(u.safety_status[0])
+                c = self.counters
+                c["safety_ticks"] += 1
+                c["safety_modified"] += status == core_safety.MODIFIED
+                c["safety_infeasible"] += status == core_safety.INFEASIBLE
+                c["safety_deadlock"] += status == core_safety.DEADLOCK_BREAK
+                if status != core_safety.NOMINAL:
+                    reason = f"{reason}; {SAFETY_REASONS[status]}" if reason else SAFETY_REASONS[status]
         v = min(max(v, self.v_lim[0]), self.v_lim[1])
         om = min(max(om, self.om_lim[0]), self.om_lim[1])
         self.holding = holding
@@ -534,7 +592,8 @@ class AgentProcess:
             next_step = -1
         self.publish_state(next_step, t_next)
         self.bus.publish(self.cmd_key, Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t_cmd), step=step,
-                                                        v_m_s=v, omega_rad_s=om, holding=holding, reason=reason[:64]))
+                                                        v_m_s=v, omega_rad_s=om, holding=holding, reason=reason[:64],
+                                                        boot=boot_id()))
 
     def publish_state(self, step: int, t_s: float) -> None:
         msg = state_message(self.k, self._seq("state"), t_s, step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
@@ -551,7 +610,8 @@ class AgentProcess:
         self.counters["holding_ticks"] += 1
         t = step * self.dt if step >= 0 else time.time() - self.epoch
         self.bus.publish(self.cmd_key, Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t), step=step,
-                                                        v_m_s=0.0, omega_rad_s=0.0, holding=True, reason=reason[:64]))
+                                                        v_m_s=0.0, omega_rad_s=0.0, holding=True, reason=reason[:64],
+                                                        boot=boot_id()))
 
     def _seq(self, stream: str) -> int:
         self.seq[stream] += 1
@@ -652,6 +712,7 @@ class AgentProcess:
         c = dict(self.counters)
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["restarts_seen"] = sum(t.restarts for t in self.validator.trackers.values())
+        c["seq_recoveries"] = sum(t.recoveries for t in self.validator.trackers.values())
         subs = [*self.subs, *self.sensed_subs.values()]
         r = self.follow_counts
         c["inbox_dropped"] = r["inbox_dropped"] + sum(sub.dropped for sub in subs)
@@ -677,7 +738,7 @@ class AgentProcess:
         c = {k: max(0, int(v)) for k, v in c.items()}
         self.bus.publish(self.status_key, Status(who=agent_who(self.k), seq=self._seq("status"),
                                                           t_s=max(0.0, time.time() - self.epoch), state=state,
-                                                          detail=self.last_reason[:1024], counters=c))
+                                                          detail=self.last_reason[:1024], counters=c, boot=boot_id()))
 
     async def status_loop(self) -> None:
         n = 0

@@ -18,6 +18,7 @@
 | constrained controller                        | :func:`constrained_control` | ``control.constrained_control`` | (3.17), (3.19), (4.14) |
 | integrator baseline (Sim VIII)                | :func:`integrator_control` | ``control.integrator_control``   | [16, 17]    |
 | holding (no neighbours)                       | :func:`agent_rates`        | ``laws.agent_update``            | —           |
+| collision safety filter (applied v to (3.31)) | :func:`agent_rates`        | ``safety.safety_filter`` in ``laws.agent_update`` | (S4)-(S7) |
 | Euler step, weight reset                      | :func:`agent_step`         | ``euler_advance``, ``order.reset_weights`` | sec. 4.4.2 |
 | published row: new state, this tick's rates   | :func:`publish_row`        | ``laws.pack_published``          | —           |
 | counter-based draws (splits, resets, noise)   | :func:`uniform_draw`, :func:`normal_pair` | ``order.uniform_draw``, ``order.normal_pair`` | — |
@@ -84,7 +85,9 @@ from swarm.compiled.layout import (  # noqa: F401 (law_vector, N_PARAMS, MODE_*:
     P_ZETA_EPS,
     law_vector,
 )
+from swarm.compiled.safety import filter_one
 from swarm.core import laws
+from swarm.core import safety as core_safety
 
 # row layout of swarm.core.laws (checked at import: the compiled laws index rows by these numbers)
 R_D, R_PHI, R_V, R_VD, R_PSI, R_PSID, R_THETA, R_W = range(8)
@@ -470,7 +473,7 @@ def publish_row(out, d_k, phi_k, theta_k, w_k, c, z, z_dot, v, v_dot, p, psi_dot
 
 
 @njit(cache=True, inline="always")
-def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, saturate, integrator, mode, flow, scratch):
+def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, saturate, integrator, mode, flow, scratch, guard):
     """One agent's laws, as :func:`swarm.core.laws.agent_update`: every state derivative and the command.
 
     Slots as in :func:`consensus_terms`; ``psi_own``: own heading in own frame; ``x``: the agent's state
@@ -478,8 +481,15 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
     (3.19); ``mode``: ``MODE_*``; ``flow`` (chapter 4; tracking reads none): the flows f_jk received
     (M), the fractions partitioning Φ_k (M), and where the f_kj handed out go (M), (4.4)-(4.5),
     (4.13); ``scratch``: ``t_v``, ``t_psi`` (M), ``t_c``, ``t_e`` (M) ℂ, ``t_rot`` (3, M). A holding
-    agent (no neighbours) has every rate 0 and v = ω = 0. Returns the rates of v̂, ψ̂, Ĝ (α, β),
-    Ĝ̇ (α, β), ĉ, ẑ, ê, θ̂, ϖ̂, w, then ẑ̇_k as the laws used it (published), v, ω, holding, clamp active.
+    agent (no neighbours) has every rate 0 and a nominal v = ω = 0. ``guard``: (``guard_on``,
+    ``g_par``, ``g_x``, ``g_y``, ``g_psi``, ``g_count``, ``g_pdx``, ``g_pdy``, ``g_vel``): with
+    ``guard_on`` the collision filter :func:`swarm.core.safety.filter_one` with ``g_par``
+    (:meth:`swarm.core.safety.SafetyParams.vector`) on the first ``g_count`` sensed agents: r_jk^k
+    (``g_x``, ``g_y``, m), their headings in own frame ``g_psi``, look-ahead velocities ``g_pdx``,
+    ``g_pdy`` where ``g_vel``; the observer (3.31) then uses the filtered v, as
+    :func:`swarm.core.laws.agent_update` does. Returns the rates of v̂, ψ̂, Ĝ (α, β), Ĝ̇ (α, β), ĉ, ẑ,
+    ê, θ̂, ϖ̂, w, then ẑ̇_k as the laws used it (published), v, ω, holding, clamp active, the filter's
+    status (0 when off).
 
     Arguments come in tuples: a call of more than 30 arguments is compiled by CPython as a call
     with ``*args`` (CALL_FUNCTION_EX), which numba executes by building and unpacking a tuple,
@@ -488,6 +498,7 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
     c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, e_k, theta_k, varpi_k, w_k = x
     flow_in, split, flows_out = flow
     t_v, t_psi, t_c, t_e, t_rot = scratch
+    guard_on, g_par, g_x, g_y, g_psi, g_count, g_pdx, g_pdy, g_vel = guard
     M = mask.shape[0]
     eps = par[P_EPS]
     eps2 = eps * eps
@@ -511,9 +522,21 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
         v, omega = integrator_control(w, w_dot, e_k, e_dot_free, psi_own, u_own, par, eps2)
     else:
         v, omega, clamped = constrained_control(e_k, psi_own, v_check, omega_check, psi_check, par, saturate)
+    if holding:  # no neighbours: the nominal is to stand still
+        v = 0.0
+        omega = 0.0
+    status = 0
+    if guard_on:  # (S4)-(S7) in the box of (3.19); the observer below sees the command applied
+        q_ref = 0j  # (S7): the look-ahead velocity on the target, (sat v̌ + i l sat ω̌) e^{iψ̌} (0 while holding)
+        if not holding:
+            sv = min(max(v_check, par[P_VV_LO]), par[P_VV_HI])
+            sw = min(max(omega_check, par[P_W_LO]), par[P_W_HI])
+            q_ref = complex(sv, g_par[core_safety.P_LOOK] * sw) * complex(math.cos(psi_check), math.sin(psi_check))
+        v, omega, status = filter_one(v, omega, psi_own, g_x, g_y, g_psi, g_pdx, g_pdy, g_vel, g_count, g_par,
+                                      par[P_V_LO], par[P_V_HI], par[P_OM_LO], par[P_OM_HI], q_ref.real, q_ref.imag)
     e_dot = e_dot_free - v * u_own  # (3.31): its −v_k u(ψ_k) term
 
-    # -- holding: no neighbours ⇒ frozen estimates and v = ω = 0 --
+    # -- holding: no neighbours ⇒ frozen estimates --
     c_dot = z_k
     z_dot_state = z_dot
     if mode != MODE_TRACKING:
@@ -533,24 +556,23 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
         th_dot = 0.0
         vp_dot = 0.0
         wt_dot = 0.0
-        v = 0.0
-        omega = 0.0
     return (v_dot, psi_dot, Gd_a, Gd_b, Gdd_a, Gdd_b, c_dot, z_dot_state, e_dot, th_dot, vp_dot, wt_dot, z_dot, v, omega,
-            holding, clamped)
+            holding, clamped, status)
 
 
 @njit(cache=True)
-def agent_step(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, dt, par, saturate, integrator, mode, w_draw, out, flow, scratch):
+def agent_step(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, dt, par, saturate, integrator, mode, w_draw, out, flow, scratch,
+               guard):  # fmt: skip
     """One agent's tick: :func:`agent_rates`, the Euler step, the weight reset (chapter 4 with flows,
     ``w_draw`` its draw), and the published row into ``out`` (WIDTH,).
 
     Arguments as in :func:`agent_rates`. Returns the new state (the layout of ``x``), then v, ω,
-    holding, clamp active.
+    holding, clamp active, the filter's status.
     """
     c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, e_k, theta_k, varpi_k, w_k = x
     (v_dot, psi_dot, Gd_a, Gd_b, Gdd_a, Gdd_b, c_dot, z_dot_state, e_dot, th_dot, vp_dot, wt_dot, z_dot, v, omega,
-     holding, clamped) = agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, saturate, integrator, mode, flow,
-                                     scratch)  # fmt: skip
+     holding, clamped, status) = agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, saturate, integrator, mode,
+                                             flow, scratch, guard)  # fmt: skip
 
     # -- Euler step of the estimates --
     c_new = c_k + dt * c_dot
@@ -574,11 +596,12 @@ def agent_step(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, dt, par, s
     publish_row(out, d_k, phi_k, theta_new, w_new, c_pub, z_pub, z_dot, v_new, v_dot, p_new, psi_dot, e_new,
                 Ga_new, Gb_new, Gda_new, Gdb_new, Gdd_a, Gdd_b)
     x_new = (c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, theta_new, varpi_new, w_new)
-    return x_new, v, omega, holding, clamped
+    return x_new, v, omega, holding, clamped, status
 
 
 @njit(cache=True)
-def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator, mode, flow_in, split, w_draw):
+def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator, mode, flow_in, split, w_draw,
+               guard_on, g_par, g_rel, g_psi):  # fmt: skip
     """One agent process's tick, as :meth:`swarm.agent.runtime.AgentProcess.tick` runs it on numpy.
 
     ``rows`` (M, WIDTH): the packed rows of the slots, each in its sender's frame; ``O_rel`` (M) O_kj;
@@ -586,10 +609,20 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     own pattern values; ``psi``: own heading in own frame; ``state`` (N_STATE,): the flat state
     (indices ``ST_*``). ``mode``: ``MODE_*``; chapter 4 with flows: ``flow_in`` (M) the f_jk received,
     ``split`` (M) the partition fractions, ``w_draw`` the reset draw (:func:`swarm.core.order.reset_draw`).
-    Returns (new state (N_STATE,), published row (WIDTH,) as :func:`swarm.core.laws.pack_published`
-    packs it, v, ω, holding, clamp active, new state finite, the flows f_kj handed out (M)).
+    ``guard_on``: the collision filter with ``g_par`` on the sensed agents ``g_rel`` (K) ℂ r_jk^k and
+    ``g_psi`` (K) their headings in own frame. Returns (new state (N_STATE,), published row (WIDTH,)
+    as :func:`swarm.core.laws.pack_published` packs it, v, ω, holding, clamp active, new state
+    finite, the flows f_kj handed out (M), the filter's status).
     """
     M = mask.shape[0]
+    K = g_rel.shape[0]
+    g_x = np.empty(max(K, 1))
+    g_y = np.empty(max(K, 1))
+    for i in range(K):
+        g_x[i] = g_rel[i].real
+        g_y[i] = g_rel[i].imag
+    g_pd = np.zeros(max(K, 1))
+    g_vel = np.zeros(max(K, 1), dtype=np.bool_)
     idx = np.arange(M)
     t_v = np.zeros(M)
     t_psi = np.zeros(M)
@@ -603,8 +636,10 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
            complex(x[ST_G], x[ST_G + 1]), complex(x[ST_G + 2], x[ST_G + 3]),
            complex(x[ST_GD], x[ST_GD + 1]), complex(x[ST_GD + 2], x[ST_GD + 3]),
            complex(x[ST_E], x[ST_E + 1]), x[ST_THETA], x[ST_VARPI], x[ST_W])  # fmt: skip
-    x_new, v, omega, holding, clamped = agent_step(rows, idx, O_rel, r_rel, mask, d_star, phi_star, psi, own, dt, par, saturate, integrator,
-                                                   mode, w_draw, row, (flow_in, split, flows_out), (t_v, t_psi, t_c, t_e, t_rot))
+    x_new, v, omega, holding, clamped, status = agent_step(
+        rows, idx, O_rel, r_rel, mask, d_star, phi_star, psi, own, dt, par, saturate, integrator, mode, w_draw, row,
+        (flow_in, split, flows_out), (t_v, t_psi, t_c, t_e, t_rot), (guard_on, g_par, g_x, g_y, g_psi, K, g_pd, g_pd, g_vel),
+    )  # fmt: skip
     c, z, vh, ph, Ga, Gb, Gda, Gdb, e, th, vp, wt = x_new
     new = np.empty(N_STATE)
     new[ST_C], new[ST_C + 1], new[ST_Z], new[ST_Z + 1] = c.real, c.imag, z.real, z.imag
@@ -617,7 +652,7 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     for i in range(N_STATE):
         if not math.isfinite(new[i]):
             finite = False
-    return new, row, v, omega, holding, clamped, finite, flows_out
+    return new, row, v, omega, holding, clamped, finite, flows_out, status
 
 
 def compiled_functions() -> dict[str, object]:
@@ -630,5 +665,6 @@ def pure_python():
     return compiled.pure_python(globals())
 
 
-# the laws read the parameter indices of swarm/compiled/layout.py as constants: numba's cache must notice when they change
-compiled.key_cache_on_sources(compiled_functions().values(), (Path(layout.__file__),))
+# the laws read the parameter indices of swarm/compiled/layout.py as constants and inline the collision
+# filter of swarm/core/safety.py: numba's cache must notice when they change
+compiled.key_cache_on_sources(compiled_functions().values(), (Path(layout.__file__), Path(core_safety.__file__)))

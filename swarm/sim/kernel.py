@@ -8,7 +8,9 @@ what :meth:`swarm.sim.simulator.Simulator.run` does with numpy in its distribute
 |------------------------------------------------|-------------------------------|--------------------------------------|-----------|
 | sensed relative positions r_jk^k, O_kj (noise) | :func:`run_block`             | ``Simulator._view``                  | Remark 3.5 |
 | flows received, partition fractions, reset draw | :func:`run_block`            | ``Simulator._split``, ``_reset``, the flow table | (4.4) |
-| each agent's laws, Euler step, published row | :func:`~swarm.compiled.laws.agent_step` | ``laws.agent_update`` | (3.19), (3.27)-(3.31), ch. 4 |
+| safety neighbours (K nearest in range)         | :func:`guard_neighbours`      | ``simulator.nearest_within``         | docs/safety.md |
+| closest pair of a tick                         | :func:`closest_pair`          | ``simulator.closest_pairs``          | docs/safety.md |
+| laws, safety filter, Euler step, published row | ``laws.agent_step``           | ``laws.agent_update``  | (3.19), (3.27)-(3.31), ch.4, (S4)-(S7) |
 | exact unicycle step                            | :func:`unicycle_step`         | ``plant.step_unicycle_complex``      | (3.1)     |
 | everyone's rows go out together                | :func:`run_block`             | the Jacobi step of ``Simulator.run`` | —         |
 
@@ -55,6 +57,7 @@ from swarm.compiled.laws import (
     uniform_draw,
 )
 from swarm.compiled.layout import MODE_ROTATING_FLOWS, MODE_TRACKING, P_W_LOWER, P_W_UPPER, RANDOM_SPLIT
+from swarm.core import safety as core_safety
 
 __all__ = ["WIDTH", "compiled_functions", "law_vector", "pure_python", "run_block", "run_exact_block", "unicycle_step"]
 
@@ -74,6 +77,57 @@ def unicycle_step(r, psi, v, omega, dt):
         scale = 1.0 / dpsi
         arc = complex(diff.imag * scale, -diff.real * scale)
     return r + (v * dt) * arc, p1
+
+
+@njit(cache=True)
+def closest_pair(r, s, n, pair_min, pair_at):
+    """Fold tick ``n``'s closest pair of seed ``s`` (world positions ``r`` (S, N) ℂ, centre to centre) into
+    ``pair_min`` (S,) and ``pair_at`` (S, 3) (tick, agent a, agent b; 1-based, a < b; the first pair in
+    (a, b) order on a tie), as ``Simulator._count_pairs``."""
+    N = r.shape[1]
+    for k in range(N):
+        for j in range(k + 1, N):
+            dist = abs(r[s, j] - r[s, k])
+            if dist < pair_min[s]:
+                pair_min[s] = dist
+                pair_at[s, 0] = n
+                pair_at[s, 1] = k + 1
+                pair_at[s, 2] = j + 1
+
+
+@njit(cache=True)
+def guard_neighbours(r, psi, s, k, O_k, K, g_range, g_d, g_j, g_x, g_y, g_psi):
+    """Agent k's safety neighbours in seed ``s``: the ``K`` nearest other agents within ``g_range`` (centre
+    to centre, ≤), nearest first and ties by index (stable insertion; :func:`swarm.sim.simulator.nearest_within`),
+    whatever the graph. Into ``g_x``, ``g_y``: r_jk^k = R(−O_k)(r_j − r_k); ``g_psi``: ψ_j − O_k (k's
+    frame); ``g_d``, ``g_j`` scratch. Returns how many there are."""
+    N = r.shape[1]
+    r_k = r[s, k]
+    count = 0
+    if K <= 0:
+        return 0
+    for j in range(N):
+        if j == k:
+            continue
+        dist = abs(r[s, j] - r_k)
+        if dist <= g_range and (count < K or dist < g_d[K - 1]):
+            pos = count if count < K else K - 1
+            while pos > 0 and g_d[pos - 1] > dist:
+                g_d[pos] = g_d[pos - 1]
+                g_j[pos] = g_j[pos - 1]
+                pos -= 1
+            g_d[pos] = dist
+            g_j[pos] = j
+            if count < K:
+                count += 1
+    to_own = complex(math.cos(-O_k), math.sin(-O_k))
+    for m in range(count):
+        j = g_j[m]
+        rel = to_own * (r[s, j] - r_k)
+        g_x[m] = rel.real
+        g_y[m] = rel.imag
+        g_psi[m] = psi[s, j] - O_k
+    return count
 
 
 @njit(cache=True)
@@ -112,6 +166,13 @@ def run_block(
     flows,
     flow_ids,
     sim_par,
+    guard_on,
+    g_par,
+    g_range,
+    g_max,
+    safety_counts,
+    pair_min,
+    pair_at,
 ):
     """Advance ticks ``n0 .. n1−1`` in place; return the number of (tick, seed, agent) with the final clamp active.
 
@@ -137,8 +198,23 @@ def run_block(
     [0] and this one [1], ``flow_ids`` (2, S, N, M) the ids of the slots' agents then. ``sim_par``:
     (split period s, position noise σ m, orientation noise σ rad); noise is added to r_jk (world
     frame, before the turn into k's frame) and to O_kj as ``Simulator._view`` adds it.
+
+    Collision safety (docs/safety.md): at every tick each agent's safety neighbours are the
+    K = min(``g_max``, N − 1) nearest other agents within ``g_range`` (:func:`guard_neighbours`, true
+    positions); with ``guard_on`` the filter (``g_par``: :meth:`swarm.core.safety.SafetyParams.vector`)
+    runs on them inside :func:`~swarm.compiled.laws.agent_step` and ``safety_counts`` (S, 4) counts
+    its statuses. Always: ``pair_min`` (S,) the smallest centre distance of any pair at a tick's start
+    and ``pair_at`` (S, 3) where (:func:`closest_pair`), updated in place.
     """
     S, N, M = nbr.shape
+    K = max(0, min(g_max, N - 1))
+    g_d = np.empty(max(K, 1))  # the agent being ticked's safety neighbours: distance, index, then own-frame data
+    g_j = np.empty(max(K, 1), dtype=np.int64)
+    g_x = np.empty(max(K, 1))
+    g_y = np.empty(max(K, 1))
+    g_psi = np.empty(max(K, 1))
+    g_pd = np.zeros(max(K, 1))  # no neighbour velocities: every agent takes its half (S4)
+    g_vel = np.zeros(max(K, 1), dtype=np.bool_)
     new_rows = np.empty((S, N, WIDTH))
     t_v = np.zeros(M)  # per-slot terms of the masked means, summed in numpy's order
     t_psi = np.zeros(M)
@@ -164,6 +240,7 @@ def run_block(
             seed = seeds[s]
             rows = pub[s]
             rows[0, :] = ref_rows[n]  # slot value 0: the reference
+            closest_pair(r, s, n, pair_min, pair_at)
             for k in range(N):
                 O_k = O[s, k]
                 r_k = r[s, k]
@@ -195,10 +272,14 @@ def run_block(
                 old = pub[s, k + 1]
                 x = (c_hat[s, k], z_hat[s, k], v_hat[s, k], psi_hat[s, k], G_hat[s, k, 0], G_hat[s, k, 1], G_hat_dot[s, k, 0],
                      G_hat_dot[s, k, 1], e_hat[s, k], old[R_THETA], varpi_hat[s, k], old[R_W])  # θ̂_k, w_k travel in the rows
-                x_new, v, omega, holding, clamped = agent_step(
+                count = guard_neighbours(r, psi, s, k, O_k, K, g_range, g_d, g_j, g_x, g_y, g_psi) if guard_on else 0
+                x_new, v, omega, holding, clamped, status = agent_step(
                     rows, nbr[s, k], O_buf, r_buf, mask[s, k], d_star[s, k], phi_law[s, k], psi[s, k] - O_k, x,
                     dt, par, saturate, integrator, rot_mode, w_draw, new_rows[s, k], flow, scratch,
+                    (guard_on, g_par, g_x, g_y, g_psi, count, g_pd, g_pd, g_vel),
                 )  # fmt: skip
+                if guard_on:
+                    safety_counts[s, status] += 1
                 c_new, z_new, v_new, p_new, Ga_new, Gb_new, Gda_new, Gdb_new, e_new, _, varpi_new, _ = x_new
                 if rot_mode == MODE_ROTATING_FLOWS:  # handed out whatever the guard says, as the numpy loop does
                     for m in range(M):
@@ -309,7 +390,7 @@ def _zero_rate_row(out, d_k, phi_k, mode, c, z, v, p, Ga, Gb, Gda, Gdb, e, theta
 @njit(cache=True)
 def _exact_stage(
     n, i, dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator, mode, seeds, sim_par,
-    X, Y, rr, pp, KX, KY, Kr, Kp, u_out,
+    X, Y, rr, pp, KX, KY, Kr, Kp, u_out, guard_on, g_par, g_range, g_max,
 ):  # fmt: skip
     """Every agent's rates at one RK4 stage, as ``Simulator._exact_update``: the laws on neighbour rows with
     zero derivatives, the joint solve of v̂̇, ψ̂̇, Ĝ̈ (and ẑ̇ in tracking) (:mod:`swarm.core.coupling`),
@@ -319,7 +400,9 @@ def _exact_stage(
     positions ``rr`` (S, N) ℂ and headings ``pp``; grid index ``i`` of ``ref_rows`` (half ticks); tick
     ``n`` (draws and noise, held over the tick). Rates into ``KX``, ``KY`` (same layouts), ``Kr`` (ṙ,
     world frame) and ``Kp`` (ψ̇); ``u_out`` (S, N, 9): v, ω, holding, clamp active, ẑ̇ used (re, im),
-    then the derivatives published: v̂̇, ψ̂̇ (the rest are in ``KX``).
+    then the derivatives published: v̂̇, ψ̂̇ (the rest are in ``KX``), and the collision filter's status.
+    With ``guard_on`` both passes filter the command on the stage's safety neighbours
+    (:func:`guard_neighbours` of ``rr``, ``pp``), as ``Simulator._exact_update`` does.
     """
     S, N, M = nbr.shape
     rot_mode = mode & 3
@@ -347,6 +430,15 @@ def _exact_stage(
     A1 = np.zeros((N, N))
     A2 = np.zeros((N, N), dtype=np.complex128)
     A3 = np.zeros((N, N), dtype=np.complex128)
+    K = max(0, min(g_max, N - 1))
+    g_d = np.empty(max(K, 1))
+    g_j = np.empty(max(K, 1), dtype=np.int64)
+    g_x = np.zeros((N, max(K, 1)))  # every agent's safety neighbours at this stage (both passes use them)
+    g_y = np.zeros((N, max(K, 1)))
+    g_psi = np.zeros((N, max(K, 1)))
+    g_cnt = np.zeros(N, dtype=np.int64)
+    g_pd = np.zeros(max(K, 1))
+    g_vel = np.zeros(max(K, 1), dtype=np.bool_)
     for s in range(S):
         seed = seeds[s]
         pos0 = complex(ref_r0[i, 0], ref_r0[i, 1])
@@ -380,8 +472,10 @@ def _exact_stage(
                         split[k, m] = uniform_draw(seed, 1, k + 1, draw, j)
             x, y = X[s, k], Y[s, k]
             own = (x[0], x[1], y[0], y[1], x[3], x[4], x[5], x[6], x[2], y[2], y[3], y[4])
+            g_cnt[k] = guard_neighbours(rr, pp, s, k, O_k, K, g_range, g_d, g_j, g_x[k], g_y[k], g_psi[k]) if guard_on else 0
             rates = agent_rates(table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own,
-                                par, saturate, integrator, rot_mode, (no_flow, split[k], flows0[k]), scratch)
+                                par, saturate, integrator, rot_mode, (no_flow, split[k], flows0[k]), scratch,
+                                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel))
             g_real[k, 0] = rates[0]
             g_real[k, 1] = rates[1]
             g_real[k, 2] = rates[4].real
@@ -434,9 +528,11 @@ def _exact_stage(
             x, y = X[s, k], Y[s, k]
             own = (x[0], x[1], y[0], y[1], x[3], x[4], x[5], x[6], x[2], y[2], y[3], y[4])
             (v_dot, psi_dot, Gd_a, Gd_b, Gdd_a, Gdd_b, c_dot, z_dot_state, e_dot, th_dot, vp_dot, wt_dot, z_dot, v, omega,
-             holding, clamped) = agent_rates(table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k],
-                                             pp[s, k] - O_k, own, par, saturate, integrator, rot_mode, (flow_in, split[k], flows_unused),
-                                             scratch)  # fmt: skip
+             holding, clamped, status) = agent_rates(
+                table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own, par, saturate,
+                integrator, rot_mode, (flow_in, split[k], flows_unused), scratch,
+                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel),
+            )  # fmt: skip
             kx, ky = KX[s, k], KY[s, k]
             kx[0], kx[1], kx[2], kx[3], kx[4], kx[5], kx[6] = c_dot, z_dot_state, e_dot, Gd_a, Gd_b, Gdd_a, Gdd_b
             ky[0], ky[1], ky[2], ky[3], ky[4] = v_dot, psi_dot, th_dot, vp_dot, wt_dot
@@ -444,12 +540,13 @@ def _exact_stage(
             Kp[s, k] = omega
             uo = u_out[s, k]
             uo[0], uo[1], uo[2], uo[3], uo[4], uo[5], uo[6], uo[7] = v, omega, holding, clamped, z_dot.real, z_dot.imag, v_dot, psi_dot
+            uo[8] = status
 
 
 @njit(cache=True)
 def run_exact_block(
     n0, n1, dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator, mode, seeds, sim_par,
-    X, Y, r, psi, cmd, flags, extremes, row_limits, diverged,
+    X, Y, r, psi, cmd, flags, extremes, row_limits, diverged, guard_on, g_par, g_range, g_max, safety_counts, pair_min, pair_at,
 ):  # fmt: skip
     """The ``exact`` discretisation (``Simulator._rk4_step``) over ticks ``n0 .. n1−1`` in place; returns the
     number of (tick, seed, agent) with the final clamp active.
@@ -458,7 +555,8 @@ def run_exact_block(
     frames; ``ref_rows``/``ref_r0`` on the half-tick grid (index 2n at tick n). Each tick: four stages
     of :func:`_exact_stage`, the RK4 combination of every state and of the plant (3.1), the weight
     reset (chapter 4 with flows), then the divergence guard on the row the first stage's derivatives
-    publish; the command is the first stage's. Other arguments as in :func:`run_block`.
+    publish; the command (and the collision filter's status, counted in ``safety_counts``) is the first
+    stage's; the closest pair is taken at each tick's start. Other arguments as in :func:`run_block`.
     """
     S, N = nbr.shape[0], nbr.shape[1]
     h = dt
@@ -477,8 +575,10 @@ def run_exact_block(
     clamped_count = 0
     for n in range(n0, n1):
         i = 2 * n
+        for s in range(S):
+            closest_pair(r, s, n, pair_min, pair_at)
         _exact_stage(n, i, dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator, mode, seeds, sim_par,
-                     X, Y, r, psi, KX[0], KY[0], Kr[0], Kp[0], u1)
+                     X, Y, r, psi, KX[0], KY[0], Kr[0], Kp[0], u1, guard_on, g_par, g_range, g_max)
         for st in range(1, 4):
             a = h / 2 if st < 3 else h
             for s in range(S):
@@ -490,7 +590,7 @@ def run_exact_block(
                     rs[s, k] = r[s, k] + a * Kr[st - 1, s, k]
                     ps[s, k] = psi[s, k] + a * Kp[st - 1, s, k]
             _exact_stage(n, i + (1 if st < 3 else 2), dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator,
-                         mode, seeds, sim_par, Xs, Ys, rs, ps, KX[st], KY[st], Kr[st], Kp[st], u_tmp)
+                         mode, seeds, sim_par, Xs, Ys, rs, ps, KX[st], KY[st], Kr[st], Kp[st], u_tmp, guard_on, g_par, g_range, g_max)
         for s in range(S):
             seed = seeds[s]
             for k in range(N):
@@ -507,6 +607,8 @@ def run_exact_block(
                 _zero_rate_row(row, d_star[s, k], phi_law[s, k], rot_mode, xn[0], xn[1], yn[0], yn[1], xn[3], xn[4], xn[5], xn[6], xn[2],
                                yn[2], yn[3], yn[4], complex(uo[4], uo[5]), uo[6], uo[7], kx[5], kx[6])
                 v, omega, holding, clamped = uo[0], uo[1], uo[2] != 0.0, uo[3] != 0.0
+                if guard_on:
+                    safety_counts[s, int(uo[8])] += 1
                 sane = diverged[s, k] < 0 and math.isfinite(v) and math.isfinite(omega) and abs(yn[3]) <= row_limits[WIDTH]
                 if sane:
                     for q in range(WIDTH):
@@ -558,7 +660,9 @@ def pure_python():
     return compiled.pure_python(globals(), vars(laws))
 
 
-# run_block inlines the laws from swarm/compiled/laws.py (and their parameter indices, layout.py): numba's
-# cache must notice when they change
-SOURCES = (Path(laws.__file__), Path(layout.__file__))
-compiled.key_cache_on_sources((run_block, unicycle_step), SOURCES)
+# run_block inlines the laws from swarm/compiled/laws.py (and their parameter indices, layout.py) and the
+# collision filter of swarm/core/safety.py: numba's cache must notice when they change
+SOURCES = (Path(laws.__file__), Path(layout.__file__), Path(core_safety.__file__))
+# (only this module's own functions: the laws' are keyed in laws.py, and keying them again here would
+# give them another stamp in processes that import the kernel, so each kind of process would recompile)
+compiled.key_cache_on_sources([f for f in compiled_functions().values() if f.py_func.__module__ == __name__], SOURCES)

@@ -17,6 +17,7 @@ from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import (
     AgentState,
     Command,
+    Pose,
     ReferenceState,
     Relative,
     Reshape,
@@ -256,7 +257,8 @@ def test_restart_after_long_silence() -> None:
     clock.now += 1.5  # 2.5 s since the last accepted message
     tracker.check(7, 3)
     assert tracker.restarts == 1
-    tracker.check(7, 6000)
+    clock.now += 6.0
+    tracker.check(7, 6000)  # 5997 ahead after 6 s: within the jump bound 64 + 1000/s · 6 s
     clock.now += 10.0
     with pytest.raises(MessageError):
         tracker.check(7, 16)  # silence alone does not excuse a seq that is not 0-ish
@@ -284,16 +286,22 @@ def test_validator_checks_key_type_sender_and_seq() -> None:
         ("swarm/demo/agent/3/odometry", codec.encode(agent_state(seq=3)), "key"),
         (KEYS.alive(3), codec.encode(agent_state(seq=3)), "key"),
         (KEYS.proc_status("world"), codec.encode(Status(who="launcher", seq=0, t_s=0, state="up")), "sender"),
+        # a reshape goes on its operator's own key: one signed by another name is refused
+        (KEYS.reshape("mallory"), codec.encode(Reshape(seq=1, t_s=1.0, G_target=(2.0, 0.0, 0.0, 2.0), over_s=1.0,
+                                                       issued_by="operator")), "sender"),
         (KEYS.state(3), b"\x00junk", "decode"),
     ]
     for key, payload, reason in cases:
         with pytest.raises(MessageError) as info:
             validator(key, payload)
         assert info.value.reason == reason, key
-    assert validator.counter == {"seq": 1, "sender": 2, "type": 1, "key": 2, "decode": 1}
+    assert validator.counter == {"seq": 1, "sender": 3, "type": 1, "key": 2, "decode": 1}
     assert validator.counter.as_status_counters()["reject_key"] == 2
     parsed, message = validator(KEYS.proc_status("world"), codec.encode(Status(who="world", seq=0, t_s=0, state="up")))
     assert parsed.name == "world"
+    parsed, message = validator(KEYS.reshape("alice"), codec.encode(Reshape(seq=1, t_s=1.0, G_target=(2.0, 0.0, 0.0, 2.0),
+                                                                            over_s=1.0, issued_by="alice")))
+    assert parsed.kind is Kind.RESHAPE and parsed.name == "alice" and message.issued_by == "alice"
 
 
 def test_validator_remembers_only_good_keys_and_stays_bounded() -> None:
@@ -323,3 +331,19 @@ def test_validator_liveliness_arms_the_restart_rule() -> None:
     validator.note_alive(KEYS.alive(3), alive=True)  # back: it may count from 0 again
     validator(KEYS.state(3), codec.encode(agent_state(seq=0)))
     validator(KEYS.status(3), codec.encode(Status(who="agent/3", seq=0, t_s=0.0, state="starting")))
+
+
+def test_a_reject_names_the_field_and_the_first_of_each_reason_is_kept() -> None:
+    """Issue 12, item 8: "750 reject_magnitude" must say what was rejected. msgspec reports an array
+    message's element by index; the error names the field, and the Validator keeps (and reports once)
+    the first reject of each reason with its key."""
+    keys = SwarmKeys("s")
+    seen: list[tuple[str, str]] = []
+    v = codec.Validator(keys, on_first_reject=lambda key, error: seen.append((key, str(error))))
+    far = Pose(agent=1, seq=0, t_s=1.0, step=-1, r_world_m=(-1.4e7, 0.0), psi_world_rad=0.0)  # lat = lon = 0 about an anchor
+    for seq in range(3):
+        with pytest.raises(MessageError, match=r"field r_world_m of pose"):
+            v(keys.pose(1), codec.encode(msgspec.structs.replace(far, seq=seq)))
+    assert v.counter["magnitude"] == 3
+    assert seen == [(keys.pose(1), v.first_rejects["magnitude"].split(": ", 1)[1])]
+    assert "r_world_m" in v.first_rejects["magnitude"] and v.first_rejects["magnitude"].startswith(keys.pose(1))

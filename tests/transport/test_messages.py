@@ -114,10 +114,23 @@ def test_every_float_is_bounded_on_both_sides(cls: type) -> None:
         assert math.isfinite(low) and math.isfinite(high), path
 
 
+REVISIONS = {Sensing: 3}  # revision 2 appended `boot` to every message; Sensing's 3 `safety` (and Relative.psi_rel_rad)
+
+
 @pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
-def test_version_comes_first_and_defaults_to_1(cls: type) -> None:
+def test_version_comes_first_and_defaults_to_the_current_revision(cls: type) -> None:
     first = mi.type_info(cls).fields[0]
-    assert first.name == "v" and first.default == 1
+    assert first.name == "v" and first.default == REVISIONS.get(cls, 2)
+
+
+@pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
+def test_the_boot_id_is_the_field_revision_2_appended_and_defaults_to_0(cls: type) -> None:
+    """Revision 2 appended ``boot``: last of the revision-2 fields, so a revision-1 array decodes with
+    boot 0 (Sensing's revision 3 appended ``safety`` after it)."""
+    names = [f.name for f in mi.type_info(cls).fields]
+    later = ["safety"] if cls is Sensing else []
+    assert names[len(names) - 1 - len(later):] == ["boot", *later]
+    assert mi.type_info(cls).fields[names.index("boot")].default == 0
 
 
 def test_tags_are_unique_across_both_encodings() -> None:
@@ -130,28 +143,29 @@ def test_tags_are_unique_across_both_encodings() -> None:
 
 def test_array_messages_encode_as_arrays_with_the_tag_first() -> None:
     raw = msgspec.msgpack.decode(codec.encode(agent_state()))
-    assert isinstance(raw, list) and raw[:3] == ["state", 1, 3]
+    assert isinstance(raw, list) and raw[:3] == ["state", 2, 3]
     raw = msgspec.msgpack.decode(codec.encode(Status(who="world", seq=1, t_s=2.0, state="running")))
-    assert raw["type"] == "status" and raw["v"] == 1
+    assert raw["type"] == "status" and raw["v"] == 2
 
 
 def test_a_newer_senders_appended_fields_are_ignored() -> None:
-    """Forward compatibility: v2 of AgentState appends fields; a v1 receiver still decodes it."""
+    """Forward compatibility: v3 of AgentState appends fields; a v2 receiver still decodes it."""
     raw = msgspec.msgpack.decode(codec.encode(agent_state()))
-    raw[1] = 2
+    raw[1] = 3
     raw += [1.5, "new-field"]
     message = codec.decode(msgspec.msgpack.encode(raw), AgentState, 3)
-    assert message.v == 2 and message.sender == 3
+    assert message.v == 3 and message.sender == 3
 
 
 def test_an_older_senders_missing_trailing_fields_take_defaults() -> None:
     """Backward compatibility: fields with defaults at the end may be absent."""
-    raw = msgspec.msgpack.decode(codec.encode(Command(agent=2, seq=1, t_s=0.5, step=3, v_m_s=0.4, omega_rad_s=0.1)))
-    message = codec.decode(msgspec.msgpack.encode(raw[:-2]), Command, 2)
-    assert message.holding is False and message.reason == ""
-    raw = msgspec.msgpack.decode(codec.encode(agent_state()))
-    older = codec.decode(msgspec.msgpack.encode(raw[:-2]), AgentState, 3)  # without flows and step
-    assert older.flows == () and older.step == -1
+    raw = msgspec.msgpack.decode(codec.encode(Command(agent=2, seq=1, t_s=0.5, step=3, v_m_s=0.4, omega_rad_s=0.1,
+                                                      holding=True, boot=77)))
+    message = codec.decode(msgspec.msgpack.encode(raw[:-3]), Command, 2)
+    assert message.holding is False and message.reason == "" and message.boot == 0
+    raw = msgspec.msgpack.decode(codec.encode(agent_state(boot=5)))
+    older = codec.decode(msgspec.msgpack.encode(raw[:-3]), AgentState, 3)  # without flows, step and boot
+    assert older.flows == () and older.step == -1 and older.boot == 0
 
 
 def test_reshape_refuses_fields_it_does_not_know() -> None:
@@ -178,3 +192,37 @@ def test_sensing_with_reference_round_trips() -> None:
         dt_s=0.05,
     )
     assert codec.decode(codec.encode(sensing), Sensing, 4) == sensing
+
+
+def test_the_boot_id_is_random_per_process_and_stable_within_it() -> None:
+    import os
+
+    from swarm.transport.messages import MAX_SEQ, boot_id
+
+    mine = boot_id()
+    assert 0 < mine <= MAX_SEQ and boot_id() == mine
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: a new process, a new boot id
+        os.write(write, str(boot_id()).encode())
+        os._exit(0)
+    os.close(write)
+    child = int(os.read(read, 64))
+    os.close(read)
+    os.waitpid(pid, 0)
+    assert child != mine and 0 < child <= MAX_SEQ and boot_id() == mine
+
+
+def test_sensing_revision_3_carries_the_safety_neighbours_and_a_revision_1_sender_still_decodes() -> None:
+    near = Relative(id=3, r_rel=(0.5, 1.0), O_rel=0.2, range_m=math.hypot(0.5, 1.0), psi_rel_rad=-2.5)
+    sensing = Sensing(agent=4, seq=1, t_s=0.5, step=5, psi=0.3, v_meas=0.0, omega_meas=0.0, dt_s=0.01, safety=(near,))
+    got = codec.decode(codec.encode(sensing), Sensing, 4)
+    assert got == sensing and got.v == 3 and got.safety[0].psi_rel_rad == -2.5
+    # a revision-1 sender: no `boot` nor `safety`, Relatives of four elements
+    raw = msgspec.msgpack.decode(codec.encode(Sensing(agent=4, seq=1, t_s=0.5, step=5, psi=0.3, v_meas=0.0, omega_meas=0.0,
+                                                      neighbours=(Relative(id=2, r_rel=(1.0, 0.0), O_rel=0.0, range_m=1.0),))))
+    raw[1] = 1
+    raw = raw[:-2]
+    raw[9] = [r[:4] for r in raw[9]]
+    old = codec.decode(msgspec.msgpack.encode(raw), Sensing, 4)
+    assert old.v == 1 and old.safety == () and old.neighbours[0].psi_rel_rad == 0.0
