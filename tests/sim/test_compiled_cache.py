@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from swarm.compiled import laws, layout
+from swarm.core import safety
 from swarm.sim import kernel
 
 CALLEE = "from numba import njit\n\n\n@njit(cache=True)\ndef f(x):\n    return x + {k}\n"
@@ -52,10 +53,12 @@ def _digest(*paths: Path) -> str:
 
 
 def test_the_kernel_cache_is_keyed_on_the_laws() -> None:
-    digest = _digest(Path(laws.__file__), Path(layout.__file__))
-    for fn in (kernel.run_block, kernel.unicycle_step):
+    digest = _digest(Path(laws.__file__), Path(layout.__file__), Path(safety.__file__))
+    for fn in (kernel.run_block, kernel.run_exact_block, kernel.unicycle_step, kernel.guard_neighbours):
         stamp = fn._cache._cache_file._source_stamp  # numba.core.caching internals: what key_cache_on_sources sets
         assert isinstance(stamp, tuple) and stamp[1] == digest
-    # the laws themselves read their parameter indices from layout.py
+    # the laws themselves read their parameter indices from layout.py and inline the filter of core/safety.py,
+    # keyed once (by laws.py alone, whether or not the kernel is imported: one stamp in every kind of process)
     stamp = laws.agent_step._cache._cache_file._source_stamp
-    assert isinstance(stamp, tuple) and stamp[-1] == _digest(Path(layout.__file__))
+    assert isinstance(stamp, tuple) and not isinstance(stamp[0], tuple)
+    assert stamp[-1] == _digest(Path(layout.__file__), Path(safety.__file__))
