@@ -104,7 +104,9 @@ def _sigma_max_real(G: np.ndarray) -> np.ndarray:
 
 
 def _matvec(G: np.ndarray, x: np.ndarray) -> np.ndarray:
-    return np.einsum("...ij,...j->...i", G, x)
+    """G x for (..., 2, 2) and (..., 2), written out (numpy's einsum is ~10× slower on these broadcast shapes)."""
+    x0, x1 = x[..., 0], x[..., 1]
+    return np.stack((G[..., 0, 0] * x0 + G[..., 0, 1] * x1, G[..., 1, 0] * x0 + G[..., 1, 1] * x1), -1)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

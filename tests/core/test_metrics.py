@@ -29,6 +29,47 @@ def test_rotating_error_finds_the_common_phase():
     assert np.mod(theta - 1.234 + np.pi, 2 * np.pi) - np.pi == pytest.approx(0.0, abs=1e-5)
 
 
+def brute_rotating_error(r, r0, G0, d_star, phi_r, grid=180):
+    """The definition on a dense grid with the same refinements, every target built in the plane."""
+    theta = np.broadcast_to(np.linspace(0.0, 2.0 * np.pi, grid, endpoint=False), (*r.shape[:-2], grid))
+    step = 2.0 * np.pi / grid
+    for _ in range(5):
+        err = np.sqrt(((metrics.rotating_targets(r0, G0, theta, d_star, phi_r) - r[..., None, :, :]) ** 2).sum(-1)).max(-1)
+        best = np.take_along_axis(theta, err.argmin(-1)[..., None], -1)
+        best_err = err.min(-1)
+        theta = best + np.linspace(-step, step, 41)
+        step = step / 20.0
+    return best_err
+
+
+@pytest.mark.parametrize("scale", [3.0, 1e-2, 1e-5])
+def test_rotating_error_equals_the_definition_on_batches(scale):
+    """Random affine G0 per record, per-seed positions near or far from a rotating target, in chunks
+    smaller than the batch: the trigonometric-polynomial search gives the brute-force grid's minimum
+    (to 1e-9 m: the two pick the same grid cells up to ties well below the refinement's resolution)."""
+    rng = np.random.default_rng(int(1 / scale))
+    T, S, N = 37, 4, 5
+    r0 = rng.normal(size=(T, 1, 2))
+    G0 = np.eye(2) + 0.3 * rng.normal(size=(T, 1, 2, 2))
+    d, phi = rng.uniform(3.0, 6.0, N), np.sort(rng.uniform(0.0, 2 * np.pi, N))
+    theta = rng.uniform(0.0, 2 * np.pi, (T, S))
+    target = metrics.rotating_targets(r0, G0, theta[..., None], d, phi)[..., 0, :, :]
+    r = target + scale * rng.normal(size=target.shape)
+    err, best = metrics.rotating_error(r, r0, G0, d, phi, chunk=13)
+    assert err.shape == best.shape == (T, S)
+    np.testing.assert_allclose(err, brute_rotating_error(r, r0, G0, d, phi), rtol=1e-9, atol=1e-9)
+    at_best = np.sqrt(((metrics.rotating_targets(r0, G0, best[..., None], d, phi)[..., 0, :, :] - r) ** 2).sum(-1)).max(-1)
+    np.testing.assert_allclose(err, at_best, rtol=1e-12, atol=1e-12)  # the error is the one at the phase returned
+
+
+def test_rotating_error_of_a_diverged_run_is_nan():
+    r, phi = pentagon(np.zeros(2), 0.3)
+    r = np.stack((r, r))
+    r[1, 2, 0] = np.nan
+    err, _ = metrics.rotating_error(r, np.zeros(2), np.eye(2), np.full(5, 5.0), phi)
+    assert err[0] < 1e-5 and np.isnan(err[1])
+
+
 def test_order_detects_the_figure_4_3_arrangement():
     r0 = np.zeros(2)
     good, phi = pentagon(r0, 0.5)
