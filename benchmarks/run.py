@@ -81,6 +81,39 @@ def circle_scenario(n: int, duration_s: float, update_every_s: float, spacing_m:
     return msgspec.convert(doc, type=Scenario, strict=True)
 
 
+def _from_config(name: str, changes: dict) -> Scenario:
+    """A thesis config with whole tables replaced (``changes``: top-level key → value or {field: value})."""
+    doc = msgspec.toml.decode((ROOT / "configs" / name).read_bytes())
+    for key, value in changes.items():
+        doc[key] = {**doc.get(key, {}), **value} if isinstance(value, dict) else value
+    return msgspec.convert(doc, type=Scenario, strict=True)
+
+
+def heptagon_tracking() -> Scenario:
+    """Seven agents (Sim I's gains, reference and limits) on a regular heptagon, d* = 5 m, an undirected
+    ring with agent 1 pinned: the 7-agent scenario whose ``--exact`` the issue timed."""
+    phi = (2 * np.pi * np.arange(7) / 7).tolist()
+    ring = [[0, 2, 7], *[[k - 1, k + 1] for k in range(2, 7)], [6, 1]]
+    rng = np.random.default_rng(7)
+    return _from_config("sim1_natural_tracking.toml", {
+        "scenario": "heptagon7",
+        "pattern": {"d_star": [5.0] * 7, "phi_r": phi, "phi_star": phi},
+        "graph": {"kind": "switching", "graphs": [ring], "sequence": [1], "period_s": 10.0},
+        "initial": {"positions": rng.uniform(-8.0, 8.0, (7, 2)).tolist()},
+    })  # fmt: skip
+
+
+def rotating_square() -> Scenario:
+    """Four agents (Sim VI's gains, reference, limits and flow exchange) rotating on a square, d* = 5 m,
+    an undirected ring with agent 1 pinned: the issue's 4-agent rotating square."""
+    return _from_config("sim6_ordered_rotating.toml", {
+        "scenario": "square4",
+        "pattern": {"d_star": [5.0] * 4, "phi_r": (np.pi / 2 * np.arange(4)).tolist()},
+        "graph": {"kind": "switching", "graphs": [[[0, 2, 4], [1, 3], [2, 4], [3, 1]]], "sequence": [1], "period_s": 10.0},
+        "initial": {"positions": [[5.6, -6.2], [-4.8, 8.0], [1.9, 0.1], [2.3, 6.4]]},
+    })  # fmt: skip
+
+
 # Run in a fresh interpreter: import time, then two 1-s Sim I runs on the compiled engine. The first
 # run compiles the kernel (or loads it from numba's cache), the second is warm; their difference is the one-off cost.
 _FIRST_CALL_PROBE = """
@@ -294,35 +327,40 @@ def bench_sweeps(seeds: int, duration: float | None, configs: list[str]) -> dict
     return out
 
 
+def _cpu_run(sc: Scenario, duration: float, engine: str | None, discretisation: str | None = None) -> dict:
+    c0 = time.process_time()
+    res = simulate(sc, duration_s=duration, discretisation=discretisation, engine=engine, workers=1)
+    cpu = time.process_time() - c0
+    s0 = res.summaries[0]
+    return {"duration_s": duration, "cpu_s": cpu, "wall_s": res.wall_time_s, "sim_s_per_cpu_s": duration / cpu, "engine": s0["engine"],
+            "final_error_m": s0["final_error_m"]}
+
+
 def bench_exact(numpy_s: float) -> dict:
-    """``exact`` Sim I: compiled over the whole run, numpy over ``numpy_s``; simulated s per CPU s."""
-    sc = load_scenario(SIM1)
-    simulate(sc, duration_s=0.1, discretisation="exact")  # kernel loaded
+    """``exact`` (joint RK4) of the 7-agent heptagon and of Sim I: compiled over the whole run, numpy
+    (the only engine of ``--exact`` before) over ``numpy_s``; simulated s per CPU s of each."""
     out: dict = {}
-    for key, engine, dur in (("compiled", None, sc.duration_s), ("numpy", "numpy", numpy_s)):
-        c0 = time.process_time()
-        res = simulate(sc, duration_s=dur, discretisation="exact", engine=engine)
-        cpu = time.process_time() - c0
-        out[key] = {"duration_s": dur, "cpu_s": cpu, "wall_s": res.wall_time_s, "sim_s_per_cpu_s": dur / cpu,
-                    "engine": res.summaries[0]["engine"], "final_error_m": res.summaries[0]["final_error_m"]}
-    out["speedup"] = out["compiled"]["sim_s_per_cpu_s"] / out["numpy"]["sim_s_per_cpu_s"]
+    for key, sc in (("heptagon7", heptagon_tracking()), ("sim1", load_scenario(SIM1))):
+        simulate(sc, duration_s=0.1, discretisation="exact", workers=1)  # kernel loaded
+        row = {"agents": len(sc.pattern.d_star),
+               "compiled": _cpu_run(sc, sc.duration_s, None, "exact"), "numpy": _cpu_run(sc, numpy_s, "numpy", "exact")}
+        row["speedup"] = row["compiled"]["sim_s_per_cpu_s"] / row["numpy"]["sim_s_per_cpu_s"]
+        row["numpy_full_run_s_estimate"] = sc.duration_s / row["numpy"]["sim_s_per_cpu_s"]
+        out[key] = row
     out["target"] = ">= 10x faster than the numpy engine (the only --exact before)"
-    out["met"] = out["speedup"] >= 10.0
+    out["met"] = all(r["speedup"] >= 10.0 for k, r in out.items() if isinstance(r, dict))
     return out
 
 
 def bench_modes(numpy_s: float) -> dict:
-    """One seed of the rotating scenarios, compiled over 200 s against numpy over ``numpy_s``."""
+    """One seed of the rotating square, Sim VI and Sim VIII's integrator baseline: compiled over the
+    whole run against numpy (the only engine of rotating scenarios before) over ``numpy_s``."""
     out: dict = {}
-    for name in ("sim6_ordered_rotating.toml", "sim8_integrator_baseline.toml"):
-        sc = load_scenario(ROOT / "configs" / name)
-        simulate(sc, duration_s=0.1)
-        row = {}
-        for key, engine, dur in (("compiled", None, sc.duration_s), ("numpy", "numpy", numpy_s)):
-            c0 = time.process_time()
-            res = simulate(sc, duration_s=dur, engine=engine)
-            cpu = time.process_time() - c0
-            row[key] = {"duration_s": dur, "cpu_s": cpu, "sim_s_per_cpu_s": dur / cpu, "engine": res.summaries[0]["engine"]}
+    cases = (("square4", rotating_square()), ("sim6_ordered_rotating.toml", load_scenario(ROOT / "configs" / "sim6_ordered_rotating.toml")),
+             ("sim8_integrator_baseline.toml", load_scenario(ROOT / "configs" / "sim8_integrator_baseline.toml")))
+    for name, sc in cases:
+        simulate(sc, duration_s=0.1, workers=1)
+        row = {"compiled": _cpu_run(sc, sc.duration_s, None), "numpy": _cpu_run(sc, numpy_s, "numpy")}
         row["speedup"] = row["compiled"]["sim_s_per_cpu_s"] / row["numpy"]["sim_s_per_cpu_s"]
         out[name] = row
     return out
@@ -466,10 +504,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"({r['engine']}, {r['kernel']})  load {r['load_before'][0]:.1f}")
         print(f"  worst {sw['worst_wall_s']:.2f} s; target < 10 s: {'met' if sw['met'] else 'NOT met'}")
     if "exact" in parts:
-        e = out["exact"]
-        print(f"\n--exact Sim I: compiled {e['compiled']['sim_s_per_cpu_s']:.1f} sim s per CPU s ({e['compiled']['cpu_s']:.2f} s for "
-              f"{e['compiled']['duration_s']:.0f} s), numpy {e['numpy']['sim_s_per_cpu_s']:.2f} ({e['numpy']['cpu_s']:.2f} s for "
-              f"{e['numpy']['duration_s']:.0f} s): {e['speedup']:.0f}x; target >= 10x: {'met' if e['met'] else 'NOT met'}  [load {load('exact')}]")
+        for key in ("heptagon7", "sim1"):
+            e = out["exact"][key]
+            print(f"\n--exact {key} ({e['agents']} agents): compiled {e['compiled']['sim_s_per_cpu_s']:.1f} sim s per CPU s "
+                  f"({e['compiled']['cpu_s']:.2f} s for {e['compiled']['duration_s']:.0f} s), numpy {e['numpy']['sim_s_per_cpu_s']:.3f} "
+                  f"({e['numpy']['cpu_s']:.2f} s for {e['numpy']['duration_s']:.0f} s, ~{e['numpy_full_run_s_estimate']:.0f} s for the "
+                  f"whole run): {e['speedup']:.0f}x  [load {load('exact')}]")
+        print(f"  target >= 10x: {'met' if out['exact']['met'] else 'NOT met'}")
     if "modes" in parts:
         for name, r in out["modes"].items():
             print(f"{name}: compiled {r['compiled']['sim_s_per_cpu_s']:.0f} sim s per CPU s, numpy {r['numpy']['sim_s_per_cpu_s']:.1f}: "
