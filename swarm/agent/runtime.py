@@ -85,7 +85,7 @@ class AgentOptions:
     epoch: float | None = None
     name: str | None = None
     engine: str = "auto"
-    """Laws of a tick: ``compiled`` (:func:`swarm.compiled.laws.agent_tick`, tracking only), ``numpy``, or
+    """Laws of a tick: ``compiled`` (:func:`swarm.compiled.laws.agent_tick`, tracking and rotating), ``numpy``, or
     ``auto`` (compiled where it applies and numba imports, else numpy)."""
     tick_phases: str = "spread"
     """Real time: ``spread`` ticks at this agent's phase of :mod:`swarm.agent.phases` (neighbours apart

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 from pathlib import Path
 
 from swarm.cli.common import positive_int, positive_number
@@ -30,6 +29,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    import asyncio  # here, not at the top: every `swarm` command imports this module to register its parser
+
     from swarm.record.replay import replay_run
 
     stats = asyncio.run(replay_run(Path(args.run_dir), args.router, speed=args.speed, name=args.name,

@@ -8,11 +8,15 @@ Two discretisations of the same laws (:func:`swarm.core.laws.agent_update`, unch
 - ``exact`` (validation): the joint continuous-time system with RK4 and the neighbour-derivative
   terms solved exactly each stage (:mod:`swarm.core.coupling`).
 
-Two engines run the distributed discretisation (``SimSetup.engine``): ``numpy`` calls the laws of
-:mod:`swarm.core` on (S, N) arrays each tick (the reference); ``compiled`` runs the same tick as one
-numba kernel (:mod:`swarm.sim.kernel`, the per-agent laws of :mod:`swarm.compiled.laws`) in scalar loops, for tracking mode without sensing noise
-(:func:`compiled_unsupported`). ``auto`` (default) picks ``compiled`` where it applies. Both give the
-same :class:`SimRecord` up to rounding.
+Two engines run both discretisations (``SimSetup.engine``): ``numpy`` calls the laws of
+:mod:`swarm.core` on (S, N) arrays each tick (the reference); ``compiled`` runs the same ticks as numba
+kernels (:mod:`swarm.sim.kernel`, the per-agent laws of :mod:`swarm.compiled.laws`) in scalar loops:
+tracking and rotating, the baselines, sensing noise and the collision filter; only a controller the
+kernel does not have stays on numpy (:func:`compiled_unsupported`). ``auto`` (default) picks
+``compiled`` where it applies. Both give the same :class:`SimRecord` up to rounding; random draws
+(flow splits, weight resets, sensing noise) are counter-based (:mod:`swarm.core.order`), the same on
+either engine and in any batch of seeds, so a sweep split over processes (:mod:`swarm.sim.parallel`)
+is the batch bit for bit.
 
 Arrays carry a leading seed axis S and an agent axis N; the neighbour table has N+1 rows with row 0
 the reference (agent 0). Every agent's estimates live in its own frame (random O_k per seed).
