@@ -431,13 +431,18 @@ def main(argv: list[str] | None = None) -> int:
     out["load_average_before_part"] = loads
     out["load_average_at_end"] = os.getloadavg()
     previous = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
-    if isinstance(previous, dict) and set(parts) != set(PARTS):  # a partial run keeps the other parts' results
+    out["parts_measured_at_utc"] = {p: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()) for p in parts}
+    if isinstance(previous, dict) and set(parts) != set(PARTS):  # a partial run keeps the other parts' results (and their loads)
         for key in previous:
             out.setdefault(key, previous[key])
+        for key, value in previous.get("load_average_before_part", {}).items():
+            loads.setdefault(key, value)
+        for key, value in previous.get("parts_measured_at_utc", {}).items():
+            out["parts_measured_at_utc"].setdefault(key, value)
     Path(args.out).write_text(json.dumps(out, indent=2))
 
     def load(key: str) -> str:
-        return load_str(loads[key])
+        return load_str(loads[key]) if key in loads else "not recorded"
 
     print()
     print(f"load average at start {load_str(out['load_average_at_start'])}, at end {load_str(out['load_average_at_end'])}")

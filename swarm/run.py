@@ -53,11 +53,13 @@ def simulate(
     progress: Callable[[float], None] | None = None,
     engine: str | None = None,
     workers: int | str = "auto",
+    on_record: Callable[[SimRecord, list[int]], None] | None = None,
 ) -> RunResult:
     """Run ``sc`` in-process for each seed (batched) and analyse the result. ``engine`` overrides
     the scenario's (``auto``, ``numpy`` or ``compiled``; see :mod:`swarm.sim.simulator`).
     ``workers``: processes the seeds are split over (:func:`swarm.sim.parallel.run_batch`; ``auto``:
-    every core when the sweep is worth it); the record is the same either way."""
+    every core when the sweep is worth it); the record is the same either way. ``on_record`` is called
+    with the record (and the seeds) before the analysis (:class:`TrajectoryWriter` starts writing then)."""
     seeds = seeds if seeds is not None else [sc.seed]
     setup, bounds = build_setup(sc, seeds=seeds, duration_s=duration_s, discretisation=discretisation, frames=frames, engine=engine)
     engine_used = resolve_engine(setup)
@@ -65,6 +67,8 @@ def simulate(
     kernel = compiled_kernel()[1] if engine_used == "compiled" else None  # loads it: part of the wall time, as before
     rec, used = parallel.run_batch(setup, workers, progress)
     wall = time.perf_counter() - t0
+    if on_record is not None:
+        on_record(rec, seeds)
     result = analyse(sc, setup, bounds, rec, seeds, wall, engine=engine_used)
     for s in result.summaries:
         s["processes"] = used
@@ -315,10 +319,11 @@ def _worst(values: list) -> float | None:
 
 
 def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: list[str], extra: dict | None = None, plots: bool = True,
-                  mcap: bool = False, epoch_ns: int = 0, source: str = "sim") -> dict:
+                  mcap: bool = False, epoch_ns: int = 0, source: str = "sim", trajectories: TrajectoryWriter | None = None) -> dict:
     """Write the run directory; return the summary written to ``summary.json``. ``mcap``: also write
     ``run.mcap`` (the first seed; :func:`swarm.record.recording.write_recording`) with t = 0 at
-    ``epoch_ns`` (0 for ``swarm sim``, the swarm's epoch for ``swarm run``)."""
+    ``epoch_ns`` (0 for ``swarm sim``, the swarm's epoch for ``swarm run``). ``trajectories``: a
+    :class:`TrajectoryWriter` already writing this run's ``trajectories.npz`` (finished here)."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(config_text)
     resolved = {
@@ -332,7 +337,10 @@ def write_run_dir(out: Path, result: RunResult, config_text: str, overrides: lis
     }
     (out / "config.resolved.json").write_text(json.dumps(resolved, indent=2))
     arrays = run_arrays(result)
-    save_npz(out / "trajectories.npz", arrays)
+    if trajectories is not None:
+        trajectories.finish(arrays)
+    else:
+        save_npz(out / "trajectories.npz", arrays)
     summary = result.summaries[0] if len(result.summaries) == 1 else aggregate(result)
     if extra:
         summary.update(extra)
@@ -395,6 +403,74 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
         for name, a in arrays.items():
             with z.open(name + ".npy", "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+
+
+ANALYSED = ("targets", "error")
+"""The arrays of ``trajectories.npz`` that come from the analysis, not the record."""
+
+
+class TrajectoryWriter:
+    """``trajectories.npz`` written while the run is analysed: :meth:`start` compresses the record's
+    arrays on a thread (zlib and numpy release the GIL, so a sweep's compression overlaps its analysis),
+    :meth:`finish` adds the analysed arrays (:data:`ANALYSED`) and closes the file. The file is what
+    :func:`save_npz` writes, its entries in another order."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._zip: zipfile.ZipFile | None = None
+        self._thread = None
+        self._error: BaseException | None = None
+        self._written: set[str] = set()
+
+    def _write(self, name: str, a: np.ndarray) -> None:
+        assert self._zip is not None
+        with self._zip.open(name + ".npy", "w", force_zip64=True) as f:
+            np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+        self._written.add(name)
+
+    def _run(self, arrays: dict[str, np.ndarray]) -> None:
+        try:
+            for name, a in arrays.items():
+                self._write(name, a)
+        except BaseException as exc:  # re-raised by finish()
+            self._error = exc
+
+    def start(self, rec: SimRecord, seeds: list[int]) -> None:
+        import threading
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._zip = zipfile.ZipFile(self.path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL)
+        probe = RunResult(None, None, None, rec, seeds, 0.0, None, None, [])  # type: ignore[arg-type]
+        arrays = {k: v for k, v in run_arrays(probe).items() if k not in ANALYSED}
+        self._thread = threading.Thread(target=self._run, args=(arrays,), name="trajectories.npz", daemon=True)
+        self._thread.start()
+
+    def abort(self) -> None:
+        """The run failed: stop, and leave no partial file."""
+        if self._zip is None:
+            return
+        if self._thread is not None:
+            self._thread.join()
+        self._zip.close()
+        self._zip = None
+        self.path.unlink(missing_ok=True)
+
+    def finish(self, arrays: dict[str, np.ndarray]) -> None:
+        """Wait for the record's arrays, then write the rest of ``arrays`` and close the file."""
+        if self._zip is None:
+            save_npz(self.path, arrays)
+            return
+        try:
+            if self._thread is not None:
+                self._thread.join()
+            if self._error is not None:
+                raise self._error
+            for name, a in arrays.items():
+                if name not in self._written:
+                    self._write(name, a)
+        finally:
+            self._zip.close()
+            self._zip = None
 
 
 def plot_data(arrays: dict[str, np.ndarray], mode: str, seed_index: int = 0) -> dict[str, np.ndarray]:

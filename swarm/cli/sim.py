@@ -43,19 +43,23 @@ class LazyProgress:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from swarm.config import load_scenario_with
-    from swarm.run import simulate, write_plots_of, write_run_dir
+    from swarm.run import TrajectoryWriter, simulate, write_plots_of, write_run_dir
 
     sc, text = load_scenario_with(args.config, args.set)
     seeds = seeds_of(args, sc.seed)
     out = Path(args.out) if args.out else Path("runs") / sc.scenario
     disc = "exact" if args.exact else None
     bar = LazyProgress(f"{sc.scenario} × {len(seeds)} seed(s)", disabled=args.json)
+    npz = TrajectoryWriter(out / "trajectories.npz")  # written while the run is analysed
     try:
         result = simulate(sc, seeds=seeds, duration_s=args.duration, discretisation=disc, frames=args.frames, progress=bar,
-                          engine=args.engine, workers=args.workers)
+                          engine=args.engine, workers=args.workers, on_record=npz.start)
+    except BaseException:
+        npz.abort()
+        raise
     finally:
         bar.close()
-    summary = write_run_dir(out, result, text, args.set, plots=False, mcap=args.mcap)
+    summary = write_run_dir(out, result, text, args.set, plots=False, mcap=args.mcap, trajectories=npz)
     for w in result.bounds.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if args.json:

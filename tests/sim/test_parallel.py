@@ -37,6 +37,8 @@ CASES = [
     ("sim1_natural_tracking.toml", "compiled", 4.0, [0, 1, 2, 7, 9]),
     ("sim1_natural_tracking.toml", "numpy", 1.0, [3, 4, 5]),
     ("sim6_ordered_rotating.toml", "numpy", 1.0, [0, 1, 2]),  # random flow splits and weight resets per seed
+    ("sim6_ordered_rotating.toml", "compiled", 4.0, [0, 1, 2, 5]),  # the same on the compiled kernel
+    ("crossing.toml", "compiled", 6.0, [0, 1, 3]),  # the collision filter on: its counts and closest pairs per seed
 ]
 
 
@@ -49,6 +51,8 @@ def test_split_equals_one_batch(name: str, engine: str, duration: float, seeds: 
         assert used == workers
         assert_identical(split, whole)
     assert whole.r.shape[1] == len(seeds) and not np.array_equal(whole.r[:, 0], whole.r[:, 1])
+    if setup.safety.enabled:
+        assert whole.safety_counts.shape == (len(seeds), 4) and whole.safety_counts[:, 1].min() > 0
 
 
 def test_split_range_graph_equals_one_batch() -> None:
