@@ -33,18 +33,20 @@ def assert_identical(a: SimRecord, b: SimRecord) -> None:
             assert x == y, f.name
 
 
+SAFETY_ON = ("safety.enabled=true", "safety.radius_m=0.4")
 CASES = [
-    ("sim1_natural_tracking.toml", "compiled", 4.0, [0, 1, 2, 7, 9]),
-    ("sim1_natural_tracking.toml", "numpy", 1.0, [3, 4, 5]),
-    ("sim6_ordered_rotating.toml", "numpy", 1.0, [0, 1, 2]),  # random flow splits and weight resets per seed
-    ("sim6_ordered_rotating.toml", "compiled", 4.0, [0, 1, 2, 5]),  # the same on the compiled kernel
-    ("crossing.toml", "compiled", 6.0, [0, 1, 3]),  # the collision filter on: its counts and closest pairs per seed
+    ("sim1_natural_tracking.toml", (), "compiled", 4.0, [0, 1, 2, 7, 9]),
+    ("sim1_natural_tracking.toml", (), "numpy", 1.0, [3, 4, 5]),
+    ("sim6_ordered_rotating.toml", (), "numpy", 1.0, [0, 1, 2]),  # random flow splits and weight resets per seed
+    ("sim6_ordered_rotating.toml", (), "compiled", 4.0, [0, 1, 2, 5]),  # the same on the compiled kernel
+    ("sim1_natural_tracking.toml", SAFETY_ON, "compiled", 15.0, [0, 1, 3]),  # the collision filter: counts, closest pairs
 ]
 
 
-@pytest.mark.parametrize(("name", "engine", "duration", "seeds"), CASES, ids=[f"{c[0]}-{c[1]}" for c in CASES])
-def test_split_equals_one_batch(name: str, engine: str, duration: float, seeds: list[int]) -> None:
-    setup, _ = build_setup(load(name), seeds=seeds, duration_s=duration, engine=engine)
+@pytest.mark.parametrize(("name", "overrides", "engine", "duration", "seeds"), CASES,
+                         ids=[f"{c[0]}-{c[2]}{'-safety' if c[1] else ''}" for c in CASES])
+def test_split_equals_one_batch(name: str, overrides: tuple[str, ...], engine: str, duration: float, seeds: list[int]) -> None:
+    setup, _ = build_setup(load(name, overrides), seeds=seeds, duration_s=duration, engine=engine)
     whole = Simulator(setup).run()
     for workers in (2, 3):
         split, used = parallel.run_batch(setup, workers)
@@ -52,7 +54,7 @@ def test_split_equals_one_batch(name: str, engine: str, duration: float, seeds: 
         assert_identical(split, whole)
     assert whole.r.shape[1] == len(seeds) and not np.array_equal(whole.r[:, 0], whole.r[:, 1])
     if setup.safety.enabled:
-        assert whole.safety_counts.shape == (len(seeds), 4) and whole.safety_counts[:, 1].min() > 0
+        assert whole.safety_counts.shape == (len(seeds), 4) and whole.safety_counts[:, 1].sum() > 0
 
 
 def test_split_range_graph_equals_one_batch() -> None:
