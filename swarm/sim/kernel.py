@@ -229,6 +229,8 @@ def run_block(
     t_rot = np.zeros((3, M))  # chapter 4: scratch, flows received, partition fractions, flows handed out
     flow_in = np.zeros(M)
     split = np.ones(M)
+    split_cache = np.zeros((S, N, M))  # the random partition fractions drawn in this block, redrawn when (split draw, j) changes
+    split_key = np.full((S, N, M, 2), -1, dtype=np.int64)
     flows_out = np.zeros(M)
     flow = (flow_in, split, flows_out)
     scratch = (t_v, t_psi, t_c, t_e, t_rot)
@@ -267,7 +269,14 @@ def run_block(
                                 if flow_ids[0, s, j - 1, i] == k + 1:
                                     flow_in[m] = flows[0, s, j - 1, i]
                                     break
-                            split[m] = uniform_draw(seed, 1, k + 1, draw, j) if random_split else 1.0
+                            if random_split:  # held over a split period: drawn once per (period, neighbour) in a block
+                                if split_key[s, k, m, 0] != draw or split_key[s, k, m, 1] != j:
+                                    split_cache[s, k, m] = uniform_draw(seed, 1, k + 1, draw, j)
+                                    split_key[s, k, m, 0] = draw
+                                    split_key[s, k, m, 1] = j
+                                split[m] = split_cache[s, k, m]
+                            else:
+                                split[m] = 1.0
                 w_draw = uniform_draw(seed, 2, k + 1, n, 0) if rot_mode == MODE_ROTATING_FLOWS else 0.0
                 old = pub[s, k + 1]
                 x = (c_hat[s, k], z_hat[s, k], v_hat[s, k], psi_hat[s, k], G_hat[s, k, 0], G_hat[s, k, 1], G_hat_dot[s, k, 0],
