@@ -37,7 +37,7 @@ def test_every_shipped_config_resolves(name: str) -> None:
     setup, bounds = build_setup(sc, duration_s=sc.duration_s)
     iv = bounds.intervals
     assert iv.v_lo < 0 < iv.v_hi and iv.omega_lo < 0 < iv.omega_hi
-    assert setup.d_star.shape[0] == len(sc.pattern.phi_r)
+    assert setup.d_star.shape[0] == len(sc.pattern.phi_star if sc.mode == "tracking" else sc.pattern.phi_r)
 
 
 def test_unknown_key_names_its_table() -> None:
@@ -686,7 +686,7 @@ def test_safety_defaults_derive_the_margin_and_the_range_from_the_limits_and_the
 @pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.toml")))
 def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name: str) -> None:
     sc = load_scenario(CONFIGS / name)
-    assert sc.safety.enabled == (name in ("rovers5.toml", "crossing.toml", "range20.toml")), name
+    assert sc.safety.enabled == (name in ("rovers5.toml", "rovers5_turn.toml", "rovers10_turn.toml", "crossing.toml", "range20.toml")), name
 
 
 @pytest.mark.parametrize(

@@ -193,7 +193,9 @@ def run_and_check_record(run_dir: Path, extra: list[str], duration_s: float, *, 
     try:
         deadline = time.monotonic() + UP_TIMEOUT_S
         while not (run_dir / "router.txt").is_file():  # written once the router listens, before any vehicle
-            assert process.poll() is None and time.monotonic() < deadline, "no router.txt"
+            if process.poll() is not None:
+                raise AssertionError(f"the launcher exited {process.returncode} before its router listened: {process.stderr.read()[-3000:]}")
+            assert time.monotonic() < deadline, "no router.txt"
             time.sleep(0.05)
         tap = BusTap((run_dir / "router.txt").read_text().strip(), "rovers2")
         up = read_event(process, "up", up_timeout_s)
@@ -248,6 +250,15 @@ def run_and_check_record(run_dir: Path, extra: list[str], duration_s: float, *, 
         assert g["poses_without_location"] > 0, "the vehicle's pre-fix zeros did not reach the gateway"
         assert g["latency_samples"] > 0
     assert all(a["rejects"] == {} for a in msgs["per_agent"].values()), msgs["per_agent"]
+    # --- run.mcap carries each gateway's telemetry (its last Status counters) on /log
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(run_dir / "run.mcap", "rb") as f:
+        logs = [d for _, _, _, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/log"])]
+    for k, g in gws.items():
+        line = next(m.message for m in logs if m.name == f"gateway/{k}")
+        assert f"setpoints_sent {g['setpoints_sent']}" in line and f"commands_forwarded {g['commands_forwarded']}" in line, line
     return s
 
 

@@ -52,7 +52,7 @@ def _digest(*paths: Path) -> str:
     return h.hexdigest()
 
 
-def test_the_kernel_cache_is_keyed_on_the_laws() -> None:
+def test_the_kernel_cache_is_keyed_on_the_laws_and_the_filter() -> None:
     digest = _digest(Path(laws.__file__), Path(layout.__file__), Path(safety.__file__))
     for fn in (kernel.run_block, kernel.run_exact_block, kernel.unicycle_step, kernel.guard_neighbours):
         stamp = fn._cache._cache_file._source_stamp  # numba.core.caching internals: what key_cache_on_sources sets
