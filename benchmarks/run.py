@@ -387,58 +387,64 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_at_start": os.getloadavg(),
     }
     loads: dict[str, list[float]] = {}
+    started: dict[str, str] = {}
+
+    def mark(key: str) -> None:
+        """The load average and the time (UTC) before a part."""
+        loads[key] = list(os.getloadavg())
+        started[key] = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     dur = 1.0 if quick else 5.0
     reps = 1 if quick else 3
     if "first_call" in parts:
         print("compiled kernel: compile and cache load, in fresh processes ...", flush=True)
-        loads["first_call"] = list(os.getloadavg())
+        mark("first_call")
         out["first_call"] = bench_first_call()
     if "sim1" in parts:
         print("Sim I single seed ...", flush=True)
-        loads["sim1"] = list(os.getloadavg())
+        mark("sim1")
         out["sim1"] = bench_sim1(20.0 if quick else 200.0, 1 if quick else 3)
-        loads["sim1_numpy"] = list(os.getloadavg())
+        mark("sim1_numpy")
         out["sim1_numpy"] = bench_sim1(20.0 if quick else 200.0, 1 if quick else 3, engine="numpy")
     if "sweep" in parts:
         print("Sim I 50-seed sweep ...", flush=True)
-        loads["sweep"] = list(os.getloadavg())
+        mark("sweep")
         out["sweep"] = bench_sweep(5 if quick else 50, 20.0 if quick else None)
     if "scaling" in parts:
         print("range-graph scaling ...", flush=True)
         sizes = [5, 50, 100, 250, 500, 1000]
-        loads["scaling_every_step"] = list(os.getloadavg())
+        mark("scaling_every_step")
         out["scaling_every_step"] = bench_scaling(sizes, dur, 0.0, reps)
-        loads["scaling_update_0p1s"] = list(os.getloadavg())
+        mark("scaling_update_0p1s")
         out["scaling_update_0p1s"] = bench_scaling(sizes, dur, 0.1, reps)
         out["linear_every_step"] = linear_verdict(out["scaling_every_step"])
         out["linear_update_0p1s"] = linear_verdict(out["scaling_update_0p1s"])
     if "cli" in parts:
         print("swarm sim end to end ...", flush=True)
-        loads["cli"] = list(os.getloadavg())
+        mark("cli")
         out["cli"] = bench_cli(2 if quick else 5)
     if "sweeps" in parts:
         print("50-seed sweeps of every thesis config ...", flush=True)
-        loads["sweeps"] = list(os.getloadavg())
+        mark("sweeps")
         out["sweeps"] = bench_sweeps(4 if quick else 50, 10.0 if quick else None, THESIS[:2] if quick else THESIS)
     if "exact" in parts:
         print("--exact ...", flush=True)
-        loads["exact"] = list(os.getloadavg())
+        mark("exact")
         out["exact"] = bench_exact(1.0 if quick else 5.0)
     if "modes" in parts:
         print("rotating and the integrator baseline, one seed ...", flush=True)
-        loads["modes"] = list(os.getloadavg())
+        mark("modes")
         out["modes"] = bench_modes(2.0 if quick else 20.0)
     out["load_average_before_part"] = loads
     out["load_average_at_end"] = os.getloadavg()
     previous = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
-    out["parts_measured_at_utc"] = {p: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()) for p in parts}
+    out["part_started_at_utc"] = started
     if isinstance(previous, dict) and set(parts) != set(PARTS):  # a partial run keeps the other parts' results (and their loads)
         for key in previous:
             out.setdefault(key, previous[key])
         for key, value in previous.get("load_average_before_part", {}).items():
             loads.setdefault(key, value)
-        for key, value in previous.get("parts_measured_at_utc", {}).items():
-            out["parts_measured_at_utc"].setdefault(key, value)
+        for key, value in previous.get("part_started_at_utc", {}).items():
+            started.setdefault(key, value)
     Path(args.out).write_text(json.dumps(out, indent=2))
 
     def load(key: str) -> str:
