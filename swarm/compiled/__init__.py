@@ -1,15 +1,18 @@
 """The compiled per-agent laws (numba), which the simulator and the agent runtime both run.
 
-- :mod:`swarm.compiled.laws`: one agent's tick in tracking mode, law by law (the row, parameter and
-  state layouts, the neighbour view of Remark 3.5, the estimators (3.27)-(3.31), the controller (3.19)
-  or the integrator baseline, the Euler step, the published row), and
-  :func:`~swarm.compiled.laws.agent_tick` for an agent process.
+- :mod:`swarm.compiled.laws`: one agent's tick, tracking or rotating, law by law (the row, parameter and
+  state layouts, the neighbour view of Remark 3.5, the estimators (3.27)-(3.31), the order estimator
+  and flow exchange (4.4), (4.5), (4.13) with their counter-based draws, the controller (3.19) or the
+  integrator baseline, the collision filter (:mod:`swarm.compiled.safety`), the Euler step and weight
+  reset, the published row), and :func:`~swarm.compiled.laws.agent_tick` for an agent process;
+  :mod:`swarm.compiled.layout` the parameter vector without numba; :mod:`swarm.compiled.aot` an
+  ahead-of-time copy of the simulator's kernel.
 - this package: which laws the compiled code covers (:func:`compiled_laws_unsupported`,
   :func:`choose_engine`), and the helpers that run compiled code as plain Python (:func:`pure_python`)
   or key numba's cache on the sources a function inlines (:func:`key_cache_on_sources`).
 
-The loop over a whole simulated swarm, which calls these laws for every seed and agent, is
-:func:`swarm.sim.kernel.run_block`. The numpy laws in :mod:`swarm.core` stay the reference (and stay
+The loops over a whole simulated swarm, which call these laws for every seed and agent, are
+:func:`swarm.sim.kernel.run_block` and :func:`~swarm.sim.kernel.run_exact_block`. The numpy laws in :mod:`swarm.core` stay the reference (and stay
 numpy-only); this code mirrors their formulas and order of operations. This package imports without
 numba: only :mod:`swarm.compiled.laws` needs it.
 """
