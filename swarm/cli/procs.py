@@ -15,7 +15,6 @@ Protocol, deadlines and failure handling: ``docs/runtime.md``.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import sys
 import time
 from pathlib import Path
@@ -82,6 +81,8 @@ def _serve(args: argparse.Namespace, make, role: str, ident: str | int | None = 
 
     zconf = _session_config(args, loaded, role, ident)  # a ConfigError (exit 2) before anything starts
     prefer_one_runtime_thread()
+
+    import asyncio
 
     async def main() -> None:
         life = Lifecycle(args.parent_pid)
@@ -155,6 +156,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
     import json
 
     from swarm.net.faults import faults_overrides
