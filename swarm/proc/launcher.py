@@ -750,7 +750,9 @@ class Launcher:
                 for k in range(1, N + 1):
                     self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s),
                                               "--tick-phases", self.tick_phases, *no_predict], endpoint)
-            (self.out / "pids.json").write_text(json.dumps({"launcher": os.getpid(), **{n: p.pid for n, p in self.children.items()}}, indent=2))
+            tmp = self.out / "pids.json.tmp"  # replaced whole: a reader never sees it half written
+            tmp.write_text(json.dumps({"launcher": os.getpid(), **{n: p.pid for n, p in self.children.items()}}, indent=2))
+            tmp.replace(self.out / "pids.json")
             freeze_heap()  # the recorder's loop is not paused by collections walking the whole heap
             t_start = time.perf_counter()
             interrupted = await self._watch(rec)
