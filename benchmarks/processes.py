@@ -31,7 +31,8 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
   (one process per agent, and ``--hosts 1``): simulated s per wall s.
 - ``secure`` (not in the default set): for each N, the ``swarm`` part plain and secured (``[runtime.security]``:
   mutual TLS and the generated access control on every session, keys made in the run directory),
-  alternating, twice each; the ratio of their process CPU per agent tick per pair and its median.
+  alternating, twice each; the ratio of their process CPU per agent tick per pair and its median
+  (`--secure-hosts K`: the agents hosted in K processes, so K TLS sessions instead of N).
 - ``phases`` (not in the default set): the ``swarm`` part at the largest ``--n`` with
   ``--tick-phases spread`` and ``none``, alternating, twice each.
 - ``pairs`` (not in the default set): for each N, three alternating (swarm, bare) pairs; the ratio
@@ -652,6 +653,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--only", default="swarm,bare,host,cells,lockstep,laws")
     ap.add_argument("--host-n", type=int, default=200)
+    ap.add_argument("--secure-hosts", type=int, default=0, help="secure part: host the agents in K processes (0: one per agent)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results_processes.json"))
     # bare child
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -727,16 +729,19 @@ def main() -> None:
         for n in ns:
             ratios = []
             for rep in range(2):
-                plain = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds))
-                sec = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, secured=True))
+                hk = a.secure_hosts
+                plain = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=hk))
+                sec = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=hk,
+                                                 secured=True))
                 ratios.append(sec["process_cpu_us_per_agent_tick"] / plain["process_cpu_us_per_agent_tick"])
-                results.setdefault("secure", {})[f"{n}_{rep}"] = {"plain": plain, "secured": sec, "ratio": ratios[-1]}
-                print("secure", n, rep, f"plain {plain['process_cpu_us_per_agent_tick']:.0f} us, secured "
+                tag = f"{n}_hosts{hk}" if hk else f"{n}"
+                results.setdefault("secure", {})[f"{tag}_{rep}"] = {"plain": plain, "secured": sec, "ratio": ratios[-1]}
+                print("secure", n, f"hosts {hk}", rep, f"plain {plain['process_cpu_us_per_agent_tick']:.0f} us, secured "
                       f"{sec['process_cpu_us_per_agent_tick']:.0f} us per agent tick, ratio {ratios[-1]:.2f}; missed "
                       f"{plain['missed_ticks_total']} / {sec['missed_ticks_total']}, age p99 max {plain['age_p99_ms_max_over_agents']:.1f} / "
                       f"{sec['age_p99_ms_max_over_agents']:.1f} ms", flush=True)
                 save()
-            results["secure"][f"{n}_median_ratio"] = float(np.median(ratios))
+            results["secure"][f"{tag}_median_ratio"] = float(np.median(ratios))
             save()
     if "phases" in only:  # A/B of tick phases, alternating, at the largest N
         n = ns[-1]
