@@ -127,6 +127,7 @@ class GatewayTable(_Table):
     limit_policy: Literal["refuse", "lower"] = "refuse"
     setpoint_message: Literal["position_target", "attitude_target"] = "position_target"
     course_alignment_tau_s: float = 10.0  # the gateway's heading follows the GNSS course (gateway/course.py); 0: off
+    motion_trim_tau_s: float = 10.0  # setpoints scaled so the rover moves by the command (gateway/trim.py); 0: off
     reference_origin_lat_deg: float | None = None  # the reference's frame, if not anchored at the anchor
     reference_origin_lon_deg: float | None = None
     rovers: list[RoverEntry] = []
@@ -177,6 +178,7 @@ def parse_gateway_table(doc: dict, n_agents: int) -> GatewayTable:
     _finite(table.agent_lost_after_s, 0.05, 60.0, p + "agent_lost_after_s")
     _finite(table.pose_max_age_s, 0.05, 10.0, p + "pose_max_age_s")
     _finite(table.course_alignment_tau_s, 0.0, 3600.0, p + "course_alignment_tau_s")
+    _finite(table.motion_trim_tau_s, 0.0, 3600.0, p + "motion_trim_tau_s")
     if (table.reference_origin_lat_deg is None) != (table.reference_origin_lon_deg is None):
         raise ConfigError("give both reference_origin_lat_deg and reference_origin_lon_deg, or neither", p + "reference_origin_lat_deg")
     _finite(table.reference_origin_lat_deg, -90.0, 90.0, p + "reference_origin_lat_deg")
@@ -340,6 +342,7 @@ def resolve(
         stale_after_s=table.stale_after_s,
         telemetry_rates=TelemetryRates(attitude_hz=min(50.0, 2.0 * rate), global_position_int_hz=min(50.0, rate)),
         course_alignment_tau_s=table.course_alignment_tau_s,
+        motion_trim_tau_s=table.motion_trim_tau_s,
     )
     g = st.graph
     if isinstance(g, RangeGraph):

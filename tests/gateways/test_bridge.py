@@ -133,6 +133,7 @@ class Rig:
             self.router = Bus(router_session_config(KEYS.name, self.router_port, keys=keys.path)[0])
         self.table = parse_gateway_table(dict(load_scenario(config).gateway), 5)
         self.standins: dict[int, object] = {}
+        self.clients: list[Client] = []
         self.gateways: dict[int, GatewayProc] = {}
         self.observers: dict[int, Observer] = {}
 
@@ -148,7 +149,10 @@ class Rig:
             obs.client.target_system = k
             self.observers[k] = obs
         secured = ("--keys", str(self.keys.path)) if self.keys is not None else ()
-        g = GatewayProc(k, s.port, self.router_port, self.tmp_path, *gateway_args, *secured,
+        # these tests check that commands pass through exactly: the motion trim (gateway/trim.py, its own
+        # tests in test_trim.py and test_gateway.py) would scale them by its estimate of about 1
+        trim_off = ("--set", "gateway.motion_trim_tau_s=0")
+        g = GatewayProc(k, s.port, self.router_port, self.tmp_path, *trim_off, *gateway_args, *secured,
                         protocol="tcp" if self.keys is None else "tls", config=self.config)
         self.gateways[k] = g
         return g
@@ -156,10 +160,14 @@ class Rig:
     def client(self, principal: str | None = None) -> Client:
         """A client of the router; secured, holding the certificate ``<principal>.rovers5``."""
         tls = self.keys.tls_files(f"{principal}.{KEYS.name}") if self.keys is not None else None
-        return Client(self.router_port, tls=tls)
+        client = Client(self.router_port, tls=tls)
+        self.clients.append(client)  # closed by close() even when the test fails (a Zenoh session left
+        return client                # open keeps the interpreter from exiting)
 
     def close(self) -> dict[int, int | None]:
         codes = {k: g.stop() for k, g in self.gateways.items()}
+        for c in self.clients:
+            c.bus.close()  # idempotent: the tests close theirs too
         for o in self.observers.values():
             o.close()
         for s in self.standins.values():

@@ -682,6 +682,57 @@ def test_global_position_before_a_gps_fix_is_no_pose(standin_factory):
     run(scenario())
 
 
+async def _motion_over(gw: RoverGateway, seconds: float) -> tuple[float, float]:
+    """Forward speed and turn rate of the rover over ``seconds``, from the gateway's own poses (what the swarm sees)."""
+    sub = gw.poses()
+    poses = []
+
+    async def pump():
+        async for pose in sub:
+            poses.append(pose)
+
+    task = asyncio.get_running_loop().create_task(pump())
+    await until(lambda: poses and poses[-1].time_boot_ms - poses[0].time_boot_ms >= seconds * 1000.0, seconds + 5.0, "poses")
+    task.cancel()
+    length = sum(math.hypot(b.east_m - a.east_m, b.north_m - a.north_m) for a, b in itertools.pairwise(poses))
+    turn = sum(math.remainder(b.heading_rad - a.heading_rad, 2 * math.pi) for a, b in itertools.pairwise(poses))
+    span = (poses[-1].time_boot_ms - poses[0].time_boot_ms) / 1000.0
+    return length / span, turn / span
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("trim_tau_s", [1.5, 0.0])
+def test_a_rover_that_moves_faster_than_it_is_told_is_trimmed(standin_factory, trim_tau_s):
+    """A rover whose ground speed is 1.1× and turn rate 0.9× what its autopilot holds and reports (the
+    stand-in's --speed-scale/--turn-scale; SITL: about 1.014× both): with the motion trim (gateway/trim.py)
+    the gateway learns both scales from its own poses and the rover then drives the command; without it,
+    the same rover drives 10 % off."""
+    s = standin_factory(extra=["--speed-scale", "1.1", "--turn-scale", "0.9"])
+
+    async def scenario():
+        async with RoverGateway(make_config(s.port, motion_trim_tau_s=trim_tau_s)) as gw:
+            await gw.preflight()
+            await gw.take_control()
+            with Driver(gw, 0.8, 0.3, rate_hz=20.0):
+                if trim_tau_s > 0:
+                    await until(lambda: abs(gw.stats().trim_speed_scale - 1.1) < 0.01 and abs(gw.stats().trim_turn_scale - 0.9) < 0.01,
+                                15.0, "the scales learnt")
+                # the autopilot holds the speed it was sent (it reports the held speed, not the ground's)
+                await until(lambda: gw.latest_pose is not None and abs(gw.latest_pose.speed_m_s * gw.stats().trim_speed_scale - 0.8) < 0.01,
+                            5.0, "up to speed")
+                v, w = await _motion_over(gw, 3.0)
+            stats = gw.stats()
+            await gw.release_control()
+        if trim_tau_s > 0:
+            assert v == pytest.approx(0.8, rel=0.02) and w == pytest.approx(0.3, rel=0.02), (v, w)
+            assert not stats.trim_clamped and stats.trim_samples > 0
+        else:
+            assert v == pytest.approx(0.88, rel=0.02) and w == pytest.approx(0.27, rel=0.02), (v, w)
+            assert (stats.trim_speed_scale, stats.trim_turn_scale, stats.trim_samples) == (1.0, 1.0, 0)
+
+    run(scenario())
+
+
 @pytest.mark.processes
 def test_a_compass_offset_is_removed_by_course_alignment(standin_factory):
     """A vehicle whose reported yaw is 2° clockwise of its true one (SITL's EKF: 1.7°) drives straight:

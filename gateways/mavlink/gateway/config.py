@@ -121,6 +121,7 @@ class GatewayConfig(_Struct):
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 5.0
     course_alignment_tau_s: float = 10.0  # course.py: heading += (GNSS course − heading) filtered over this (0: off)
+    motion_trim_tau_s: float = 10.0  # trim.py: setpoints scaled by commanded/observed motion, filtered over this (0: off)
     preflight_on_start: bool = False  # run preflight() in __aenter__
     take_control_on_start: bool = False  # also GUIDED + arm in __aenter__ (implies preflight_on_start)
 
@@ -154,5 +155,6 @@ class GatewayConfig(_Struct):
             _check_range(getattr(self, name), 0.0, 3600.0, f"$.{name}", lo_open=True)
         _check_range(self.backoff_max_s, self.backoff_initial_s, 3600.0, "$.backoff_max_s")
         _check_range(self.course_alignment_tau_s, 0.0, 3600.0, "$.course_alignment_tau_s")
+        _check_range(self.motion_trim_tau_s, 0.0, 3600.0, "$.motion_trim_tau_s")
         if isinstance(self.command_retries, bool) or not isinstance(self.command_retries, int) or not (0 <= self.command_retries <= 10):
             raise ConfigError(f"must be an integer in [0, 10], got {self.command_retries!r}", "$.command_retries")

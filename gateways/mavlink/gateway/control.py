@@ -215,6 +215,10 @@ class ControlMixin:
         assert self._link is not None
         with self._lock:
             v, omega, reason, command = self._select_setpoint(now)
+            if self._trim is not None:  # trim.py: the rover moves by the command; a stop stays a stop
+                if reason == "command":
+                    v, omega, _ = self._effective_bounds.clip(*self._trim.apply(v, omega))
+                self._trim.command(now, v, omega, reason == "command")
             first_write = reason == "command" and self._last_setpoint_stamp != command.stamp_monotonic_s
             tag = _SetpointTag(command.submitted_monotonic_s if first_write else None)
             if reason == "command":

@@ -17,6 +17,7 @@ from gateways.mavlink.gateway.config import AUTOPILOT_COMPONENT_ID
 from gateways.mavlink.gateway.control import _SetpointTag
 from gateways.mavlink.gateway.course import CourseSample
 from gateways.mavlink.gateway.reports import EventKind, GatewayState, GatewayStats, RoverPose, _percentile
+from gateways.mavlink.gateway.trim import TrimSample
 from gateways.mavlink.link import Outgoing
 
 log = logging.getLogger("gateways.mavlink")
@@ -58,6 +59,10 @@ class LinkEventsMixin:
             poses_without_location=counts.get("poses_without_location", 0),
             heading_offset_deg=math.degrees(self._course.offset_rad) if self._course is not None else 0.0,
             heading_offset_clamped=bool(self._course is not None and self._course.clamped),
+            trim_speed_scale=self._trim.k_v if self._trim is not None else 1.0,
+            trim_turn_scale=self._trim.k_omega if self._trim is not None else 1.0,
+            trim_samples=(self._trim.samples_v + self._trim.samples_omega) if self._trim is not None else 0,
+            trim_clamped=bool(self._trim is not None and self._trim.clamped),
         )
 
     def backoff_history_s(self) -> list[float]:
@@ -217,6 +222,8 @@ class LinkEventsMixin:
             heading = math.remainder(heading + offset, 2.0 * math.pi)
             yaw = float(convert.math_heading_to_ned_yaw(heading))
         speed = float(convert.forward_speed_from_ned(msg.vx / 100.0, msg.vy / 100.0, yaw))
+        if self._trim is not None:  # the motion the swarm sees, against what was streamed
+            self._trim.observe(TrimSample(msg.time_boot_ms / 1000.0, rx_s, east, north, heading))
         ekf = self._ekf_local if self._ekf_local is not None and rx_s - self._ekf_local[2] <= 1.0 else None
         pose = RoverPose(
             stamp_monotonic_s=rx_s,

@@ -64,6 +64,10 @@ class GatewayStats(_Struct):
     poses_without_location: int = 0  # GLOBAL_POSITION_INT at lat = lon = 0: the vehicle has no position yet
     heading_offset_deg: float = 0.0  # course alignment: GNSS course − the vehicle's heading, CCW (course.py)
     heading_offset_clamped: bool = False
+    trim_speed_scale: float = 1.0  # motion trim (trim.py): observed / streamed forward speed; setpoints are divided by it
+    trim_turn_scale: float = 1.0  # the same for the turn rate
+    trim_samples: int = 0  # windows that moved either scale
+    trim_clamped: bool = False  # a scale hit its bound: a fault (wrong anchor, WP_SPEED, a stuck wheel), not a trim
 
 
 class GatewayState(enum.StrEnum):

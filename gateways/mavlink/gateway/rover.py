@@ -32,6 +32,7 @@ from gateways.mavlink.gateway.reports import (
     VehicleStatus,
     _Subscription,
 )
+from gateways.mavlink.gateway.trim import MotionTrim
 from gateways.mavlink.gateway.watchdog import WatchdogMixin
 from gateways.mavlink.link import LinkEndpoint, MavlinkLink
 from swarm.errors import GatewayError
@@ -69,6 +70,7 @@ class RoverGateway(PreflightMixin, ControlMixin, WatchdogMixin, LinkEventsMixin)
         self._attitude: tuple[float, float, float] | None = None  # yaw, yawspeed (NED), rx time
         self._ekf_local: tuple[float, float, float] | None = None  # east, north, rx time
         self._course = CourseAligner(tau_s=config.course_alignment_tau_s) if config.course_alignment_tau_s > 0 else None
+        self._trim = MotionTrim(tau_s=config.motion_trim_tau_s) if config.motion_trim_tau_s > 0 else None
         self._statustexts: collections.deque[tuple[float, str]] = collections.deque(maxlen=50)
         self._text_chunks: dict[int, list[str]] = {}
         self._event_subs: set[_Subscription] = set()

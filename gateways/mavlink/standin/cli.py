@@ -117,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actuator-tau-s", type=float, default=0.15, help="first-order actuator lag")
     p.add_argument("--yaw-bias-deg", type=float, default=0.0,
                    help="the reported yaw is this much clockwise of the true one (an EKF/compass offset; SITL: ~1.7)")
+    p.add_argument("--speed-scale", type=float, default=1.0,
+                   help="the rover moves this times the speed its autopilot holds and reports (wheel slip, a wheel-size error)")
+    p.add_argument("--turn-scale", type=float, default=1.0,
+                   help="the rover turns this times the yaw rate its autopilot holds and reports (a gyro scale error)")
     p.add_argument(
         "--pilot-mode-at-s",
         action="append",
@@ -172,6 +176,8 @@ def config_from_args(argv: list[str] | None = None) -> StandinConfig:
         rate_hz=args.rate_hz,
         actuator_tau_s=args.actuator_tau_s,
         yaw_bias_deg=args.yaw_bias_deg,
+        speed_scale=args.speed_scale,
+        turn_scale=args.turn_scale,
         pilot_schedule=tuple(_pilot_entry(e) for e in args.pilot_mode_at_s),
         param_overrides=(*defaults, *(_param_entry(e) for e in args.param)),
         debug_telemetry=args.debug_telemetry,

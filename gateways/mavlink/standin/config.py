@@ -84,6 +84,8 @@ class StandinConfig:
     rate_hz: float = 50.0
     actuator_tau_s: float = 0.15
     yaw_bias_deg: float = 0.0  # the reported yaw (ATTITUDE, hdg) is this much clockwise of the true one
+    speed_scale: float = 1.0  # the ground moves by this times the speed the autopilot holds (and reports)
+    turn_scale: float = 1.0  # the heading turns by this times the yaw rate the autopilot holds (and reports)
     pilot_schedule: tuple[tuple[float, RoverMode], ...] = ()
     param_overrides: tuple[tuple[str, float], ...] = ()
     debug_telemetry: bool = False
@@ -109,6 +111,8 @@ class StandinConfig:
             "rate_hz",
             "actuator_tau_s",
             "yaw_bias_deg",
+            "speed_scale",
+            "turn_scale",
         ):
             if not math.isfinite(getattr(self, name)):
                 raise ConfigError(f"{name} must be finite", field=_option_of(name))
@@ -130,6 +134,9 @@ class StandinConfig:
             raise ConfigError(f"rate must be in [5, 400] Hz, got {self.rate_hz}", field="--rate-hz")
         if not -30.0 <= self.yaw_bias_deg <= 30.0:
             raise ConfigError("yaw bias must be in [-30, 30] deg", field="--yaw-bias-deg")
+        for name in ("speed_scale", "turn_scale"):
+            if not 0.5 <= getattr(self, name) <= 2.0:
+                raise ConfigError(f"{name.replace('_', ' ')} must be in [0.5, 2], got {getattr(self, name)}", field=_option_of(name))
         if not 0.0 <= self.actuator_tau_s <= 5.0:
             raise ConfigError("actuator lag must be in [0, 5] s", field="--actuator-tau-s")
         table = _param_table(self.frame, self.sysid)

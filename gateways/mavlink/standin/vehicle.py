@@ -352,7 +352,8 @@ class VehicleModel:
             yaw_rate = min(max(yaw_rate, -max_rate), max_rate)
         self._yaw_rate_ned_rad_s = yaw_rate
         omega = -yaw_rate  # counter-clockwise for the unicycle
-        r, psi = step_unicycle(self._r, self._psi, np.asarray(self._speed_m_s), np.asarray(omega), dt)
+        # the ground: --speed-scale / --turn-scale times what the autopilot holds (and reports)
+        r, psi = step_unicycle(self._r, self._psi, np.asarray(self._speed_m_s * self.cfg.speed_scale), np.asarray(omega * self.cfg.turn_scale), dt)
         self._r = r
         self._psi = np.asarray(math.remainder(float(psi), 2.0 * math.pi))
 
