@@ -652,6 +652,10 @@ class Bridge:
                 "poses_without_location": st.poses_without_location,
                 "heading_offset_ccw_mdeg": round(max(0.0, st.heading_offset_deg) * 1000.0),
                 "heading_offset_cw_mdeg": round(max(0.0, -st.heading_offset_deg) * 1000.0),
+                "trim_speed_scale_ppm": round(st.trim_speed_scale * 1e6),  # motion trim (gateway/trim.py), 1e6 = 1
+                "trim_turn_scale_ppm": round(st.trim_turn_scale * 1e6),
+                "trim_samples": st.trim_samples,
+                "trim_clamped": int(st.trim_clamped),
                 "neighbours_tracked": len(self.others),
             }
         )

@@ -28,7 +28,7 @@ from collections import deque
 
 import numpy as np
 
-from swarm.agent.runtime import DT_MAX_FACTOR, NO_ROW, PERCENTILES_EVERY, AgentOptions, AgentProcess, TickResult
+from swarm.agent.runtime import DT_MAX_FACTOR, NO_ROW, PERCENTILES_EVERY, AgentOptions, AgentProcess, TickResult, substeps
 from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, limits, order
 from swarm.core.safety import SafetyInput
@@ -281,12 +281,19 @@ class AgentHost:
         state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
         own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))
         view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in)
-        u = laws.agent_update(first.p, own, state, view, split, self._guard(first, [t for _, t, _, _ in todo]))
-        dt = np.array([d for _, _, d, _ in todo])
-        moved = type(state)(*(x + dt.reshape((-1,) + (1,) * (x.ndim - 1)) * d for x, d in zip(state, u.deriv, strict=True)))
+        guard = self._guard(first, [t for _, t, _, _ in todo])
         ks = np.array([a.k for a, _, _, _ in todo])
-        draws = np.array([c for _, _, _, c in todo])
-        new = laws.finish_step(first.p, moved, order.reset_draw(first.seed, ks, draws))
+        draws = order.reset_draw(first.seed, ks, np.array([c for _, _, _, c in todo]))
+        # a late round: every agent's dt in the same number of sub-steps of at most one period (runtime.substeps)
+        n_sub = max(substeps(d, period)[0] for _, _, d, _ in todo)
+        h = np.array([d for _, _, d, _ in todo]) / n_sub
+        if n_sub > 1:
+            self.counters["substepped_rounds"] = self.counters.get("substepped_rounds", 0) + 1
+        new = state
+        for _ in range(n_sub):
+            u = laws.agent_update(first.p, own, new, view, split, guard)
+            moved = type(state)(*(x + h.reshape((-1,) + (1,) * (x.ndim - 1)) * d for x, d in zip(new, u.deriv, strict=True)))
+            new = laws.finish_step(first.p, moved, draws)
         published = laws.pack_published(first.p, own, new, u)
         sane = limits.sane_rows(published, new.varpi_hat)  # every state field is in the row, but ϖ̂_k
         few = TickResult(u.v, u.omega, u.holding, u.clamped, u.flows_out, u.safety_status)

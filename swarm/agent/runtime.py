@@ -48,6 +48,19 @@ DT_MAX_FACTOR = 5.0
 """Real time: a tick integrates at most DT_MAX_FACTOR / rate_hz seconds (a stalled loop must not jump)."""
 
 
+def substeps(dt: float, h_max: float | None) -> tuple[int, float]:
+    """(n, h): a late real-time tick's ``dt`` integrated as n Euler steps of h = dt / n ≤ ``h_max`` (None: one).
+
+    The laws' Euler step is stable only up to a step the gains allow: configs/rovers5_turn.toml is at
+    dt = 0.05 s and diverges at 0.1 s (`swarm sim --set dt_s=0.1`). A tick delayed by a starved CPU
+    (SITL and its gateways on two loaded cores: ticks 2-5 periods apart) must not become one such step,
+    so it takes several of at most one period each, the neighbours' data held over them."""
+    if h_max is None or dt <= h_max * (1.0 + 1e-9):
+        return 1, dt
+    n = math.ceil(dt / h_max - 1e-9)
+    return n, dt / n
+
+
 SUBSCRIBE_MARGIN = 0.5
 """Real time, range graph: subscribe to a sensed agent's state once its sensed range is below
 r_in + SUBSCRIBE_MARGIN·(r_out − r_in) (at least 5% past r_in), before the hysteresis filter can
@@ -437,12 +450,16 @@ class AgentProcess:
             self.arrived.set()
 
     # ---- one tick ------------------------------------------------------------------------------------------------
-    def tick(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int, dt: float) -> None:
-        """Agent k's update for the sensing ``s``; publishes Command and AgentState."""
+    def tick(self, s: Sensing, ref: ReferenceState | None, step: int, draw_step: int, dt: float, h_max: float | None = None) -> None:
+        """Agent k's update for the sensing ``s``; publishes Command and AgentState. ``h_max``: the
+        longest Euler step (real time: the period; :func:`substeps`), None: one step of ``dt``."""
         cpu0 = time.thread_time()
         tin = self.prepare(s, ref, step, draw_step)
+        n_sub, h = substeps(dt, h_max)
+        if n_sub > 1:
+            self.counters["substepped_ticks"] = self.counters.get("substepped_ticks", 0) + 1
         if self.engine == "compiled":
-            self._tick_compiled(tin, step, draw_step, dt)
+            self._tick_compiled(tin, step, draw_step, h, n_sub)
         else:
             M = len(tin.ids)
             mask = np.array([tin.mask])
@@ -450,16 +467,19 @@ class AgentProcess:
             phase[0, 0] = False
             flow_in = np.zeros((1, M)) if tin.flow_in is None else np.array([tin.flow_in])
             view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
-            u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None],
-                                  tin.guard(self.guard))
-            new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt),
-                                         order.reset_draw(self.seed, np.array([self.k]), draw_step))
+            split = np.ones((1, M)) if tin.split is None else tin.split[None]
+            guard = tin.guard(self.guard)
+            draw = order.reset_draw(self.seed, np.array([self.k]), draw_step)
+            new_state = self.state
+            for _ in range(n_sub):  # the neighbours' data held over the sub-steps (substeps)
+                u = laws.agent_update(self.p, tin.own, new_state, view, split, guard)
+                new_state = laws.finish_step(self.p, euler_advance(new_state, u.deriv, h), draw)
             self.complete(tin, u, new_state, step)
         self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
 
-    def _tick_compiled(self, tin: TickInputs, step: int, draw_step: int, dt: float) -> None:
+    def _tick_compiled(self, tin: TickInputs, step: int, draw_step: int, dt: float, n_sub: int = 1) -> None:
         """The laws, Euler step, weight reset (:func:`laws.finish_step`) and published row of :meth:`tick` in
-        :func:`swarm.compiled.laws.agent_tick`."""
+        :func:`swarm.compiled.laws.agent_tick` (``n_sub`` times, each of ``dt``: :func:`substeps`)."""
         flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
         M = len(tin.ids)
         flow_in = np.zeros(M) if tin.flow_in is None else np.array(tin.flow_in)
@@ -468,10 +488,16 @@ class AgentProcess:
         on = tin.guard_rel is not None
         g_rel = np.array(tin.guard_rel if on else (), complex)
         g_psi = np.array(tin.guard_psi if on else (), float)
-        new, row, v, om, holding, clamped, finite, flows_out, status = self._laws.agent_tick(
-            tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
-            flat, float(dt), self._law_vector, self._saturate, self._integrator, self._mode, flow_in, split, w_draw,
-            on, self._guard_vector, g_rel, g_psi)  # fmt: skip
+        rows, O_rel, r_rel, mask = tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask)
+        all_finite = True
+        for _ in range(n_sub):
+            new, row, v, om, holding, clamped, finite, flows_out, status = self._laws.agent_tick(
+                rows, O_rel, r_rel, mask, self._d_star0, self._phi0, tin.sensing.psi,
+                flat, float(dt), self._law_vector, self._saturate, self._integrator, self._mode, flow_in, split, w_draw,
+                on, self._guard_vector, g_rel, g_psi)  # fmt: skip
+            all_finite = all_finite and finite
+            flat = new
+        finite = all_finite
         few = TickResult((v,), (om,), (holding,), (clamped,), flows_out[None], (status,) if on else None)
         sane = finite and bool(limits.sane_rows(row, self.state.varpi_hat[0]))
         new_state = _state_of_flat(new, self.state)
@@ -703,7 +729,7 @@ class AgentProcess:
             self.publish_state(-1, time.time() - self.epoch)
             return 0
         ref = self.ref_latest if self.ref_latest is not None and now - self.ref_at <= self.opts.stale_s else None
-        self.tick(s, ref, -1, count, dt)
+        self.tick(s, ref, -1, count, dt, h_max=self.period)
         return 1
 
     def status(self, state: str = "running", percentiles: bool = True) -> None:
