@@ -652,6 +652,7 @@ def main() -> None:
     ap.add_argument("--n", default="5,10,20,40")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--only", default="swarm,bare,host,cells,lockstep,laws")
+    ap.add_argument("--host-k", default="1,2", help="host part: the agents in K processes, for each K of this list (e.g. --host-n 400 --host-k 4)")
     ap.add_argument("--host-n", type=int, default=200)
     ap.add_argument("--secure-hosts", type=int, default=0, help="secure part: host the agents in K processes (0: one per agent)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results_processes.json"))
@@ -753,17 +754,16 @@ def main() -> None:
                 save()
     if "host" in only:
         n = 20 if a.quick else a.host_n
-        r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=1))
-        print("host", json.dumps(r), flush=True)
-        results["host"] = r
-        r = bare_run(n, [list(range(1, n + 1))], seconds)
-        print("host bare", json.dumps(r), flush=True)
-        results["host_bare"] = r
-        save()
-        r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=2))
-        print("host2", json.dumps(r), flush=True)
-        results["host2"] = r
-        save()
+        for k in (int(x) for x in a.host_k.split(",")):
+            r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=k))
+            print(f"host{k} n={n}", json.dumps(r), flush=True)
+            results["host" if k == 1 else f"host{k}"] = r
+            save()
+            if k == 1:
+                r = bare_run(n, [list(range(1, n + 1))], seconds)
+                print("host bare", json.dumps(r), flush=True)
+                results["host_bare"] = r
+                save()
     if "cells" in only:
         n = 40 if a.quick else 200
         groups = [list(range(1 + h * n // 4, 1 + (h + 1) * n // 4)) for h in range(4)]
