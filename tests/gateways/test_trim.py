@@ -80,9 +80,15 @@ def test_without_the_trim_the_same_rover_misses_the_command():
 def test_a_slowly_varying_command_is_followed_too():
     trim = MotionTrim(tau_s=5.0)
     rover = Rover(1.05, 1.05)
-    drive(trim, rover, lambda t: (0.45 + 0.1 * math.cos(0.2 * t), 0.02 + 0.005 * math.sin(0.2 * t), True), 120.0)
+    drive(trim, rover, lambda t: (0.45 + 0.1 * math.cos(0.2 * t), 0.1 + 0.03 * math.sin(0.2 * t), True), 120.0)
     assert trim.k_v == pytest.approx(1.05, rel=0.01)
-    assert trim.k_omega == pytest.approx(1.05, rel=0.03)
+    assert trim.k_omega == pytest.approx(1.05, rel=0.01)
+
+
+def test_a_turn_too_slow_to_measure_teaches_nothing():
+    trim = MotionTrim(tau_s=5.0)
+    drive(trim, Rover(1.0, 1.2), lambda t: (0.45, 0.02, True), 60.0)
+    assert trim.samples_omega == 0 and trim.k_omega == 1.0 and trim.samples_v > 0
 
 
 def test_a_stop_stays_a_stop_and_standing_teaches_nothing():

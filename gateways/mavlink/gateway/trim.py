@@ -27,7 +27,10 @@ stays a stop, and the saturation box is never left.
 Bounds: k̂ is kept in [1/``max_scale``, ``max_scale``]; a larger disagreement is not a scale error to
 hide but a fault (wrong anchor, wrong WP_SPEED, a stuck wheel), so it is clamped and reported
 (``GatewayStats.trim_clamped``). The estimate is held while the rover stands, turns on the spot (for
-k_v) or drives straight (for k_ω), and starts again at 1 when the vehicle reboots.
+k_v) or drives straight (for k_ω), and starts again at 1 when the vehicle reboots. ``min_turn_rad_s``
+is 0.05 rad/s: over a 1 s window a slower turn is a heading change of the size of the EKF's heading
+noise (on SITL, samples at 0.02 rad/s scattered by ±5 % and k̂_ω wandered 0.98-1.04 on a formation
+turning at that rate), and there the scale error matters least (1.3 % of 0.02 rad/s).
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ class MotionTrim:
     """k̂_v, k̂_ω: observed motion / commanded motion (see the module docstring)."""
 
     def __init__(self, *, tau_s: float = 10.0, window_s: float = 1.0, lag_s: float = 0.3,
-                 min_speed_m_s: float = 0.1, min_turn_rad_s: float = 0.01, max_change: float = 0.2,
+                 min_speed_m_s: float = 0.1, min_turn_rad_s: float = 0.05, max_change: float = 0.2,
                  max_scale: float = 1.25) -> None:
         if not (tau_s > 0.0 and window_s > 0.0 and lag_s >= 0.0 and max_scale > 1.0):
             raise ValueError("MotionTrim: tau_s, window_s > 0, lag_s >= 0, max_scale > 1")
