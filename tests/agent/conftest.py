@@ -38,3 +38,17 @@ def frozen_clock(monkeypatch) -> FrozenMonotonic:
     monkeypatch.setattr(swarm.agent.runtime, "time", clock)
     monkeypatch.setattr(swarm.agent.host, "time", clock)
     return clock
+
+
+class RecordingBus:
+    """Stands in for :class:`swarm.transport.session.Bus` where no Zenoh is wanted: keeps the latest
+    message published on each key."""
+
+    def __init__(self) -> None:
+        self.out: dict[str, object] = {}
+
+    def publish(self, key: str, message: object) -> None:
+        self.out[key] = message
+
+    def publisher(self, key: str) -> None:
+        return None

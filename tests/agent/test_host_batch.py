@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import RecordingBus
 
 from swarm.agent.host import AgentHost, parse_ids
 from swarm.agent.runtime import AgentOptions, AgentProcess
@@ -15,16 +16,6 @@ from swarm.transport.messages import AgentState, Command, Relative, Sensing
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
-
-class RecordingBus:
-    def __init__(self) -> None:
-        self.out: dict[str, object] = {}
-
-    def publish(self, key: str, message: object) -> None:
-        self.out[key] = message
-
-    def publisher(self, key: str) -> None:
-        return None
 
 
 def _feed(agents: dict[int, AgentProcess], positions: np.ndarray, states: dict[int, AgentState], now: float) -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import RecordingBus
 
 from swarm.agent.host import AgentHost
 from swarm.agent.runtime import DT_MAX_FACTOR, AgentOptions, AgentProcess, substeps
@@ -22,16 +23,6 @@ CONFIG = Path(__file__).resolve().parents[2] / "configs" / "rovers5_turn.toml"
 PERIOD = 0.05  # 20 Hz, the config's runtime rate
 HOMES = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])
 
-
-class RecordingBus:
-    def __init__(self) -> None:
-        self.out: dict[str, object] = {}
-
-    def publish(self, key: str, message: object) -> None:
-        self.out[key] = message
-
-    def publisher(self, key: str) -> None:
-        return None
 
 
 def test_substeps_split_only_what_is_longer_than_the_bound():
