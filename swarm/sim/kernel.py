@@ -131,6 +131,32 @@ def guard_neighbours(r, psi, s, k, O_k, K, g_range, g_d, g_j, g_x, g_y, g_psi):
 
 
 @njit(cache=True)
+def record_command(cmd, flags, extremes, s, k, first, v, omega, holding, clamped):
+    """Record agent k's command of this tick in seed ``s`` (both kernels): (v, ω) and its (holding,
+    clamped) flags into slot 1 of ``cmd``/``flags`` (slot 0 too on the block's ``first`` tick), and the
+    running extremes min v, max v, min ω, max ω into ``extremes``. Returns 1 if the command was clamped
+    (the block's count of clamped commands), else 0."""
+    cmd[1, 0, s, k] = v
+    cmd[1, 1, s, k] = omega
+    flags[1, 0, s, k] = holding
+    flags[1, 1, s, k] = clamped
+    if first:
+        cmd[0, 0, s, k] = v
+        cmd[0, 1, s, k] = omega
+        flags[0, 0, s, k] = holding
+        flags[0, 1, s, k] = clamped
+    if v < extremes[0, s, k]:
+        extremes[0, s, k] = v
+    if v > extremes[1, s, k]:
+        extremes[1, s, k] = v
+    if omega < extremes[2, s, k]:
+        extremes[2, s, k] = omega
+    if omega > extremes[3, s, k]:
+        extremes[3, s, k] = omega
+    return 1 if clamped else 0
+
+
+@njit(cache=True)
 def run_block(
     n0,
     n1,
@@ -320,25 +346,7 @@ def run_block(
                     holding = True
                     clamped = False
 
-                cmd[1, 0, s, k] = v
-                cmd[1, 1, s, k] = omega
-                flags[1, 0, s, k] = holding
-                flags[1, 1, s, k] = clamped
-                if n == n0:
-                    cmd[0, 0, s, k] = v
-                    cmd[0, 1, s, k] = omega
-                    flags[0, 0, s, k] = holding
-                    flags[0, 1, s, k] = clamped
-                if clamped:
-                    clamped_count += 1
-                if v < extremes[0, s, k]:
-                    extremes[0, s, k] = v
-                if v > extremes[1, s, k]:
-                    extremes[1, s, k] = v
-                if omega < extremes[2, s, k]:
-                    extremes[2, s, k] = omega
-                if omega > extremes[3, s, k]:
-                    extremes[3, s, k] = omega
+                clamped_count += record_command(cmd, flags, extremes, s, k, n == n0, v, omega, holding, clamped)
 
         # -- plant (3.1), exact over the tick with (v, ω) held; then everyone's rows go out together --
         for s in range(S):
@@ -636,25 +644,7 @@ def run_exact_block(
                     omega = 0.0
                     holding = True
                     clamped = False
-                cmd[1, 0, s, k] = v
-                cmd[1, 1, s, k] = omega
-                flags[1, 0, s, k] = holding
-                flags[1, 1, s, k] = clamped
-                if n == n0:
-                    cmd[0, 0, s, k] = v
-                    cmd[0, 1, s, k] = omega
-                    flags[0, 0, s, k] = holding
-                    flags[0, 1, s, k] = clamped
-                if clamped:
-                    clamped_count += 1
-                if v < extremes[0, s, k]:
-                    extremes[0, s, k] = v
-                if v > extremes[1, s, k]:
-                    extremes[1, s, k] = v
-                if omega < extremes[2, s, k]:
-                    extremes[2, s, k] = omega
-                if omega > extremes[3, s, k]:
-                    extremes[3, s, k] = omega
+                clamped_count += record_command(cmd, flags, extremes, s, k, n == n0, v, omega, holding, clamped)
     return clamped_count
 
 
