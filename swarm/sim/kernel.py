@@ -131,20 +131,40 @@ def guard_neighbours(r, psi, s, k, O_k, K, g_range, g_d, g_j, g_x, g_y, g_psi):
 
 
 @njit(cache=True)
-def record_command(cmd, flags, extremes, s, k, first, v, omega, holding, clamped):
-    """Record agent k's command of this tick in seed ``s`` (both kernels): (v, ω) and its (holding,
-    clamped) flags into slot 1 of ``cmd``/``flags`` (slot 0 too on the block's ``first`` tick), and the
-    running extremes min v, max v, min ω, max ω into ``extremes``. Returns 1 if the command was clamped
-    (the block's count of clamped commands), else 0."""
-    cmd[1, 0, s, k] = v
-    cmd[1, 1, s, k] = omega
-    flags[1, 0, s, k] = holding
-    flags[1, 1, s, k] = clamped
-    if first:
-        cmd[0, 0, s, k] = v
-        cmd[0, 1, s, k] = omega
-        flags[0, 0, s, k] = holding
-        flags[0, 1, s, k] = clamped
+def record_state(i, r, psi, theta, w, O, mask, rec_r, rec_psi, rec_theta, rec_w, rec_nn):
+    """Recording ``i`` of the state at a tick's start (both kernels): positions ``r`` and headings ``psi``
+    (S, N), θ̂_k + O_k in the world frame from ``theta`` (S, N) (agent frames), w_k from ``w``, and each
+    agent's number of neighbour slots in use (``mask`` (S, N, M)), into ``rec_*`` (T, S, N) at ``i``."""
+    S, N = r.shape
+    for s in range(S):
+        for k in range(N):
+            rec_r[i, s, k] = r[s, k]
+            rec_psi[i, s, k] = psi[s, k]
+            rec_theta[i, s, k] = theta[s, k] + O[s, k]
+            rec_w[i, s, k] = w[s, k]
+            count = 0
+            for m in range(mask.shape[2]):
+                if mask[s, k, m]:
+                    count += 1
+            rec_nn[i, s, k] = count
+
+
+@njit(cache=True)
+def record_command(cmd, flags, extremes, rec_cmd, rec_flags, s, k, i, v, omega, holding, clamped):
+    """Record agent k's command of this tick in seed ``s`` (both kernels): (v, ω) into ``cmd`` (2, S, N)
+    and its (holding, clamped) flags into ``flags`` (2, S, N) (the plant applies them; the last tick's
+    stay there), into recording ``i`` of ``rec_cmd``/``rec_flags`` (T, 2, S, N) too when the tick is
+    recorded (``i`` ≥ 0), and the running extremes min v, max v, min ω, max ω into ``extremes`` (4, S, N).
+    Returns 1 if the command was clamped (the block's count of clamped commands), else 0."""
+    cmd[0, s, k] = v
+    cmd[1, s, k] = omega
+    flags[0, s, k] = holding
+    flags[1, s, k] = clamped
+    if i >= 0:
+        rec_cmd[i, 0, s, k] = v
+        rec_cmd[i, 1, s, k] = omega
+        rec_flags[i, 0, s, k] = holding
+        rec_flags[i, 1, s, k] = clamped
     if v < extremes[0, s, k]:
         extremes[0, s, k] = v
     if v > extremes[1, s, k]:
@@ -199,6 +219,14 @@ def run_block(
     safety_counts,
     pair_min,
     pair_at,
+    every,
+    rec_r,
+    rec_psi,
+    rec_theta,
+    rec_w,
+    rec_nn,
+    rec_cmd,
+    rec_flags,
 ):
     """Advance ticks ``n0 .. n1−1`` in place; return the number of (tick, seed, agent) with the final clamp active.
 
@@ -208,9 +236,12 @@ def run_block(
     Per tick n: ``ref_rows[n]`` the reference row and ``ref_r0[n]`` its position. ``O`` (S, N) frame
     orientations O_k. ``par``: :func:`law_vector`. ``saturate``: the sat functions of (3.19) (False:
     Sim V baseline); ``integrator``: the Sim VIII baseline controller instead of (3.19). Outputs:
-    ``cmd`` (2, 2, S, N) the (v, ω) applied at the first [0] and last [1] tick of the block, ``flags``
-    (2, 2, S, N) their (holding, clamp active), ``extremes`` (4, S, N) running min v, max v, min ω,
-    max ω. Each (seed, agent) tick is :func:`swarm.compiled.laws.agent_step`. The divergence guard of
+    ``cmd`` (2, S, N) the (v, ω) applied at the last tick, ``flags`` (2, S, N) its (holding, clamp
+    active), ``extremes`` (4, S, N) running min v, max v, min ω, max ω. Recordings, every ``every``
+    ticks (n a multiple of it, recording n // every): :func:`record_state` at the tick's start into
+    ``rec_r``, ``rec_psi``, ``rec_theta``, ``rec_w``, ``rec_nn`` (T, S, N), and the tick's command
+    into ``rec_cmd``/``rec_flags`` (T, 2, S, N) (:func:`record_command`). Each (seed, agent) tick is
+    :func:`swarm.compiled.laws.agent_step`. The divergence guard of
     :mod:`swarm.core.limits`: ``row_limits`` (WIDTH + 1,) is :data:`swarm.core.limits.ROW_LIMITS` then
     the limit of ϖ̂_k (:data:`~swarm.core.limits.SPEED_LIMIT`); ``diverged`` (S, N) int the tick each
     agent diverged at (−1: sane), updated in place. A diverged agent holds (v = ω = 0) and keeps, and
@@ -262,6 +293,9 @@ def run_block(
     scratch = (t_v, t_psi, t_c, t_e, t_rot)
 
     for n in range(n0, n1):
+        i_rec = n // every if n % every == 0 else -1
+        if i_rec >= 0:  # θ̂_k and w_k travel in the rows
+            record_state(i_rec, r, psi, pub[:, 1:, R_THETA], pub[:, 1:, R_W], O, mask, rec_r, rec_psi, rec_theta, rec_w, rec_nn)
         pos0 = complex(ref_r0[n, 0], ref_r0[n, 1])
         draw = split_index(n * dt, split_period)
         for s in range(S):
@@ -346,12 +380,12 @@ def run_block(
                     holding = True
                     clamped = False
 
-                clamped_count += record_command(cmd, flags, extremes, s, k, n == n0, v, omega, holding, clamped)
+                clamped_count += record_command(cmd, flags, extremes, rec_cmd, rec_flags, s, k, i_rec, v, omega, holding, clamped)
 
         # -- plant (3.1), exact over the tick with (v, ω) held; then everyone's rows go out together --
         for s in range(S):
             for k in range(N):
-                r[s, k], psi[s, k] = unicycle_step(r[s, k], psi[s, k], cmd[1, 0, s, k], cmd[1, 1, s, k], dt)
+                r[s, k], psi[s, k] = unicycle_step(r[s, k], psi[s, k], cmd[0, s, k], cmd[1, s, k], dt)
                 pub[s, k + 1, :] = new_rows[s, k, :]
         if rot_mode == MODE_ROTATING_FLOWS:
             flows[0, :, :, :] = flows[1, :, :, :]
@@ -564,6 +598,7 @@ def _exact_stage(
 def run_exact_block(
     n0, n1, dt, nbr, mask, ref_rows, ref_r0, O, d_star, phi_law, par, saturate, integrator, mode, seeds, sim_par,
     X, Y, r, psi, cmd, flags, extremes, row_limits, diverged, guard_on, g_par, g_range, g_max, safety_counts, pair_min, pair_at,
+    every, rec_r, rec_psi, rec_theta, rec_w, rec_nn, rec_cmd, rec_flags,
 ):  # fmt: skip
     """The ``exact`` discretisation (``Simulator._rk4_step``) over ticks ``n0 .. n1−1`` in place; returns the
     number of (tick, seed, agent) with the final clamp active.
@@ -591,6 +626,9 @@ def run_exact_block(
     row = np.empty(WIDTH)
     clamped_count = 0
     for n in range(n0, n1):
+        i_rec = n // every if n % every == 0 else -1
+        if i_rec >= 0:
+            record_state(i_rec, r, psi, Y[:, :, 2], Y[:, :, 4], O, mask, rec_r, rec_psi, rec_theta, rec_w, rec_nn)
         i = 2 * n
         for s in range(S):
             closest_pair(r, s, n, pair_min, pair_at)
@@ -644,7 +682,7 @@ def run_exact_block(
                     omega = 0.0
                     holding = True
                     clamped = False
-                clamped_count += record_command(cmd, flags, extremes, s, k, n == n0, v, omega, holding, clamped)
+                clamped_count += record_command(cmd, flags, extremes, rec_cmd, rec_flags, s, k, i_rec, v, omega, holding, clamped)
     return clamped_count
 
 

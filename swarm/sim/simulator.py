@@ -444,10 +444,13 @@ class Simulator:
         return u, type(state)(*keep), np.where(bad[..., None], old_rows, rows)
 
     # -- the compiled engine ---------------------------------------------------------------------------
-    def _block_starts(self, steps: int, every: int) -> np.ndarray:
-        """Ticks where the kernel hands back to Python: recordings, graph switches or range-graph updates, the end."""
+    def _block_starts(self, steps: int, report_every: int | None) -> np.ndarray:
+        """Ticks where the kernel hands back to Python: graph switches or range-graph updates, progress
+        reports (every ``report_every`` ticks; None: no progress reported), the end. The kernel records."""
         st = self.setup
-        marks = [np.arange(0, steps + 1, every), np.array([steps])]
+        marks = [np.array([0, steps])]
+        if report_every is not None:
+            marks.append(np.arange(0, steps + 1, report_every))
         g = st.graph
         if isinstance(g, SwitchingGraphs):
             idx = g.indices_at(np.arange(steps + 1) * st.dt)
@@ -524,12 +527,10 @@ class Simulator:
         rec_theta = np.empty((T, S, N))
         rec_w = np.empty((T, S, N))
         rec_nn = np.empty((T, S, N), dtype=np.int64)
-        rec_v = np.zeros((T, S, N))
-        rec_om = np.zeros((T, S, N))
-        rec_hold = np.zeros((T, S, N), dtype=bool)
-        rec_clamp = np.zeros((T, S, N), dtype=bool)
-        cmd = np.zeros((2, 2, S, N))  # (v, ω) of a block's first and last tick
-        flags = np.zeros((2, 2, S, N), dtype=bool)  # (holding, clamp active) of the same ticks
+        rec_cmd = np.zeros((T, 2, S, N))  # (v, ω) of each recorded tick
+        rec_flags = np.zeros((T, 2, S, N), dtype=bool)  # (holding, clamp active) of the same ticks
+        cmd = np.zeros((2, S, N))  # (v, ω) of the last tick run
+        flags = np.zeros((2, S, N), dtype=bool)  # its (holding, clamp active)
         extremes = np.zeros((4, S, N))  # min v, max v, min ω, max ω (from 0, as the numpy loop)
         clamped_steps = 0
         diverged_step = np.full((S, N), -1, dtype=np.int64)
@@ -541,45 +542,42 @@ class Simulator:
         pair_at = np.zeros((S, 3), dtype=np.int64)
         report_every = max(1, steps // 200)
 
-        starts = self._block_starts(steps, every).tolist()
+        starts = self._block_starts(steps, report_every if progress is not None else None).tolist()
+        recording = (every, rec_r, rec_psi, rec_theta, rec_w, rec_nn, rec_cmd, rec_flags)  # the kernel records
         owned: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for n0, n1 in zip(starts, [*starts[1:], steps], strict=True):
             nbr, mask, _ = self._graph(n0 * st.dt, r, n0)
-            record = n0 % every == 0
-            if record:
-                i = n0 // every
-                rec_r[i] = r
-                rec_psi[i] = psi
-                if exact:
-                    rec_theta[i] = Y[..., 2] + self.O
-                    rec_w[i] = Y[..., 4]
-                else:
-                    rec_theta[i] = pub[:, 1:, laws.SCALARS.index("theta_hat")] + self.O  # θ̂_k and w_k travel in the rows
-                    rec_w[i] = pub[:, 1:, laws.SCALARS.index("w")]
-                rec_nn[i] = mask.sum(-1)
             if n0 == steps:
                 break
             if exact:
                 clamped_steps += kernel.run_exact_block(
                     n0, n1, st.dt, _kernel_array(nbr, owned), _kernel_array(mask, owned), ref_rows, ref_r0, O, d_star, phi_law,
                     par, saturate, integrator, mode, seeds, sim_par, X, Y, r, psi, cmd, flags, extremes, row_limits, diverged_step,
-                    g_on, g_par, g_range, g_max, safety_counts, pair_min, pair_at,
+                    g_on, g_par, g_range, g_max, safety_counts, pair_min, pair_at, *recording,
                 )  # fmt: skip
             else:
                 clamped_steps += kernel.run_block(
                     n0, n1, st.dt, _kernel_array(nbr, owned), _kernel_array(mask, owned), ref_rows, ref_r0, O, d_star, phi_law,
                     par, saturate, integrator, pub, c_hat, z_hat, v_hat, psi_hat, G_hat, G_hat_dot, e_hat, r, psi,
                     cmd, flags, extremes, row_limits, diverged_step, mode, seeds, varpi_hat, flows, flow_ids, sim_par,
-                    g_on, g_par, g_range, g_max, safety_counts, pair_min, pair_at,
+                    g_on, g_par, g_range, g_max, safety_counts, pair_min, pair_at, *recording,
                 )  # fmt: skip
-            if record:  # the command of tick n0
-                rec_v[i], rec_om[i], rec_hold[i], rec_clamp[i] = cmd[0, 0], cmd[0, 1], flags[0, 0], flags[0, 1]
             if progress is not None:
                 first = -(-n0 // report_every) * report_every
                 for n in range(first, n1, report_every):
                     progress(n / steps)
-        if steps % every == 0:  # the final record has no command of its own: repeat the last one applied
-            rec_v[-1], rec_om[-1], rec_hold[-1], rec_clamp[-1] = cmd[1, 0], cmd[1, 1], flags[1, 0], flags[1, 1]
+        if steps % every == 0:  # the final record, after the last tick: it has no command of its own, the last one applied is repeated
+            i = steps // every
+            rec_r[i] = r
+            rec_psi[i] = psi
+            if exact:
+                rec_theta[i] = Y[..., 2] + self.O
+                rec_w[i] = Y[..., 4]
+            else:
+                rec_theta[i] = pub[:, 1:, laws.SCALARS.index("theta_hat")] + self.O  # θ̂_k and w_k travel in the rows
+                rec_w[i] = pub[:, 1:, laws.SCALARS.index("w")]
+            rec_nn[i] = mask.sum(-1)
+            rec_cmd[i], rec_flags[i] = cmd, flags
         if progress is not None:
             progress(1.0)
         idx = np.arange(T) * every
@@ -588,12 +586,12 @@ class Simulator:
             t=idx * st.dt,
             r=real_vec(rec_r),
             psi=rec_psi,
-            v=rec_v,
-            omega=rec_om,
+            v=np.ascontiguousarray(rec_cmd[:, 0]),
+            omega=np.ascontiguousarray(rec_cmd[:, 1]),
             theta_hat=rec_theta,
             w=rec_w,
-            holding=rec_hold,
-            clamped=rec_clamp,
+            holding=np.ascontiguousarray(rec_flags[:, 0]),
+            clamped=np.ascontiguousarray(rec_flags[:, 1]),
             r0=ref.r0[ref_idx],
             psi0=ref.psi0[ref_idx],
             psi_c=ref.psi_c[ref_idx],

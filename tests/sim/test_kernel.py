@@ -234,21 +234,24 @@ def test_kernel_sums_in_numpys_order() -> None:
             assert fn(z, m) == z.sum(), m
 
 
-def test_record_command_writes_slots_extremes_and_counts_clamps() -> None:
+def test_record_command_writes_the_tick_its_recording_extremes_and_counts_clamps() -> None:
     # both kernels record a tick's command through this one function; the thesis runs never clamp,
-    # so its clamp count and first-tick slot are checked here directly (compiled and as Python)
+    # so its clamp count is checked here directly (compiled and as Python)
     for fn in (kernel.record_command, kernel.record_command.py_func):
-        cmd = np.zeros((2, 2, 1, 2))
-        flags = np.zeros((2, 2, 1, 2), dtype=bool)
+        cmd = np.zeros((2, 1, 2))
+        flags = np.zeros((2, 1, 2), dtype=bool)
         extremes = np.zeros((4, 1, 2))
-        assert fn(cmd, flags, extremes, 0, 1, True, 0.5, -0.25, False, True) == 1
-        assert cmd[:, :, 0, 1].tolist() == [[0.5, -0.25], [0.5, -0.25]]
-        assert flags[:, :, 0, 1].tolist() == [[False, True], [False, True]]
-        assert fn(cmd, flags, extremes, 0, 1, False, -0.75, 0.125, True, False) == 0
-        assert cmd[:, :, 0, 1].tolist() == [[0.5, -0.25], [-0.75, 0.125]]  # slot 0 keeps the first tick's
-        assert flags[:, :, 0, 1].tolist() == [[False, True], [True, False]]
+        rec_cmd = np.zeros((3, 2, 1, 2))
+        rec_flags = np.zeros((3, 2, 1, 2), dtype=bool)
+        assert fn(cmd, flags, extremes, rec_cmd, rec_flags, 0, 1, 2, 0.5, -0.25, False, True) == 1
+        assert cmd[:, 0, 1].tolist() == [0.5, -0.25] and flags[:, 0, 1].tolist() == [False, True]
+        assert rec_cmd[2, :, 0, 1].tolist() == [0.5, -0.25] and rec_flags[2, :, 0, 1].tolist() == [False, True]
+        assert fn(cmd, flags, extremes, rec_cmd, rec_flags, 0, 1, -1, -0.75, 0.125, True, False) == 0  # a tick not recorded
+        assert cmd[:, 0, 1].tolist() == [-0.75, 0.125] and flags[:, 0, 1].tolist() == [True, False]
+        assert rec_cmd[2, :, 0, 1].tolist() == [0.5, -0.25] and rec_flags[2, :, 0, 1].tolist() == [False, True]
+        assert not rec_cmd[:2].any() and not rec_flags[:2].any()
         assert extremes[:, 0, 1].tolist() == [-0.75, 0.5, -0.25, 0.125]
-        assert not cmd[:, :, 0, 0].any() and not flags[:, :, 0, 0].any() and not extremes[:, 0, 0].any()  # agent 0 untouched
+        assert not cmd[:, 0, 0].any() and not flags[:, 0, 0].any() and not extremes[:, 0, 0].any()  # agent 0 untouched
 
 
 @pytest.mark.parametrize(("name", "overrides", "_d"), CASES[:: 3], ids=[f"{n}{'+' if o else ''}{'|'.join(o)}" for n, o, _ in CASES[:: 3]])
