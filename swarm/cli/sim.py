@@ -13,9 +13,9 @@ from swarm.cli.common import print_summary, run_exit_code, seeds_of, stderr_cons
 
 class LazyProgress:
     """A progress bar (rich) that appears only once a run has taken :attr:`after_s`: a short run, the
-    usual case on the compiled engine, never imports rich nor draws one."""
+    usual case on the compiled engine, never imports rich (~0.05-0.1 s) nor draws one."""
 
-    after_s = 0.4
+    after_s = 1.0
 
     def __init__(self, description: str, disabled: bool) -> None:
         self.description = description

@@ -18,7 +18,8 @@ loading and building; ``SWARM_AOT_BUILD=0`` only the background builds (the test
 The exported signatures are those the simulator's calls compile to (collected by running tiny
 scenarios on the JIT, :func:`collect_signatures`), so they follow the kernel's arguments.
 
-This module imports neither numba nor the kernel until it builds.
+This module imports neither numba nor the kernel until it builds (nor subprocess, tempfile, shutil: loading
+is on the path of every ``swarm sim``).
 """
 
 from __future__ import annotations
@@ -28,11 +29,8 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import os
-import shutil
-import subprocess
 import sys
 import sysconfig
-import tempfile
 import time
 from pathlib import Path
 from types import ModuleType
@@ -168,6 +166,8 @@ def collect_signatures(group: str = "sim") -> dict[str, list]:
 def build(group: str = "sim", folder: Path | None = None, verbose: bool = False) -> Path:
     """Compile ``group``'s functions ahead of time into ``folder`` (default :func:`cache_dir`); returns the module's path."""
     import importlib
+    import shutil
+    import tempfile
     import warnings
 
     digest = source_digest()
@@ -241,6 +241,8 @@ def build_in_background(group: str = "sim") -> int | None:
         return None
     except OSError:
         return None
+    import subprocess
+
     log = open(cache_dir() / (module_name(group) + ".log"), "wb")  # noqa: SIM115 - handed to the child
     proc = subprocess.Popen(
         [sys.executable, "-m", "swarm.compiled.aot", "build", "--group", group, "--lock", str(lock), "--nice"],

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import multiprocessing
 import os
 from collections.abc import Callable
 
@@ -48,6 +47,8 @@ def available_cores() -> int:
 
 
 def can_fork() -> bool:
+    import multiprocessing  # here, not at import: a one-process run (``swarm sim`` of one seed) never needs it
+
     return "fork" in multiprocessing.get_all_start_methods()
 
 
@@ -130,6 +131,8 @@ def run_batch(setup: SimSetup, workers: int | str = "auto", progress: Callable[[
     parts = [part_setup(setup, idx) for idx in np.array_split(np.arange(S), n)]
     if engine == "compiled":  # load (or compile) the kernel once, here: the workers inherit it
         Simulator(dataclasses.replace(part_setup(setup, np.arange(1)), duration=setup.dt)).run()
+    import multiprocessing
+
     ctx = multiprocessing.get_context("fork")
     procs = []
     try:

@@ -444,7 +444,7 @@ class Simulator:
         return u, type(state)(*keep), np.where(bad[..., None], old_rows, rows)
 
     # -- the compiled engine ---------------------------------------------------------------------------
-    def _block_starts(self, steps: int, report_every: int | None) -> np.ndarray:
+    def _block_starts(self, steps: int, report_every: int | None) -> list[int]:
         """Ticks where the kernel hands back to Python: graph switches or range-graph updates, progress
         reports (every ``report_every`` ticks; None: no progress reported), the end. The kernel records."""
         st = self.setup
@@ -457,7 +457,7 @@ class Simulator:
             marks.append(np.flatnonzero(np.diff(idx)) + 1)
         else:
             marks.append(np.arange(0, steps + 1, st.graph_update_every))
-        return np.unique(np.concatenate(marks))
+        return sorted(set(np.concatenate(marks).tolist()))  # not np.unique: it imports numpy.ma (~15 ms)
 
     def _compiled_mode(self) -> tuple[int, np.ndarray, np.ndarray]:
         """The compiled kernel's ``mode`` (:func:`swarm.compiled.layout.law_mode`, plus ``RANDOM_SPLIT``), the
@@ -542,7 +542,7 @@ class Simulator:
         pair_at = np.zeros((S, 3), dtype=np.int64)
         report_every = max(1, steps // 200)
 
-        starts = self._block_starts(steps, report_every if progress is not None else None).tolist()
+        starts = self._block_starts(steps, report_every if progress is not None else None)
         recording = (every, rec_r, rec_psi, rec_theta, rec_w, rec_nn, rec_cmd, rec_flags)  # the kernel records
         owned: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for n0, n1 in zip(starts, [*starts[1:], steps], strict=True):

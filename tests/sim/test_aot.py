@@ -86,6 +86,32 @@ def test_a_process_with_the_module_never_imports_numba(built: Path, tmp_path: Pa
     assert jit["kernel"] == "jit" and jit["numba"] and jit["err"] == got["err"]
 
 
+NOT_ON_THE_SIM_PATH = ("numba", "llvmlite", "zenoh", "matplotlib", "scipy", "rich", "multiprocessing", "subprocess", "numpy.ma",
+                       "gateways", "swarm.agent", "swarm.net", "swarm.proc", "swarm.record", "swarm.security", "swarm.transport",
+                       "swarm.plots", "swarm.sim.kernel", "swarm.compiled.laws", "swarm.cli.procs", "swarm.cli.gateway",
+                       "swarm.cli.sitl", "swarm.cli.record", "swarm.cli.keys")  # fmt: skip
+
+
+def test_swarm_sim_imports_only_what_one_run_needs(built: Path, tmp_path: Path) -> None:
+    # `swarm sim` of one seed without plots, the ahead-of-time kernel present: what a user waits for
+    # (docs/performance.md) does not load the compiler, the transport, the plots, or other verbs' code
+    out, modules = tmp_path / "run", tmp_path / "modules.json"
+    code = (
+        "import json, runpy, sys\n"
+        f"sys.argv = ['swarm', 'sim', {str(CONFIGS / 'sim1_natural_tracking.toml')!r}, '--no-plots', '--out', {str(out)!r}]\n"
+        "try:\n    runpy.run_module('swarm', run_name='__main__')\nexcept SystemExit as exc:\n    status = exc.code\n"
+        f"open({str(modules)!r}, 'w').write(json.dumps({{'status': status, 'modules': sorted(sys.modules)}}))\n"
+    )
+    env = {**os.environ, "SWARM_AOT_DIR": str(built), "SWARM_AOT_BUILD": "0", "SWARM_AOT": "1"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert done.returncode == 0, done.stderr
+    got = json.loads(modules.read_text())
+    assert got["status"] == 0 and json.loads((out / "summary.json").read_text())["kernel"] == "aot"
+    loaded = [m for m in got["modules"] if any(m == x or m.startswith(x + ".") for x in NOT_ON_THE_SIM_PATH)]
+    assert loaded == []
+    assert {"numpy", "msgspec", "swarm.cli.sim", "swarm.sim.simulator"} <= set(got["modules"])  # the check sees the run's modules
+
+
 def test_the_digest_follows_the_kernels_sources(tmp_path: Path, monkeypatch) -> None:
     copy = tmp_path / "swarm"
     shutil.copytree(aot.PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__"))
