@@ -11,8 +11,8 @@ Prints a table and writes ``benchmarks/results.json`` (with the load average bef
 * Agent-steps per second for 5, 50, 500 and 1000 agents on a range graph (a synthetic circle pattern,
   ~4-8 neighbours each, max_neighbours 8, agent 1 pinned): is the cost linear in agents × neighbours?
 * ``cli``: ``swarm sim configs/sim1_natural_tracking.toml --no-plots`` end to end (a fresh process each,
-  what a user waits for), 5 times with the ahead-of-time kernel (built first if missing,
-  :mod:`swarm.compiled.aot`) and 5 times on numba's JIT (``SWARM_AOT=0``, its cache warm), and twice
+  what a user waits for), 7 times with the ahead-of-time kernel (built first if missing,
+  :mod:`swarm.compiled.aot`; after one warm run) and 5 times on numba's JIT (``SWARM_AOT=0``, its cache warm), and twice
   with the plots: wall and CPU (the child's ``getrusage``). The package's bytecode is compiled first
   (``compileall``: this machine sets PYTHONDONTWRITEBYTECODE, so it would otherwise be compiled anew
   in every process).
@@ -286,7 +286,8 @@ def bench_cli(repeats: int) -> dict:
         base = [*SWARM, "sim", str(SIM1), "--out", tmp]
         env_jit = dict(os.environ, SWARM_AOT="0")
         subprocess.run([*base, "--no-plots"], cwd=ROOT, capture_output=True, env=env_jit, check=True)  # the JIT's cache, warm
-        for key, extra, env, n in (("aot", ["--no-plots"], None, repeats), ("jit", ["--no-plots"], env_jit, repeats),
+        subprocess.run([*base, "--no-plots"], cwd=ROOT, capture_output=True, check=True)  # the module and its pages, warm
+        for key, extra, env, n in (("aot", ["--no-plots"], None, repeats + 2), ("jit", ["--no-plots"], env_jit, repeats),
                                    ("aot_with_plots", [], None, max(1, repeats // 2))):
             runs = []
             for _ in range(n):
