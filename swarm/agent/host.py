@@ -249,6 +249,7 @@ class AgentHost:
         mask_l: list[bool] = []
         flow_l: list[float] = []
         shift_l: list[float] | None = [] if todo[0][1].shift is not None else None
+        weight_l: list[float] | None = [] if todo[0][1].weight is not None else None
         for _, t, _, _ in todo:  # every agent's slots, padded to the widest: one array per input below
             pad = width - len(t.ids)
             if shift_l is not None:
@@ -262,6 +263,9 @@ class AgentHost:
             r_l += [0j] * pad
             mask_l += t.mask
             mask_l += [False] * pad
+            if weight_l is not None:
+                weight_l += t.weight
+                weight_l += [0.0] * pad
             flow_l += [0.0] * width if t.flow_in is None else t.flow_in + [0.0] * pad
         rows = np.array(rows_l).reshape(n, width, laws.WIDTH)
         if shift_l is not None:
@@ -279,7 +283,8 @@ class AgentHost:
         first = todo[0][0]
         state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
         own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))
-        view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in)
+        weight = None if weight_l is None else np.array(weight_l).reshape(n, width)
+        view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in, weight)
         u = laws.agent_update(first.p, own, state, view, split)
         dt = np.array([d for _, _, d, _ in todo])
         moved = type(state)(*(x + dt.reshape((-1,) + (1,) * (x.ndim - 1)) * d for x, d in zip(state, u.deriv, strict=True)))

@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from swarm.agent.delay import DelaySettings, age_weight, delay_settings, ramp_weight, shift_s
 from swarm.agent.phases import PHASE_MODES, tick_phase
 from swarm.agent.table import NeighbourTable
 from swarm.compiled import choose_engine, compiled_laws_unsupported
@@ -86,7 +87,11 @@ class AgentOptions:
     in the period, on the wall clock); ``none`` wherever the process started."""
     predict: bool = True
     """Real time: move each neighbour's row to the time of use (:func:`swarm.core.laws.advance_rows`);
-    False uses rows as published (docs/runtime.md, "Neighbour data moved to the time of use")."""
+    False uses rows as published (docs/runtime.md, "Neighbour data moved to the time of use"): the
+    ``predict = "none"`` of :class:`~swarm.agent.delay.DelaySettings`."""
+    delay: DelaySettings | None = None
+    """Real time: how neighbour data is moved, weighted and bounded by its age (:mod:`swarm.agent.delay`);
+    None: the scenario's ``[runtime.delay]``."""
 
 
 class TickInputs(NamedTuple):
@@ -114,6 +119,13 @@ class TickInputs(NamedTuple):
     """(M,): fractions partitioning Φ_k over the slots (rotating with random flow splits), else None: all ones."""
     shift: list[float] | None = None
     """Real time: seconds to move each slot's row by before the laws (:func:`laws.advance_rows`), else None."""
+    weight: list[float] | None = None
+    """Real time: each slot's weight in [0, 1] (:mod:`swarm.agent.delay`; slot 0 the reference's, 0 if
+    unused), else None: the thesis's mask."""
+
+    def law_mask(self) -> np.ndarray:
+        """What the laws take as the mask: ``mask`` (bool), or the weights of the used slots (float)."""
+        return np.array(self.mask) if self.weight is None else np.array(self.weight) * np.array(self.mask)
 
     def law_rows(self) -> np.ndarray:
         """The rows (M, WIDTH) the laws read: as published, or moved by :attr:`shift`."""
@@ -206,13 +218,16 @@ class AgentProcess:
         self.hands_out_flows = self.p.mode == "rotating" and self.p.flow_exchange
         self.flow_random = self.hands_out_flows and st.flow_split != "equal"
         self.split_period_s = st.split_period_s
+        self.delay = opts.delay if opts.delay is not None else delay_settings(
+            loaded.scenario.runtime, predict=None if opts.predict else "none")
         g = st.graph
+        gap = self.delay.max_age_s  # data back after a silence this long ramps in again (swarm.agent.delay)
         if isinstance(g, RangeGraph):
             self.table = NeighbourTable(k, r_in_m=g.r_in, r_out_m=g.r_out, max_neighbours=g.m,
-                                        update_every=st.graph_update_every, stale_s=opts.stale_s)
+                                        update_every=st.graph_update_every, stale_s=opts.stale_s, gap_s=gap)
             self.possible_neighbours: set[int] | None = None
         else:
-            self.table = NeighbourTable(k, stale_s=opts.stale_s)
+            self.table = NeighbourTable(k, stale_s=opts.stale_s, gap_s=gap)
             self.possible_neighbours = {j for graph in g.graphs for j in graph[k - 1] if j >= 1 and j != k}
         self.validator = Validator(self.keys, silence_s=2.0)
         if opts.tick_phases not in PHASE_MODES:
@@ -230,9 +245,11 @@ class AgentProcess:
         self.ref_by_step: dict[int, ReferenceState] = {}
         self.ref_latest: ReferenceState | None = None
         self.ref_at = 0.0
+        self.ref_back_since = -math.inf  # monotonic s: when the reference's data came back after a gap (ramp_weight)
         self.arrived = asyncio.Event()
         self.counters: dict[str, int] = {"ticks": 0, "missed_ticks": 0, "holding_ticks": 0, "clamped_ticks": 0,
-                                         "diverged": 0, "uses": 0, "uses_older_than_period": 0}
+                                         "diverged": 0, "uses": 0, "uses_older_than_period": 0, "faded_uses": 0,
+                                         "too_old": 0}
         self.diverged_at_s: float | None = None  # swarm time of the first insane update (swarm.core.limits); then it holds
         self.period = 1.0 / opts.rate_hz  # uses of neighbour data older than this are counted (a missed update)
         self.ages = Samples()
@@ -337,7 +354,10 @@ class AgentProcess:
 
     def accept_reference(self, msg: ReferenceState, arrived_s: float | None = None) -> None:
         """A validated ReferenceState (also fed directly by :mod:`swarm.agent.host`)."""
-        self.ref_latest, self.ref_at = msg, time.monotonic() if arrived_s is None else arrived_s
+        now = time.monotonic() if arrived_s is None else arrived_s
+        if self.ref_latest is not None and now - self.ref_at > self.delay.max_age_s:
+            self.ref_back_since = now  # back after a gap: ramps in (swarm.agent.delay)
+        self.ref_latest, self.ref_at = msg, now
         if msg.step >= 0:
             self.ref_by_step[msg.step] = msg
             if len(self.ref_by_step) > 8:
@@ -410,7 +430,9 @@ class AgentProcess:
             phase = mask.copy()
             phase[0, 0] = False
             flow_in = np.zeros((1, M)) if tin.flow_in is None else np.array([tin.flow_in])
-            view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in)
+            weight = None if tin.weight is None else np.array([tin.weight])
+            view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), mask, phase, flow_in,
+                                          weight)
             u = laws.agent_update(self.p, tin.own, self.state, view, np.ones((1, M)) if tin.split is None else tin.split[None])
             new_state = laws.finish_step(self.p, euler_advance(self.state, u.deriv, dt),
                                          order.reset_draw(self.seed, np.array([self.k]), draw_step))
@@ -422,7 +444,7 @@ class AgentProcess:
         (tracking: :func:`laws.finish_step` is the identity)."""
         flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
         new, row, v, om, holding, clamped, finite = self._laws.agent_tick(
-            tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), np.array(tin.mask), self._d_star0, self._phi0, tin.sensing.psi,
+            tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), tin.law_mask(), self._d_star0, self._phi0, tin.sensing.psi,
             flat, float(dt), self._law_vector, self._saturate, self._integrator)
         few = TickResult((v,), (om,), (holding,), (clamped,), None)  # tracking: no flows
         sane = finite and bool(limits.sane_rows(row, self.state.varpi_hat[0]))
@@ -438,30 +460,54 @@ class AgentProcess:
         table, dt, period, ages = self.table, self.dt, self.period, self.ages
         rels = table.select(s.neighbours, step)
         sref = s.reference
+        realtime = step < 0
+        delay = self.delay
+        # real time: every slot weighted by the age of its data and moved to the time of use
+        # (swarm.agent.delay: by the age since publication, transport included; laws.advance_rows); data
+        # older than max_age_s is left out. The move is bounded by max_age_s: a sender whose clock lags
+        # the epoch (its data dated long ago) shows in the ages, but is never extrapolated without bound.
+        shift = [] if realtime and delay.predict != "none" else None
+        weight = [] if realtime else None
+        counters = self.counters
         if sref is not None and ref is not None:
             rows, O_rel, r_rel, mask = [row_from_reference(ref)], [sref.O_rel], [complex(*sref.r_rel)], [True]
+            if realtime:
+                age_arr = now - self.ref_at
+                age = max(0.0, time.time() - self.epoch - ref.t_s) if self.dated_by_publication else age_arr
+                w = age_weight(age, delay) * ramp_weight(now - self.ref_back_since, delay)
+                if w <= 0.0:
+                    counters["too_old"] += age >= delay.max_age_s
+                    mask = [False]
+                weight.append(w if mask[0] else 0.0)
+                if shift is not None:
+                    shift.append(shift_s(age, age_arr, period, delay, reference=True) if mask[0] else 0.0)
         else:
             rows, O_rel, r_rel, mask = [NO_ROW], [0.0], [0j], [False]
+            if realtime:
+                weight.append(0.0)
+                if shift is not None:
+                    shift.append(0.0)
         ids = [0]
         flows = [0.0] if self.hands_out_flows else None
-        # real time: each neighbour's row moved from its sender's next tick to now (laws.advance_rows);
-        # the reference's values are for its t_s and it closes no consensus loop: left as published.
-        # The move is bounded by the staleness limit: a sender whose clock lags the epoch (its data
-        # dated long ago) shows in the ages, but is never extrapolated further than stale data could be
-        shift = [0.0] if step < 0 and self.opts.predict else None
-        max_age = self.opts.stale_s
         k = self.k
-        old = 0
+        old = faded = 0
         for rel in rels:
             e = table.use(rel.id, step, dt, now)
             if e is None:
                 continue
             age = now - e.published_s
+            if realtime:
+                w = age_weight(age, delay) * ramp_weight(now - table.back_since(rel.id), delay)
+                if w <= 0.0:
+                    counters["too_old"] += age >= delay.max_age_s
+                    continue
+                weight.append(w)
+                faded += w < 1.0
             ages.add(age)
             old += age > period
             rows.append(e.row)
             if shift is not None:
-                shift.append(min(age, max_age) - period)
+                shift.append(shift_s(age, now - e.received_s, period, delay))
             O_rel.append(rel.O_rel)
             r_rel.append(complex(*rel.r_rel))
             ids.append(rel.id)
@@ -469,15 +515,15 @@ class AgentProcess:
                 flows.append(next((f for j, f in e.message.flows if j == k), 0.0))
         used = len(ids) - 1
         mask += [True] * used
-        counters = self.counters
         counters["uses"] += used
         counters["uses_older_than_period"] += old
+        counters["faded_uses"] += faded
         own = OwnData(self.d_star, self.phi, np.array([s.psi]))
         split = None
         if self.flow_random:  # one random partition per split period of swarm time (order.split_index)
             t = step * self.dt if step >= 0 else time.time() - self.epoch
             split = order.split_fractions(self.seed, np.array([k]), order.split_index(t, self.split_period_s), np.array([ids]))[0]
-        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift)
+        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift, weight)
 
     def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, sane: bool | None = None,
                  row: np.ndarray | None = None) -> None:

@@ -46,6 +46,8 @@ class Neighbour:
     entries: list[Entry] = field(default_factory=list)  # oldest first, at most KEEP_STEPS
     alive: bool | None = None  # from liveliness: None = not heard of yet
     in_range: bool = False  # hysteresis state of the range filter
+    back_since: float = -math.inf  # when its data last came back after a gap: swarm.agent.delay.ramp_weight
+    last_received: float | None = None  # the latest arrival (kept when a restart clears the entries)
 
 
 class NeighbourTable:
@@ -59,16 +61,21 @@ class NeighbourTable:
 
     Staleness: data older than ``stale_s`` (lockstep: in simulated time, ``(n − step)·dt``;
     real time: since arrival) is not used; a neighbour without usable data is left out of N̄_k.
+
+    Gaps: a state that arrives more than ``gap_s`` after the one before it (a partition that
+    healed, a restarted process) marks its neighbour as back since then (:meth:`back_since`; a
+    real-time agent ramps it in again). The first state of a neighbour is not a return.
     """
 
     def __init__(self, k: int, *, r_in_m: float = math.inf, r_out_m: float = math.inf, max_neighbours: int = 1 << 30,
-                 update_every: int = 1, stale_s: float = 0.5) -> None:
+                 update_every: int = 1, stale_s: float = 0.5, gap_s: float = math.inf) -> None:
         self.k = k
         self.r_in = r_in_m
         self.r_out = r_out_m
         self.max_neighbours = max_neighbours
         self.update_every = max(1, update_every)
         self.stale_s = stale_s
+        self.gap_s = gap_s
         self.nbrs: dict[int, Neighbour] = {}
         self._selected: list[int] | None = None
         self._in_range: set[int] = set()  # ids whose hysteresis state is in range (a table may know every agent)
@@ -86,6 +93,9 @@ class NeighbourTable:
         its packed row, if already computed; read-only, it may be shared between tables;
         ``published_s``: when it was published, if known, on the same clock)."""
         n = self._get(message.sender)
+        if n.last_received is not None and now_s - n.last_received > self.gap_s:
+            n.back_since = now_s
+        n.last_received = now_s if n.last_received is None else max(n.last_received, now_s)
         entry = Entry(message, row, now_s, published_s)
         if message.step < 0:  # real time: only the latest is ever used, and validated seqs only move forward
             n.entries = [entry]
@@ -104,6 +114,11 @@ class NeighbourTable:
     def in_range(self, j: int) -> bool:
         """Whether the range filter's hysteresis holds ``j`` in range (as of the last :meth:`select`)."""
         return j in self._in_range
+
+    def back_since(self, j: int) -> float:
+        """When ``j``'s data last came back after a gap of more than ``gap_s`` (−inf: never), s."""
+        n = self.nbrs.get(j)
+        return n.back_since if n is not None else -math.inf
 
     def alive(self, j: int) -> bool:
         """Whether neighbour ``j`` is worth waiting for: not known to be gone."""

@@ -157,6 +157,10 @@ def consensus_terms(rows, idx, O_rel, r_rel, mask, phi_k, c_k, z_k, v_k, p_k, Ga
     Slot m (of M = ``mask.size``) reads ``rows[idx[m]]`` (in the sender's frame, :func:`neighbour_view`),
     ``O_rel[m]`` = O_kj and ``r_rel[m]`` = r_jk^k (own frame); masked-out slots are not read. The terms
     of (3.30) are summed here, in slot order. Returns |N̄_k| and the two sums of (3.30).
+
+    ``mask`` may hold weights in [0, 1] instead (a float array; ``swarm.core.laws.agent_update``'s
+    ``nbr.weight``): each slot's terms are then scaled by its weight, and the count is Σ_j w_j. A
+    weight of exactly 1 leaves a term as it is, so weights in {0, 1} compute what the mask does.
     """
     M = mask.shape[0]
     a1, a2 = par[P_ALPHA1], par[P_ALPHA2]
@@ -168,13 +172,14 @@ def consensus_terms(rows, idx, O_rel, r_rel, mask, phi_k, c_k, z_k, v_k, p_k, Ga
     sum_G_a = 0j
     sum_G_b = 0j
     for m in range(M):
-        if not mask[m]:
+        wgt = mask[m]
+        if not wgt:
             t_v[m] = 0.0
             t_psi[m] = 0.0
             t_c[m] = 0j
             t_e[m] = 0j
             continue
-        count += 1
+        count += wgt
         row = rows[idx[m]]
         O_kj = O_rel[m]
         n_d, n_phi, n_c, n_z, n_zd, n_e, n_Ga, n_Gb, n_Gda, n_Gdb, n_Gdda, n_Gddb = neighbour_view(row, O_kj)
@@ -186,10 +191,19 @@ def consensus_terms(rows, idx, O_rel, r_rel, mask, phi_k, c_k, z_k, v_k, p_k, Ga
         rot_phi = complex(math.cos(phi_kj), math.sin(phi_kj))
         t_c[m] = rot_phi * (n_zd + a1 * n_z + a2 * n_c) - own_c
         # (3.30): Ĝ̈_j + β3 Ĝ̇_j + β4 Ĝ_j − (β3 Ĝ̇_k + β4 Ĝ_k), summed in slot order
-        sum_G_a += n_Gdda + b3 * n_Gda + b4 * n_Ga - own_G_a
-        sum_G_b += n_Gddb + b3 * n_Gdb + b4 * n_Gb - own_G_b
+        term_G_a = n_Gdda + b3 * n_Gda + b4 * n_Ga - own_G_a
+        term_G_b = n_Gddb + b3 * n_Gdb + b4 * n_Gb - own_G_b
         # (3.31): ê_j + r_jk − d*_j Ĝ_j ĉ_j
         t_e[m] = n_e + r_rel[m] - n_d * (n_Ga * n_c + n_Gb * n_c.conjugate())
+        if wgt != 1.0:  # a weighted slot (never a mask's: True == 1.0)
+            t_v[m] *= wgt
+            t_psi[m] *= wgt
+            t_c[m] *= wgt
+            t_e[m] *= wgt
+            term_G_a *= wgt
+            term_G_b *= wgt
+        sum_G_a += term_G_a
+        sum_G_b += term_G_b
     return count, sum_G_a, sum_G_b
 
 
@@ -346,6 +360,9 @@ def agent_step(
         v, omega = integrator_control(w, w_dot, e_k, e_dot_free, psi_own, u_own, par, eps2)
     else:
         v, omega, clamped = constrained_control(e_k, psi_own, v_check, omega_check, psi_check, par, saturate)
+    if 0 < count < 1:  # weights summing below 1: the command fades with the data (laws.agent_update)
+        v = min(max(v * count, par[P_V_LO]), par[P_V_HI])
+        omega = min(max(omega * count, par[P_OM_LO]), par[P_OM_HI])
     e_dot = e_dot_free - v * u_own  # (3.31): its −v_k u(ψ_k) term
 
     # -- holding: no neighbours ⇒ frozen estimates and v = ω = 0 --
@@ -386,7 +403,8 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     """One agent process's tick (tracking), as :meth:`swarm.agent.runtime.AgentProcess.tick` runs it on numpy.
 
     ``rows`` (M, WIDTH): the packed rows of the slots, each in its sender's frame; ``O_rel`` (M) O_kj;
-    ``r_rel`` (M) ℂ sensed relative positions in own frame; ``mask`` (M) bool. ``d_star``, ``phi_star``:
+    ``r_rel`` (M) ℂ sensed relative positions in own frame; ``mask`` (M) bool, or float weights in [0, 1]
+    (:func:`consensus_terms`). ``d_star``, ``phi_star``:
     own pattern values; ``psi``: own heading in own frame; ``state`` (N_STATE,): the flat state
     (indices ``ST_*``). Returns (new state (N_STATE,), published row (WIDTH,) as
     :func:`swarm.core.laws.pack_published` packs it, v, ω, holding, clamp active, new state finite).

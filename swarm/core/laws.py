@@ -56,8 +56,18 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
 
     ``flow_split`` (..., M): fractions used to partition Φ_k over N_k (drawn by the caller, at random
     per the thesis; ignored for tracking or without flow exchange).
+
+    Weighted neighbours (``nbr.weight``, beyond the thesis; a real-time agent fading old data,
+    docs/runtime.md): slot j counts w_j ∈ [0, 1] in every sum of (3.27)-(3.31), and the means of
+    (3.27)-(3.30) divide by max(Σ_j w_j, 1) instead of |N̄_k|. With every w_j ∈ {0, 1} this is the
+    thesis exactly (the same floating-point operations), N̄_k being the slots of weight 1. While
+    Σ_j w_j ≥ 1 it is the thesis's normalised mean with weighted terms (a weighted digraph: each row of
+    the averaging matrix still sums to one); below 1 the agent leaks towards holding: its estimator
+    rates and its command (v, ω) are scaled by Σ_j w_j, so an agent whose data fades out slows to the
+    hold of an empty N̄_k continuously, and one whose data comes back (weights ramping up) leaves it
+    continuously. Every rate and the command are continuous in the weights, which a count cannot be.
     """
-    mask = nbr.mask
+    mask = nbr.mask if nbr.weight is None else nbr.weight * nbr.mask
     n = mask.sum(axis=-1)
     holding = n == 0
     inv_n = 1.0 / np.maximum(n, 1)
@@ -124,6 +134,12 @@ def agent_update(p: LawParams, own: OwnData, s: EstimatorState, nbr: NeighbourVi
         v, omega, clamped = control.constrained_control(
             v_check, omega_check, x_t, y_t, psi_t, p.gamma1, p.gamma2, p.gamma3, p.intervals, p.saturate
         )
+    if nbr.weight is not None:  # 0 < Σ w_j < 1: the command fades with the data (docstring); weights in {0, 1}: no-op
+        fading = (n > 0) & (n < 1)
+        if np.any(fading):
+            iv = p.intervals
+            v = np.where(fading, np.clip(v * n, iv.v_lo, iv.v_hi), v)
+            omega = np.where(fading, np.clip(omega * n, iv.omega_lo, iv.omega_hi), omega)
     e_dot = e_dot_free - v * np.exp(1j * own.psi)
 
     deriv = Derivatives(
@@ -238,12 +254,14 @@ def unpack_neighbours(
     mask: np.ndarray,
     phase_mask: np.ndarray,
     flow_in: np.ndarray,
+    weight: np.ndarray | None = None,
 ) -> NeighbourView:
     """Build the :class:`NeighbourView` from published rows (..., M, WIDTH) in each sender's frame.
 
     ``O_rel`` (..., M): relative orientation O_kj = O_k − O_j (sensed); ``r_rel`` (..., M) complex:
     sensed relative positions in k's frame. Remark 3.5: vectors x ↦ R(−O_kj) x = e^{−iO_kj} x,
     angles ψ ↦ ψ − O_kj, matrices (α, β) ↦ (α, e^{−2iO_kj} β); frame-free scalars unchanged.
+    ``weight`` (..., M): the slots' weights in [0, 1] (:func:`agent_update`), None for the thesis's.
     """
     rows = np.ascontiguousarray(rows)
     rot = np.exp(-1j * O_rel)
@@ -271,4 +289,5 @@ def unpack_neighbours(
         G_hat=mats[..., 0, :],
         G_hat_dot=mats[..., 1, :],
         G_hat_ddot=mats[..., 2, :],
+        weight=weight,
     )

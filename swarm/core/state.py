@@ -70,6 +70,8 @@ class NeighbourView(NamedTuple):
     ``flow_in`` (..., M): the phase penalty flow f_jk that neighbour j hands to k (4.4).
     The rest mirror :class:`EstimatorState` plus the derivatives each neighbour published
     (z_hat_dot, v_hat_dot, psi_hat_dot, G_hat_ddot) and its pattern constants (d_star, phi_star).
+    ``weight`` (..., M) in [0, 1] or None: how much each slot of ``mask`` counts in the sums of
+    (3.27)-(3.31) (:func:`swarm.core.laws.agent_update`); None: every slot of ``mask`` fully (the thesis).
     """
 
     mask: np.ndarray
@@ -91,6 +93,7 @@ class NeighbourView(NamedTuple):
     theta_hat: np.ndarray
     w: np.ndarray
     flow_in: np.ndarray
+    weight: np.ndarray | None = None
 
 
 class OwnData(NamedTuple):

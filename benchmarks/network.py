@@ -1,0 +1,282 @@
+"""Benchmarks of the swarm over faulty links (docs/network.md, docs/performance.md "Network").
+
+    .venv/bin/python benchmarks/network.py transport [--seconds 20] [--delay-ms 100 --jitter-ms 20 --loss 0.2]
+    .venv/bin/python benchmarks/network.py sweep [--quick]
+
+Writes ``benchmarks/results_network.json`` (each part its own key) and, for ``sweep``,
+``docs/img/network_sweep.png``.
+
+- ``transport``: which Zenoh link carries a state best between two hosts. Two routers in this
+  process, as on two rovers (docs/network.md, "Field harness"): router A connects to router B
+  through the fault proxy (``python -m swarm.net.proxy``: the wire between the hosts, one crossing),
+  a publisher is a client of A and a subscriber a client of B, both on loopback. The publisher puts
+  a 320-byte payload
+  (the size of an AgentState) at 100 Hz for ``--seconds``. Measured at the subscriber (one process,
+  one monotonic clock): the time until router A has its first link to B (and all of them), the time from declaring the
+  subscriber to its first sample (the declaration crosses the lossy link too), the fraction
+  delivered, the one-way latency of what arrives (p50, p99, max), and the **age at use**: at every
+  tick of a 100 Hz consumer, now − the send time of the newest sample it has (p50, p99, max, and the
+  fraction of ticks whose newest sample is older than 0.5 s, the staleness limit ``--stale``). That
+  last one is what an agent feels: a late state and a lost one both make it use old data.
+  Links compared: ``tcp+udp`` (one session over two links, Zenoh's multilink: both sides list a
+  ``tcp/`` and a ``udp/`` endpoint (router to router; a client would open only one); Zenoh sends a
+  ``Reliability.BEST_EFFORT`` put on the UDP link and everything reliable, declarations included,
+  on the TCP link; each of the two links through its own proxy link with the same profile),
+  ``tcp`` (the proxy models a lost segment as a retransmission stall of 1.25 round trips, RACK), ``udp`` (datagrams, no retransmission: a lost one is gone), ``udp?rel=1`` (Zenoh's
+  reliable UDP: unsecured QUIC streams, real retransmissions), ``udp?rel=1;mixed_rel=1`` (the same
+  QUIC connection with a second, best-effort link of QUIC datagrams: the publisher marked
+  ``Reliability.BEST_EFFORT`` goes there, declarations stay reliable), ``quic`` and
+  ``quic?mixed_rel=1`` (the same with TLS: a throwaway CA from ``swarm keys``).
+- ``sweep``: see :func:`sweep`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results_network.json"
+PAYLOAD_BYTES = 320
+HEADER = struct.Struct("!Id")  # seq, time.monotonic() at the put
+
+
+def _save(part: str, value: object) -> None:
+    data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    data[part] = value
+    RESULTS.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def _load_average() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+# ---- transport ---------------------------------------------------------------------------------------------
+TRANSPORTS = {
+    # name: (endpoint suffix, protocol through the proxy, TLS, publisher reliability)
+    "tcp": ("tcp", "", "tcp", False, "reliable"),
+    "udp": ("udp", "", "udp", False, "best_effort"),
+    "udp?rel=1": ("udp", "?rel=1", "udp", False, "reliable"),
+    "udp?rel=1;mixed_rel=1": ("udp", "?rel=1;mixed_rel=1", "udp", False, "best_effort"),
+    "quic": ("quic", "", "udp", True, "reliable"),
+    "quic?mixed_rel=1": ("quic", "?mixed_rel=1", "udp", True, "best_effort"),
+    "tcp+udp": ("tcp+udp", "", "tcp+udp", False, "best_effort"),
+}
+
+
+def _zconf(mode: str, listen=(), connect=(), tls_dir: Path | None = None, router_cn: str = "router.bench"):
+    import zenoh
+
+    c = zenoh.Config()
+    for path, value in (("mode", mode), ("listen/endpoints", list(listen)), ("connect/endpoints", list(connect)),
+                        ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False), ("connect/timeout_ms", 60000),
+                        ("transport/unicast/open_timeout", 2000), ("transport/unicast/max_links", 2)):
+        c.insert_json5(path, json.dumps(value))
+    if tls_dir is not None:
+        c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(tls_dir / "ca.pem")))
+        if mode == "router":
+            c.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(tls_dir / f"{router_cn}.pem")))
+            c.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(tls_dir / f"{router_cn}.key")))
+    return c
+
+
+def _free_port(kind) -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _ProxyProcess:
+    """The fault proxy as its own process (as ``swarm run`` starts it)."""
+
+    def __init__(self, tmp: Path, links: list[dict], seed: int) -> None:
+        self.stats_path = tmp / "proxy_stats.json"
+        spec = {"links": links, "seed": seed, "stats_path": str(self.stats_path)}
+        path = tmp / "proxy_spec.json"
+        path.write_text(json.dumps(spec))
+        self.proc = subprocess.Popen([sys.executable, "-m", "swarm.net.proxy", str(path)], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        line = self.proc.stdout.readline()
+        if not line.startswith(b"ready"):
+            self.proc.kill()
+            raise RuntimeError(f"proxy did not start: {self.proc.stderr.read().decode()[-500:]}")
+
+    def stop(self) -> dict:
+        self.proc.terminate()
+        self.proc.wait(20)
+        return json.loads(self.stats_path.read_text()) if self.stats_path.exists() else {}
+
+
+def transport_trial(name: str, faults: dict, seconds: float, seed: int, tmp: Path, tls_dir: Path | None) -> dict:
+    """One link kind between two routers (module docstring)."""
+    import socket
+
+    import zenoh
+
+    proto, suffix, _, tls, reliability = TRANSPORTS[name]
+    protos = ["tcp", "udp"] if proto == "tcp+udp" else [proto]
+    kinds = {"tcp": socket.SOCK_STREAM, "udp": socket.SOCK_DGRAM, "quic": socket.SOCK_DGRAM}
+    links, listen_b, connect_a = [], [], []
+    for pr in protos:
+        port_b = _free_port(kinds[pr])
+        listen_b.append(f"{pr}/127.0.0.1:{port_b}{suffix}")
+        port = _free_port(kinds[pr])
+        links.append({"name": f"wire-{pr}", "protocol": "tcp" if pr == "tcp" else "udp", "listen": ["127.0.0.1", port],
+                      "upstream": ["127.0.0.1", port_b], "index": len(links), "faults": faults})
+        connect_a.append(f"{pr}/127.0.0.1:{port}{suffix}")
+    local_a, local_b = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
+    proxy = _ProxyProcess(tmp, links, seed)
+    out: dict = {"transport": name}
+    tls_path = tls_dir if tls else None
+    sessions = []
+    try:
+        # router B (its host's clients on loopback), router A connecting to B across the faulted wire;
+        # QUIC names router B by its certificate: the proxy's address is 127.0.0.1 like B's
+        router_b = zenoh.open(_zconf("router", [*listen_b, f"tcp/127.0.0.1:{local_b}"], tls_dir=tls_path))
+        sessions.append(router_b)
+        t0 = time.monotonic()
+        router_a = zenoh.open(_zconf("router", [f"tcp/127.0.0.1:{local_a}"], connect_a, tls_dir=tls_path))
+        sessions.append(router_a)
+        while not any(True for _ in router_a.info.links()) and time.monotonic() - t0 < 60.0:
+            time.sleep(0.01)
+        out["open_s"] = round(time.monotonic() - t0, 3)
+        t_all = time.monotonic()
+        while len(list(router_a.info.links())) < len(protos) and time.monotonic() - t_all < 60.0:
+            time.sleep(0.01)
+        out["all_links_s"] = round(time.monotonic() - t0, 3)
+        out["links"] = [str(link).split(", group")[0].split("src: ")[-1] for link in router_a.info.links()]
+        pub_s = zenoh.open(_zconf("client", connect=[f"tcp/127.0.0.1:{local_a}"]))
+        sessions.append(pub_s)
+        sub_s = zenoh.open(_zconf("client", connect=[f"tcp/127.0.0.1:{local_b}"]))
+        sessions.append(sub_s)
+        arrivals: list[tuple[int, float, float]] = []
+        lock = threading.Lock()
+
+        def on_sample(sample) -> None:
+            now = time.monotonic()
+            seq, sent = HEADER.unpack_from(bytes(sample.payload))
+            with lock:
+                arrivals.append((seq, sent, now))
+
+        rel = zenoh.Reliability.BEST_EFFORT if reliability == "best_effort" else zenoh.Reliability.RELIABLE
+        publisher = pub_s.declare_publisher("bench/state", reliability=rel, congestion_control=zenoh.CongestionControl.DROP)
+        t_declare = time.monotonic()
+        sub_s.declare_subscriber("bench/state", on_sample)
+        pad = bytes(PAYLOAD_BYTES - HEADER.size)
+        period = 0.01
+        seq = 0
+        first = None
+        # warm-up: until the subscriber's declaration has crossed the lossy wire (its first sample), at most 30 s
+        deadline = time.monotonic() + 30.0
+        next_t = time.monotonic()
+        while time.monotonic() < deadline:
+            publisher.put(HEADER.pack(seq, time.monotonic()) + pad)
+            seq += 1
+            with lock:
+                if arrivals:
+                    first = arrivals[0][2]
+                    break
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        out["first_sample_s"] = None if first is None else round(first - t_declare, 3)
+        if first is None:
+            return out
+        with lock:
+            arrivals.clear()
+        seq0 = seq
+        ages: list[float] = []
+        newest = -1.0
+        t_end = time.monotonic() + seconds
+        next_t = time.monotonic()
+        taken = 0
+        while time.monotonic() < t_end:
+            publisher.put(HEADER.pack(seq, time.monotonic()) + pad)
+            seq += 1
+            with lock:
+                new = arrivals[taken:]
+                taken = len(arrivals)
+            for _, sent, _ in new:
+                newest = max(newest, sent)
+            if newest > 0:
+                ages.append(time.monotonic() - newest)
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        time.sleep(1.0)  # what is still in flight
+        sent_n = seq - seq0
+        with lock:
+            got = [(s, a - b) for s, b, a in arrivals if s >= seq0]
+        uniq = {s for s, _ in got}
+        lat = np.array([x for _, x in got]) if got else np.array([np.nan])
+        age = np.array(ages) if ages else np.array([np.nan])
+        out.update({
+            "sent": sent_n, "delivered_fraction": round(len(uniq) / sent_n, 4),
+            "latency_ms": {"p50": round(1e3 * float(np.percentile(lat, 50)), 1), "p99": round(1e3 * float(np.percentile(lat, 99)), 1),
+                           "max": round(1e3 * float(np.max(lat)), 1)},
+            "age_at_use_ms": {"p50": round(1e3 * float(np.percentile(age, 50)), 1), "p99": round(1e3 * float(np.percentile(age, 99)), 1),
+                              "max": round(1e3 * float(np.max(age)), 1)},
+            "ticks_older_than_0p5_s": round(float(np.mean(age > 0.5)), 4),
+        })
+        return out
+    finally:
+        for s in sessions[::-1]:
+            s.close()
+        out["proxy"] = {k: {d: {c: v for c, v in dd.items() if c in ("packets_in", "lost", "delivered", "retransmissions", "stall_max_s")}
+                            for d, dd in link.items() if isinstance(dd, dict) and d in ("up", "down")}
+                        for k, link in proxy.stop().items() if isinstance(link, dict)}
+
+
+def transport(args) -> dict:
+    faults = {"delay_ms": args.delay_ms, "jitter_ms": args.jitter_ms, "loss": args.loss}
+    if args.burst:
+        faults["loss_burst_packets"] = args.burst
+    names = args.transports.split(",") if args.transports else list(TRANSPORTS)
+    results = {"faults": faults, "seconds": args.seconds, "load_average_before": _load_average(), "trials": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        tls_dir = None
+        if any(TRANSPORTS[n][3] for n in names):
+            tls_dir = tmp / "keys"
+            for cmd in (["keys", "init", "--dir", str(tls_dir), "--name", "bench"],
+                        ["keys", "issue", "router", "--host", "127.0.0.1", "--dir", str(tls_dir)]):
+                subprocess.run([sys.executable, "-m", "swarm", *cmd], check=True, capture_output=True)
+        for name in names:
+            trial = transport_trial(name, faults, args.seconds, args.seed, tmp, tls_dir)
+            trial["load_average"] = _load_average()
+            print(json.dumps(trial), flush=True)
+            results["trials"].append(trial)
+    results["load_average_after"] = _load_average()
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="part", required=True)
+    t = sub.add_parser("transport")
+    t.add_argument("--seconds", type=float, default=20.0)
+    t.add_argument("--delay-ms", type=float, default=100.0)
+    t.add_argument("--jitter-ms", type=float, default=20.0)
+    t.add_argument("--loss", type=float, default=0.2)
+    t.add_argument("--burst", type=float, default=None, help="mean loss burst, packets (Gilbert)")
+    t.add_argument("--transports", help=f"comma list of {', '.join(TRANSPORTS)}")
+    t.add_argument("--seed", type=int, default=1)
+    t.add_argument("--tag", default="transport", help="key in results_network.json")
+    args = ap.parse_args(argv)
+    if args.part == "transport":
+        _save(args.tag, transport(args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
