@@ -85,6 +85,7 @@ class AgentHost:
         for a in self.agents.values():  # smaller sample windows: an agent's Status computes percentiles every second
             a.ages, a.dts, a.lateness = Samples(HOST_SAMPLES), Samples(HOST_SAMPLES), Samples(HOST_SAMPLES)
         self.keys = SwarmKeys(opts.name or swarm_name(loaded.scenario))
+        self.loaded_runtime = loaded.scenario.runtime
         self.name = f"host-{ids[0]}-{ids[-1]}"
         self.validator = Validator(self.keys, silence_s=2.0)
         self.watchers: dict[int, set[int]] = {}  # sender j → hosted agents that sense j
@@ -358,8 +359,11 @@ class AgentHost:
                 a.on_published = self.on_local_state
         else:  # lockstep: every state (a step published before a new subscription took effect would be waited for)
             self.subs.insert(2, bus.subscribe(keys.all_states(), self.on_state))
+        from swarm.proc.sessions import state_reliability
+
+        reliability = state_reliability(self.loaded_runtime, self.opts.clock)
         for k in self.agents:
-            bus.publisher(keys.state(k))
+            bus.publisher(keys.state(k), reliability=reliability)
             bus.publisher(keys.cmd(k))
             bus.declare_token(keys.alive(k))
         loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()

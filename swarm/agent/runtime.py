@@ -218,6 +218,9 @@ class AgentProcess:
         self.hands_out_flows = self.p.mode == "rotating" and self.p.flow_exchange
         self.flow_random = self.hands_out_flows and st.flow_split != "equal"
         self.split_period_s = st.split_period_s
+        from swarm.proc.sessions import state_reliability
+
+        self.state_reliability = state_reliability(loaded.scenario.runtime, opts.clock)  # [runtime.transport] states
         self.delay = opts.delay if opts.delay is not None else delay_settings(
             loaded.scenario.runtime, predict=None if opts.predict else "none")
         g = st.graph
@@ -577,7 +580,7 @@ class AgentProcess:
                                                         boot=boot_id()))
 
     def publish_state(self, step: int, t_s: float) -> None:
-        msg = state_message(self.k, self._seq("state"), t_s, step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
+        msg = state_message(self.k, self._seq("state"), max(0.0, t_s), step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
                             self.flows, self.holding)
         self.bus.publish(self.state_key, msg)
         self.published_step = max(self.published_step, step)
@@ -750,8 +753,9 @@ class AgentProcess:
             # lockstep, range graph: every state. Subscribing per sensed agent would make a step that
             # was published before the new subscription took effect wait out the deadline.
             self.subs.append(bus.subscribe(keys.all_states(), self.on_state))
-        for key in (keys.state(self.k), keys.cmd(self.k)):
-            bus.publisher(key)  # no batching delay on the lockstep critical path
+        # declared before any put (options apply only then); real-time states best-effort by default
+        bus.publisher(keys.state(self.k), reliability=self.state_reliability)
+        bus.publisher(keys.cmd(self.k))
         bus.declare_token(keys.alive(self.k))
         loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()
         async with asyncio.TaskGroup() as tg:

@@ -35,6 +35,7 @@ class ReferenceProcess:
         self.bus, self.life, self.clock, self.rate_hz = bus, life, clock, rate_hz
         self.epoch = epoch if epoch is not None else time.time()
         self.keys = SwarmKeys(name or swarm_name(loaded.scenario))
+        self.runtime = loaded.scenario.runtime
         self.validator = Validator(self.keys)
         self.r0 = np.asarray(self.spec.r0_0, dtype=float)
         self.psi0 = float(self.spec.psi0_0)
@@ -125,7 +126,9 @@ class ReferenceProcess:
     async def run(self) -> None:
         self.bus.subscribe(self.keys.sensing(0), self.on_tick)
         self.bus.subscribe(self.keys.reshape(), self.on_reshape)
-        self.bus.publisher(self.keys.reference_state())
+        from swarm.proc.sessions import state_reliability
+
+        self.bus.publisher(self.keys.reference_state(), reliability=state_reliability(self.runtime, self.clock))
         self.bus.declare_token(self.keys.alive(0))
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self.lockstep() if self.clock == "lockstep" else self.realtime(), name="reference-loop")

@@ -8,6 +8,12 @@ everywhere:
 - ``--zenoh-config FILE``: the base config; what it sets wins (:func:`swarm.transport.session.config_for`).
   Without ``--router`` the file alone says where and how to connect (its mode, endpoints,
   scouting): the swarm adds only its security settings.
+- ``--router`` may list several endpoints, comma-separated: several routers of one protocol
+  (``tcp/A:7447,tcp/B:7447``) make a client that fails over between them (a second base-station
+  router: docs/network.md); one router's ``tcp/`` and ``udp/`` endpoints (``tcp/A:7447,udp/A:7448``)
+  make a ``peer`` session over both links (Zenoh's multilink: a client opens one link only), which
+  sends best-effort puts (real-time states) on the UDP link and everything reliable, declarations
+  included, on the TCP link (measured: docs/network.md, "Transport choices").
 - security is on when ``[runtime.security] enabled`` or ``--keys`` is given; the process then uses
   its own certificate from the key directory (its role and id), the router the ACL generated
   from the directory, and every endpoint is ``tls/``. ``--router tcp/…`` with security on is a
@@ -68,9 +74,18 @@ def client_session_config(
     if base is not None and router is None:  # the file says where and how to connect; security only adds TLS
         mode = json.loads(base.get_json("mode")) or "client"
         return secure(base, mode, security.files if security is not None else None)
-    protocol, host, port = _router(router, security is not None, base)
-    return config_for("client", connect=[endpoint(host, port, protocol)], connect_timeout_ms=connect_timeout_ms,
-                      tls=security.files if security is not None else None, base=base)
+    parts = [p.strip() for p in router.split(",")] if router is not None else [None]
+    routers = [_router(p, security is not None, base) for p in parts]
+    endpoints = [endpoint(host, port, protocol) for protocol, host, port in routers]
+    tls = security.files if security is not None else None
+    protocols = {protocol for protocol, _, _ in routers}
+    if len(routers) > 1 and len(protocols) > 1:  # one router's tcp/ and udp/ endpoints: multilink (module docstring)
+        if protocols != {"tcp", "udp"} or len({(h, protocol) for protocol, h, _ in routers}) != len(routers) or len(routers) != 2:
+            raise ConfigError(f"{router!r}: several endpoints are either routers of one protocol (failover) or one tcp/ "
+                              "and one udp/ endpoint of the same router (multilink)", "--router")
+        return config_for("peer", connect=endpoints, gossip=False, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base,
+                          extra={"transport/unicast/max_links": 2})
+    return config_for("client", connect=endpoints, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base)
 
 
 def router_session_config(
@@ -92,3 +107,25 @@ def router_session_config(
         return router_config(port, host, udp_port=udp_port, base=base), f"tcp/{host}:{port}"
     security, acl = secured
     return router_config(port, host, udp_port=udp_port, tls=security.files, access_control=acl, base=base), f"tls/{host}:{port}"
+
+
+STATE_RELIABILITY = ("best_effort", "reliable")
+
+
+def state_reliability(runtime: Mapping[str, Any] | None, clock: str = "realtime") -> zenoh.Reliability:
+    """How real-time states, poses and reference states are put: ``[runtime.transport] states``,
+    ``"best_effort"`` (default: a late state is worse than a lost one; on a session with a UDP link
+    besides TCP they go there, docs/network.md) or ``"reliable"``. Lockstep always puts them reliably
+    (a lost step would hold the whole swarm until the deadline). ConfigError naming the field."""
+    table = (runtime or {}).get("transport", {})
+    if not isinstance(table, dict):
+        raise ConfigError("must be a table", "$.runtime.transport")
+    unknown = sorted(set(table) - {"states"})
+    if unknown:
+        raise ConfigError(f"unknown field {unknown[0]!r}", f"$.runtime.transport.{unknown[0]}")
+    value = table.get("states", "best_effort")
+    if value not in STATE_RELIABILITY:
+        raise ConfigError(f"states must be one of {', '.join(STATE_RELIABILITY)}, got {value!r}", "$.runtime.transport.states")
+    if clock != "realtime" or value == "reliable":
+        return zenoh.Reliability.RELIABLE
+    return zenoh.Reliability.BEST_EFFORT

@@ -13,7 +13,9 @@ Integrates every unicycle exactly over each step with the (v, ω) its agent comm
 Lockstep: step n = tick → (ReferenceState n) → Pose n, Sensing n → wait for every live agent's
 Command n (deadline) → integrate. An agent whose liveliness token is gone is excluded (its vehicle
 holds) and reported. Real time: physics at ``physics_hz`` with wall-clock dt, sensing at
-``rate_hz``; a command older than ``cmd_timeout_s`` counts as zero.
+``rate_hz``; a command older than ``cmd_timeout_s`` counts as zero; vehicles move once everyone is
+alive and t ≥ 0 (an epoch in the future: ``swarm run --lead``). One vehicle per process on its own
+host: :mod:`swarm.proc.share`.
 """
 
 from __future__ import annotations
@@ -281,6 +283,8 @@ class WorldProcess:
 
     async def realtime(self) -> None:
         await self.wait_for_everyone()
+        while not self.life.stop.is_set() and time.time() < self.epoch:  # t = 0 not yet (swarm run --lead)
+            await self.life.stop.sleep(min(0.05, self.epoch - time.time()))
         period = 1.0 / self.physics_hz
         sense_every = max(1, round(self.physics_hz / self.rate_hz))
         pose_every = max(1, round(self.physics_hz * self.st.record_dt))

@@ -582,13 +582,16 @@ class Bus:
         priority: zenoh.Priority | None = None,
         congestion_control: zenoh.CongestionControl | None = None,
         express: bool | None = None,
+        reliability: zenoh.Reliability | None = None,
     ) -> zenoh.Publisher:
-        """The publisher of ``key``, declared on first use (options apply only then)."""
+        """The publisher of ``key``, declared on first use (options apply only then). ``reliability``
+        ``BEST_EFFORT`` sends its puts on a session's UDP link when it has one besides TCP (multilink:
+        :func:`swarm.proc.sessions.client_session_config`); on a single link it changes nothing."""
         publisher = self._publishers.get(key)
         if publisher is None:
             try:
                 publisher = self.session.declare_publisher(
-                    key, priority=priority, congestion_control=congestion_control, express=express
+                    key, priority=priority, congestion_control=congestion_control, express=express, reliability=reliability
                 )
             except zenoh.ZError as exc:
                 raise TransportError(str(exc), f"declare_publisher({key!r})") from exc
