@@ -11,20 +11,36 @@ The run directory is ``swarm sim``'s (:func:`swarm.run.write_run_dir`) with ``ru
 recording, on the swarm's epoch) plus ``router.txt`` (the endpoint, for ``swarm reshape --run-dir``),
 ``pids.json``, ``logs/``, ``live.txt`` (with ``live``: the URL of the Foxglove live view) and, in ``summary.json``,
 ``messages`` (rates, ages at use p50/p99, drops, rejects per reason, per agent and in total) and
-``process_run`` (clock, wall time, events such as lost or rejoined agents, exit codes).
+``process_run`` (clock, wall time, events such as lost or rejoined agents, exit codes, the reshapes
+operators issued, and how the published reference compared with the scenario's).
+
+What the summary measures against: the recorder does not take r0, ψ0, G0 from the
+``reference/state`` messages it hears (anyone who may put there, or anyone at all with security
+off, could move the measure). It computes the reference itself from the scenario
+(:func:`swarm.core.reference.reference_at`, the spec the reference process runs; deterministic in
+t, on the swarm's epoch) plus the reshapes it saw on the operators' keys (``reference/reshape/*``;
+with security on only an operator may put there, and only on its own name's key). Each reshape's
+blend starts at the step the reference acknowledged in its Status (so both agree exactly) if that
+is within :data:`RESHAPE_ACK_WINDOW_S` of the recorder's own estimate, else at the estimate. The
+published states are then compared with the computed reference and the gaps reported
+(``process_run.reference``): large gaps mean the agents were fed another reference, which is what
+the summary then says, not hides.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
+import math
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+from array import array
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from operator import itemgetter
@@ -32,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from swarm.core.reference import ReshapeEvent
 from swarm.errors import ConfigError, MessageError, SwarmError
 from swarm.net.faults import faults_from_runtime
 from swarm.net.launch import free_ports
@@ -45,7 +62,22 @@ from swarm.transport.session import Bus, Subscription
 WATCH_PERIOD_S = 0.1
 """The launcher's watch loop: progress, the world's liveness, and the recorder's drain."""
 
+RESHAPE_ACK_WINDOW_S = 1.0
+"""A reshape's start acknowledged by the reference is used only within this much swarm time of the
+recorder's own estimate (its arrival), so a forged acknowledgement moves a blend by at most this."""
+
+REFERENCE_AGREEMENT = 1e-6
+"""A published reference state agrees with the computed one when r0 (m), ψ0 (rad) and every G0
+entry are within this (rounding and Simpson's O(h⁴) between grid points are far below it)."""
+
+REFERENCE_CHECK_AFTER_S = 1.0
+"""Published states stamped later than the record's last time plus this are not evaluated (counted
+as outside the run: a forged t_s could otherwise make the recorder integrate to t = 1e10 s)."""
+
 STOP_GRACE_S = 5.0
+
+POSE_GAP_S = 1.0
+""":attr:`Recorder.pose_grid_s`: poses further apart than this are not interpolated across."""
 
 
 def free_port() -> int:
@@ -55,10 +87,21 @@ def free_port() -> int:
 
 
 class Recorder:
-    """Everything a run directory needs, gathered from the bus (on the launcher's event loop)."""
+    """Everything a run directory needs, gathered from the bus (on the launcher's event loop).
 
-    def __init__(self, loaded: Loaded, keys: SwarmKeys, clock: str) -> None:
+    ``pose_grid_s``: real-time poses from senders that do not publish in rounds (rover gateways, each
+    at its vehicle's telemetry instants) are interpolated onto the grid t = i·pose_grid_s of swarm
+    time, each agent between its two poses around the instant (never across a gap over
+    :data:`POSE_GAP_S`); a grid instant every agent reached is a record. Without it a real-time round
+    is the world's: one ``seq`` shared by every agent's pose."""
+
+    def __init__(self, loaded: Loaded, keys: SwarmKeys, clock: str, epoch: float | None = None,
+                 pose_grid_s: float | None = None) -> None:
+        self.pose_grid_s = pose_grid_s
+        self.t_end_s: float | None = None  # pose_grid_s: no grid instant after this swarm time is recorded
+        self._last_pose: dict[int, tuple] = {}
         self.loaded = loaded
+        self.epoch = time.time() if epoch is None else epoch  # real time: the swarm's t = 0 (wall clock)
         self.N = loaded.setup.d_star.shape[0]
         self.keys = keys
         self.clock = clock
@@ -71,8 +114,11 @@ class Recorder:
         self.nn: dict[int, dict[int, int]] = defaultdict(dict)
         self.nn_latest: dict[int, int] = {}
         self.complete: list[int] = []  # pose rounds (step or seq) in the order they became complete (the live view's feed)
-        self.refs: dict[int, tuple] = {}
-        self.ref_list: list[tuple] = []
+        self.refs: dict[int, tuple] = {}  # what was published (the live view shows it), by lockstep step
+        self.ref_list: list[tuple] = []  # the same in real time
+        self.ref_all = array("d")  # every published state, 9 doubles each (t_s, r0, psi0, psi_c, G0): compared with the scenario's
+        self.reshapes_seen: list[dict] = []  # every operator reshape, in order of arrival
+        self.reshape_acks: dict[tuple[int, int], tuple[int, int]] = {}  # (boot, seq) → (index, start step), from the reference
         self.statuses: dict[str, object] = {}
         self.counts: Counter[tuple[str, int]] = Counter()
         self.v_ext = np.zeros((self.N, 2))
@@ -98,6 +144,9 @@ class Recorder:
             return
         m = got[1]
         self.counts[("pose", m.agent)] += 1
+        if self.pose_grid_s is not None and m.step < 0:
+            self._on_pose_grid(m)
+            return
         idx = m.step if m.step >= 0 else m.seq
         if m.step < 0 or m.step % self.record_every == 0 or m.step == self._last_step():
             poses = self.poses[idx]
@@ -112,6 +161,45 @@ class Recorder:
         if m.step >= 0:
             self.world_step = max(self.world_step, m.step)
         self.world_t = max(self.world_t, m.t_s)
+
+    def _on_pose_grid(self, m) -> None:
+        """:attr:`pose_grid_s`: interpolate agent k's motion between its last pose and this one onto
+        every grid instant in between (positions and speeds linearly, the heading along the shorter arc)."""
+        k = m.agent
+        if not 1 <= k <= self.N:
+            return
+        new = (m.t_s, *m.r_world_m, m.psi_world_rad, m.v_m_s, m.omega_rad_s)
+        prev = self._last_pose.get(k)
+        if prev is not None and new[0] <= prev[0]:
+            return  # a telemetry sample not newer than the last one
+        self._last_pose[k] = new
+        self.world_t = max(self.world_t, m.t_s)
+        g = self.pose_grid_s
+        if prev is None:
+            if new[0] < g:  # the first pose after the epoch stands for t = 0 (it is less than a grid step later)
+                prev = (0.0, *new[1:])
+            else:
+                return
+        if new[0] - prev[0] > POSE_GAP_S:
+            return
+        span = new[0] - prev[0]
+        dpsi = math.remainder(new[3] - prev[3], 2.0 * math.pi)
+        first = math.ceil(prev[0] / g) if prev[0] == 0.0 else math.floor(prev[0] / g) + 1
+        last = math.floor(new[0] / g)
+        if self.t_end_s is not None:
+            last = min(last, math.floor(self.t_end_s / g + 1e-9))
+        for i in range(first, last + 1):
+            a = (i * g - prev[0]) / span if span > 0 else 1.0
+            sample = (i * g, prev[1] + a * (new[1] - prev[1]), prev[2] + a * (new[2] - prev[2]), prev[3] + a * dpsi,
+                      prev[4] + a * (new[4] - prev[4]), prev[5] + a * (new[5] - prev[5]))
+            poses = self.poses[i]
+            fresh = k not in poses
+            poses[k] = sample
+            if fresh and len(poses) == self.N:
+                self.complete.append(i)
+                self.states[i] = dict(self.state_latest)
+                self.nn[i] = dict(self.nn_latest)
+                self.cmds[i] = dict(self.cmd_latest)
 
     def _last_step(self) -> int:
         return round(self.loaded.setup.duration / self.loaded.setup.dt)
@@ -168,11 +256,67 @@ class Recorder:
         m = got[1]
         self.counts[("reference", 0)] += 1
         entry = (m.t_s, *m.r0, m.psi0, float(np.arctan2(m.c0[1], m.c0[0])), *m.G0)
+        self.ref_all.extend(entry)
         if m.step >= 0:
             if m.step % self.record_every == 0 or m.step == self._last_step():
                 self.refs[m.step] = entry
         else:
             self.ref_list.append(entry)
+
+    def on_reshape(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
+        """An operator's reshape (the key's operator is ``issued_by``): logged, and applied to the
+        reference the summary measures against, from the step :meth:`operator_reshapes` decides."""
+        from swarm.proc.reference import reshape_target
+
+        got = self._ok(key, payload)
+        if got is None:
+            return
+        m = got[1]
+        target = reshape_target(m)
+        if target is None:  # the reference refuses it too
+            self.validator.counter["singular"] += 1
+            return
+        dt = self.loaded.setup.dt
+        if self.clock == "lockstep":
+            # the world ticked world_step (its latest round heard); the reference has published one more
+            t_arrival = self.world_step * dt
+            estimate = self.world_step + 2
+        else:
+            wall = time.time() - (time.monotonic() - arrived_s) if arrived_s is not None else time.time()
+            t_arrival = max(0.0, wall - self.epoch)
+            estimate = math.ceil(t_arrival / dt)
+        self.reshapes_seen.append({"issued_by": m.issued_by, "seq": m.seq, "boot": m.boot, "G_target": list(target),
+                                   "over_s": float(m.over_s), "received_t_s": t_arrival, "estimated_step": estimate})
+
+    def _note_reshape_acks(self, m) -> None:
+        """The reference's acknowledgements in its Status: ``reshape_<i>_at_step`` / ``_seq`` / ``_boot``."""
+        c = m.counters
+        for name, at_step in c.items():
+            if name.startswith("reshape_") and name.endswith("_at_step"):
+                i = name[len("reshape_"):-len("_at_step")]
+                seq, boot = c.get(f"reshape_{i}_seq"), c.get(f"reshape_{i}_boot")
+                if i.isdigit() and seq is not None and boot is not None:
+                    self.reshape_acks[(boot, seq)] = (int(i), at_step)
+
+    def operator_reshapes(self) -> list[tuple[ReshapeEvent, dict]]:
+        """Every reshape seen, as the blend the summary applies and its log entry (summary.json
+        ``process_run.reshapes``), in the order the reference applies them (by start, then its index)."""
+        dt = self.loaded.setup.dt
+        out = []
+        for n, r in enumerate(self.reshapes_seen):
+            ack = self.reshape_acks.get((r["boot"], r["seq"]))
+            entry = {"issued_by": r["issued_by"], "received_t_s": r["received_t_s"], "G_target": r["G_target"], "over_s": r["over_s"]}
+            if ack is not None and abs(ack[1] - r["estimated_step"]) * dt <= RESHAPE_ACK_WINDOW_S:
+                step, order, entry["start_from"] = ack[1], ack[0], "the reference's acknowledgement"
+            else:
+                step, order = r["estimated_step"], float("inf")
+                entry["start_from"] = ("the recorder's arrival time: no acknowledgement from the reference" if ack is None else
+                                       f"the recorder's arrival time: the reference acknowledged step {ack[1]}, more than "
+                                       f"{RESHAPE_ACK_WINDOW_S:g} s away")
+            entry["start_t_s"] = step * dt
+            out.append(((step, order, n), ReshapeEvent(step * dt, r["over_s"], tuple(r["G_target"])), entry))
+        out.sort(key=itemgetter(0))
+        return [(ev, entry) for _, ev, entry in out]
 
     def on_status(self, key: str, payload: bytes) -> None:
         got = self._ok(key, payload)
@@ -180,6 +324,8 @@ class Recorder:
             return
         parsed, m = got
         self.statuses[m.who] = m
+        if parsed.kind is Kind.PROC_STATUS and m.who == "reference":
+            self._note_reshape_acks(m)
         if parsed.kind is Kind.PROC_STATUS and m.who == "world" and m.state == "done":
             self.world_done.set()
         self.changed.set()
@@ -205,6 +351,11 @@ class Recorder:
                 self._pending.append((arrived_s, handler, key, payload))
 
             self.drained.append(bus.subscribe(key_expr, later, capacity=100000, wake=False))
+
+        def reshape_later(key: str, payload: bytes, arrived_s: float) -> None:  # in order with the poses: its step
+            self._pending.append((arrived_s, functools.partial(self.on_reshape, arrived_s=arrived_s), key, payload))
+
+        self.drained.append(bus.subscribe(k.all_reshapes(), reshape_later, capacity=1000, wake=False))
         bus.subscribe(k.all_of_kind(Kind.STATUS), self.on_status)
         bus.subscribe(f"{k.prefix}proc/*/status", self.on_status)
         bus.subscribe_liveliness(k.all_alive(), self.on_alive)
@@ -257,29 +408,73 @@ class Recorder:
                 q = self.nn.get(i, {}).get(k, last_nn.get(k, 0))
                 last_nn[k] = q
                 nn[a, k - 1] = q
-        if not self.refs and not self.ref_list:
+        if not self.ref_all:
             raise SwarmError("the run recorded no reference state (did the reference process start?)")
-        if self.clock == "lockstep":
-            ref = np.array([self.refs.get(i, self.refs[max(j for j in self.refs if j <= i)]) for i in idxs])
-        else:
-            rl = np.array(sorted(self.ref_list))
-            ref = np.stack([np.interp(t, rl[:, 0], rl[:, c]) for c in range(rl.shape[1])], -1)
-        r0 = ref[:, 1:3]
-        psi0 = ref[:, 3]
-        psi_c = np.unwrap(ref[:, 4]) if self.loaded.scenario.reference.orientation != "natural" else psi0
-        G0 = ref[:, 5:9].reshape(T, 2, 2)
+        ref = self._measured_reference(t)
+        r0, psi0, psi_c, G0 = ref.r0, ref.psi0, ref.psi_c, ref.G0
         clamped_steps = sum(int(m.counters.get("clamped_ticks", 0)) for who, m in self.statuses.items() if who.startswith("agent/"))
         diverged = np.full((1, N), -1, dtype=np.int64)  # the agents' own divergence guards (swarm.core.limits), by swarm time
         for k in range(1, N + 1):
             m = self.statuses.get(f"agent/{k}")
             if m is not None and m.counters.get("diverged"):
                 diverged[0, k - 1] = round(m.counters.get("diverged_at_ms", 0) / 1000.0 / st.dt)
+        # the collision filter's statuses, as the agents counted them; the closest pair at every step, as the world measured it
+        counts = np.zeros((1, 4), dtype=np.int64)
+        for who, m in self.statuses.items():
+            if who.startswith("agent/"):
+                c = m.counters
+                counts[0] += (c.get("safety_ticks", 0) - c.get("safety_modified", 0) - c.get("safety_infeasible", 0)
+                              - c.get("safety_deadlock", 0), c.get("safety_modified", 0), c.get("safety_infeasible", 0),
+                              c.get("safety_deadlock", 0))
+        world = self.statuses.get("world")
+        pair: dict[str, np.ndarray | str] = {}
+        if world is not None and "safety_min_pair_um" in world.counters:
+            c = world.counters
+            where = "every world step" if self.clock == "lockstep" else "every physics step of the world"
+            pair = dict(pair_min_m=np.array([c["safety_min_pair_um"] / 1e6]), pair_min_t_s=np.array([c["safety_min_pair_t_ms"] / 1e3]),
+                        pair_min_pair=np.array([[c["safety_min_pair_a"], c["safety_min_pair_b"]]]), pair_min_source=where)
         return SimRecord(
             t=t, r=r[:, None], psi=psi[:, None], v=v[:, None], omega=om[:, None], theta_hat=theta[:, None], w=w[:, None],
             holding=hold[:, None], clamped=np.zeros((T, 1, N), bool), r0=r0, psi0=psi0, psi_c=psi_c, G0=G0,
             n_neighbours=nn[:, None], v_extreme=self.v_ext[None], omega_extreme=self.om_ext[None], clamped_steps=clamped_steps,
-            diverged_step=diverged,
+            diverged_step=diverged, safety_counts=counts, **pair,  # type: ignore[arg-type]
         )
+
+    def _measured_reference(self, t: np.ndarray):
+        """The scenario's reference with the operators' reshapes at the record's times ``t``, and in
+        :attr:`reference_report` how every published state compared with it."""
+        import dataclasses
+
+        from swarm.core.reference import reference_at
+
+        st = self.loaded.setup
+        events = tuple(ev for ev, _ in self.operator_reshapes())
+        spec = dataclasses.replace(st.reference, reshapes=(*st.reference.reshapes, *events))
+        pub = np.frombuffer(self.ref_all, dtype=float).reshape(-1, 9)
+        inside = (pub[:, 0] <= t[-1] + REFERENCE_CHECK_AFTER_S)
+        pub_in = pub[inside]
+        both = reference_at(spec, np.concatenate([t, pub_in[:, 0]]), st.dt)
+        T = t.shape[0]
+        ref = type(both)(*(x[:T] for x in both))
+        r0_gap = np.hypot(*(pub_in[:, 1:3] - both.r0[T:]).T)
+        psi_gap = np.abs(np.remainder(pub_in[:, 3] - both.psi0[T:] + np.pi, 2 * np.pi) - np.pi)
+        G0_gap = np.abs(pub_in[:, 5:9] - both.G0[T:].reshape(-1, 4)).max(axis=1) if len(pub_in) else np.zeros(0)
+        disagree = (r0_gap > REFERENCE_AGREEMENT) | (psi_gap > REFERENCE_AGREEMENT) | (G0_gap > REFERENCE_AGREEMENT)
+
+        def worst(x: np.ndarray) -> float | None:
+            return float(x.max()) if x.size else None
+
+        self.reference_report = {
+            "measured_against": "the scenario's reference" + (" and the operators' reshapes (process_run.reshapes)" if events else ""),
+            "published_states": int(pub.shape[0]),
+            "published_outside_run": int((~inside).sum()),
+            "published_disagreeing": int(disagree.sum()),
+            "published_max_r0_gap_m": worst(r0_gap),
+            "published_max_psi0_gap_rad": worst(psi_gap),
+            "published_max_G0_gap": worst(G0_gap),
+            "agreement_tolerance": REFERENCE_AGREEMENT,
+        }
+        return ref
 
     def _neighbour_counts(self, t: float, r: np.ndarray) -> list[int]:
         """|N̄_k| as the world senses it at ``t`` (switching schedule; range: within r_out), for the record."""
@@ -318,7 +513,11 @@ class Recorder:
                 "rejects": rejects,
                 "rates_hz": {kind: self.counts[(kind, k)] / wall_s for kind in ("state", "cmd", "sensing", "pose") if wall_s > 0},
             }
-        for who in ("world", "reference"):
+        gateways = {}
+        for who, m in sorted(self.statuses.items()):
+            if who.startswith("gateway-"):
+                gateways[who[len("gateway-"):]] = {"last_status": m.state, "detail": m.detail, **dict(m.counters)}
+        for who in ("world", "reference", *(f"gateway-{k}" for k in gateways)):
             m = self.statuses.get(who)
             if m is not None:
                 total_rejects.update({key[len("reject_"):]: n for key, n in m.counters.items() if key.startswith("reject_")})
@@ -341,8 +540,103 @@ class Recorder:
                 "age_at_use_p99_ms_max_over_agents": max(p99) if p99 else None,
             },
             "world": dict(self.statuses["world"].counters) if "world" in self.statuses else None,
-            "reference": dict(self.statuses["reference"].counters) if "reference" in self.statuses else None,
+            "reference": ({k: v for k, v in self.statuses["reference"].counters.items() if not k.startswith("reshape_")}
+                          if "reference" in self.statuses else None),  # its reshape acknowledgements: process_run.reshapes
+            **({"gateways": gateways} if gateways else {}),
         }
+
+
+def write_recorded_run(out: Path, loaded: Loaded, rec: Recorder, clock: str, interrupted: bool, wall: float, extra: dict,
+                       overrides: list[str], *, epoch: float, source: str) -> dict:
+    """The run directory of a recorded process run (``swarm run``, ``swarm sitl up``): the record
+    analysed as ``swarm sim``'s, ``extra`` added to summary.json, run.mcap on the swarm's epoch. A
+    record that cannot be analysed still leaves summary.json, with ``failure`` saying why."""
+    try:
+        record = rec.record()
+        setup = loaded.setup
+        if clock == "realtime" or interrupted:
+            import dataclasses
+
+            setup = dataclasses.replace(setup, duration=float(record.t[-1]))
+        result = analyse(loaded.scenario, setup, loaded.bounds, record, [loaded.seed], wall)
+        if "process_run" in extra:
+            extra["process_run"]["reference"] = rec.reference_report
+            extra["process_run"]["sim_seconds_per_wall_second"] = float(record.t[-1]) / wall if wall > 0 else None
+        return write_run_dir(out, result, loaded.text, overrides, extra=extra,
+                             mcap=True, epoch_ns=round(epoch * 1e9), source=source)  # run.mcap on the swarm's epoch
+    except Exception as exc:  # a failed run still leaves what it has: the config, the counters and why
+        return write_failure(out, loaded, exc, extra)
+
+
+def write_failure(out: Path, loaded: Loaded, exc: Exception, extra: dict) -> dict:
+    """summary.json of a run whose record could not be analysed: ``failure`` says why (docs/results.md)."""
+    import traceback
+
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    (out / "logs" / "launcher-error.log").write_text("".join(traceback.format_exception(exc)))
+    (out / "config.toml").write_text(loaded.text)
+    reason = f"{type(exc).__name__}: {exc}" if not isinstance(exc, SwarmError) else str(exc)
+    summary = {
+        "scenario": loaded.scenario.scenario,
+        "title": loaded.scenario.title,
+        "mode": loaded.scenario.mode,
+        "seed": loaded.seed,
+        "failure": "; ".join(x for x in (extra.get("failure"), f"no result: {reason}") if x),
+        "diverged": None,
+        "settle_time_0p5_s": None,
+        "settle_time_0p1_s": None,
+        "final_error_m": None,
+        "bounds_respected": None,
+        **{k: v for k, v in extra.items() if k != "failure"},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str, allow_nan=False))
+    return summary
+
+
+class BackgroundRecorder:
+    """A :class:`Recorder` on a thread of its own (its own event loop and Zenoh client session), for a
+    launcher that is not asyncio (``swarm sitl up``). :meth:`start` subscribes and returns once it
+    listens; :meth:`stop` drains what arrived and returns the recorder."""
+
+    def __init__(self, loaded: Loaded, keys: SwarmKeys, zconf, *, pose_grid_s: float | None = None) -> None:
+        import threading
+
+        self.recorder = Recorder(loaded, keys, "realtime", pose_grid_s=pose_grid_s)
+        self._zconf = zconf
+        self._ready = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._main, name="recorder", daemon=True)
+        self.error: BaseException | None = None
+        self.dropped: dict[str, int] = {}
+
+    def start(self, timeout_s: float = 15.0) -> None:
+        self._thread.start()
+        if not self._ready.wait(timeout_s) or self.error is not None:
+            raise SwarmError(f"the recorder did not start: {self.error or 'timed out'}")
+
+    def stop(self, timeout_s: float = 15.0) -> Recorder:
+        self._stop.set()
+        self._thread.join(timeout_s)
+        return self.recorder
+
+    def _main(self) -> None:
+        try:
+            asyncio.run(self._run())
+        except BaseException as exc:  # reported by start() / the caller
+            self.error = exc
+            self._ready.set()
+
+    async def _run(self) -> None:
+        rec = self.recorder
+        with Bus(self._zconf) as bus:
+            rec.subscribe(bus)
+            self._ready.set()
+            while not self._stop.is_set():
+                rec.drain()
+                await asyncio.sleep(WATCH_PERIOD_S)
+            await asyncio.sleep(WATCH_PERIOD_S)  # the last statuses in flight
+            rec.drain()
+            self.dropped = {s.key_expr: s.dropped for s in bus._subscriptions if s.dropped}
 
 
 def _fraction(part: int, whole: int) -> float | None:
@@ -431,7 +725,7 @@ class Launcher:
         with Bus(router_conf) as bus, contextlib.ExitStack() as stack:  # callbacks on own threads
             (self.out / "router.txt").write_text(endpoint + "\n")
             (self.out / "swarm_name.txt").write_text(self.name + "\n")
-            rec = Recorder(self.loaded, self.keys, self.clock)
+            rec = Recorder(self.loaded, self.keys, self.clock, self.epoch)
             rec.subscribe(bus)
             if self.live is not None:
                 from swarm.record.live import LiveView, parse_live
@@ -476,8 +770,7 @@ class Launcher:
         world_status = rec.statuses.get("world")
         events = [e for e in (world_status.detail.split("; ") if world_status is not None and world_status.detail else []) if e]
         events += self.events
-        ref_status = rec.statuses.get("reference")
-        reshapes = [e for e in (ref_status.detail.split("; ") if ref_status is not None and ref_status.detail else []) if e]
+        reshapes = [entry for _, entry in rec.operator_reshapes()]
         extra = {
             "failure": self.failure,
             "process_run": {
@@ -490,50 +783,16 @@ class Launcher:
                 "liveliness": rec.alive_events,
                 "exit_codes": codes,
                 "security": self._security_summary(),
-                # reshapes the reference applied, with the issuer each named (with security on, only an
-                # operator's certificate may put a reshape; which operator, Zenoh does not tell)
+                # every reshape the recorder saw and applied to what it measures against, with its issuer: the
+                # operator of its key (with security on, only that operator's certificate may put there)
                 "reshapes": reshapes,
             },
             "messages": rec.message_stats(wall, dropped),
         }
         if faults is not None:
             extra["faults"] = faults
-        try:
-            record = rec.record()
-            setup = self.loaded.setup
-            if self.clock == "realtime" or interrupted:
-                import dataclasses
-
-                setup = dataclasses.replace(setup, duration=float(record.t[-1]))
-            result = analyse(self.loaded.scenario, setup, self.loaded.bounds, record, [self.loaded.seed], wall)
-            extra["process_run"]["sim_seconds_per_wall_second"] = float(record.t[-1]) / wall if wall > 0 else None  # type: ignore[index]
-            return write_run_dir(self.out, result, self.loaded.text, self.overrides, extra=extra,
-                                 mcap=True, epoch_ns=round(self.epoch * 1e9), source="run")  # run.mcap on the swarm's epoch
-        except Exception as exc:  # a failed run still leaves what it has: the config, the counters and why
-            return self._write_failure(exc, extra)
-
-    def _write_failure(self, exc: Exception, extra: dict) -> dict:
-        """summary.json of a run whose record could not be analysed: ``failure`` says why (docs/results.md)."""
-        import traceback
-
-        (self.out / "logs" / "launcher-error.log").write_text("".join(traceback.format_exception(exc)))
-        (self.out / "config.toml").write_text(self.loaded.text)
-        reason = f"{type(exc).__name__}: {exc}" if not isinstance(exc, SwarmError) else str(exc)
-        summary = {
-            "scenario": self.loaded.scenario.scenario,
-            "title": self.loaded.scenario.title,
-            "mode": self.loaded.scenario.mode,
-            "seed": self.loaded.seed,
-            "failure": "; ".join(x for x in (self.failure, f"no result: {reason}") if x),
-            "diverged": None,
-            "settle_time_0p5_s": None,
-            "settle_time_0p1_s": None,
-            "final_error_m": None,
-            "bounds_respected": None,
-            **{k: v for k, v in extra.items() if k != "failure"},
-        }
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=str, allow_nan=False))
-        return summary
+        return write_recorded_run(self.out, self.loaded, rec, self.clock, interrupted, wall, extra, self.overrides,
+                                  epoch=self.epoch, source="run")
 
     def _child_names(self) -> list[str]:
         N = self.loaded.setup.d_star.shape[0]

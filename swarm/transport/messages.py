@@ -7,15 +7,16 @@
 | sensing   | :class:`Sensing`     | array    | ``agent/<k>/sensing``                  | tick rate |
 | command   | :class:`Command`     | array    | ``agent/<k>/cmd``                      | tick rate |
 | pose      | :class:`Pose`        | array    | ``agent/<k>/pose``                     | tick rate |
-| reshape   | :class:`Reshape`     | map      | ``reference/reshape``                  | rare      |
+| reshape   | :class:`Reshape`     | map      | ``reference/reshape/<operator>``       | rare      |
 | status    | :class:`Status`      | map      | ``agent/<k>/status``, ``proc/<p>/status`` | ~1 Hz  |
 
-Every struct starts with ``v``, the schema revision of that message type (2 today: revision 2
-appended ``boot``). Fields are only ever *appended*, each with a default, and ``v`` is bumped; a
-breaking change gets a new tag. The high-rate (array) structs accept trailing elements they do not
-know (a newer sender's appended fields) and fill missing trailing ones with defaults (an older
-sender); Reshape forbids unknown fields, since an operator command half understood is worse than
-one refused (so a revision-1 receiver refuses a revision-2 Reshape).
+Every struct starts with ``v``, the schema revision of that message type (2 today, Sensing 3:
+revision 2 appended ``boot`` to every message; Sensing's revision 3 appended ``safety``, and
+:class:`Relative` its last field ``psi_rel_rad``). Fields are only ever *appended*, each with a
+default, and ``v`` is bumped; a breaking change gets a new tag. The high-rate (array) structs accept
+trailing elements they do not know (a newer sender's appended fields) and fill missing trailing ones
+with defaults (an older sender); Reshape forbids unknown fields, since an operator command half
+understood is worse than one refused (so a revision-1 receiver refuses a revision-2 Reshape).
 
 msgspec cannot mix array-like and map-like structs in one ``Union``, so the codec keeps one decoder
 per encoding and picks it from the first msgpack byte (array or map); the tags stay unique across both.
@@ -98,13 +99,16 @@ class Relative(Struct, array_like=True, frozen=True, gc=False):
 
     ``id``: neighbour j (0 = the reference). ``r_rel``: (2,) r_j − r_k, m, agent k's frame.
     ``O_rel``: relative orientation O_k − O_j, rad (rotate j's vectors by R(−O_kj), Remark 3.5).
-    ``range_m``: |r_rel| as measured, m.
+    ``range_m``: |r_rel| as measured, m. ``psi_rel_rad``: j's heading in k's frame, ψ_j − O_k, rad
+    (appended in Sensing revision 3 for the collision filter; filled in ``Sensing.safety``, 0 where
+    the sender does not measure it).
     """
 
     id: AgentId
     r_rel: Vec2
     O_rel: Radians
     range_m: NonNegMetres
+    psi_rel_rad: Radians = 0.0
 
 
 class AgentState(Struct, tag="state", **_FAST):
@@ -182,10 +186,12 @@ class Sensing(Struct, tag="sensing", **_FAST):
 
     ``psi``: own heading in own frame, rad. ``v_meas`` m/s, ``omega_meas`` rad/s: measured inputs.
     ``neighbours``: agents within sensing range. ``reference``: agent 0 (id 0) when k is pinned,
-    else None. ``dt_s``: lockstep step length, 0 in real time.
+    else None. ``dt_s``: lockstep step length, 0 in real time. ``boot`` (revision 2). ``safety`` (revision 3): every agent
+    within the safety range (``[safety] range_m``), whatever the communication graph, with its
+    heading ``psi_rel_rad``, for the collision filter (docs/safety.md); empty when the filter is off.
     """
 
-    v: Version = 2
+    v: Version = 3
     agent: AgentId
     seq: Seq
     t_s: TimeS
@@ -197,6 +203,7 @@ class Sensing(Struct, tag="sensing", **_FAST):
     reference: Relative | None = None
     dt_s: StepS = 0.0
     boot: BootId = 0
+    safety: Annotated[tuple[Relative, ...], Meta(max_length=MAX_LIST)] = ()
 
 
 class Command(Struct, tag="command", **_FAST):
@@ -237,7 +244,9 @@ class Pose(Struct, tag="pose", **_FAST):
 class Reshape(Struct, tag="reshape", kw_only=True, frozen=True, tag_field="type", forbid_unknown_fields=True):
     """Operator command: blend G0 to ``G_target`` (4,) row-major, world frame, over ``over_s`` s (> 0).
 
-    ``issued_by`` names the operator or tool (also the key of its sequence tracker).
+    ``issued_by`` names the operator: the ``<operator>`` of the key it is put on (a receiver rejects
+    any other as ``sender``), with security on the NAME of the ``operator-NAME`` certificate that
+    alone may put there; also the key of its sequence tracker.
     """
 
     v: Version = 2
