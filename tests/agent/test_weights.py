@@ -8,7 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from test_compiled_tick import CONFIGS, TOL, random_case
+from test_compiled_tick import CONFIGS, NO_BODIES, OFF, TOL, random_case
 
 from swarm.agent.runtime import _flat_state, _state_of_flat
 from swarm.compiled import laws as kernel
@@ -39,7 +39,7 @@ def compiled_tick(p, case, weight):
     rows, O_rel, r_rel, mask, own, state = case
     m = mask if weight is None else np.asarray(weight, float) * mask
     return kernel.agent_tick(rows, O_rel, r_rel, m, *own, _flat_state(state), 0.01, kernel.law_vector(p), bool(p.saturate),
-                             p.controller == "integrator")
+                             p.controller == "integrator", False, OFF.vector(), *NO_BODIES)
 
 
 def same(a, b) -> None:
@@ -69,7 +69,7 @@ def test_compiled_weights_match_numpy(params) -> None:
             case = random_case(rng, M, bool(seed % 2), False)
             weight = rng.uniform(0.0, 1.0, M) * (rng.uniform(size=M) > 0.2)
             u, new_ref, row_ref = numpy_update(params, case, weight)
-            new, row, v, om, holding, _, finite = compiled_tick(params, case, weight)
+            new, row, v, om, holding, _, finite, _ = compiled_tick(params, case, weight)
             assert finite and holding == bool(u.holding[0])
             np.testing.assert_allclose([v, om], [u.v[0], u.omega[0]], rtol=TOL, atol=TOL)
             np.testing.assert_allclose(row, row_ref, rtol=TOL, atol=TOL)

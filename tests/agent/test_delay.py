@@ -1,0 +1,108 @@
+"""Delay-aware use of neighbour data (swarm.agent.delay, AgentProcess.prepare): each neighbour row is
+moved to the time of use by its age since publication on the shared epoch (transport included),
+weighted 1 → 0 between ``fade_from_s`` and ``max_age_s``, left out beyond, and ramped in after a gap;
+``[runtime.delay]`` errors name their field."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numpy as np
+import pytest
+from test_compiled_tick import CONFIGS, NullBus
+
+from swarm.agent.delay import DelaySettings, age_weight, delay_settings, ramp_weight, shift_s
+from swarm.agent.runtime import AgentOptions, AgentProcess
+from swarm.errors import ConfigError
+from swarm.proc.common import Lifecycle, load
+from swarm.transport.messages import Relative, Sensing
+
+PERIOD = 0.05  # 20 Hz
+
+
+def make_agents(clock, delay: DelaySettings) -> dict[int, AgentProcess]:
+    loaded = load(str(CONFIGS / "rovers5.toml"))
+    epoch = clock.time() - 100.0  # a shared epoch: ages count from publication (t_s on the swarm clock)
+    return {k: AgentProcess(loaded, AgentOptions(k=k, clock="realtime", engine="numpy", epoch=epoch, delay=delay), NullBus(),
+                            Lifecycle()) for k in (1, 2)}
+
+
+def state_of(a: AgentProcess, clock, published_ago_s: float):
+    """Agent ``a``'s AgentState dated ``published_ago_s`` before now on the swarm clock."""
+    a.publish_state(-1, 0.0)
+    msg = a.bus.out[a.keys.state(a.k)]
+    return msgspec.structs.replace(msg, t_s=clock.time() - a.epoch - published_ago_s)
+
+
+def sensing(k: int, j: int) -> Sensing:
+    rel = Relative(id=j, r_rel=(3.0, 1.0), O_rel=0.2, range_m=math.hypot(3.0, 1.0))
+    return Sensing(agent=k, seq=0, t_s=0.0, step=-1, psi=0.3, v_meas=0.0, omega_meas=0.0, neighbours=(rel,))
+
+
+def inputs_after(frozen_clock, delay: DelaySettings, published_ago_s: float):
+    group = make_agents(frozen_clock, delay)
+    a, b = group[1], group[2]
+    a.accept_state(state_of(b, frozen_clock, published_ago_s))  # arrives now: only its publication date says it is old
+    return a, a.prepare(sensing(1, 2), None, -1, 0)
+
+
+def test_a_neighbour_is_moved_by_its_age_since_publication(frozen_clock) -> None:
+    d = DelaySettings(max_age_s=0.5)
+    for ago in (0.0, 0.12, 0.3, 0.45):
+        a, tin = inputs_after(frozen_clock, d, ago)
+        assert tin.ids == [0, 2] and tin.weight == [0.0, 1.0]
+        assert tin.shift[1] == pytest.approx(ago - PERIOD, abs=1e-6)  # the row runs one period ahead of its derivatives
+    # "arrival": blind to the transport (the state arrived now), "none": as published
+    _, tin = inputs_after(frozen_clock, DelaySettings(predict="arrival"), 0.3)
+    assert tin.shift[1] == pytest.approx(-PERIOD, abs=1e-6)
+    _, tin = inputs_after(frozen_clock, DelaySettings(predict="none"), 0.3)
+    assert tin.shift is None and np.array_equal(tin.law_rows()[1], np.asarray(tin.rows[1]))
+
+
+def test_old_data_fades_then_is_left_out(frozen_clock) -> None:
+    d = DelaySettings(max_age_s=0.5, fade_from_s=0.3)
+    _, tin = inputs_after(frozen_clock, d, 0.4)
+    assert tin.weight[1] == pytest.approx(0.5, abs=1e-6)
+    assert tin.shift[1] == pytest.approx(0.4 - PERIOD, abs=1e-6)
+    a, tin = inputs_after(frozen_clock, d, 0.6)
+    assert tin.ids == [0] and a.counters["too_old"] == 1  # beyond the bound: not in N̄_k, so the laws hold
+    a.realtime_step(frozen_clock.t, PERIOD, 0)
+    cmd = a.bus.out[a.keys.cmd(1)]
+    assert cmd.holding and cmd.v_m_s == 0.0 and cmd.omega_rad_s == 0.0
+
+
+def test_a_neighbour_back_after_a_gap_ramps_in(frozen_clock) -> None:
+    d = DelaySettings(max_age_s=0.5, rejoin_s=1.0)
+    group = make_agents(frozen_clock, d)
+    a, b = group[1], group[2]
+    a.accept_state(state_of(b, frozen_clock, 0.0))
+    assert a.prepare(sensing(1, 2), None, -1, 0).weight[1] == 1.0
+    frozen_clock.t += 10.0  # a partition: nothing for 10 s
+    a.accept_state(state_of(b, frozen_clock, 0.0))
+    weights = []
+    for _ in range(5):
+        frozen_clock.t += 0.25
+        a.accept_state(state_of(b, frozen_clock, 0.0))
+        weights.append(a.prepare(sensing(1, 2), None, -1, 0).weight[1])
+    np.testing.assert_allclose(weights, [0.25, 0.5, 0.75, 1.0, 1.0], atol=1e-6)
+
+
+def test_pure_functions() -> None:
+    d = DelaySettings(max_age_s=0.5, fade_from_s=0.25, rejoin_s=2.0)
+    assert [age_weight(x, d) for x in (0.0, 0.25, 0.375, 0.5, 3.0)] == [1.0, 1.0, 0.5, 0.0, 0.0]
+    assert [ramp_weight(x, d) for x in (-1.0, 0.0, 1.0, 2.0)] == [0.0, 0.0, 0.5, 1.0]
+    assert shift_s(9.0, 0.1, PERIOD, d) == pytest.approx(0.5 - PERIOD)  # bounded by max_age_s
+    assert shift_s(0.2, 0.1, PERIOD, d, reference=True) == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize(("table", "field"), [
+    ({"predict": "future"}, "$.runtime.delay.predict"),
+    ({"max_age_s": 0.0}, "$.runtime.delay.max_age_s"),
+    ({"max_age_s": 0.3, "fade_from_s": 0.4}, "$.runtime.delay.fade_from_s"),
+    ({"rejoin": 1.0}, "$.runtime.delay"),
+])
+def test_bad_delay_tables_name_the_field(table, field) -> None:
+    with pytest.raises(ConfigError) as exc:
+        delay_settings({"delay": table})
+    assert exc.value.field == field
