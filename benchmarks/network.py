@@ -22,7 +22,8 @@ Writes ``benchmarks/results_network.json`` (each part its own key) and, for ``sw
   ``tcp/`` and a ``udp/`` endpoint (router to router; a client would open only one); Zenoh sends a
   ``Reliability.BEST_EFFORT`` put on the UDP link and everything reliable, declarations included,
   on the TCP link; each of the two links through its own proxy link with the same profile),
-  ``tcp`` (the proxy models a lost segment as a retransmission stall of 1.25 round trips, RACK), ``udp`` (datagrams, no retransmission: a lost one is gone), ``udp?rel=1`` (Zenoh's
+  ``tcp`` (the proxy models a lost segment as a retransmission stall of 1.25 round trips, RACK),
+  ``udp`` (datagrams, no retransmission: a lost one is gone), ``udp?rel=1`` (Zenoh's
   reliable UDP: unsecured QUIC streams, real retransmissions), ``udp?rel=1;mixed_rel=1`` (the same
   QUIC connection with a second, best-effort link of QUIC datagrams: the publisher marked
   ``Reliability.BEST_EFFORT`` goes there, declarations stay reliable), ``quic`` and

@@ -50,7 +50,7 @@ def inputs_after(frozen_clock, delay: DelaySettings, published_ago_s: float):
 def test_a_neighbour_is_moved_by_its_age_since_publication(frozen_clock) -> None:
     d = DelaySettings(max_age_s=0.5)
     for ago in (0.0, 0.12, 0.3, 0.45):
-        a, tin = inputs_after(frozen_clock, d, ago)
+        _, tin = inputs_after(frozen_clock, d, ago)
         assert tin.ids == [0, 2] and tin.weight == [0.0, 1.0]
         assert tin.shift[1] == pytest.approx(ago - PERIOD, abs=1e-6)  # the row runs one period ahead of its derivatives
     # "arrival": blind to the transport (the state arrived now), "none": as published
