@@ -3,10 +3,10 @@
 A real-time agent on a shared epoch knows how old each neighbour state is when it uses it: its age
 since publication (``AgentProcess.accept_state``), transport included. With it the agent
 
-- **moves** each row to the time of use (``predict``): by its age since publication minus the
-  period it was published ahead (``"publication"``, the default), by its age since arrival minus
-  that period (``"arrival"``: blind to the transport, what the agents did before states were dated
-  by publication), or not at all (``"none"``, ``--no-predict``). The move is bounded by
+- **moves** each row to the time of use (``predict``): by its age since arrival minus the period it
+  was published ahead (``"arrival"``, the default: blind to the transport), by its age since
+  publication minus that period (``"publication"``: the transport included; measured to diverge
+  Sim I at 200 ms agent to agent, docs/network.md), or not at all (``"none"``, ``--no-predict``). The move is bounded by
   ``max_age_s``. The reference row, published for its own t_s, is moved by its whole age.
 - **weights** it by its age (:func:`age_weight`): 1 up to ``fade_from_s``, falling linearly to 0 at
   ``max_age_s``; data older than ``max_age_s`` is left out of N̄_k (an agent left with nothing
@@ -35,7 +35,9 @@ PREDICT_MODES = ("publication", "arrival", "none")
 class DelaySettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """``[runtime.delay]`` (every field optional). Seconds of swarm time."""
 
-    predict: Literal["publication", "arrival", "none"] = "publication"
+    predict: Literal["publication", "arrival", "none"] = "arrival"
+    """Default "arrival": the move by the whole age since publication diverged Sim I at 200 ms agent to
+    agent (docs/network.md, "Transport choices"); the age since publication still bounds and fades."""
     max_age_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
     fade_from_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] | None = None
     """Default: ``max_age_s`` (no fade: full weight up to the bound, then out)."""

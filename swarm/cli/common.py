@@ -27,6 +27,21 @@ def positive_number(name: str):
     return parse
 
 
+def non_negative_number(name: str):
+    """An argparse type: a finite number ≥ 0, with a message naming the option."""
+
+    def parse(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from exc
+        if not math.isfinite(x) or x < 0:
+            raise argparse.ArgumentTypeError(f"{name} must be finite and ≥ 0, got {text!r}")
+        return x
+
+    return parse
+
+
 def positive_int(name: str):
     """An argparse type: an integer ≥ 1, with a message naming the option."""
 

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from swarm.cli.common import positive_number, print_summary, run_exit_code, stderr_console
+from swarm.cli.common import non_negative_number, positive_number, print_summary, run_exit_code, stderr_console
 from swarm.errors import ConfigError
 
 SWITCH_INTERVAL_S = 0.0002
@@ -168,7 +168,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     launcher = Launcher(loaded, args.config, args.set, out, clock=args.clock, duration=args.duration,
                         console=None if args.json else stderr_console(), rate_hz=args.rate_hz, deadline_s=args.deadline, hosts=args.hosts,
                         tick_phases=args.tick_phases, predict=not args.no_predict, live=args.live, keys_dir=args.keys,
-                        zenoh_config=args.zenoh_config)
+                        zenoh_config=args.zenoh_config, netns=args.netns, lead_s=args.lead)
     if args.live is not None:
         from swarm.record.live import parse_live
 
@@ -272,6 +272,12 @@ def add_subcommands(sub) -> None:
     run.add_argument("--live", nargs="?", const="", metavar="[HOST:]PORT",
                      help="serve the run live to Foxglove over its WebSocket protocol (default 127.0.0.1:8765; docs/results.md)")
     run.add_argument("--json", action="store_true")
+    run.add_argument("--netns", action="store_true",
+                     help="real hosts on one machine (root): each agent (or --hosts host) process in a network namespace of its own, "
+                          "the router, world, reference and fault proxy in a hub namespace, joined by veth pairs (docs/network.md)")
+    run.add_argument("--lead", type=non_negative_number("--lead"), default=0.0, metavar="S",
+                     help="real time: put t = 0 (the vehicles' start) S seconds after the launch, so that times on the run's clock "
+                          "(e.g. [runtime.faults] partitions) are times since the start when start-up takes less than S")
     run.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 config as the base of the router's (what it sets wins)")
     run.add_argument("--keys", metavar="DIR", help="secure the run with this key directory (missing certificates are issued "
                                                    "where its CA key is); [runtime.security] without keys: a fresh CA in <out>/keys")

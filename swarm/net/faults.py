@@ -166,7 +166,7 @@ class Faults(LinkFaults):
     that replace the profile's for that link only.
     """
 
-    transport: Literal["tcp", "udp"] = "tcp"
+    transport: Literal["tcp", "udp", "tcp+udp"] = "tcp"
     links: Literal["agents", "all"] = "agents"
     seed: int | None = None
     link: dict[str, dict[str, object]] = {}

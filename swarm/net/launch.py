@@ -28,6 +28,11 @@ CHILDREN_ACCEPT_UDP = False
 :func:`swarm.transport.session.client_config_for`): the CLI's change after issue 19. Until then
 ``transport = "udp"`` is refused."""
 
+UDP_SUFFIX = "/udp"
+"""``"tcp+udp"``: the name of a child's UDP link is its TCP link's name + this."""
+UDP_INDEX = 1_000_000
+"""``"tcp+udp"``: the seed stream index of a child's UDP link is its TCP link's + this."""
+
 READY_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
 
@@ -81,26 +86,41 @@ class FaultLinks:
     """The proxy process of one run: :meth:`start`, :meth:`endpoint` per child, :meth:`stop` → stats."""
 
     def __init__(self, faults: Faults, names: Sequence[str], router_port: int, seed: int, epoch_s: float, out: Path,
-                 ports: Sequence[int]) -> None:
-        """``router_port``: where the router listens on ``faults.transport``; ``ports``: free ports of
-        that protocol, one per link."""
+                 ports: Sequence[int], host: str = "127.0.0.1", udp_router_port: int | None = None,
+                 udp_ports: Sequence[int] = ()) -> None:
+        """``router_port``: where the router listens on ``faults.transport`` (its TCP port for
+        ``"tcp+udp"``, ``udp_router_port`` its UDP port); ``ports`` (and ``udp_ports`` for ``"tcp+udp"``):
+        free ports of that protocol, one per link; ``host``: the address of all of them (the hub's with
+        ``swarm run --netns``). ``"tcp+udp"`` gives each child two links with the same profile and
+        their own draws (seed stream index + :data:`UDP_INDEX`): a TCP link to the router's TCP port and
+        a UDP link to its UDP port, and the child a session over both (Zenoh multilink:
+        :func:`swarm.proc.sessions.client_session_config`)."""
         links = check_links(faults, names)
-        if len(ports) < len(links):
-            raise SwarmError(f"{len(links)} links need {len(links)} ports, got {len(ports)}")
+        both = faults.transport == "tcp+udp"
+        if len(ports) < len(links) or (both and (len(udp_ports) < len(links) or udp_router_port is None)):
+            raise SwarmError(f"{len(links)} links need {len(links)} ports of each protocol and the router's, got {len(ports)}")
         self.out = out
-        self.spec = ProxySpec(
-            links=[LinkSpec(name=n, protocol=faults.transport, listen=("127.0.0.1", p), upstream=("127.0.0.1", router_port),
-                            index=link_index(n), faults=faults.profile(n)) for n, p in zip(links, ports, strict=False)],
-            seed=faults.seed if faults.seed is not None else seed, epoch_s=epoch_s,
-            stats_path=str(out / "faults.json"))
+        specs = [LinkSpec(name=n, protocol="tcp" if both else faults.transport, listen=(host, p), upstream=(host, router_port),
+                          index=link_index(n), faults=faults.profile(n)) for n, p in zip(links, ports, strict=False)]
+        if both:
+            specs += [LinkSpec(name=f"{n}{UDP_SUFFIX}", protocol="udp", listen=(host, p), upstream=(host, udp_router_port),
+                               index=UDP_INDEX + link_index(n), faults=faults.profile(n)) for n, p in zip(links, udp_ports, strict=False)]
+        self.spec = ProxySpec(links=specs, seed=faults.seed if faults.seed is not None else seed, epoch_s=epoch_s,
+                              stats_path=str(out / "faults.json"))
         self.ports = {link.name: link.listen[1] for link in self.spec.links}
         self.protocol = faults.transport
+        self.host = host
         self.proc: subprocess.Popen | None = None
 
     def endpoint(self, name: str, default: str) -> str:
-        """``--router`` for child ``name``: its proxy port, or ``default`` (the router) if not faulted."""
+        """``--router`` for child ``name``: its proxy port (``tcp/…,udp/…`` for ``"tcp+udp"``), or
+        ``default`` (the router) if not faulted."""
         port = self.ports.get(name)
-        return default if port is None else tcp_endpoint("127.0.0.1", port, self.protocol)
+        if port is None:
+            return default
+        if self.protocol == "tcp+udp":
+            return f"{tcp_endpoint(self.host, port)},{tcp_endpoint(self.host, self.ports[name + UDP_SUFFIX], 'udp')}"
+        return tcp_endpoint(self.host, port, self.protocol)
 
     async def start(self) -> None:
         """Start the proxy and wait until every link listens (SwarmError with its log if it cannot)."""

@@ -74,9 +74,9 @@ def _alive(pid: int) -> bool:
 
 
 def _delete(namespaces: Sequence[str]) -> None:
-    """Stop whatever still runs in ``namespaces`` (only ever ours) and delete them; veth pairs and the
-    bridge go with their namespace."""
-    pids = {pid for ns in namespaces for pid in _pids_in(ns)}
+    """Stop whatever still runs in ``namespaces`` (only ever ours; never this process, which may have
+    entered one: :meth:`Netns.enter`) and delete them; veth pairs and the bridge go with their namespace."""
+    pids = {pid for ns in namespaces for pid in _pids_in(ns)} - {os.getpid()}
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid in pids:
             with contextlib.suppress(ProcessLookupError):
@@ -127,6 +127,26 @@ def unavailable() -> str | None:
     return reason
 
 
+CLONE_NEWNET = 0x40000000
+
+
+def _setns_fd(fd: int) -> None:
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.setns(fd, CLONE_NEWNET) != 0:
+        err = ctypes.get_errno()
+        raise NetnsError(f"setns: {os.strerror(err)}")
+
+
+def _setns_path(path: str) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        _setns_fd(fd)
+    finally:
+        os.close(fd)
+
+
 @dataclass(frozen=True)
 class Host:
     """One namespace: its name and its address on the bridge."""
@@ -152,6 +172,7 @@ class Netns:
         self.processes: list[subprocess.Popen] = []
         self._made: list[str] = []
         self._closed = False
+        self._home: int | None = None  # fd of the namespace this thread was in before enter()
 
     @property
     def namespaces(self) -> list[str]:
@@ -214,12 +235,30 @@ class Netns:
             raise
         return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
+    def enter(self, host: Host) -> None:
+        """Move the calling thread into ``host``'s namespace (``setns``): what it binds, connects and
+        starts from then on (threads, child processes) is there; a launcher in the hub is the base
+        station. :meth:`leave` (and :meth:`close`) bring it back."""
+        if self._closed:
+            raise NetnsError("the namespaces are gone")
+        if self._home is None:
+            self._home = os.open("/proc/self/ns/net", os.O_RDONLY)
+        _setns_path(f"/var/run/netns/{host.ns}")
+
+    def leave(self) -> None:
+        """Back to the namespace the thread was in before :meth:`enter` (no-op if it never entered)."""
+        if self._home is not None:
+            _setns_fd(self._home)
+            os.close(self._home)
+            self._home = None
+
     def close(self) -> None:
         """Stop the processes started here, then delete every namespace of this run (idempotent)."""
         if self._closed:
             return
         self._closed = True
         atexit.unregister(self.close)
+        self.leave()
         for proc in self.processes:
             if proc.poll() is None:
                 proc.terminate()

@@ -647,7 +647,7 @@ class Launcher:
     def __init__(self, loaded: Loaded, config_path: str, overrides: list[str], out: Path, *, clock: str, duration: float | None,
                  console=None, rate_hz: float = 20.0, deadline_s: float = 2.0, hosts: int = 0,
                  tick_phases: str = "spread", predict: bool = True, live: str | None = None, keys_dir: str | None = None,
-                 zenoh_config: str | None = None) -> None:
+                 zenoh_config: str | None = None, netns: bool = False, lead_s: float = 0.0) -> None:
         self.loaded = loaded
         self.config_path = str(Path(config_path).resolve())
         self.overrides = overrides
@@ -669,7 +669,10 @@ class Launcher:
         self.keys = SwarmKeys(self.name)
         self.children: dict[str, subprocess.Popen] = {}
         self.life = Lifecycle()
-        self.epoch = time.time()
+        self.epoch = time.time() + lead_s  # --lead: t = 0 (the vehicles' start) that far ahead, e.g. for partitions on t
+        self.netns = netns  # --netns: each agent (or host) process in a network namespace of its own (docs/network.md)
+        self.net = None  # the swarm.net.netns.Netns of the run while it runs
+        self.bind_host = "127.0.0.1"  # where the router and the fault links listen (the hub's bridge address with --netns)
         self.failure: str | None = None  # why the run could not go on (a child it cannot do without exited)
         self.events: list[str] = []
         self.faults = faults_from_runtime(loaded.scenario.runtime)  # [runtime.faults]: children reach the router through it
@@ -691,6 +694,11 @@ class Launcher:
             cmd += ["--duration", repr(self.duration)]
         for item in self.overrides:
             cmd += ["--set", item]
+        if self.net is not None and what.startswith(("agent", "host")):  # its own "computer" (world, reference: the hub)
+            import shutil
+
+            i = int(what.removeprefix("agent").removeprefix("host")) - (1 if what.startswith("agent") else 0)
+            cmd = [shutil.which("ip") or "/usr/sbin/ip", "netns", "exec", self.net.hosts[i].ns, *cmd]
         log = open(self.out / "logs" / f"{what}.log", "wb")  # noqa: SIM115 - owned by the child
         self.children[what] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                                preexec_fn=die_with_parent)
@@ -711,6 +719,27 @@ class Launcher:
         return {name: p.returncode for name, p in self.children.items()}
 
     async def run(self) -> dict:
+        if not self.netns:
+            return await self._run()
+        from swarm.net.netns import Netns, NetnsError, unavailable
+
+        reason = unavailable()
+        if reason is not None:
+            raise ConfigError(f"--netns: {reason}", "--netns")
+        with Netns(len(self._child_names()) - 2) as net:
+            # this process becomes the base station: the router, recorder, world, reference and fault proxy
+            # live in the hub namespace; each agent process in a host namespace (_spawn)
+            try:
+                net.enter(net.hub)
+            except NetnsError as exc:
+                raise ConfigError(f"--netns: {exc}", "--netns") from exc
+            self.net, self.bind_host = net, net.hub.address
+            try:
+                return await self._run()
+            finally:
+                self.net = None
+
+    async def _run(self) -> dict:
         self.life.install()
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "logs").mkdir(exist_ok=True)
@@ -720,7 +749,8 @@ class Launcher:
 
         if pick_engine(self.loaded.setup.params, "auto") == "compiled":
             warm_compiled_tick(self.loaded.setup.params, self.loaded.setup.dt)  # the agents then load it from the cache
-        udp_port = free_ports(1, protocol="udp")[0] if self.faults is not None and self.faults.transport == "udp" else None
+        udp_port = (free_ports(1, self.bind_host, protocol="udp")[0]
+                    if self.faults is not None and self.faults.transport in ("udp", "tcp+udp") else None)
         router_conf, endpoint = self._router_config(port, N, udp_port)
         with Bus(router_conf) as bus, contextlib.ExitStack() as stack:  # callbacks on own threads
             (self.out / "router.txt").write_text(endpoint + "\n")
@@ -733,7 +763,7 @@ class Launcher:
                 self.view = stack.enter_context(contextlib.closing(LiveView(self.loaded, self.clock, self.epoch, *parse_live(self.live))))
                 (self.out / "live.txt").write_text(self.view.url + "\n")
             if self.faults is not None:
-                await self._start_faults(port if udp_port is None else udp_port)
+                await self._start_faults(port, udp_port)
             self._spawn("world", ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)], endpoint)
             self._spawn("reference", ["reference"], endpoint)
             no_predict = [] if self.predict else ["--no-predict"]
@@ -783,6 +813,10 @@ class Launcher:
                 "liveliness": rec.alive_events,
                 "exit_codes": codes,
                 "security": self._security_summary(),
+                # --netns: where each process ran (world, reference, router, recorder and fault proxy: the hub)
+                "netns": None if self.net is None else {
+                    "hub": self.net.hub.address,
+                    "hosts": {n: h.address for n, h in zip(self._child_names()[2:], self.net.hosts, strict=True)}},
                 # every reshape the recorder saw and applied to what it measures against, with its issuer: the
                 # operator of its key (with security on, only that operator's certificate may put there)
                 "reshapes": reshapes,
@@ -799,13 +833,17 @@ class Launcher:
         agents = [f"host{h}" for h in range(min(self.hosts, N))] if self.hosts > 0 else [f"agent{k}" for k in range(1, N + 1)]
         return ["world", "reference", *agents]
 
-    async def _start_faults(self, router_port: int) -> None:
-        """One fault proxy link per child (docs/network.md); children are then spawned at their link's port."""
+    async def _start_faults(self, port: int, udp_port: int | None) -> None:
+        """One fault proxy link per child (two with ``tcp+udp``; docs/network.md); children are then spawned
+        at their link's port."""
         from swarm.net.launch import FaultLinks
 
         names = self._child_names()
-        links = FaultLinks(self.faults, names, router_port, self.loaded.seed, self.epoch, self.out,
-                           free_ports(len(names), protocol=self.faults.transport))
+        transport = self.faults.transport
+        links = FaultLinks(self.faults, names, udp_port if transport == "udp" else port, self.loaded.seed, self.epoch, self.out,
+                           free_ports(len(names), self.bind_host, protocol="udp" if transport == "udp" else "tcp"), host=self.bind_host,
+                           udp_router_port=udp_port, udp_ports=free_ports(len(names), self.bind_host, protocol="udp")
+                           if transport == "tcp+udp" else ())
         await links.start()
         self.fault_links = links
 
@@ -838,7 +876,7 @@ class Launcher:
                 kd.ensure(swarm_identities(self.name, N, hosts=hosts, operators=["cli"]))
             self.security_dir = str(kd.path.resolve())
         return router_session_config(self.name, port, runtime=self.loaded.scenario.runtime, scenario_dir=scenario_dir,
-                                     zenoh_config=self.zenoh_config, keys=self.security_dir, udp_port=udp_port)
+                                     zenoh_config=self.zenoh_config, keys=self.security_dir, udp_port=udp_port, host=self.bind_host)
 
     def _security_summary(self) -> dict:
         if self.security_dir is None:

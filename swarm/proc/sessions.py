@@ -11,9 +11,12 @@ everywhere:
 - ``--router`` may list several endpoints, comma-separated: several routers of one protocol
   (``tcp/A:7447,tcp/B:7447``) make a client that fails over between them (a second base-station
   router: docs/network.md); one router's ``tcp/`` and ``udp/`` endpoints (``tcp/A:7447,udp/A:7448``)
-  make a ``peer`` session over both links (Zenoh's multilink: a client opens one link only), which
-  sends best-effort puts (real-time states) on the UDP link and everything reliable, declarations
-  included, on the TCP link (measured: docs/network.md, "Transport choices").
+  make a session over both links (Zenoh's multilink), which sends best-effort puts (real-time
+  states) on the UDP link and everything reliable, declarations included, on the TCP link
+  (measured: docs/network.md, "Transport choices"). That session is a ``router`` listening nowhere
+  (a rover's own router, as in the field): a client opens one link only (measured: a client given
+  both endpoints opened the TCP one alone), and a router does not forward between two ``peer``
+  sessions connected to it (measured: 0 of 50 puts from one multilink peer reached another).
 - security is on when ``[runtime.security] enabled`` or ``--keys`` is given; the process then uses
   its own certificate from the key directory (its role and id), the router the ACL generated
   from the directory, and every endpoint is ``tls/``. ``--router tcp/…`` with security on is a
@@ -80,10 +83,10 @@ def client_session_config(
     tls = security.files if security is not None else None
     protocols = {protocol for protocol, _, _ in routers}
     if len(routers) > 1 and len(protocols) > 1:  # one router's tcp/ and udp/ endpoints: multilink (module docstring)
-        if protocols != {"tcp", "udp"} or len({(h, protocol) for protocol, h, _ in routers}) != len(routers) or len(routers) != 2:
+        if protocols != {"tcp", "udp"} or len({h for _, h, _ in routers}) != 1 or len(routers) != 2:
             raise ConfigError(f"{router!r}: several endpoints are either routers of one protocol (failover) or one tcp/ "
                               "and one udp/ endpoint of the same router (multilink)", "--router")
-        return config_for("peer", connect=endpoints, gossip=False, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base,
+        return config_for("router", connect=endpoints, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base,
                           extra={"transport/unicast/max_links": 2})
     return config_for("client", connect=endpoints, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base)
 

@@ -276,7 +276,9 @@ def router_config(port: int, host: str = "127.0.0.1", *, udp_port: int | None = 
             raise ConfigError("a secured router listens on tls/ only (udp links carry no TLS)", field="udp_port")
         return config_for("router", listen=[endpoint(host, port, "tls")], tls=tls, access_control=access_control, base=base)
     listen = [tcp_endpoint(host, port)] + ([] if udp_port is None else [tcp_endpoint(host, udp_port, "udp")])
-    return config_for("router", listen=listen, access_control=access_control, base=base)
+    # with a UDP endpoint too, a session may come over both (multilink: best-effort puts on UDP, the rest on TCP)
+    extra = None if udp_port is None else {"transport/unicast/max_links": 2}
+    return config_for("router", listen=listen, access_control=access_control, base=base, extra=extra)
 
 
 def client_config(port: int, host: str = "127.0.0.1", *, connect_timeout_ms: int | None = None, tls: TlsFiles | None = None,
