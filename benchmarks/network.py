@@ -28,7 +28,12 @@ Writes ``benchmarks/results_network.json`` (each part its own key) and, for ``sw
   QUIC connection with a second, best-effort link of QUIC datagrams: the publisher marked
   ``Reliability.BEST_EFFORT`` goes there, declarations stay reliable), ``quic`` and
   ``quic?mixed_rel=1`` (the same with TLS: a throwaway CA from ``swarm keys``).
-- ``sweep``: see :func:`sweep`.
+- ``sweep``: Sim I in real time (``swarm run``, one process per agent) through every agent's
+  ``tcp+udp`` link of the fault proxy, on a grid of one-way delay (jitter ± 20% of it) × independent
+  loss, for each ``predict`` mode given (``publication``: the delay-aware shift by the measured age;
+  ``arrival``: the default, by the age since arrival); per cell the settle time below 0.5 m from the
+  vehicles' start, the final error, divergence, bounds, missed ticks and the load average. Writes
+  ``sweep`` in the JSON and the heat maps ``docs/img/network_sweep.png``.
 """
 
 from __future__ import annotations
@@ -261,6 +266,112 @@ def transport(args) -> dict:
     return results
 
 
+# ---- sweep -------------------------------------------------------------------------------------------------
+SIM1 = ROOT / "configs" / "sim1_natural_tracking.toml"
+SWEEP_PNG = ROOT / "docs" / "img" / "network_sweep.png"
+
+
+def sweep_cell(delay_ms: float, loss: float, predict: str, duration_s: float, tmp: Path) -> dict:
+    """One real-time run of Sim I through faulted links (module docstring)."""
+    out = tmp / f"d{delay_ms:g}-l{loss:g}-{predict}"
+    faults = f"delay_ms={delay_ms:g},jitter_ms={0.2 * delay_ms:g},loss={loss:g},transport=tcp+udp"
+    cmd = [sys.executable, "-m", "swarm", "run", str(SIM1), "--clock", "realtime", "--duration", f"{duration_s:g}", "--faults", faults,
+           "--set", f'runtime.delay.predict="{predict}"', "--json", "--out", str(out)]
+    load_before = _load_average()
+    t0 = time.monotonic()
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=duration_s + 900)
+    cell = {"delay_ms": delay_ms, "loss": loss, "predict": predict, "exit_code": done.returncode, "wall_s": round(time.monotonic() - t0, 1),
+            "load_average_before": load_before, "load_average_after": _load_average()}
+    try:
+        s = json.loads((out / "summary.json").read_text())
+        t = np.load(out / "trajectories.npz")["t"]
+    except (OSError, ValueError) as exc:
+        cell["failure"] = f"no run directory: {exc}; stderr: {done.stderr[-400:]}"
+        return cell
+    start = float(t[0])
+    settle = s.get("settle_time_0p5_s")
+    tot = s["messages"]["total"]
+    cell.update({
+        "start_t_s": round(start, 2), "end_t_s": round(float(t[-1]), 2),
+        "settle_0p5_s": None if settle is None else round(float(settle) - start, 2),  # from the vehicles' start
+        "final_error_m": s.get("final_error_m"), "diverged": s.get("diverged"), "bounds_respected": s.get("bounds_respected"),
+        "divergence": (s.get("divergence") or [])[:3], "missed_ticks": tot.get("missed_ticks"), "rejects": tot.get("rejects"),
+        "age_at_use_p50_ms_median": tot.get("age_at_use_p50_ms_median_over_agents"),
+        "age_at_use_p99_ms_max": tot.get("age_at_use_p99_ms_max_over_agents"), "failure": s.get("failure"),
+    })
+    return cell
+
+
+def sweep_plot(cells: list[dict], delays: list[float], losses: list[float], modes: list[str], duration_s: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(modes), figsize=(4.6 * len(modes), 7.2), squeeze=False)
+    for col, mode in enumerate(modes):
+        settle = np.full((len(losses), len(delays)), np.nan)
+        final = np.full_like(settle, np.nan)
+        for c in cells:
+            if c["predict"] != mode:
+                continue
+            i, j = losses.index(c["loss"]), delays.index(c["delay_ms"])
+            settle[i, j] = np.nan if c.get("settle_0p5_s") is None else c["settle_0p5_s"]
+            fe = c.get("final_error_m")
+            final[i, j] = np.nan if fe is None or c.get("diverged") else fe
+        for row, (data, title, unit) in enumerate(((settle, "settle below 0.5 m", "s"), (final, "final error", "m"))):
+            ax = axes[row][col]
+            shown = np.log10(data) if row == 1 else data
+            cmap = plt.get_cmap("viridis").copy()
+            cmap.set_bad("lightgrey")  # not settled, diverged, not run: said in the cell
+            im = ax.imshow(np.ma.masked_invalid(shown), origin="lower", aspect="auto", cmap=cmap)
+            for i in range(len(losses)):
+                for j in range(len(delays)):
+                    c = next((x for x in cells if x["predict"] == mode and x["loss"] == losses[i] and x["delay_ms"] == delays[j]), None)
+                    if c is None:
+                        text = "not run"
+                    elif c.get("diverged"):
+                        text = "DIVERGED"
+                    elif np.isnan(data[i, j]):
+                        text = f"not settled\nin {duration_s:g} s" if row == 0 else "n/a"
+                    else:
+                        text = f"{data[i, j]:.0f} s" if row == 0 else f"{data[i, j]:.3g} m"
+                    ax.text(j, i, text, ha="center", va="center", color="k" if np.isnan(data[i, j]) else "w", fontsize=8)
+            ax.set_xticks(range(len(delays)), [f"{d:g}" for d in delays])
+            ax.set_yticks(range(len(losses)), [f"{int(100 * x)}%" for x in losses])
+            ax.set_xlabel("one-way delay per link, ms (jitter ±20%)")
+            ax.set_ylabel("loss per link")
+            ax.set_title(f"predict = {mode}: {title}" + (" (log10 m)" if row == 1 else f" ({unit})"), fontsize=9)
+            fig.colorbar(im, ax=ax)
+    fig.suptitle("Sim I in real time through tcp+udp fault links (every agent link; two crossings agent to agent)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def sweep(args) -> dict:
+    delays = [float(x) for x in args.delays.split(",")]
+    losses = [float(x) for x in args.losses.split(",")]
+    modes = args.predict.split(",")
+    plan = [(d, lo, m) for m in modes for lo in losses for d in delays]
+    if args.only_no_loss_for:  # the second mode on the loss-free row only (a coarse grid: stated in the JSON)
+        plan = [(d, lo, m) for d, lo, m in plan if m not in args.only_no_loss_for.split(",") or lo == 0.0]
+    results = {"scenario": str(SIM1.relative_to(ROOT)), "duration_s": args.duration, "delays_ms": delays, "losses": losses,
+               "modes": modes, "grid_note": args.only_no_loss_for and f"{args.only_no_loss_for}: loss 0 only",
+               "load_average_before": _load_average(), "cells": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for d, lo, m in plan:
+            cell = sweep_cell(d, lo, m, args.duration, Path(tmp))
+            print(json.dumps(cell), flush=True)
+            results["cells"].append(cell)
+            _save(args.tag, {**results, "load_average_after": _load_average(), "complete": False})
+            sweep_plot(results["cells"], delays, losses, modes, args.duration, SWEEP_PNG)
+    results["load_average_after"] = _load_average()
+    results["complete"] = True
+    return results
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="part", required=True)
@@ -273,9 +384,18 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--transports", help=f"comma list of {', '.join(TRANSPORTS)}")
     t.add_argument("--seed", type=int, default=1)
     t.add_argument("--tag", default="transport", help="key in results_network.json")
+    w = sub.add_parser("sweep")
+    w.add_argument("--delays", default="0,100,200,300", help="one-way delay per link, ms (comma list)")
+    w.add_argument("--losses", default="0,0.2,0.4", help="loss per link (comma list)")
+    w.add_argument("--predict", default="arrival,publication", help="predict modes (comma list)")
+    w.add_argument("--only-no-loss-for", default="publication", help="modes run on the loss-free row only ('' for all)")
+    w.add_argument("--duration", type=float, default=160.0)
+    w.add_argument("--tag", default="sweep")
     args = ap.parse_args(argv)
     if args.part == "transport":
         _save(args.tag, transport(args))
+    elif args.part == "sweep":
+        _save(args.tag, sweep(args))
     return 0
 
 

@@ -36,7 +36,7 @@ from swarm.errors import ConfigError
 from swarm.proc.common import DEFAULT_PORT, router_address
 from swarm.security.identity import Role
 from swarm.security.settings import parse_security, process_security, router_security
-from swarm.transport.session import TLS, config_for, endpoint, load_zenoh_config, router_config, secure
+from swarm.transport.session import RADIO_LEASE_MS, TLS, config_for, endpoint, load_zenoh_config, router_config, secure
 
 
 def _file_has_tls(base: zenoh.Config | None) -> bool:
@@ -87,7 +87,7 @@ def client_session_config(
             raise ConfigError(f"{router!r}: several endpoints are either routers of one protocol (failover) or one tcp/ "
                               "and one udp/ endpoint of the same router (multilink)", "--router")
         return config_for("router", connect=endpoints, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base,
-                          extra={"transport/unicast/max_links": 2})
+                          extra={"transport/unicast/max_links": 2, "transport/link/tx/lease": RADIO_LEASE_MS})
     return config_for("client", connect=endpoints, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base)
 
 

@@ -277,7 +277,7 @@ def router_config(port: int, host: str = "127.0.0.1", *, udp_port: int | None = 
         return config_for("router", listen=[endpoint(host, port, "tls")], tls=tls, access_control=access_control, base=base)
     listen = [tcp_endpoint(host, port)] + ([] if udp_port is None else [tcp_endpoint(host, udp_port, "udp")])
     # with a UDP endpoint too, a session may come over both (multilink: best-effort puts on UDP, the rest on TCP)
-    extra = None if udp_port is None else {"transport/unicast/max_links": 2}
+    extra = None if udp_port is None else {"transport/unicast/max_links": 2, "transport/link/tx/lease": RADIO_LEASE_MS}
     return config_for("router", listen=listen, access_control=access_control, base=base, extra=extra)
 
 
@@ -298,11 +298,47 @@ def client_config_for(endpoint: str, *, connect_timeout_ms: int | None = None) -
     return config_for("client", connect=[text], connect_timeout_ms=connect_timeout_ms)
 
 
+RADIO_LEASE_MS = 30000
+"""Zenoh's lease (default 10 s) on the radio sessions (tcp+udp): a partition shorter than this keeps
+the transport, so nothing has to be opened again (and race again, :func:`_open`) after the heal."""
+MULTILINK_FIRST_LINK_S = 30.0
+"""How long a multilink session waits for its first link before it is used anyway."""
+MULTILINK_ATTEMPTS = 8
+
+
+def _multilink(config: zenoh.Config) -> bool:
+    """A session over one router's ``tcp/`` and ``udp/`` endpoints (``--router tcp/…,udp/…``)."""
+    connect = json.loads(config.get_json("connect/endpoints")) or []
+    return {str(e).split("/", 1)[0] for e in connect} == {"tcp", "udp"}
+
+
+def _link_protocols(session: zenoh.Session) -> set[str]:
+    return {str(link).split("src: ", 1)[1].split("/", 1)[0] for link in session.info.links()}
+
+
 def _open(config: zenoh.Config) -> zenoh.Session:
-    try:
-        return zenoh.open(config)
-    except zenoh.ZError as exc:
-        raise TransportError(str(exc), "zenoh.open()") from exc
+    """``zenoh.open``; a multilink session (:func:`_multilink`) is reopened until its TCP link came up
+    first: measured (docs/network.md, "Transport choices"), a transport whose first link is the UDP
+    one never carries the declarations either way (the session hears nobody and nobody hears it), and
+    with a lossy handshake the UDP link wins the race now and then (1 session in 6 at 100 ms, 20%)."""
+    attempts = MULTILINK_ATTEMPTS if _multilink(config) else 1
+    for attempt in range(attempts):
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            raise TransportError(str(exc), "zenoh.open()") from exc
+        if attempts == 1:
+            return session
+        deadline = time.monotonic() + MULTILINK_FIRST_LINK_S
+        first: set[str] = set()
+        while not first and time.monotonic() < deadline:
+            first = _link_protocols(session)
+            if not first:
+                time.sleep(0.005)  # polling for the first link, bounded by the deadline above
+        if "tcp" in first or attempt == attempts - 1:
+            return session
+        session.close()  # UDP first: again
+    raise AssertionError("unreachable")
 
 
 @contextmanager
