@@ -381,7 +381,7 @@ class AgentHost:
         reliability = state_reliability(self.loaded_runtime, self.opts.clock)
         for k in self.agents:
             bus.publisher(keys.state(k), reliability=reliability)
-            bus.publisher(keys.cmd(k))
+            bus.publisher(keys.cmd(k), reliability=reliability)
             bus.declare_token(keys.alive(k))
         loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()
         async with asyncio.TaskGroup() as tg:

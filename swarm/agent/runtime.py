@@ -813,7 +813,7 @@ class AgentProcess:
             self.subs.append(bus.subscribe(keys.all_states(), self.on_state))
         # declared before any put (options apply only then); real-time states best-effort by default
         bus.publisher(keys.state(self.k), reliability=self.state_reliability)
-        bus.publisher(keys.cmd(self.k))
+        bus.publisher(keys.cmd(self.k), reliability=self.state_reliability)
         bus.declare_token(keys.alive(self.k))
         loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()
         async with asyncio.TaskGroup() as tg:

@@ -86,7 +86,12 @@ def _serve(args: argparse.Namespace, make, role: str, ident: str | int | None = 
     async def main() -> None:
         life = Lifecycle(args.parent_pid)
         life.install()
-        with Bus(zconf, direct_callbacks=True) as bus:
+        from swarm.proc.common import swarm_name
+        from swarm.transport.keys import SwarmKeys
+
+        # a multilink (tcp+udp) session is reopened until it hears the reference (swarm.transport.session._open)
+        probe = SwarmKeys(args.name or swarm_name(loaded.scenario)).reference_state() if role != "reference" else None
+        with Bus(zconf, direct_callbacks=True, probe_key=probe) as bus:
             proc = make(loaded, bus, life)
             freeze_heap()
             await proc.run()

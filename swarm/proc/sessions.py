@@ -116,7 +116,8 @@ STATE_RELIABILITY = ("best_effort", "reliable")
 
 
 def state_reliability(runtime: Mapping[str, Any] | None, clock: str = "realtime") -> zenoh.Reliability:
-    """How real-time states, poses and reference states are put: ``[runtime.transport] states``,
+    """How real-time periodic data is put (agent states and commands, sensing, reference states,
+    world-share poses): ``[runtime.transport] states``,
     ``"best_effort"`` (default: a late state is worse than a lost one; on a session with a UDP link
     besides TCP they go there, docs/network.md) or ``"reliable"``. Lockstep always puts them reliably
     (a lost step would hold the whole swarm until the deadline). ConfigError naming the field."""

@@ -171,7 +171,7 @@ class WorldShare(WorldProcess):
         self.bus.subscribe_liveliness(keys.all_alive(), self.on_alive)
         from swarm.proc.sessions import state_reliability
 
-        self.bus.publisher(keys.sensing(self.k))
+        self.bus.publisher(keys.sensing(self.k), reliability=state_reliability(self.runtime, self.clock))
         self.bus.publisher(keys.pose(self.k), reliability=state_reliability(self.runtime, self.clock))
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self.realtime(), name=f"{self.name}-clock")

@@ -58,6 +58,7 @@ class WorldProcess:
         self.rate_hz, self.physics_hz = rate_hz, physics_hz
         self.deadline_s, self.startup_timeout_s, self.cmd_timeout_s = deadline_s, startup_timeout_s, cmd_timeout_s
         self.epoch = epoch if epoch is not None else time.time()
+        self.loaded_runtime = loaded.scenario.runtime
         self.keys = SwarmKeys(name or swarm_name(loaded.scenario))
         self.validator = Validator(self.keys)
         ini = st.initial
@@ -378,8 +379,11 @@ class WorldProcess:
         self.subs = [self.bus.subscribe(self.keys.all_of_kind(Kind.CMD), self.on_cmd, poll=poll),
                      self.bus.subscribe(self.keys.reference_state(), self.on_reference, poll=poll)]
         self.bus.subscribe_liveliness(self.keys.all_alive(), self.on_alive)
+        from swarm.proc.sessions import state_reliability
+
+        reliability = state_reliability(self.loaded_runtime, self.clock)  # real time: best-effort by default
         for k in range(0, self.N + 1):  # no batching delay on the lockstep critical path
-            self.bus.publisher(self.keys.sensing(k))
+            self.bus.publisher(self.keys.sensing(k), reliability=reliability)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self.lockstep() if self.clock == "lockstep" else self.realtime(), name="world-clock")
             tg.create_task(self.status_loop(), name="world-status")

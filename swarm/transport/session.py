@@ -37,6 +37,7 @@ import asyncio
 import json
 import os
 import re
+import sys
 import threading
 import time
 from collections import deque
@@ -304,6 +305,8 @@ the transport, so nothing has to be opened again (and race again, :func:`_open`)
 MULTILINK_FIRST_LINK_S = 30.0
 """How long a multilink session waits for its first link before it is used anyway."""
 MULTILINK_ATTEMPTS = 8
+MULTILINK_PROBE_S = 15.0
+"""How long a multilink session with a probe key waits to hear the swarm before it is reopened."""
 
 
 def _multilink(config: zenoh.Config) -> bool:
@@ -316,17 +319,32 @@ def _link_protocols(session: zenoh.Session) -> set[str]:
     return {str(link).split("src: ", 1)[1].split("/", 1)[0] for link in session.info.links()}
 
 
-def _open(config: zenoh.Config) -> zenoh.Session:
-    """``zenoh.open``; a multilink session (:func:`_multilink`) is reopened until its TCP link came up
-    first: measured (docs/network.md, "Transport choices"), a transport whose first link is the UDP
-    one never carries the declarations either way (the session hears nobody and nobody hears it), and
-    with a lossy handshake the UDP link wins the race now and then (1 session in 6 at 100 ms, 20%)."""
+def _hears(session: zenoh.Session, key_expr: str, timeout_s: float) -> bool:
+    """Whether a sample on ``key_expr`` from another session arrives within ``timeout_s``."""
+    heard = threading.Event()
+    sub = session.declare_subscriber(key_expr, lambda _sample: heard.set())
+    try:
+        return heard.wait(timeout_s)
+    finally:
+        sub.undeclare()
+
+
+def _open(config: zenoh.Config, probe_key: str | None = None) -> zenoh.Session:
+    """``zenoh.open``; a multilink session (:func:`_multilink`) is reopened until it works.
+
+    Measured (docs/network.md, "Transport choices"): through lossy links a multilink transport now and
+    then carries no declarations either way (the session hears nobody and nobody hears it, for good):
+    every time its UDP link came up first, and sometimes when a UDP handshake was half lost. So the
+    session is reopened (at most :data:`MULTILINK_ATTEMPTS` times) until its first link is the TCP one
+    and, with ``probe_key`` (a key some other process of the swarm puts on all the time, e.g. the
+    reference's state), until it hears a sample there within :data:`MULTILINK_PROBE_S`."""
     attempts = MULTILINK_ATTEMPTS if _multilink(config) else 1
     for attempt in range(attempts):
         try:
             session = zenoh.open(config)
         except zenoh.ZError as exc:
             raise TransportError(str(exc), "zenoh.open()") from exc
+        last = attempt == attempts - 1
         if attempts == 1:
             return session
         deadline = time.monotonic() + MULTILINK_FIRST_LINK_S
@@ -335,9 +353,10 @@ def _open(config: zenoh.Config) -> zenoh.Session:
             first = _link_protocols(session)
             if not first:
                 time.sleep(0.005)  # polling for the first link, bounded by the deadline above
-        if "tcp" in first or attempt == attempts - 1:
-            return session
-        session.close()  # UDP first: again
+        if last or (first == {"tcp"} and (probe_key is None or _hears(session, probe_key, MULTILINK_PROBE_S))):
+            return session  # (both seen at once: which came first is unknown, so again)
+        print(f"multilink session: first links {sorted(first)}, reopening ({attempt + 1}/{attempts})", file=sys.stderr, flush=True)
+        session.close()
     raise AssertionError("unreachable")
 
 
@@ -573,7 +592,9 @@ class Bus:
         inbox_capacity: int = DEFAULT_INBOX_CAPACITY,
         batch_max: int = DEFAULT_BATCH_MAX,
         direct_callbacks: bool = False,
+        probe_key: str | None = None,
     ) -> None:
+        """``probe_key``: for a multilink session, a key another process puts on continuously (:func:`_open`)."""
         if inbox_capacity < 1 or batch_max < 1:
             raise ConfigError("inbox_capacity and batch_max must be >= 1", field="inbox_capacity")
         self._loop = loop
@@ -584,7 +605,7 @@ class Bus:
         self._subscriptions: list[Subscription] = []
         self._tokens: list[zenoh.LivelinessToken] = []
         self._closed = False
-        self.session = _open(config)
+        self.session = _open(config, probe_key)
 
     def __enter__(self) -> Bus:
         return self
