@@ -354,11 +354,12 @@ def sweep(args) -> dict:
     delays = [float(x) for x in args.delays.split(",")]
     losses = [float(x) for x in args.losses.split(",")]
     modes = args.predict.split(",")
-    plan = [(d, lo, m) for m in modes for lo in losses for d in delays]
+    plan = [(d, lo, m) for lo in losses for m in modes for d in delays]  # row by row: a stopped sweep still has whole rows
     if args.only_no_loss_for:  # the second mode on the loss-free row only (a coarse grid: stated in the JSON)
-        plan = [(d, lo, m) for d, lo, m in plan if m not in args.only_no_loss_for.split(",") or lo == 0.0]
+        few = [float(x) for x in args.only_delays.split(",")] if args.only_delays else delays
+        plan = [(d, lo, m) for d, lo, m in plan if m not in args.only_no_loss_for.split(",") or (lo == 0.0 and d in few)]
     results = {"scenario": str(SIM1.relative_to(ROOT)), "duration_s": args.duration, "delays_ms": delays, "losses": losses,
-               "modes": modes, "grid_note": args.only_no_loss_for and f"{args.only_no_loss_for}: loss 0 only",
+               "modes": modes, "grid_note": args.only_no_loss_for and f"{args.only_no_loss_for}: loss 0 only, delays {args.only_delays or 'all'}",
                "load_average_before": _load_average(), "cells": []}
     with tempfile.TemporaryDirectory() as tmp:
         for d, lo, m in plan:
@@ -389,6 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--losses", default="0,0.2,0.4", help="loss per link (comma list)")
     w.add_argument("--predict", default="arrival,publication", help="predict modes (comma list)")
     w.add_argument("--only-no-loss-for", default="publication", help="modes run on the loss-free row only ('' for all)")
+    w.add_argument("--only-delays", default="", help="the delays of those modes (default all)")
     w.add_argument("--duration", type=float, default=160.0)
     w.add_argument("--tag", default="sweep")
     args = ap.parse_args(argv)

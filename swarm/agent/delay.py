@@ -3,11 +3,12 @@
 A real-time agent on a shared epoch knows how old each neighbour state is when it uses it: its age
 since publication (``AgentProcess.accept_state``), transport included. With it the agent
 
-- **moves** each row to the time of use (``predict``): by its age since arrival minus the period it
-  was published ahead (``"arrival"``, the default: blind to the transport), by its age since
-  publication minus that period (``"publication"``: the transport included; measured to diverge
-  Sim I at 200 ms agent to agent, docs/network.md), or not at all (``"none"``, ``--no-predict``). The move is bounded by
-  ``max_age_s``. The reference row, published for its own t_s, is moved by its whole age.
+- **moves** each row to the time of use (``predict``): by its age since publication minus the
+  period it was published ahead (``"publication"``, the default: the transport included), by its
+  age since arrival minus that period (``"arrival"``: blind to the transport), or not at all
+  (``"none"``, ``--no-predict``). The age moved by is bounded by ``max_shift_s`` (0.1 s): the move
+  by a whole 200 ms age diverged Sim I (docs/network.md, "Transport choices"). The reference row,
+  published for its own t_s, is moved by its age (bounded the same way), not less a period.
 - **weights** it by its age (:func:`age_weight`): 1 up to ``fade_from_s``, falling linearly to 0 at
   ``max_age_s``; data older than ``max_age_s`` is left out of N̄_k (an agent left with nothing
   holds: v = ω = 0). The laws take the weights (``swarm.core.laws.agent_update``): with every weight
@@ -35,9 +36,10 @@ PREDICT_MODES = ("publication", "arrival", "none")
 class DelaySettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """``[runtime.delay]`` (every field optional). Seconds of swarm time."""
 
-    predict: Literal["publication", "arrival", "none"] = "arrival"
-    """Default "arrival": the move by the whole age since publication diverged Sim I at 200 ms agent to
-    agent (docs/network.md, "Transport choices"); the age since publication still bounds and fades."""
+    predict: Literal["publication", "arrival", "none"] = "publication"
+    max_shift_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.1
+    """The move by the age is bounded by this (and by ``max_age_s``): the move by a whole 200 ms age
+    diverged Sim I (docs/network.md, "Transport choices"); 0.1 s is two periods at 20 Hz."""
     max_age_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
     fade_from_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] | None = None
     """Default: ``max_age_s`` (no fade: full weight up to the bound, then out)."""
@@ -93,5 +95,5 @@ def shift_s(age_pub_s: float, age_arrival_s: float, period_s: float, s: DelaySet
     if s.predict == "none":
         return 0.0
     age = age_pub_s if s.predict == "publication" else age_arrival_s
-    age = min(age, s.max_age_s)
+    age = min(age, s.max_age_s, s.max_shift_s)
     return age if reference else age - period_s
