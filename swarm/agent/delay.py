@@ -6,9 +6,10 @@ since publication (``AgentProcess.accept_state``), transport included. With it t
 - **moves** each row to the time of use (``predict``): by its age since publication minus the
   period it was published ahead (``"publication"``, the default: the transport included), by its
   age since arrival minus that period (``"arrival"``: blind to the transport), or not at all
-  (``"none"``, ``--no-predict``). The age moved by is bounded by ``max_shift_s`` (0.1 s): the move
-  by a whole 200 ms age diverged Sim I (docs/network.md, "Transport choices"). The reference row,
-  published for its own t_s, is moved by its age (bounded the same way), not less a period.
+  (``"none"``, ``--no-predict``). A forward move (age − period > 0: extrapolating old data) is
+  bounded by ``max_shift_s`` (default 0: none; it diverged Sim I at 100 ms per link, docs/network.md).
+  The move is bounded by ``max_age_s``. The reference row, published for its own t_s, is moved by
+  its whole age (its motion is the reference's own, not an estimate).
 - **weights** it by its age (:func:`age_weight`): 1 up to ``fade_from_s``, falling linearly to 0 at
   ``max_age_s``; data older than ``max_age_s`` is left out of N̄_k (an agent left with nothing
   holds: v = ω = 0). The laws take the weights (``swarm.core.laws.agent_update``): with every weight
@@ -37,9 +38,11 @@ class DelaySettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """``[runtime.delay]`` (every field optional). Seconds of swarm time."""
 
     predict: Literal["publication", "arrival", "none"] = "publication"
-    max_shift_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.1
-    """The move by the age is bounded by this (and by ``max_age_s``): the move by a whole 200 ms age
-    diverged Sim I (docs/network.md, "Transport choices"); 0.1 s is two periods at 20 Hz."""
+    max_shift_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
+    """The most a neighbour row is moved forward (age − period, the extrapolation beyond the time its
+    values are for). Default 0: fresh data is moved back to the time of use exactly as before, older
+    data is used as published. Measured (docs/performance.md, "Network"): forward moves of up to
+    0.05 s (a 0.1 s bound) and of the whole age (~0.18 s) both diverged Sim I at 100 ms per link."""
     max_age_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
     fade_from_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] | None = None
     """Default: ``max_age_s`` (no fade: full weight up to the bound, then out)."""
@@ -91,9 +94,10 @@ def ramp_weight(back_for_s: float, s: DelaySettings) -> float:
 
 def shift_s(age_pub_s: float, age_arrival_s: float, period_s: float, s: DelaySettings, *, reference: bool = False) -> float:
     """Seconds to move a row by before use (module docstring); a neighbour's row was published one
-    period ahead of its derivatives, the reference's for its own time."""
+    period ahead of its derivatives (moved by age − period, at most ``max_shift_s`` forward), the
+    reference's for its own time (moved by its age)."""
     if s.predict == "none":
         return 0.0
     age = age_pub_s if s.predict == "publication" else age_arrival_s
-    age = min(age, s.max_age_s, s.max_shift_s)
-    return age if reference else age - period_s
+    age = min(age, s.max_age_s)
+    return age if reference else min(age - period_s, s.max_shift_s)

@@ -48,12 +48,13 @@ def inputs_after(frozen_clock, delay: DelaySettings, published_ago_s: float):
 
 
 def test_a_neighbour_is_moved_by_its_age_since_publication(frozen_clock) -> None:
-    for d, bound in ((DelaySettings(max_age_s=0.5), 0.1), (DelaySettings(max_age_s=0.5, max_shift_s=0.5), 0.5)):
-        for ago in (0.0, 0.08, 0.12, 0.3, 0.45):
+    for d, lead in ((DelaySettings(max_age_s=0.5), 0.0), (DelaySettings(max_age_s=0.5, max_shift_s=0.1), 0.1),
+                    (DelaySettings(max_age_s=0.5, max_shift_s=1.0), 1.0)):
+        for ago in (0.0, 0.03, 0.08, 0.12, 0.3, 0.45):
             _, tin = inputs_after(frozen_clock, d, ago)
             assert tin.ids == [0, 2] and tin.weight == [0.0, 1.0]
-            # the row runs one period ahead of its derivatives; the age moved by is bounded by max_shift_s
-            assert tin.shift[1] == pytest.approx(min(ago, bound) - PERIOD, abs=1e-6)
+            # the row runs one period ahead of its derivatives; a forward move is bounded by max_shift_s
+            assert tin.shift[1] == pytest.approx(min(ago - PERIOD, lead), abs=1e-6)
     # "arrival": blind to the transport (the state arrived now), "none": as published
     _, tin = inputs_after(frozen_clock, DelaySettings(predict="arrival"), 0.3)
     assert tin.shift[1] == pytest.approx(-PERIOD, abs=1e-6) and tin.weight[1] == 1.0
@@ -62,10 +63,10 @@ def test_a_neighbour_is_moved_by_its_age_since_publication(frozen_clock) -> None
 
 
 def test_old_data_fades_then_is_left_out(frozen_clock) -> None:
-    d = DelaySettings(predict="publication", max_age_s=0.5, fade_from_s=0.3)
+    d = DelaySettings(predict="publication", max_age_s=0.5, fade_from_s=0.3, max_shift_s=1.0)
     _, tin = inputs_after(frozen_clock, d, 0.4)
     assert tin.weight[1] == pytest.approx(0.5, abs=1e-6)
-    assert tin.shift[1] == pytest.approx(0.1 - PERIOD, abs=1e-6)
+    assert tin.shift[1] == pytest.approx(0.4 - PERIOD, abs=1e-6)
     a, tin = inputs_after(frozen_clock, d, 0.6)
     assert tin.ids == [0] and a.counters["too_old"] == 1  # beyond the bound: not in N̄_k, so the laws hold
     a.realtime_step(frozen_clock.t, PERIOD, 0)
@@ -93,8 +94,9 @@ def test_pure_functions() -> None:
     d = DelaySettings(predict="publication", max_age_s=0.5, fade_from_s=0.25, rejoin_s=2.0)
     assert [age_weight(x, d) for x in (0.0, 0.25, 0.375, 0.5, 3.0)] == [1.0, 1.0, 0.5, 0.0, 0.0]
     assert [ramp_weight(x, d) for x in (-1.0, 0.0, 1.0, 2.0)] == [0.0, 0.0, 0.5, 1.0]
-    assert shift_s(9.0, 0.1, PERIOD, d) == pytest.approx(0.1 - PERIOD)  # bounded by max_shift_s
-    assert shift_s(0.05, 0.1, PERIOD, d, reference=True) == pytest.approx(0.05)
+    assert shift_s(9.0, 0.1, PERIOD, d) == 0.0  # no forward move by default
+    assert shift_s(0.02, 0.1, PERIOD, d) == pytest.approx(0.02 - PERIOD)  # fresh: back to the time of use
+    assert shift_s(0.2, 0.1, PERIOD, d, reference=True) == pytest.approx(0.2)  # the reference by its age
     wide = DelaySettings(max_age_s=0.5, max_shift_s=5.0)
     assert shift_s(9.0, 0.1, PERIOD, wide) == pytest.approx(0.5 - PERIOD)  # and by max_age_s
     assert shift_s(0.2, 0.1, PERIOD, wide, reference=True) == pytest.approx(0.2)
