@@ -9,8 +9,9 @@ both its TCP and its UDP link (``transport = "tcp+udp"``, docs/network.md "Trans
   reconverges within 60 s after the heal, the two holding (v = ω = 0) while cut.
 
 Both are marked xfail (not strict) with the reason: the acceptance is not met yet (measured:
-docs/performance.md "Network"); remove the marks when it is. Long (4-6 min each): marked slow. Real time on a shared 2-core machine: a failure under heavy load
-should be re-run alone before it is believed (docs/network.md has the load averages measured)."""
+docs/performance.md "Network"); remove the marks when it is. Long (4-6 min each): marked slow.
+Real time on a shared 2-core machine: a failure under heavy load should be re-run alone before it
+is believed (docs/network.md has the load averages measured)."""
 
 from __future__ import annotations
 
