@@ -37,7 +37,7 @@ def test_every_shipped_config_resolves(name: str) -> None:
     setup, bounds = build_setup(sc, duration_s=sc.duration_s)
     iv = bounds.intervals
     assert iv.v_lo < 0 < iv.v_hi and iv.omega_lo < 0 < iv.omega_hi
-    assert setup.d_star.shape[0] == len(sc.pattern.phi_r)
+    assert setup.d_star.shape[0] == len(sc.pattern.phi_star if sc.mode == "tracking" else sc.pattern.phi_r)
 
 
 def test_unknown_key_names_its_table() -> None:
@@ -675,10 +675,10 @@ def test_safety_defaults_derive_the_margin_and_the_range_from_the_limits_and_the
     setup, bounds = build_setup(sc)
     g, iv = setup.safety, bounds.intervals
     v_max, w_max = max(-iv.v_lo, iv.v_hi), max(-iv.omega_lo, iv.omega_hi)
-    assert g.enabled and g.radius_m == 0.4 and g.lookahead_m == 0.2 and g.gamma == 2.0 and g.max_neighbours == 8
+    assert g.enabled and g.radius_m == 0.4 and g.lookahead_m == 0.2 and g.gamma == 8.0 and g.max_neighbours == 8
     assert g.margin_m == required_margin(sc.dt_s, sc.dt_s, v_max, w_max, 0.2)  # one tick of delay (S8)
     assert g.distance_m == pytest.approx(0.8 + 0.4 + g.margin_m)
-    assert g.range_m == default_range(g.distance_m, 2.0, v_max, w_max, 0.2)
+    assert g.range_m == default_range(g.distance_m, 8.0, v_max, w_max, 0.2)
     given = build_setup(parse_scenario(SIM1, overrides=["safety.enabled=true", "safety.margin_m=0.3", "safety.range_m=9.0"]))[0].safety
     assert given.margin_m == 0.3 and given.range_m == 9.0
 
@@ -686,7 +686,7 @@ def test_safety_defaults_derive_the_margin_and_the_range_from_the_limits_and_the
 @pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.toml")))
 def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name: str) -> None:
     sc = load_scenario(CONFIGS / name)
-    assert sc.safety.enabled == (name in ("rovers5.toml", "crossing.toml", "range20.toml")), name
+    assert sc.safety.enabled == (name in ("rovers5.toml", "rovers5_turn.toml", "rovers10_turn.toml", "crossing.toml", "range20.toml")), name
 
 
 @pytest.mark.parametrize(
