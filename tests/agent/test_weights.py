@@ -12,6 +12,7 @@ from test_compiled_tick import CONFIGS, NO_BODIES, OFF, TOL, random_case
 
 from swarm.agent.runtime import _flat_state, _state_of_flat
 from swarm.compiled import laws as kernel
+from swarm.compiled.layout import law_mode
 from swarm.core import laws
 from swarm.core.state import EstimatorState, OwnData, euler_advance
 from swarm.proc.common import load
@@ -38,8 +39,9 @@ def numpy_update(p, case, weight):
 def compiled_tick(p, case, weight):
     rows, O_rel, r_rel, mask, own, state = case
     m = mask if weight is None else np.asarray(weight, float) * mask
+    M = mask.shape[0]
     return kernel.agent_tick(rows, O_rel, r_rel, m, *own, _flat_state(state), 0.01, kernel.law_vector(p), bool(p.saturate),
-                             p.controller == "integrator", False, OFF.vector(), *NO_BODIES)
+                             p.controller == "integrator", law_mode(p), np.zeros(M), np.ones(M), 0.0, False, OFF.vector(), *NO_BODIES)
 
 
 def same(a, b) -> None:
@@ -69,7 +71,7 @@ def test_compiled_weights_match_numpy(params) -> None:
             case = random_case(rng, M, bool(seed % 2), False)
             weight = rng.uniform(0.0, 1.0, M) * (rng.uniform(size=M) > 0.2)
             u, new_ref, row_ref = numpy_update(params, case, weight)
-            new, row, v, om, holding, _, finite, _ = compiled_tick(params, case, weight)
+            new, row, v, om, holding, _, finite, _, _ = compiled_tick(params, case, weight)
             assert finite and holding == bool(u.holding[0])
             np.testing.assert_allclose([v, om], [u.v[0], u.omega[0]], rtol=TOL, atol=TOL)
             np.testing.assert_allclose(row, row_ref, rtol=TOL, atol=TOL)

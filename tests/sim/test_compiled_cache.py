@@ -9,8 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from swarm.compiled import laws
-from swarm.core import safety as core_safety
+from swarm.compiled import laws, layout
+from swarm.core import safety
 from swarm.sim import kernel
 
 CALLEE = "from numba import njit\n\n\n@njit(cache=True)\ndef f(x):\n    return x + {k}\n"
@@ -45,11 +45,20 @@ def test_a_keyed_caller_recompiles_when_its_callee_file_changes(tmp_path: Path) 
             assert got == 4.0  # numba's own stamp: the caller's old machine code still runs (why the key exists)
 
 
+def _digest(*paths: Path) -> str:
+    h = hashlib.sha256()
+    for path in paths:
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
 def test_the_kernel_cache_is_keyed_on_the_laws_and_the_filter() -> None:
-    digest = hashlib.sha256()
-    for path in (Path(laws.__file__), Path(core_safety.__file__)):  # the sources the kernel inlines from other files
-        digest.update(path.name.encode() + b"\0" + path.read_bytes())
-    digest = digest.hexdigest()
-    for fn in (kernel.run_block, kernel.unicycle_step):
+    digest = _digest(Path(laws.__file__), Path(layout.__file__), Path(safety.__file__))
+    for fn in (kernel.run_block, kernel.run_exact_block, kernel.unicycle_step, kernel.guard_neighbours):
         stamp = fn._cache._cache_file._source_stamp  # numba.core.caching internals: what key_cache_on_sources sets
         assert isinstance(stamp, tuple) and stamp[1] == digest
+    # the laws themselves read their parameter indices from layout.py and inline the filter of core/safety.py,
+    # keyed once (by laws.py alone, whether or not the kernel is imported: one stamp in every kind of process)
+    stamp = laws.agent_step._cache._cache_file._source_stamp
+    assert isinstance(stamp, tuple) and not isinstance(stamp[0], tuple)
+    assert stamp[-1] == _digest(Path(layout.__file__), Path(safety.__file__))
