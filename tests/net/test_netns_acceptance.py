@@ -8,14 +8,16 @@ both its TCP and its UDP link (``transport = "tcp+udp"``, docs/network.md "Trans
 - a 10 s partition of two rovers (both their links cut: they lose the others and the reference)
   reconverges within 60 s after the heal, the two holding (v = ω = 0) while cut.
 
-Both are marked xfail (not strict) with the reason: the acceptance is not met yet (measured:
-docs/performance.md "Network"); remove the marks when it is. Long (4-6 min each): marked slow.
+Both are skipped with the reason unless SWARM_NETNS_ACCEPTANCE=1: the acceptance is not met yet
+(measured: docs/performance.md "Network"), and a known failure should not cost CI 10 minutes; set it to run
+them as they are (they fail until it is met), and remove the marks when it is. Long (4-6 min each): marked slow.
 Real time on a shared 2-core machine: a failure under heavy load should be re-run alone before it
 is believed (docs/network.md has the load averages measured)."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -84,7 +86,11 @@ NOT_MET = ("issue 16's acceptance is not met yet: through 100 ms per link Sim I 
            "(docs/performance.md, 'Network'); the test is the criterion, kept as it is")
 
 
-@pytest.mark.xfail(reason=NOT_MET, strict=False)
+RUN_IT = os.environ.get("SWARM_NETNS_ACCEPTANCE") == "1"
+NOT_RUN = NOT_MET + "; 4-6 min of real time each: set SWARM_NETNS_ACCEPTANCE=1 to run it (it then fails until met)"
+
+
+@pytest.mark.skipif(not RUN_IT, reason=NOT_RUN)
 def test_sim1_settles_through_radio_links_across_namespaces(tmp_path):
     settle_sim = _undisturbed_settle_s(tmp_path)
     summary, rec = _run(tmp_path, 1.5 * settle_sim + 20.0)
@@ -95,7 +101,7 @@ def test_sim1_settles_through_radio_links_across_namespaces(tmp_path):
     assert settle - t0 <= 1.5 * settle_sim, (settle - t0, settle_sim)
 
 
-@pytest.mark.xfail(reason=NOT_MET + "; this one was never run", strict=False)
+@pytest.mark.skipif(not RUN_IT, reason=NOT_RUN)
 def test_a_partition_of_two_rovers_reconverges_after_the_heal(tmp_path):
     # --lead puts t = 0 at the vehicles' start when start-up takes less: the partition is then at 150 s of motion
     cut, heal = 150.0, 160.0
