@@ -7,8 +7,11 @@ since publication (``AgentProcess.accept_state``), transport included. With it t
   period it was published ahead (``"publication"``, the default: the transport included), by its
   age since arrival minus that period (``"arrival"``: blind to the transport), or not at all
   (``"none"``, ``--no-predict``). A forward move (age − period > 0: extrapolating old data) is
-  bounded by ``max_shift_s`` (default 0: none; it diverged Sim I at 100 ms per link, docs/network.md).
-  The move is bounded by ``max_age_s``. The reference row, published for its own t_s, is moved by
+  bounded by the time the data waited here since its arrival (:func:`shift_s`): a row is moved as
+  far as before issue 16 (the whole age − period) whenever the link took less than a period, as on
+  one machine, and the link's delay beyond that is never extrapolated (moving by the whole age
+  diverged Sim I at 100 ms per link, docs/network.md). ``max_shift_s``, if set, bounds the forward
+  move by the whole lag instead (0: no forward move at all). The move is bounded by ``max_age_s``. The reference row, published for its own t_s, is moved by
   its whole age (its motion is the reference's own, not an estimate).
 - **weights** it by its age (:func:`age_weight`): 1 up to ``fade_from_s``, falling linearly to 0 at
   ``max_age_s``; data older than ``max_age_s`` is left out of N̄_k (an agent left with nothing
@@ -38,11 +41,14 @@ class DelaySettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """``[runtime.delay]`` (every field optional). Seconds of swarm time."""
 
     predict: Literal["publication", "arrival", "none"] = "publication"
-    max_shift_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
+    max_shift_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] | None = None
     """The most a neighbour row is moved forward (age − period, the extrapolation beyond the time its
-    values are for). Default 0: fresh data is moved back to the time of use exactly as before, older
-    data is used as published. Measured (docs/performance.md, "Network"): forward moves of up to
-    0.05 s (a 0.1 s bound) and of the whole age (~0.18 s) both diverged Sim I at 100 ms per link."""
+    values are for), whatever the link's delay. Default None: forward by at most the time the row
+    waited since its arrival (:func:`shift_s`), which is the whole lag whenever the link took less
+    than a period. 0: older data used as published (this branch's first default: it left about half
+    of the uses of a one-machine run at 100 Hz unmoved, where main moved them; docs/network.md).
+    Measured (docs/performance.md, "Network"): forward moves of up to 0.05 s (a 0.1 s bound) and of
+    the whole age (~0.18 s) both diverged Sim I at 100 ms per link."""
     max_age_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5
     fade_from_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] | None = None
     """Default: ``max_age_s`` (no fade: full weight up to the bound, then out)."""
@@ -93,11 +99,26 @@ def ramp_weight(back_for_s: float, s: DelaySettings) -> float:
 
 
 def shift_s(age_pub_s: float, age_arrival_s: float, period_s: float, s: DelaySettings, *, reference: bool = False) -> float:
-    """Seconds to move a row by before use (module docstring); a neighbour's row was published one
-    period ahead of its derivatives (moved by age − period, at most ``max_shift_s`` forward), the
-    reference's for its own time (moved by its age)."""
+    """Seconds to move a row by before use (module docstring).
+
+    A neighbour's row was published one period h ahead of its derivatives: it is moved by the lag
+    age − h. Back (lag ≤ 0) always; forward (default) by at most ``age_arrival_s`` = a, the time since
+    it was received, i.e. by a + min(link − h, 0) with link = age − a the time it took to arrive: the
+    whole lag while the link took at most a period, as on one machine (the same move as before issue
+    16: exactly on an arrival-stamped path; a state pulled from its inbox is stamped at the drain,
+    up to a period after it arrived, which leaves a difference of at most the link's own time), and
+    only the local wait when the link took longer (its delay is not extrapolated). With
+    ``max_shift_s`` set: forward by the lag, at most ``max_shift_s``. The reference's row is for its
+    own time: moved by its age."""
     if s.predict == "none":
         return 0.0
     age = age_pub_s if s.predict == "publication" else age_arrival_s
     age = min(age, s.max_age_s)
-    return age if reference else min(age - period_s, s.max_shift_s)
+    if reference:
+        return age
+    lag = age - period_s
+    if lag <= 0.0:
+        return lag
+    if s.max_shift_s is not None:
+        return min(lag, s.max_shift_s)
+    return min(lag, max(0.0, age_arrival_s))

@@ -509,6 +509,8 @@ class Recorder:
                 "inbox_overflows": c.get("inbox_overflows"),
                 "uses": c.get("uses"),
                 "uses_older_than_period": c.get("uses_older_than_period"),
+                "faded_uses": c.get("faded_uses"),  # [runtime.delay]: uses with a weight below 1 (swarm.agent.delay)
+                "too_old": c.get("too_old"),  # uses left out: data older than max_age_s
                 "received": c.get("received"),
                 "rejects": rejects,
                 "rates_hz": {kind: self.counts[(kind, k)] / wall_s for kind in ("state", "cmd", "sensing", "pose") if wall_s > 0},

@@ -62,6 +62,30 @@ def test_a_neighbour_is_moved_by_its_age_since_publication(frozen_clock) -> None
     assert tin.shift is None and np.array_equal(tin.law_rows()[1], np.asarray(tin.rows[1]))
 
 
+def test_without_added_delay_rows_move_as_before_issue_16(frozen_clock) -> None:
+    """The default on one machine (a link faster than a period): every row is moved by its whole lag
+    age − h, forward too, as main moved it (min(age, stale_s) − h); a link slower than a period has
+    only the time the row waited here extrapolated, never the link's delay. The branch's first
+    default (no forward move) left rows that waited longer than a period unmoved."""
+    d = DelaySettings(max_age_s=0.5)
+    for link in (0.0, 0.004, 0.04):  # the time to arrive (≤ h = 0.05)
+        for wait in (0.0, 0.02, 0.06, 0.11, 0.3):  # then waited here before its use (missed ticks, a late tick)
+            group = make_agents(frozen_clock, d)
+            a, b = group[1], group[2]
+            a.accept_state(state_of(b, frozen_clock, link))  # received now, published `link` ago
+            frozen_clock.t += wait
+            tin = a.prepare(sensing(1, 2), None, -1, 0)
+            age = link + wait
+            assert tin.shift[1] == pytest.approx(min(age, a.opts.stale_s) - PERIOD, abs=1e-6), (link, wait)
+    for link, wait in ((0.2, 0.0), (0.2, 0.03), (0.2, 0.3)):  # a radio link: 0.2 s to arrive
+        group = make_agents(frozen_clock, d)
+        a, b = group[1], group[2]
+        a.accept_state(state_of(b, frozen_clock, link))
+        frozen_clock.t += wait
+        tin = a.prepare(sensing(1, 2), None, -1, 0)
+        assert tin.shift[1] == pytest.approx(min(wait, 0.5 - PERIOD), abs=1e-6), (link, wait)
+
+
 def test_old_data_fades_then_is_left_out(frozen_clock) -> None:
     d = DelaySettings(predict="publication", max_age_s=0.5, fade_from_s=0.3, max_shift_s=1.0)
     _, tin = inputs_after(frozen_clock, d, 0.4)
@@ -94,7 +118,9 @@ def test_pure_functions() -> None:
     d = DelaySettings(predict="publication", max_age_s=0.5, fade_from_s=0.25, rejoin_s=2.0)
     assert [age_weight(x, d) for x in (0.0, 0.25, 0.375, 0.5, 3.0)] == [1.0, 1.0, 0.5, 0.0, 0.0]
     assert [ramp_weight(x, d) for x in (-1.0, 0.0, 1.0, 2.0)] == [0.0, 0.0, 0.5, 1.0]
-    assert shift_s(9.0, 0.1, PERIOD, d) == 0.0  # no forward move by default
+    assert shift_s(9.0, 0.1, PERIOD, d) == pytest.approx(0.1)  # forward: by the local wait only (received 0.1 s ago)
+    assert shift_s(0.12, 0.1, PERIOD, d) == pytest.approx(0.12 - PERIOD)  # a fast link: the whole lag
+    assert shift_s(9.0, 0.1, PERIOD, DelaySettings(max_shift_s=0.0)) == 0.0  # max_shift_s 0: no forward move
     assert shift_s(0.02, 0.1, PERIOD, d) == pytest.approx(0.02 - PERIOD)  # fresh: back to the time of use
     assert shift_s(0.2, 0.1, PERIOD, d, reference=True) == pytest.approx(0.2)  # the reference by its age
     wide = DelaySettings(max_age_s=0.5, max_shift_s=5.0)
