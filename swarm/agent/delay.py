@@ -11,8 +11,9 @@ since publication (``AgentProcess.accept_state``), transport included. With it t
   far as before issue 16 (the whole age − period) whenever the link took less than a period, as on
   one machine, and the link's delay beyond that is never extrapolated (moving by the whole age
   diverged Sim I at 100 ms per link, docs/network.md). ``max_shift_s``, if set, bounds the forward
-  move by the whole lag instead (0: no forward move at all). The move is bounded by ``max_age_s``. The reference row, published for its own t_s, is moved by
-  its whole age (its motion is the reference's own, not an estimate).
+  move by the whole lag instead (0: no forward move at all). The move is bounded by ``max_age_s``.
+  The reference row, published for its own t_s, is moved by its whole age (its motion is the
+  reference's own, not an estimate).
 - **weights** it by its age (:func:`age_weight`): 1 up to ``fade_from_s``, falling linearly to 0 at
   ``max_age_s``; data older than ``max_age_s`` is left out of N̄_k (an agent left with nothing
   holds: v = ω = 0). The laws take the weights (``swarm.core.laws.agent_update``): with every weight
