@@ -36,7 +36,7 @@ from swarm.errors import ConfigError
 from swarm.proc.common import DEFAULT_PORT, router_address
 from swarm.security.identity import Role
 from swarm.security.settings import parse_security, process_security, router_security
-from swarm.transport.session import RADIO_LEASE_MS, TLS, config_for, endpoint, load_zenoh_config, router_config, secure
+from swarm.transport.session import RADIO_LEASE_MS, TCP_FIRST, TLS, config_for, endpoint, load_zenoh_config, router_config, secure
 
 
 def _file_has_tls(base: zenoh.Config | None) -> bool:
@@ -86,7 +86,9 @@ def client_session_config(
         if protocols != {"tcp", "udp"} or len({h for _, h, _ in routers}) != 1 or len(routers) != 2:
             raise ConfigError(f"{router!r}: several endpoints are either routers of one protocol (failover) or one tcp/ "
                               "and one udp/ endpoint of the same router (multilink)", "--router")
-        return config_for("router", connect=endpoints, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base,
+        tcp = next(e for e in endpoints if e.startswith("tcp/"))
+        udp = next(e for e in endpoints if e.startswith("udp/"))
+        return config_for("router", connect=[tcp + TCP_FIRST, udp], connect_timeout_ms=connect_timeout_ms, tls=tls, base=base,
                           extra={"transport/unicast/max_links": 2, "transport/link/tx/lease": RADIO_LEASE_MS})
     return config_for("client", connect=endpoints, connect_timeout_ms=connect_timeout_ms, tls=tls, base=base)
 

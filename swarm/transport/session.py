@@ -302,6 +302,12 @@ def client_config_for(endpoint: str, *, connect_timeout_ms: int | None = None) -
 RADIO_LEASE_MS = 30000
 """Zenoh's lease (default 10 s) on the radio sessions (tcp+udp): a partition shorter than this keeps
 the transport, so nothing has to be opened again (and race again, :func:`_open`) after the heal."""
+TCP_FIRST = "#exit_on_failure=true"
+"""The config suffix of a multilink session's ``tcp/`` endpoint: Zenoh then opens it, retrying,
+before it starts on the next endpoint (a ``router`` session otherwise connects its endpoints in the
+background, concurrently), so the TCP link is always the first (:func:`_open`). Measured on
+loopback without it: the UDP link first in 4 of 10 opens, and in most of them through the fault
+proxy at 0 ms (agents reopening 8 times and then left without a working session)."""
 MULTILINK_FIRST_LINK_S = 30.0
 """How long a multilink session waits for its first link before it is used anyway."""
 MULTILINK_ATTEMPTS = 8
@@ -313,6 +319,12 @@ def _multilink(config: zenoh.Config) -> bool:
     """A session over one router's ``tcp/`` and ``udp/`` endpoints (``--router tcp/…,udp/…``)."""
     connect = json.loads(config.get_json("connect/endpoints")) or []
     return {str(e).split("/", 1)[0] for e in connect} == {"tcp", "udp"}
+
+
+def _tcp_connected_first(config: zenoh.Config) -> bool:
+    """Whether the config's ``tcp/`` endpoint carries :data:`TCP_FIRST` (its link is then the first)."""
+    connect = json.loads(config.get_json("connect/endpoints")) or []
+    return any(str(e).startswith("tcp/") and str(e).endswith(TCP_FIRST) for e in connect)
 
 
 def _link_protocols(session: zenoh.Session) -> set[str]:
@@ -339,6 +351,7 @@ def _open(config: zenoh.Config, probe_key: str | None = None) -> zenoh.Session:
     and, with ``probe_key`` (a key some other process of the swarm puts on all the time, e.g. the
     reference's state), until it hears a sample there within :data:`MULTILINK_PROBE_S`."""
     attempts = MULTILINK_ATTEMPTS if _multilink(config) else 1
+    ordered = _tcp_connected_first(config)
     for attempt in range(attempts):
         try:
             session = zenoh.open(config)
@@ -353,8 +366,9 @@ def _open(config: zenoh.Config, probe_key: str | None = None) -> zenoh.Session:
             first = _link_protocols(session)
             if not first:
                 time.sleep(0.005)  # polling for the first link, bounded by the deadline above
-        if last or (first == {"tcp"} and (probe_key is None or _hears(session, probe_key, MULTILINK_PROBE_S))):
-            return session  # (both seen at once: which came first is unknown, so again)
+        tcp_first = "tcp" in first if ordered else first == {"tcp"}  # unordered, both seen at once: unknown, so again
+        if last or (tcp_first and (probe_key is None or _hears(session, probe_key, MULTILINK_PROBE_S))):
+            return session
         print(f"multilink session: first links {sorted(first)}, reopening ({attempt + 1}/{attempts})", file=sys.stderr, flush=True)
         session.close()
     raise AssertionError("unreachable")

@@ -101,6 +101,29 @@ def test_two_multilink_sessions_reach_each_other_through_the_router():
         hub.close()
 
 
+def test_a_multilink_session_opens_its_tcp_link_first():
+    """A multilink session's TCP link is up when ``zenoh.open`` returns, every time: its ``tcp/``
+    endpoint is connected before the ``udp/`` one is tried (``TCP_FIRST``). A ``router`` session
+    otherwise connects both in the background and the UDP link came first in 4 of 10 opens on
+    loopback (through the fault proxy at 0 ms nearly always: agents reopened 8 times and ran on a
+    session that delivered nothing, the "20 % loss at 0 ms" cell of the sweep)."""
+    tcp_port, = free_ports(1)
+    udp_port, = free_ports(1, protocol="udp")
+    hub = zenoh.open(router_config(tcp_port, udp_port=udp_port))
+    router = f"udp/127.0.0.1:{udp_port},tcp/127.0.0.1:{tcp_port}"  # the order given does not matter
+    try:
+        firsts = []
+        for _ in range(12):
+            s = zenoh.open(client_session_config("agent", 1, "t", router=router))
+            try:
+                firsts.append(sorted(str(link).split("src: ")[1].split("/")[0] for link in s.info.links()))
+            finally:
+                s.close()
+        assert all("tcp" in f for f in firsts), firsts
+    finally:
+        hub.close()
+
+
 @pytest.mark.parametrize("router", ["tcp/127.0.0.1:1,udp/127.0.0.2:2", "tcp/127.0.0.1:1,udp/127.0.0.1:2,udp/127.0.0.1:3"])
 def test_bad_endpoint_lists_name_the_option(router):
     with pytest.raises(ConfigError) as exc:
