@@ -349,7 +349,9 @@ def _open(config: zenoh.Config, probe_key: str | None = None) -> zenoh.Session:
     every time its UDP link came up first, and sometimes when a UDP handshake was half lost. So the
     session is reopened (at most :data:`MULTILINK_ATTEMPTS` times) until its first link is the TCP one
     and, with ``probe_key`` (a key some other process of the swarm puts on all the time, e.g. the
-    reference's state), until it hears a sample there within :data:`MULTILINK_PROBE_S`."""
+    reference's state), until it hears a sample there within :data:`MULTILINK_PROBE_S`. A config
+    whose ``tcp/`` endpoint carries :data:`TCP_FIRST` (``swarm.proc.sessions``) opens the TCP link
+    first by construction: both links seen at the first look then count as TCP first."""
     attempts = MULTILINK_ATTEMPTS if _multilink(config) else 1
     ordered = _tcp_connected_first(config)
     for attempt in range(attempts):
