@@ -307,7 +307,9 @@ TCP_FIRST = "#exit_on_failure=true"
 before it starts on the next endpoint (a ``router`` session otherwise connects its endpoints in the
 background, concurrently), so the TCP link is always the first (:func:`_open`). Measured on
 loopback without it: the UDP link first in 4 of 10 opens, and in most of them through the fault
-proxy at 0 ms (agents reopening 8 times and then left without a working session)."""
+proxy at 0 ms (agents reopening 8 times and then left without a working session). Like a client,
+such a session then fails to open (ZError "Unable to connect", after ``connect/timeout_ms``) when
+the router is not reachable in time; before, it opened at once and connected in the background."""
 MULTILINK_FIRST_LINK_S = 30.0
 """How long a multilink session waits for its first link before it is used anyway."""
 MULTILINK_ATTEMPTS = 8
