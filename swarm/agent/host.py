@@ -86,6 +86,7 @@ class AgentHost:
         for a in self.agents.values():  # smaller sample windows: an agent's Status computes percentiles every second
             a.ages, a.dts, a.lateness = Samples(HOST_SAMPLES), Samples(HOST_SAMPLES), Samples(HOST_SAMPLES)
         self.keys = SwarmKeys(opts.name or swarm_name(loaded.scenario))
+        self.loaded_runtime = loaded.scenario.runtime
         self.name = f"host-{ids[0]}-{ids[-1]}"
         self.validator = Validator(self.keys, silence_s=2.0)
         self.watchers: dict[int, set[int]] = {}  # sender j → hosted agents that sense j
@@ -250,6 +251,7 @@ class AgentHost:
         mask_l: list[bool] = []
         flow_l: list[float] = []
         shift_l: list[float] | None = [] if todo[0][1].shift is not None else None
+        weight_l: list[float] | None = [] if todo[0][1].weight is not None else None
         for _, t, _, _ in todo:  # every agent's slots, padded to the widest: one array per input below
             pad = width - len(t.ids)
             if shift_l is not None:
@@ -263,6 +265,9 @@ class AgentHost:
             r_l += [0j] * pad
             mask_l += t.mask
             mask_l += [False] * pad
+            if weight_l is not None:
+                weight_l += t.weight
+                weight_l += [0.0] * pad
             flow_l += [0.0] * width if t.flow_in is None else t.flow_in + [0.0] * pad
         rows = np.array(rows_l).reshape(n, width, laws.WIDTH)
         if shift_l is not None:
@@ -280,7 +285,8 @@ class AgentHost:
         first = todo[0][0]
         state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
         own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))
-        view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in)
+        weight = None if weight_l is None else np.array(weight_l).reshape(n, width)
+        view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in, weight)
         guard = self._guard(first, [t for _, t, _, _ in todo])
         ks = np.array([a.k for a, _, _, _ in todo])
         draws = order.reset_draw(first.seed, ks, np.array([c for _, _, _, c in todo]))
@@ -377,9 +383,12 @@ class AgentHost:
                 a.on_published = self.on_local_state
         else:  # lockstep: every state (a step published before a new subscription took effect would be waited for)
             self.subs.insert(2, bus.subscribe(keys.all_states(), self.on_state))
+        from swarm.proc.sessions import state_reliability
+
+        reliability = state_reliability(self.loaded_runtime, self.opts.clock)
         for k in self.agents:
-            bus.publisher(keys.state(k))
-            bus.publisher(keys.cmd(k))
+            bus.publisher(keys.state(k), reliability=reliability)
+            bus.publisher(keys.cmd(k), reliability=reliability)
             bus.declare_token(keys.alive(k))
         loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()
         async with asyncio.TaskGroup() as tg:

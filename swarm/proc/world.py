@@ -15,7 +15,9 @@ Integrates every unicycle exactly over each step with the (v, ω) its agent comm
 Lockstep: step n = tick → (ReferenceState n) → Pose n, Sensing n → wait for every live agent's
 Command n (deadline) → integrate. An agent whose liveliness token is gone is excluded (its vehicle
 holds) and reported. Real time: physics at ``physics_hz`` with wall-clock dt, sensing at
-``rate_hz``; a command older than ``cmd_timeout_s`` counts as zero.
+``rate_hz``; a command older than ``cmd_timeout_s`` counts as zero; vehicles move once everyone is
+alive and t ≥ 0 (an epoch in the future: ``swarm run --lead``). One vehicle per process on its own
+host: :mod:`swarm.proc.share`.
 
 Every step (lockstep) or physics step (real time) the world also measures the closest pair of
 agents, centre to centre, and reports the smallest so far in its Status counters
@@ -56,6 +58,7 @@ class WorldProcess:
         self.rate_hz, self.physics_hz = rate_hz, physics_hz
         self.deadline_s, self.startup_timeout_s, self.cmd_timeout_s = deadline_s, startup_timeout_s, cmd_timeout_s
         self.epoch = epoch if epoch is not None else time.time()
+        self.loaded_runtime = loaded.scenario.runtime
         self.keys = SwarmKeys(name or swarm_name(loaded.scenario))
         self.validator = Validator(self.keys)
         ini = st.initial
@@ -324,6 +327,8 @@ class WorldProcess:
 
     async def realtime(self) -> None:
         await self.wait_for_everyone()
+        while not self.life.stop.is_set() and time.time() < self.epoch:  # t = 0 not yet (swarm run --lead)
+            await self.life.stop.sleep(min(0.05, self.epoch - time.time()))
         period = 1.0 / self.physics_hz
         sense_every = max(1, round(self.physics_hz / self.rate_hz))
         pose_every = max(1, round(self.physics_hz * self.st.record_dt))
@@ -374,8 +379,11 @@ class WorldProcess:
         self.subs = [self.bus.subscribe(self.keys.all_of_kind(Kind.CMD), self.on_cmd, poll=poll),
                      self.bus.subscribe(self.keys.reference_state(), self.on_reference, poll=poll)]
         self.bus.subscribe_liveliness(self.keys.all_alive(), self.on_alive)
+        from swarm.proc.sessions import state_reliability
+
+        reliability = state_reliability(self.loaded_runtime, self.clock)  # real time: best-effort by default
         for k in range(0, self.N + 1):  # no batching delay on the lockstep critical path
-            self.bus.publisher(self.keys.sensing(k))
+            self.bus.publisher(self.keys.sensing(k), reliability=reliability)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self.lockstep() if self.clock == "lockstep" else self.realtime(), name="world-clock")
             tg.create_task(self.status_loop(), name="world-status")

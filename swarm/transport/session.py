@@ -37,6 +37,7 @@ import asyncio
 import json
 import os
 import re
+import sys
 import threading
 import time
 from collections import deque
@@ -276,7 +277,9 @@ def router_config(port: int, host: str = "127.0.0.1", *, udp_port: int | None = 
             raise ConfigError("a secured router listens on tls/ only (udp links carry no TLS)", field="udp_port")
         return config_for("router", listen=[endpoint(host, port, "tls")], tls=tls, access_control=access_control, base=base)
     listen = [tcp_endpoint(host, port)] + ([] if udp_port is None else [tcp_endpoint(host, udp_port, "udp")])
-    return config_for("router", listen=listen, access_control=access_control, base=base)
+    # with a UDP endpoint too, a session may come over both (multilink: best-effort puts on UDP, the rest on TCP)
+    extra = None if udp_port is None else {"transport/unicast/max_links": 2, "transport/link/tx/lease": RADIO_LEASE_MS}
+    return config_for("router", listen=listen, access_control=access_control, base=base, extra=extra)
 
 
 def client_config(port: int, host: str = "127.0.0.1", *, connect_timeout_ms: int | None = None, tls: TlsFiles | None = None,
@@ -296,11 +299,83 @@ def client_config_for(endpoint: str, *, connect_timeout_ms: int | None = None) -
     return config_for("client", connect=[text], connect_timeout_ms=connect_timeout_ms)
 
 
-def _open(config: zenoh.Config) -> zenoh.Session:
+RADIO_LEASE_MS = 30000
+"""Zenoh's lease (default 10 s) on the radio sessions (tcp+udp): a partition shorter than this keeps
+the transport, so nothing has to be opened again (and race again, :func:`_open`) after the heal."""
+TCP_FIRST = "#exit_on_failure=true"
+"""The config suffix of a multilink session's ``tcp/`` endpoint: Zenoh then opens it, retrying,
+before it starts on the next endpoint (a ``router`` session otherwise connects its endpoints in the
+background, concurrently), so the TCP link is always the first (:func:`_open`). Measured on
+loopback without it: the UDP link first in 4 of 10 opens, and in most of them through the fault
+proxy at 0 ms (agents reopening 8 times and then left without a working session). Like a client,
+such a session then fails to open (ZError "Unable to connect", after ``connect/timeout_ms``) when
+the router is not reachable in time; before, it opened at once and connected in the background."""
+MULTILINK_FIRST_LINK_S = 30.0
+"""How long a multilink session waits for its first link before it is used anyway."""
+MULTILINK_ATTEMPTS = 8
+MULTILINK_PROBE_S = 15.0
+"""How long a multilink session with a probe key waits to hear the swarm before it is reopened."""
+
+
+def _multilink(config: zenoh.Config) -> bool:
+    """A session over one router's ``tcp/`` and ``udp/`` endpoints (``--router tcp/…,udp/…``)."""
+    connect = json.loads(config.get_json("connect/endpoints")) or []
+    return {str(e).split("/", 1)[0] for e in connect} == {"tcp", "udp"}
+
+
+def _tcp_connected_first(config: zenoh.Config) -> bool:
+    """Whether the config's ``tcp/`` endpoint carries :data:`TCP_FIRST` (its link is then the first)."""
+    connect = json.loads(config.get_json("connect/endpoints")) or []
+    return any(str(e).startswith("tcp/") and str(e).endswith(TCP_FIRST) for e in connect)
+
+
+def _link_protocols(session: zenoh.Session) -> set[str]:
+    return {str(link).split("src: ", 1)[1].split("/", 1)[0] for link in session.info.links()}
+
+
+def _hears(session: zenoh.Session, key_expr: str, timeout_s: float) -> bool:
+    """Whether a sample on ``key_expr`` from another session arrives within ``timeout_s``."""
+    heard = threading.Event()
+    sub = session.declare_subscriber(key_expr, lambda _sample: heard.set())
     try:
-        return zenoh.open(config)
-    except zenoh.ZError as exc:
-        raise TransportError(str(exc), "zenoh.open()") from exc
+        return heard.wait(timeout_s)
+    finally:
+        sub.undeclare()
+
+
+def _open(config: zenoh.Config, probe_key: str | None = None) -> zenoh.Session:
+    """``zenoh.open``; a multilink session (:func:`_multilink`) is reopened until it works.
+
+    Measured (docs/network.md, "Transport choices"): through lossy links a multilink transport now and
+    then carries no declarations either way (the session hears nobody and nobody hears it, for good):
+    every time its UDP link came up first, and sometimes when a UDP handshake was half lost. So the
+    session is reopened (at most :data:`MULTILINK_ATTEMPTS` times) until its first link is the TCP one
+    and, with ``probe_key`` (a key some other process of the swarm puts on all the time, e.g. the
+    reference's state), until it hears a sample there within :data:`MULTILINK_PROBE_S`. A config
+    whose ``tcp/`` endpoint carries :data:`TCP_FIRST` (``swarm.proc.sessions``) opens the TCP link
+    first by construction: both links seen at the first look then count as TCP first."""
+    attempts = MULTILINK_ATTEMPTS if _multilink(config) else 1
+    ordered = _tcp_connected_first(config)
+    for attempt in range(attempts):
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            raise TransportError(str(exc), "zenoh.open()") from exc
+        last = attempt == attempts - 1
+        if attempts == 1:
+            return session
+        deadline = time.monotonic() + MULTILINK_FIRST_LINK_S
+        first: set[str] = set()
+        while not first and time.monotonic() < deadline:
+            first = _link_protocols(session)
+            if not first:
+                time.sleep(0.005)  # polling for the first link, bounded by the deadline above
+        tcp_first = "tcp" in first if ordered else first == {"tcp"}  # unordered, both seen at once: unknown, so again
+        if last or (tcp_first and (probe_key is None or _hears(session, probe_key, MULTILINK_PROBE_S))):
+            return session
+        print(f"multilink session: first links {sorted(first)}, reopening ({attempt + 1}/{attempts})", file=sys.stderr, flush=True)
+        session.close()
+    raise AssertionError("unreachable")
 
 
 @contextmanager
@@ -535,7 +610,9 @@ class Bus:
         inbox_capacity: int = DEFAULT_INBOX_CAPACITY,
         batch_max: int = DEFAULT_BATCH_MAX,
         direct_callbacks: bool = False,
+        probe_key: str | None = None,
     ) -> None:
+        """``probe_key``: for a multilink session, a key another process puts on continuously (:func:`_open`)."""
         if inbox_capacity < 1 or batch_max < 1:
             raise ConfigError("inbox_capacity and batch_max must be >= 1", field="inbox_capacity")
         self._loop = loop
@@ -546,7 +623,7 @@ class Bus:
         self._subscriptions: list[Subscription] = []
         self._tokens: list[zenoh.LivelinessToken] = []
         self._closed = False
-        self.session = _open(config)
+        self.session = _open(config, probe_key)
 
     def __enter__(self) -> Bus:
         return self
@@ -582,13 +659,16 @@ class Bus:
         priority: zenoh.Priority | None = None,
         congestion_control: zenoh.CongestionControl | None = None,
         express: bool | None = None,
+        reliability: zenoh.Reliability | None = None,
     ) -> zenoh.Publisher:
-        """The publisher of ``key``, declared on first use (options apply only then)."""
+        """The publisher of ``key``, declared on first use (options apply only then). ``reliability``
+        ``BEST_EFFORT`` sends its puts on a session's UDP link when it has one besides TCP (multilink:
+        :func:`swarm.proc.sessions.client_session_config`); on a single link it changes nothing."""
         publisher = self._publishers.get(key)
         if publisher is None:
             try:
                 publisher = self.session.declare_publisher(
-                    key, priority=priority, congestion_control=congestion_control, express=express
+                    key, priority=priority, congestion_control=congestion_control, express=express, reliability=reliability
                 )
             except zenoh.ZError as exc:
                 raise TransportError(str(exc), f"declare_publisher({key!r})") from exc
