@@ -174,6 +174,7 @@ def test_sim_bad_numbers_exit_2_naming_the_field(tmp_path: Path, capsys, args: l
         (["--set", 'reference.v0="sqrt(-1)"'], "$.reference.v0"),
         (["--set", "gains.alpha1=inf"], "$.gains.alpha1"),
         (["--seed", "-5"], "--seed"),
+        (["--set", "runtime.delay.max_age_s=-1"], "$.runtime.delay.max_age_s"),
     ],
 )
 def test_run_bad_numbers_exit_2_before_any_process_starts(tmp_path: Path, capsys, args: list[str], named: str) -> None:

@@ -683,6 +683,9 @@ class Launcher:
         self.failure: str | None = None  # why the run could not go on (a child it cannot do without exited)
         self.events: list[str] = []
         self.faults = faults_from_runtime(loaded.scenario.runtime)  # [runtime.faults]: children reach the router through it
+        from swarm.agent.delay import delay_settings
+
+        delay_settings(loaded.scenario.runtime)  # [runtime.delay]: a bad value refused here, naming it, not in every agent
         self.fault_links = None
         if self.faults is not None:
             from swarm.net.launch import check_links
