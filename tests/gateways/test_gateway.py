@@ -704,7 +704,7 @@ async def _motion_over(gw: RoverGateway, seconds: float) -> tuple[float, float]:
 @pytest.mark.parametrize("trim_tau_s", [1.5, 0.0])
 def test_a_rover_that_moves_faster_than_it_is_told_is_trimmed(standin_factory, trim_tau_s):
     """A rover whose ground speed is 1.1× and turn rate 0.9× what its autopilot holds and reports (the
-    stand-in's --speed-scale/--turn-scale; SITL: about 1.014× both): with the motion trim (gateway/trim.py)
+    stand-in's --speed-scale/--turn-scale; SITL: about 1.009× and 1.013×): with the motion trim (gateway/trim.py)
     the gateway learns both scales from its own poses and the rover then drives the command; without it,
     the same rover drives 10 % off."""
     s = standin_factory(extra=["--speed-scale", "1.1", "--turn-scale", "0.9"])

@@ -110,9 +110,10 @@ def test_sitl_turns_counter_clockwise_at_the_commanded_rate(tmp_path: Path):
 @pytest.mark.parametrize("trim_tau_s", [5.0, 0.0])
 def test_the_motion_trim_makes_sitl_drive_the_command(tmp_path: Path, trim_tau_s: float):
     """A circle at (0.4 m/s, 0.1 rad/s) for 50 s of vehicle time. Measured without the trim
-    (benchmarks/sitl_response.py --profile circle): SITL's positions advance 1.4 % and its heading turns
-    1.3 % faster than commanded. With the motion trim (gateway/trim.py) the last 15 s are within 0.6 %
-    of both; without it, the same rover is more than 0.8 % fast in speed (the case where it must say no)."""
+    (benchmarks/sitl_response.py --profile circle, 1 s chords): SITL's positions advance 0.9 % and its
+    heading turns 1.3 % faster than commanded. With the motion trim (gateway/trim.py) the last 15 s are
+    within 0.4 % in speed and 0.6 % in turn rate; without it, the same rover is more than 0.5 % fast
+    (the case where it must say no)."""
     process, port, speedup, log_path = _start_sitl(tmp_path, _defaults())
     try:
         async def circle():
@@ -138,15 +139,22 @@ def test_the_motion_trim_makes_sitl_drive_the_command(tmp_path: Path, trim_tau_s
         end_ms = poses[-1].time_boot_ms
         last = [p for p in poses if p.time_boot_ms >= end_ms - 15000]
         span = (last[-1].time_boot_ms - last[0].time_boot_ms) / 1000.0
-        speed = sum(math.hypot(b.east_m - a.east_m, b.north_m - a.north_m) for a, b in itertools.pairwise(last)) / span
         rate = sum(math.remainder(b.heading_rad - a.heading_rad, 2 * math.pi) for a, b in itertools.pairwise(last)) / span
+        # the path from 1 s chords: lat/lon have a resolution of 1.1 cm, so the 2 cm steps between poses
+        # would add their noise to the length (0.5 % here); a 40 cm chord of this circle is 0.04 % short of its arc
+        chords = [last[0]]
+        for p in last:
+            if p.time_boot_ms - chords[-1].time_boot_ms >= 1000:
+                chords.append(p)
+        length = sum(math.hypot(b.east_m - a.east_m, b.north_m - a.north_m) for a, b in itertools.pairwise(chords))
+        speed = length / ((chords[-1].time_boot_ms - chords[0].time_boot_ms) / 1000.0)
         print(f"\ntrim {trim_tau_s}: speed {speed:.4f} m/s (0.4), turn {rate:.4f} rad/s (0.1), "
               f"scales {stats.trim_speed_scale:.4f} / {stats.trim_turn_scale:.4f}, samples {stats.trim_samples}")
         if trim_tau_s > 0:
-            assert speed == pytest.approx(0.4, rel=0.006) and rate == pytest.approx(0.1, rel=0.006)
+            assert speed == pytest.approx(0.4, rel=0.004) and rate == pytest.approx(0.1, rel=0.006)
             assert stats.trim_samples > 0 and not stats.trim_clamped
         else:
-            assert speed > 0.4 * 1.008 and stats.trim_samples == 0
+            assert speed > 0.4 * 1.005 and stats.trim_samples == 0
     except BaseException:
         print(log_path.read_text()[-4000:])
         raise

@@ -55,7 +55,7 @@ def observed(rover: Rover, seconds: float) -> tuple[float, float]:
     return length / (t1 - t0), (p1 - p0) / (t1 - t0)
 
 
-@pytest.mark.parametrize("speed_scale, turn_scale", [(1.014, 1.013), (0.9, 1.1), (1.2, 0.85)])
+@pytest.mark.parametrize("speed_scale, turn_scale", [(1.009, 1.013), (0.9, 1.1), (1.2, 0.85)])
 def test_a_scale_error_is_learnt_and_the_rover_then_moves_by_the_command(speed_scale, turn_scale):
     trim = MotionTrim(tau_s=5.0)
     rover = Rover(speed_scale, turn_scale)

@@ -4,7 +4,7 @@ The laws (3.19) assume the unicycle (3.1) drives exactly the saturated (v, ω) t
 autopilot closes its own speed and turn-rate loops on its own estimates, and what the swarm measures
 (the vehicle's reported positions and heading) can move a few percent faster or slower than those
 loops believe: wheel slip, a wheel-diameter or gyro scale error, or, on ArduPilot Rover SITL
-(``rover-skid``, V4.7.0-dev, measured with benchmarks/sitl_response.py), positions that advance 1.4 %
+(``rover-skid``, V4.7.0-dev, measured with benchmarks/sitl_response.py), positions that advance 0.9 %
 faster than the commanded 0.4 m/s and a heading that turns 1.3 % faster than the commanded 0.1 rad/s.
 A steady scale error k on a command the laws hold for a long time is a steady-state formation error
 the laws cannot remove: they answer it with a position error e such that their feedback cancels
