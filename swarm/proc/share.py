@@ -1,4 +1,5 @@
-"""``swarm world --share K``: one vehicle's share of the world, on its own host (real time only).
+"""One vehicle's share of the world, on its own host (real time only; written, not yet on the CLI nor tested:
+docs/network.md "Not done").
 
 In the field each rover carries its own vehicle and gateway (docs/companion.md): its commands never
 cross the radio, and it senses the others from their poses, which do (GNSS + heading of both
@@ -54,6 +55,7 @@ class WorldShare(WorldProcess):
         self.pose_at[k - 1] = math.inf  # own: always fresh
         self.name = f"world-{k}"
         self.counters.update({"poses_received": 0, "poses_stale_skipped": 0})
+        self._last_grid = -1  # the record-grid index of the last poses published (poses_due)
 
     # ---- inputs -------------------------------------------------------------------------------------------
     def on_pose(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
@@ -119,47 +121,16 @@ class WorldShare(WorldProcess):
         self.seq["status"] += 1
 
     # ---- the clock ----------------------------------------------------------------------------------------
-    async def realtime(self) -> None:
-        await self.wait_for_everyone()
-        while not self.life.stop.is_set() and time.time() < self.epoch:  # t = 0 not yet (swarm run --lead)
-            await self.life.stop.sleep(min(0.05, self.epoch - time.time()))
-        period = 1.0 / self.physics_hz
-        sense_every = max(1, round(self.physics_hz / self.rate_hz))
-        self.t_start = time.time() - self.epoch
-        next_t = last = time.monotonic()
-        last_grid = -1
-        i = 0
-        while not self.life.stop.is_set():
-            for sub in self.subs:
-                sub.drain()
-            now_mono = time.monotonic()
-            dt = now_mono - last
-            last = now_mono
-            if i > 0:
-                self.apply_commands(lambda j, now=now_mono: self.alive.get(j, False) and now - self.cmd_at.get(j, -1e9) <= self.cmd_timeout_s)
-                self.r, self.psi = step_unicycle_complex(self.r, self.psi, self.v, self.om, dt)
-                self.counters["steps"] += 1
-            t = time.time() - self.epoch
-            if i % sense_every == 0:
-                ref = self.ref_latest
-                r0 = None
-                if ref is not None:
-                    lag = max(0.0, t - ref.t_s)
-                    r0 = complex(*ref.r0) + lag * ref.v0 * np.exp(1j * ref.psi0)
-                self.publish_sensing(t, -1, 0.0, r0, self.live())
-            grid = math.floor(t / self.st.record_dt)
-            if grid > last_grid:
-                self.publish_poses(t, -1)
-                last_grid = grid
-            if t - self.t_start >= self.st.duration:
-                self.done = True
-                self.status("done")
-                return
-            i += 1
-            next_t += period
-            next_t = max(next_t, time.monotonic() - period)
-            if await self.life.stop.sleep(next_t - time.monotonic()):
-                return
+    def after_physics_step(self, t: float) -> None:
+        """One vehicle's share measures no pair: it holds only its own vehicle exactly."""
+
+    def poses_due(self, i: int, t: float) -> bool:
+        """On the epoch's record grid (not every k-th step), so the shares' pose rounds line up."""
+        grid = math.floor(t / self.st.record_dt)
+        if grid > self._last_grid:
+            self._last_grid = grid
+            return True
+        return False
 
     async def run(self) -> None:
         import asyncio

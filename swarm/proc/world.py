@@ -17,7 +17,7 @@ Command n (deadline) → integrate. An agent whose liveliness token is gone is e
 holds) and reported. Real time: physics at ``physics_hz`` with wall-clock dt, sensing at
 ``rate_hz``; a command older than ``cmd_timeout_s`` counts as zero; vehicles move once everyone is
 alive and t ≥ 0 (an epoch in the future: ``swarm run --lead``). One vehicle per process on its own
-host: :mod:`swarm.proc.share`.
+host: :mod:`swarm.proc.share` (written, not yet on the CLI).
 
 Every step (lockstep) or physics step (real time) the world also measures the closest pair of
 agents, centre to centre, and reports the smallest so far in its Status counters
@@ -325,13 +325,20 @@ class WorldProcess:
                 self.v[k - 1] = self.om[k - 1] = 0.0
                 self.counters["held_vehicles"] += 1
 
+    def after_physics_step(self, t: float) -> None:
+        """Real time, after each physics step at swarm time ``t``: the closest pair of the whole world."""
+        self.note_closest_pair(t)
+
+    def poses_due(self, i: int, t: float) -> bool:
+        """Real time: publish the poses at physics step ``i`` (swarm time ``t``)? Every record period."""
+        return i % max(1, round(self.physics_hz * self.st.record_dt)) == 0
+
     async def realtime(self) -> None:
         await self.wait_for_everyone()
         while not self.life.stop.is_set() and time.time() < self.epoch:  # t = 0 not yet (swarm run --lead)
             await self.life.stop.sleep(min(0.05, self.epoch - time.time()))
         period = 1.0 / self.physics_hz
         sense_every = max(1, round(self.physics_hz / self.rate_hz))
-        pose_every = max(1, round(self.physics_hz * self.st.record_dt))
         self.t_start = time.time() - self.epoch
         next_t = time.monotonic()
         last = time.monotonic()
@@ -347,7 +354,7 @@ class WorldProcess:
                 self.r, self.psi = step_unicycle_complex(self.r, self.psi, self.v, self.om, dt)
                 self.counters["steps"] += 1
             t = time.time() - self.epoch
-            self.note_closest_pair(t)
+            self.after_physics_step(t)
             if i % sense_every == 0:
                 ref = self.ref_latest
                 r0 = None
@@ -355,7 +362,7 @@ class WorldProcess:
                     lag = max(0.0, t - ref.t_s)  # extrapolate r0 along ṙ0 = v0 u(ψ0) to now
                     r0 = complex(*ref.r0) + lag * ref.v0 * np.exp(1j * ref.psi0)
                 self.publish_sensing(t, -1, 0.0, r0, self.live())
-            if i % pose_every == 0:
+            if self.poses_due(i, t):
                 self.publish_poses(t, -1)
             if t - self.t_start >= self.st.duration:
                 self.done = True
