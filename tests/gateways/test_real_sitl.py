@@ -121,16 +121,7 @@ def test_the_motion_trim_makes_sitl_drive_the_command(tmp_path: Path, trim_tau_s
             async with asyncio.timeout(300.0), RoverGateway(config) as gw:
                 await gw.preflight()
                 await gw.take_control()
-                poses = []
-                async with gw.poses() as stream:
-                    deadline = time.monotonic() + 50.0 / speedup
-                    while time.monotonic() < deadline:
-                        gw.submit_command(0.4, 0.1, time.monotonic())
-                        try:
-                            async with asyncio.timeout(0.05):
-                                poses.append(await anext(stream))
-                        except TimeoutError:
-                            pass
+                poses = await _command_for(gw, 0.4, 0.1, 50.0 / speedup, poll_s=0.05)
                 stats = gw.stats()
                 await gw.release_control(set_hold=True)
             return poses, stats
@@ -203,21 +194,28 @@ def _config(port: int, speedup: float) -> GatewayConfig:
     )
 
 
+async def _command_for(gw: RoverGateway, v_m_s: float, omega_rad_s: float, seconds: float, poll_s: float) -> list:
+    """Submit (v, ω) for ``seconds`` of wall time, a fresh command at least every ``poll_s``, like a
+    controller would; returns every pose the gateway published meanwhile."""
+    poses = []
+    async with gw.poses() as stream:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            gw.submit_command(v_m_s, omega_rad_s, time.monotonic())
+            try:
+                async with asyncio.timeout(poll_s):  # the next pose, or the next command after poll_s
+                    poses.append(await anext(stream))
+            except TimeoutError:
+                pass
+    return poses
+
+
 async def _drive(port: int, speedup: float) -> None:
     config = _config(port, speedup)
     async with asyncio.timeout(240.0), RoverGateway(config) as gw:
         await gw.preflight()
         await gw.take_control()
-        poses = []
-        async with gw.poses() as stream:
-            deadline = time.monotonic() + 10.0 / speedup  # 10 s of vehicle time
-            while time.monotonic() < deadline:
-                gw.submit_command(1.0, 0.3, time.monotonic())
-                try:
-                    async with asyncio.timeout(0.1):
-                        poses.append(await anext(stream))
-                except TimeoutError:
-                    pass
+        poses = await _command_for(gw, 1.0, 0.3, 10.0 / speedup, poll_s=0.1)  # 10 s of vehicle time
         await gw.release_control(set_hold=True)
     # the rate over the last 6 s of vehicle time (after the speed and turn rate have settled)
     end_ms = poses[-1].time_boot_ms
