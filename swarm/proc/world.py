@@ -75,7 +75,12 @@ class WorldProcess:
         self.ref_latest: ReferenceState | None = None
         self.arrived = asyncio.Event()
         self.rng = np.random.default_rng([loaded.seed, 17])
-        self.seq = {"sensing": 0, "pose": 0, "status": 0}
+        self.seq = {"pose": 0, "status": 0}
+        # one sensing stream per addressed agent (key agent/<k>/sensing; 0: the lockstep clock), each
+        # counting 1, 2, 3, ... as a receiver's SequenceTracker expects of a stream: one counter shared
+        # by all N streams made each jump by N per step, beyond the tracker's bound once N > ~110 at
+        # 20 Hz (400 hosted agents: every sensing rejected as "seq", docs/performance.md)
+        self.sensing_seq = [0] * (self.N + 1)
         self.counters = {"steps": 0, "missed_commands": 0, "held_vehicles": 0, "ref_missed": 0, "cmd_wait_us": 0, "ref_wait_us": 0,
                          "cmd_clamped": 0}
         iv = loaded.setup.params.intervals
@@ -204,9 +209,9 @@ class WorldProcess:
         others = tuple(rel(j, r[j - 1], O[j - 1]) for j in nbrs)
         reference = rel(0, complex(r0), 0.0) if pinned and r0 is not None else None
         safety = tuple(body(j) for j in near) if near else ()
-        msg = Sensing(agent=k, seq=self.seq["sensing"], t_s=max(0.0, t), step=step, psi=psi[i] - O_k,
+        msg = Sensing(agent=k, seq=self.sensing_seq[k], t_s=max(0.0, t), step=step, psi=psi[i] - O_k,
                       v_meas=v[i], omega_meas=om[i], neighbours=others, reference=reference, dt_s=dt, safety=safety, boot=boot_id())
-        self.seq["sensing"] += 1
+        self.sensing_seq[k] += 1
         return msg
 
     def _snapshot(self) -> tuple[list, list, list, list, list]:
@@ -272,9 +277,9 @@ class WorldProcess:
                 return
             self.step = n
             t = n * dt
-            self.bus.publish(self.keys.sensing(0), Sensing(agent=0, seq=self.seq["sensing"], t_s=t, step=n, psi=0.0,
+            self.bus.publish(self.keys.sensing(0), Sensing(agent=0, seq=self.sensing_seq[0], t_s=t, step=n, psi=0.0,
                                                            v_meas=0.0, omega_meas=0.0, dt_s=dt, boot=boot_id()))
-            self.seq["sensing"] += 1
+            self.sensing_seq[0] += 1
             t_ref0 = time.monotonic()
             deadline = t_ref0 + self.deadline_s
             while n not in self.ref_by_step and not self.life.stop.is_set() and time.monotonic() < deadline:
