@@ -78,16 +78,12 @@ class WorldShare(WorldProcess):
     def live(self) -> list[int]:
         return [self.k] if self.alive.get(self.k) else []
 
-    def apply_commands(self, fresh) -> None:
-        """Only this share's vehicle follows its commands (clamped to the actuators' box, as the world
-        does); the others keep the (v, ω) of their latest poses."""
-        k, i = self.k, self.k - 1
-        c = self.cmds.get(k)
-        if c is not None and fresh(k):
-            v = min(max(c.v_m_s, self.v_box[0]), self.v_box[1])
-            om = min(max(c.omega_rad_s, self.om_box[0]), self.om_box[1])
-            self.counters["cmd_clamped"] += int(v != c.v_m_s or om != c.omega_rad_s)
-            self.v[i], self.om[i] = v, om
+    def apply_realtime(self, now: float) -> None:
+        """Only this share's vehicle follows its commands (clamped to the actuators' box at receipt, as the
+        world does); the others keep the (v, ω) of their latest poses."""
+        i = self.k - 1
+        if self.alive.get(self.k, False) and now - self.cmd_t[i] <= self.cmd_timeout_s:
+            self.v[i], self.om[i] = self.cmd_v[i], self.cmd_om[i]
         else:
             self.v[i] = self.om[i] = 0.0
             self.counters["held_vehicles"] += 1

@@ -70,6 +70,9 @@ class WorldProcess:
         self.om = np.zeros(self.N)
         self.cmds: dict[int, Command] = {}
         self.cmd_at: dict[int, float] = {}
+        self.cmd_v, self.cmd_om = np.zeros(self.N), np.zeros(self.N)  # each vehicle's latest command, clamped to its box
+        self.cmd_t = np.full(self.N, -np.inf)  # its arrival (monotonic s)
+        self.alive_arr = np.zeros(self.N, bool)  # self.alive over 1..N, for the real-time physics step
         self.alive: dict[int, bool] = {}
         self.ref_by_step: dict[int, ReferenceState] = {}
         self.ref_latest: ReferenceState | None = None
@@ -104,8 +107,15 @@ class WorldProcess:
         if 1 <= msg.agent <= self.N:
             if _TRACE and msg.step % 50 == 0:
                 print(f"cmd {msg.agent} step {msg.step} +{1e3 * (time.monotonic() - self._t_pub):.2f} ms", file=sys.stderr)
+            i = msg.agent - 1
             self.cmds[msg.agent] = msg
-            self.cmd_at[msg.agent] = time.monotonic() if arrived_s is None else arrived_s
+            self.cmd_at[msg.agent] = self.cmd_t[i] = time.monotonic() if arrived_s is None else arrived_s
+            # a vehicle cannot exceed its actuators: whatever a command says (a bug, a forgery that passed
+            # validation), the plant applies it inside [v−, v+] × [ω−, ω+]; each clamped command counted once
+            v = min(max(msg.v_m_s, self.v_box[0]), self.v_box[1])
+            om = min(max(msg.omega_rad_s, self.om_box[0]), self.om_box[1])
+            self.counters["cmd_clamped"] += int(v != msg.v_m_s or om != msg.omega_rad_s)
+            self.cmd_v[i], self.cmd_om[i] = v, om
             self.arrived.set()
 
     def on_reference(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
@@ -130,6 +140,8 @@ class WorldProcess:
             k = parsed.agent
             before = self.alive.get(k)
             self.alive[k] = alive
+            if 1 <= k <= self.N:
+                self.alive_arr[k - 1] = alive
             if 1 <= k <= self.N and before is not None and before != alive:
                 t = self.step * self.st.dt if self.clock == "lockstep" else time.time() - self.epoch
                 what = "rejoined" if alive else "lost (liveliness token gone): excluded, vehicle holds"
@@ -317,18 +329,20 @@ class WorldProcess:
         self.status("done")
 
     def apply_commands(self, fresh) -> None:
-        for k in range(1, self.N + 1):
-            c = self.cmds.get(k)
-            if c is not None and fresh(k):
-                # a vehicle cannot exceed its actuators: whatever a command says (a bug, a forgery that passed
-                # validation), the plant applies it inside [v−, v+] × [ω−, ω+] and counts the clamp
-                v = min(max(c.v_m_s, self.v_box[0]), self.v_box[1])
-                om = min(max(c.omega_rad_s, self.om_box[0]), self.om_box[1])
-                self.counters["cmd_clamped"] += int(v != c.v_m_s or om != c.omega_rad_s)
-                self.v[k - 1], self.om[k - 1] = v, om
-            else:
-                self.v[k - 1] = self.om[k - 1] = 0.0
-                self.counters["held_vehicles"] += 1
+        """Every vehicle whose latest command is ``fresh(k)`` follows it (clamped at its receipt, :meth:`on_cmd`);
+        the others hold (v = ω = 0), counted in ``held_vehicles``."""
+        self.apply_mask(np.array([k in self.cmds and fresh(k) for k in range(1, self.N + 1)], bool))
+
+    def apply_mask(self, fresh: np.ndarray) -> None:
+        """:meth:`apply_commands` for a boolean array over the vehicles (one numpy step for all of them)."""
+        self.v = np.where(fresh, self.cmd_v, 0.0)
+        self.om = np.where(fresh, self.cmd_om, 0.0)
+        self.counters["held_vehicles"] += int(self.N - np.count_nonzero(fresh))
+
+    def apply_realtime(self, now: float) -> None:
+        """Real time, before a physics step at monotonic ``now``: a live agent's vehicle follows its latest
+        command for ``cmd_timeout_s`` after its arrival, and holds otherwise."""
+        self.apply_mask(self.alive_arr & (now - self.cmd_t <= self.cmd_timeout_s))
 
     def after_physics_step(self, t: float) -> None:
         """Real time, after each physics step at swarm time ``t``: the closest pair of the whole world."""
@@ -355,7 +369,7 @@ class WorldProcess:
             dt = now_mono - last
             last = now_mono
             if i > 0:
-                self.apply_commands(lambda k, now=now_mono: self.alive.get(k, False) and now - self.cmd_at.get(k, -1e9) <= self.cmd_timeout_s)
+                self.apply_realtime(now_mono)
                 self.r, self.psi = step_unicycle_complex(self.r, self.psi, self.v, self.om, dt)
                 self.counters["steps"] += 1
             t = time.time() - self.epoch
