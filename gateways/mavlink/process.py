@@ -106,6 +106,7 @@ async def serve_gateway(settings, zconf) -> int:
             if settings.epoch is None:
                 threading.Thread(target=_read_epoch, args=(loop, bridge, stop), name="epoch-stdin", daemon=True).start()
             runner = asyncio.create_task(bridge.run(stop), name="bridge")
+            watch = asyncio.create_task(bus.watch_links(), name="session-links")  # multilink only (Bus.watch_links)
             try:
                 report = await _until(gw.preflight(), stop)
                 if report is not None:
@@ -122,6 +123,7 @@ async def serve_gateway(settings, zconf) -> int:
                 status = 1
             finally:
                 stop.set()
+                watch.cancel()
                 await runner
                 if gw.state in (GatewayState.CONTROLLING, GatewayState.SUSPENDED):
                     try:

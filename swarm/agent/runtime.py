@@ -797,6 +797,7 @@ class AgentProcess:
         c["state_subscribes"] = r["state_subscribes"]
         c["state_unsubscribes"] = r["state_unsubscribes"]
         c["stale_uses"] = self.table.stale_uses
+        c["session_reopens"] = getattr(self.bus, "reopens", 0)  # Bus.watch_links (a test's bus may not have it)
         if percentiles or not self._percentiles:
             p = self._percentiles = {}
             age_p50, age_p99 = self.ages.percentiles((50, 99))

@@ -95,7 +95,11 @@ def _serve(args: argparse.Namespace, make, role: str, ident: str | int | None = 
         with Bus(zconf, direct_callbacks=True, probe_key=probe) as bus:
             proc = make(loaded, bus, life)
             freeze_heap()
-            await proc.run()
+            watch = asyncio.create_task(bus.watch_links(), name="session-links")  # multilink only (Bus.watch_links)
+            try:
+                await proc.run()
+            finally:
+                watch.cancel()
 
     asyncio.run(main())
     return 0

@@ -313,6 +313,16 @@ the router is not reachable in time; before, it opened at once and connected in 
 MULTILINK_FIRST_LINK_S = 30.0
 """How long a multilink session waits for its first link before it is used anyway."""
 MULTILINK_ATTEMPTS = 8
+UDP_CHECK_S = 0.5
+"""How often :meth:`Bus.watch_links` looks at a running multilink session's links."""
+UDP_MISSING_S = 5.0
+"""How long a running multilink session may have its TCP link without its UDP one before it is reopened
+(:meth:`Bus.watch_links`); its UDP handshake through 100 ms and 20% loss takes a few retries of ~1 s."""
+UDP_MISSING_MAX_S = 60.0
+TOKEN_GRACE_S = 3.0
+"""A reopened session's old liveliness tokens live this long after the new ones are declared (through
+100 ms and 20% loss a declaration may take a few retransmissions): without it, measured once, the world
+saw the agent go and come back at the same instant, and held its vehicle for that tick."""
 MULTILINK_PROBE_S = 15.0
 """How long a multilink session with a probe key waits to hear the swarm before it is reopened."""
 
@@ -561,12 +571,14 @@ class Subscription:
     older samples were probably lost (0 for the other kinds).
     """
 
-    __slots__ = ("_inbox", "_subscriber", "key_expr")
+    __slots__ = ("_declare", "_inbox", "_subscriber", "key_expr")
 
-    def __init__(self, key_expr: str, inbox: _Inbox | _Ring, subscriber: Any) -> None:
+    def __init__(self, key_expr: str, inbox: _Inbox | _Ring, subscriber: Any,
+                 declare: Callable[[zenoh.Session], Any] | None = None) -> None:
         self.key_expr = key_expr
         self._inbox = inbox
         self._subscriber = subscriber
+        self._declare = declare  # declares the same subscriber on another session (Bus.reopen)
 
     arrived = property(lambda self: self._inbox.arrived)
     delivered = property(lambda self: self._inbox.delivered)
@@ -585,6 +597,17 @@ class Subscription:
         if self._subscriber is not None:
             self._subscriber.undeclare()
             self._subscriber = None
+
+    def move_to(self, session: zenoh.Session) -> None:
+        """Declare this subscriber on ``session`` instead of its current one (:meth:`Bus.reopen`): the old
+        one is undeclared first, so nothing is delivered twice; the inbox and its counters carry on."""
+        if self._subscriber is None or self._declare is None:
+            return
+        self._subscriber.undeclare()
+        self._subscriber = None
+        self._subscriber = self._declare(session)
+        if isinstance(self._inbox, _Ring):
+            self._inbox._subscriber = self._subscriber
 
     def __repr__(self) -> str:
         return f"Subscription({self.key_expr!r}, arrived={self.arrived}, delivered={self.delivered}, dropped={self.dropped})"
@@ -620,9 +643,19 @@ class Bus:
         self._batch_max = batch_max
         self._direct_callbacks = direct_callbacks
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publisher_options: dict[str, dict[str, Any]] = {}
         self._subscriptions: list[Subscription] = []
         self._tokens: list[zenoh.LivelinessToken] = []
+        self._token_keys: list[str] = []
+        self._retiring: list[zenoh.LivelinessToken] = []  # the tokens of a session being replaced (reopen)
         self._closed = False
+        self._config = config
+        self._probe_key = probe_key
+        self.multilink = _multilink(config)
+        self.reopens = 0
+        """Times :meth:`watch_links` reopened the session (a multilink session that lost its UDP link)."""
+        self.retired = 0
+        """Old sessions :meth:`watch_links` has closed after a reopen."""
         self.session = _open(config, probe_key)
 
     def __enter__(self) -> Bus:
@@ -651,6 +684,81 @@ class Bus:
         self._publishers.clear()
         self.session.close()
 
+    def reopen(self, session: zenoh.Session) -> zenoh.Session:
+        """Carry everything declared on this bus over to ``session`` (an open session of the same config)
+        and make it the bus's; returns the old session, for the caller to close. On the event loop's
+        thread, between two of its callbacks: every subscriber is undeclared on the old session before
+        it is declared on the new one (no sample delivered twice; the inboxes and their counters carry
+        on), publishers are swapped key by key, and each liveliness token is declared on the new session
+        before it is undeclared on the old (Zenoh keeps one token alive while another with the same key
+        is: measured, no DELETE reaches a liveliness subscriber). The old session's tokens are left to
+        its close: close it once the new declarations have had time to reach the router
+        (:data:`TOKEN_GRACE_S`), or a liveliness subscriber may see this process go and come back."""
+        if self._closed:
+            raise TransportError("the bus is closed", "reopen()")
+        old = self.session
+        for subscription in self._subscriptions:
+            subscription.move_to(session)
+        for key, options in self._publisher_options.items():
+            stale = self._publishers[key]
+            self._publishers[key] = session.declare_publisher(key, **options)
+            stale.undeclare()
+        self._retiring = self._tokens  # kept referenced: a dropped token object undeclares itself (measured: a DELETE)
+        self._tokens = [session.liveliness().declare_token(key) for key in self._token_keys]
+        self.session = session
+        self.reopens += 1
+        return old
+
+    async def watch_links(self, *, check_s: float = UDP_CHECK_S, missing_s: float = UDP_MISSING_S,
+                          token_grace_s: float = TOKEN_GRACE_S) -> None:
+        """Keep a multilink (tcp+udp) session whole while it runs (returns at once for any other).
+
+        Measured through lossy links (docs/network.md, "Transport choices"): a UDP handshake half lost
+        leaves the router holding a UDP link this session does not have; the router keeps sending the
+        best-effort data (states, sensing, the reference) down it, nothing arrives, and the session's
+        own retries are refused while the stale link lives (its lease: 30 s on radio links). From here
+        that shows as links to the router over TCP only. When that lasts ``missing_s``, the session is
+        reopened (:func:`_open` on a thread, then :meth:`reopen`): the old one's Close, sent over its
+        TCP link, drops the router's stale link with it. A partition (no link at all, or both kept
+        through the lease) is left to Zenoh's own reconnection. A failed open is retried; the wait
+        doubles after each reopen that does not bring the UDP link (up to 60 s), and is reset by one
+        that does. Counted in :attr:`reopens`; each one said on stderr."""
+        if not self.multilink:
+            return
+        loop = asyncio.get_running_loop()
+        wait_s, since = missing_s, None
+        while not self._closed:
+            await asyncio.sleep(check_s)
+            if self._closed:
+                return
+            links = _link_protocols(self.session)
+            if "udp" in links or "tcp" not in links:
+                since = None
+                if "udp" in links:
+                    wait_s = missing_s
+                continue
+            now = time.monotonic()
+            since = now if since is None else since
+            if now - since < wait_s:
+                continue
+            print(f"multilink session: links {sorted(links)} for {now - since:.1f} s (no UDP link): reopening", file=sys.stderr,
+                  flush=True)
+            try:
+                session = await loop.run_in_executor(None, _open, self._config, self._probe_key)
+            except TransportError as exc:
+                print(f"multilink session: reopening failed ({exc}); keeping the old one", file=sys.stderr, flush=True)
+                since = time.monotonic()
+                continue
+            if self._closed:
+                session.close()
+                return
+            old = self.reopen(session)
+            await asyncio.sleep(token_grace_s)  # the new tokens reach the router before the old ones go with their session
+            await loop.run_in_executor(None, old.close)
+            self._retiring = []
+            self.retired += 1
+            since, wait_s = None, min(2.0 * wait_s, UDP_MISSING_MAX_S)
+
     # ---- publishing ----------------------------------------------------------------------------------------
     def publisher(
         self,
@@ -666,13 +774,13 @@ class Bus:
         :func:`swarm.proc.sessions.client_session_config`); on a single link it changes nothing."""
         publisher = self._publishers.get(key)
         if publisher is None:
+            options = {"priority": priority, "congestion_control": congestion_control, "express": express, "reliability": reliability}
             try:
-                publisher = self.session.declare_publisher(
-                    key, priority=priority, congestion_control=congestion_control, express=express, reliability=reliability
-                )
+                publisher = self.session.declare_publisher(key, **options)
             except zenoh.ZError as exc:
                 raise TransportError(str(exc), f"declare_publisher({key!r})") from exc
             self._publishers[key] = publisher
+            self._publisher_options[key] = options
         return publisher
 
     def publish(self, key: str, message: Message) -> None:
@@ -739,17 +847,20 @@ class Bus:
                 if sample.kind != delete:
                     push((str(sample.key_expr), sample.payload.to_bytes(), monotonic()))
 
-        session = self.session
-        return self._declare(key_expr, inbox, lambda cb: session.declare_subscriber(key_expr, cb), on_sample)
+        return self._declare(key_expr, inbox, lambda session, cb: session.declare_subscriber(key_expr, cb), on_sample)
 
     def _poll(self, key_expr: str, handler: Callable[..., object], capacity: int,
               loop: asyncio.AbstractEventLoop | None) -> Subscription:
         ring = _Ring(key_expr, self._loop_for(key_expr, capacity, loop), handler, capacity)
+
+        def declare(session: zenoh.Session) -> Any:
+            return session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+
         try:
-            ring._subscriber = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+            ring._subscriber = declare(self.session)
         except zenoh.ZError as exc:
             raise TransportError(str(exc), f"declare_subscriber({key_expr!r})") from exc
-        subscription = Subscription(key_expr, ring, ring._subscriber)
+        subscription = Subscription(key_expr, ring, ring._subscriber, declare)
         self._subscriptions.append(subscription)
         return subscription
 
@@ -760,6 +871,7 @@ class Bus:
         except zenoh.ZError as exc:
             raise TransportError(str(exc), f"declare_token({key!r})") from exc
         self._tokens.append(token)
+        self._token_keys.append(key)
         return token
 
     def subscribe_liveliness(
@@ -780,10 +892,8 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread
             push((str(sample.key_expr), sample.kind == put))
 
-        liveliness = self.session.liveliness()
-
-        def declare(callback: Any) -> Any:
-            return liveliness.declare_subscriber(key_expr, callback, history=history)
+        def declare(session: zenoh.Session, callback: Any) -> Any:
+            return session.liveliness().declare_subscriber(key_expr, callback, history=history)
 
         return self._declare(key_expr, inbox, declare, on_sample)
 
@@ -809,16 +919,18 @@ class Bus:
         self,
         key_expr: str,
         inbox: _Inbox,
-        declare: Callable[[Any], Any],
+        declare: Callable[[zenoh.Session, Any], Any],
         on_sample: Callable[[zenoh.Sample], None],
     ) -> Subscription:
-        callback: Any = on_sample
-        if self._direct_callbacks:
-            callback = zenoh.handlers.Callback(on_sample, indirect=False)
+        direct = self._direct_callbacks
+
+        def declare_on(session: zenoh.Session) -> Any:
+            return declare(session, zenoh.handlers.Callback(on_sample, indirect=False) if direct else on_sample)
+
         try:
-            subscriber = declare(callback)
+            subscriber = declare_on(self.session)
         except zenoh.ZError as exc:
             raise TransportError(str(exc), f"declare_subscriber({key_expr!r})") from exc
-        subscription = Subscription(key_expr, inbox, subscriber)
+        subscription = Subscription(key_expr, inbox, subscriber, declare_on)
         self._subscriptions.append(subscription)
         return subscription
