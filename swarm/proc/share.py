@@ -72,6 +72,7 @@ class WorldShare(WorldProcess):
         r, psi = step_unicycle_complex(np.array([complex(*msg.r_world_m)]), np.array([msg.psi_world_rad]),
                                        np.array([msg.v_m_s]), np.array([msg.omega_rad_s]), lag)
         self.r[i], self.psi[i], self.v[i], self.om[i] = r[0], psi[0], msg.v_m_s, msg.omega_rad_s
+        self._distances = None  # moved in place: WorldProcess.distances() computes them again
         self.pose_at[i] = time.monotonic() if arrived_s is None else arrived_s
         self.counters["poses_received"] += 1
 

@@ -97,6 +97,7 @@ class WorldProcess:
         self.subs = []
         self.guard = st.safety
         self.pair_min = (np.inf, 0, 0, 0.0)  # the closest approach so far: (distance m, agent a, agent b, t s)
+        self._distances: tuple[np.ndarray, np.ndarray] | None = None  # (positions, their distances): distances()
 
     # ---- inputs -------------------------------------------------------------------------------------------
     def on_cmd(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
@@ -164,8 +165,7 @@ class WorldProcess:
             sets = [[int(j) for j, m in zip(nbr[0, k, 1:], mask[0, k, 1:], strict=True) if m] for k in range(self.N)]
             return sets, [bool(mask[0, k, 0]) for k in range(self.N)]
         assert isinstance(g, RangeGraph)
-        d = np.abs(self.r[None, :] - self.r[:, None])
-        np.fill_diagonal(d, np.inf)
+        d = self.distances()
         sets = []
         for row in d:  # nearest first, only those within the sensing range (no full sort per agent)
             near = np.flatnonzero(row < g.r_out)
@@ -177,16 +177,27 @@ class WorldProcess:
         (empty lists when the filter is off): who goes into ``Sensing.safety``."""
         if not self.guard.enabled:
             return [[] for _ in range(self.N)]
+        d = self.distances()
+        return [(np.flatnonzero(row <= self.guard.range_m) + 1).tolist() for row in d]
+
+    def distances(self) -> np.ndarray:
+        """|r_i − r_j| of every pair, the diagonal +inf (read only): one N × N matrix per set of positions,
+        shared by the closest pair, the neighbour and the safety sets of one physics step (400 agents:
+        160 000 distances, computed up to three times a step before)."""
+        cached = self._distances
+        if cached is not None and cached[0] is self.r:
+            return cached[1]
         d = np.abs(self.r[None, :] - self.r[:, None])
         np.fill_diagonal(d, np.inf)
-        return [(np.flatnonzero(row <= self.guard.range_m) + 1).tolist() for row in d]
+        d.setflags(write=False)
+        self._distances = (self.r, d)  # keyed by the positions array itself: every step replaces it
+        return d
 
     def note_closest_pair(self, t: float) -> None:
         """Fold the current closest pair (centre to centre) into :attr:`pair_min` (reported in the Status)."""
         if self.N < 2:
             return
-        d = np.abs(self.r[None, :] - self.r[:, None])
-        np.fill_diagonal(d, np.inf)
+        d = self.distances()
         i = int(np.argmin(d))
         a, b = divmod(i, self.N)
         if d[a, b] < self.pair_min[0]:

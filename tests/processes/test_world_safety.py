@@ -70,3 +70,14 @@ def test_safety_is_empty_with_the_filter_off_and_the_closest_pair_is_reported():
     c = w.bus.out[w.keys.proc_status("world")].counters
     assert (c["safety_min_pair_um"], c["safety_min_pair_a"], c["safety_min_pair_b"], c["safety_min_pair_t_ms"]) == (300000, 3, 4, 2000)
     assert math.isclose(w.pair_min[0], 0.3, abs_tol=1e-12)
+
+
+def test_the_distances_follow_every_move_of_the_positions():
+    """WorldProcess.distances() is shared by a step's closest pair, neighbour and safety sets: a step
+    (a new positions array) or a world share's pose (positions moved in place) makes it new."""
+    w = world("safety.enabled=true", "safety.range_m=4.0")
+    w.r = np.array([0.0, 3.0, 10.0, 20.0, 30.0 + 0j])
+    assert w.distances()[0, 1] == 3.0 and w.safety_sets()[0] == [2]
+    w.r = np.array([0.0, 5.0, 10.0, 20.0, 30.0 + 0j])  # the next step
+    assert w.distances()[0, 1] == 5.0 and w.safety_sets()[0] == []
+    assert np.isinf(np.diag(w.distances())).all()
