@@ -166,10 +166,13 @@ class WorldProcess:
             return sets, [bool(mask[0, k, 0]) for k in range(self.N)]
         assert isinstance(g, RangeGraph)
         d = self.distances()
-        sets = []
-        for row in d:  # nearest first, only those within the sensing range (no full sort per agent)
-            near = np.flatnonzero(row < g.r_out)
-            sets.append((near[np.argsort(row[near], kind="stable")] + 1).tolist())
+        # nearest first, only those within the sensing range, ties by id: all rows in one stable sort by
+        # (row, distance) of the in-range pairs (a loop over rows cost 11 ms a step at N = 400)
+        rows, cols = np.nonzero(d < g.r_out)
+        order = np.lexsort((d[rows, cols], rows))
+        ids = (cols[order] + 1).tolist()
+        ends = np.cumsum(np.bincount(rows, minlength=self.N)).tolist()
+        sets = [ids[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
         return sets, [bool(x) for x in g.pinned]
 
     def safety_sets(self) -> list[list[int]]:
@@ -177,8 +180,10 @@ class WorldProcess:
         (empty lists when the filter is off): who goes into ``Sensing.safety``."""
         if not self.guard.enabled:
             return [[] for _ in range(self.N)]
-        d = self.distances()
-        return [(np.flatnonzero(row <= self.guard.range_m) + 1).tolist() for row in d]
+        rows, cols = np.nonzero(self.distances() <= self.guard.range_m)  # row-major: ascending ids in each row
+        ids = (cols + 1).tolist()
+        ends = np.cumsum(np.bincount(rows, minlength=self.N)).tolist()
+        return [ids[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
 
     def distances(self) -> np.ndarray:
         """|r_i − r_j| of every pair, the diagonal +inf (read only): one N × N matrix per set of positions,

@@ -81,3 +81,23 @@ def test_the_distances_follow_every_move_of_the_positions():
     w.r = np.array([0.0, 5.0, 10.0, 20.0, 30.0 + 0j])  # the next step
     assert w.distances()[0, 1] == 5.0 and w.safety_sets()[0] == []
     assert np.isinf(np.diag(w.distances())).all()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_range_and_safety_sets_are_the_per_agent_definitions(tmp_path, seed):
+    """The world's sets, computed for all agents at once, are what each agent's definition says: the ids
+    within r_out, nearest first, equal distances by id; the ids within the safety range, by id. Positions
+    on a 1 m grid make many equal distances (ties); range20's graph (r_out 12 m)."""
+    w = WorldProcess(load(str(CONFIGS / "range20.toml"), overrides=["safety.range_m=3.0"]), NullBus(), Lifecycle())
+    rng = np.random.default_rng(seed)
+    w.r = rng.integers(0, 12, w.N) + 1j * rng.integers(0, 12, w.N).astype(float)
+    sets, _ = w.neighbour_sets(0.0, 0)
+    near = w.safety_sets()
+    r_out = w.st.graph.r_out
+    dist = w.distances()
+    for k in range(1, w.N + 1):
+        d = {j: float(dist[k - 1, j - 1]) for j in range(1, w.N + 1) if j != k}
+        assert all(abs(d[j] - abs(w.r[j - 1] - w.r[k - 1])) < 1e-12 for j in d)  # (sqrt(85) from (2, 9) and (6, 7) may differ in the last bit)
+        assert sets[k - 1] == sorted((j for j in d if d[j] < r_out), key=lambda j: (d[j], j))
+        assert near[k - 1] == [j for j in sorted(d) if d[j] <= 3.0]
+    assert any(len(s) != len({float(dist[i, j - 1]) for j in s}) for i, s in enumerate(sets))  # exact ties present
