@@ -21,6 +21,7 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
+from swarm.agent.delay import delay_settings
 from swarm.core.bounds import DerivedBounds, derive_intervals
 from swarm.core.expr import Signal
 from swarm.core.geometry import mat
@@ -28,6 +29,7 @@ from swarm.core.reference import ReferenceSpec, ReshapeEvent, first_non_finite, 
 from swarm.core.safety import SafetyParams, default_range, required_margin, required_range
 from swarm.core.state import EstimatorState, LawParams
 from swarm.errors import ConfigError, SwarmError
+from swarm.sim.comm import SimTable, check_supported
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs, strongly_connected
 from swarm.sim.simulator import InitialConditions, SimSetup
 
@@ -195,6 +197,7 @@ class Scenario(Base):
     initial: Initial = msgspec.field(default_factory=Initial)
     sensing: Sensing = msgspec.field(default_factory=Sensing)
     safety: Safety = msgspec.field(default_factory=Safety)
+    sim: SimTable = msgspec.field(default_factory=SimTable)  # what only `swarm sim` reads ([sim.comm]: swarm.sim.comm)
     # Tables a process-swarm run reads; ignored by `swarm sim`. Free-form here, validated by their consumers.
     runtime: dict[str, object] = {}
     gateway: dict[str, object] = {}
@@ -778,6 +781,13 @@ def build_setup(
         engine=engine or sc.engine,
         safety=guard,
     )
+    if sc.sim.comm.enabled:  # [runtime.delay] says how the agents use aged data, in the sim as in real time
+        why = check_supported(sc.sim.comm, sc.mode, params.mode == "rotating" and params.flow_exchange, setup.discretisation,
+                              guard.enabled)
+        if why is not None:
+            raise ConfigError(why[1], why[0])
+        setup.comm = sc.sim.comm
+        setup.delay = delay_settings(sc.runtime)
     return setup, bounds
 
 

@@ -76,6 +76,24 @@ def simulate(
     return result
 
 
+def comm_summary(setup: SimSetup, rec: SimRecord, i: int) -> dict[str, object]:
+    """``[sim.comm]`` of seed ``i``: the settings, how old the neighbour states were at use (since
+    publication: one tick without delay), and how many were lost."""
+    hist = rec.comm_age_ticks[i]
+    uses = int(hist.sum())
+
+    def pct(q: float) -> float | None:
+        if uses == 0:
+            return None
+        return float(np.searchsorted(np.cumsum(hist), q / 100.0 * uses) * setup.dt)
+
+    sent, lost = (int(x) for x in rec.comm_messages[i])
+    return {"settings": msgspec.to_builtins(setup.comm), "delay": msgspec.to_builtins(setup.delay), "uses": uses,
+            "age_at_use_p50_s": pct(50), "age_at_use_p99_s": pct(99),
+            "age_at_use_max_s": float(np.flatnonzero(hist)[-1] * setup.dt) if uses else None,
+            "states_sent": sent, "states_lost": lost}
+
+
 def formation_error(sc: Scenario, setup: SimSetup, rec: SimRecord) -> tuple[np.ndarray, np.ndarray]:
     """Error (T, S) and targets (T, S, N, 2): max_k |e_k| of (3.5) for tracking; for rotating the
     distance to the best-fitting rotating target min_θ max_k |r0 + d*_k G0 u(θ + φ^r_k) − r_k| (4.2)."""
@@ -151,6 +169,8 @@ def analyse(
             "sim_seconds_per_wall_second": setup.duration * len(seeds) / wall if wall > 0 else None,
         }
         summary["safety"] = safety_summary(setup, rec, i)
+        if setup.comm.enabled:
+            summary["comm"] = comm_summary(setup, rec, i)
         if engine is not None:
             summary["engine"] = engine
         if sc.mode == "rotating":

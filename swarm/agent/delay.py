@@ -28,14 +28,17 @@ Pure: no clock is read here; the agent passes ages and times.
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Mapping
 from typing import Annotated, Literal
 
 import msgspec
+import numpy as np
 
 from swarm.errors import ConfigError
 
 PREDICT_MODES = ("publication", "arrival", "none")
+OBSERVER_MODES = ("as_sensed", "matched")
 
 
 class DelaySettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -54,6 +57,19 @@ class DelaySettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     fade_from_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] | None = None
     """Default: ``max_age_s`` (no fade: full weight up to the bound, then out)."""
     rejoin_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 1.0
+    observer: Literal["as_sensed", "matched"] = "as_sensed"
+    """The sensed relative position r_jk in the observer (3.31) when a neighbour's row is older than its
+    move to the time of use covers (:func:`matched_relative`): ``"as_sensed"`` the latest sensing (the
+    thesis's, delay-blind), ``"matched"`` the sensing of the row's own time moved by the agent's own
+    motion since."""
+    feedforward: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 1.0
+    """The factor on the neighbour-derivative terms (ẑ̇_j, v̂̇_j, ψ̂̇_j, Ĝ̈_j of (3.27)-(3.30)) of a row
+    a period or more older than its move covers, blended linearly to 1 at none (:func:`feedforward_factor`,
+    :func:`feedforward_row`); 1: the thesis's."""
+    own: Literal["now", "delayed"] = "now"
+    """The agent's own estimates in the consensus terms of (3.27)-(3.30) against a neighbour's row that is
+    older than its move covers: ``"now"`` its current ones (the thesis's x_j − x_k with x_j delayed),
+    ``"delayed"`` its own of the row's time (:func:`own_delayed_row`)."""
 
     @property
     def fade_start_s(self) -> float:
@@ -123,3 +139,148 @@ def shift_s(age_pub_s: float, age_arrival_s: float, period_s: float, s: DelaySet
     if s.max_shift_s is not None:
         return min(lag, s.max_shift_s)
     return min(lag, max(0.0, age_arrival_s))
+
+
+class Trail:
+    """Recent (time, value) pairs, times increasing: what an agent sensed, or its own motion, a short
+    while back (:func:`matched_relative`). ``keep_s``: how far back it is kept (at least 2 entries)."""
+
+    __slots__ = ("keep_s", "times", "values")
+
+    def __init__(self, keep_s: float) -> None:
+        self.keep_s = keep_s
+        self.times: list[float] = []
+        self.values: list[object] = []
+
+    def add(self, t_s: float, value: object) -> None:
+        if self.times and t_s <= self.times[-1]:  # the same instant again (or a clock step back): replaces the newest
+            while self.times and t_s <= self.times[-1]:
+                self.times.pop()
+                self.values.pop()
+        self.times.append(t_s)
+        self.values.append(value)
+        if len(self.times) > 64 and t_s - self.times[32] > self.keep_s:
+            cut = bisect.bisect_left(self.times, t_s - self.keep_s) - 1
+            if cut > 0:
+                del self.times[:cut]
+                del self.values[:cut]
+
+    def at(self, t_s: float) -> tuple[float, object] | None:
+        """The newest entry not after ``t_s`` (None: none that old)."""
+        i = bisect.bisect_right(self.times, t_s + 1e-9) - 1
+        if i < 0:
+            return None
+        return self.times[i], self.values[i]
+
+    def latest(self) -> tuple[float, object] | None:
+        return (self.times[-1], self.values[-1]) if self.times else None
+
+
+def motion_rate(v_hat, psi_hat, v, psi):
+    """d/dt of :func:`matched_relative`'s own motion integral: v̂_k u(ψ̂_k) − v_k u(ψ_k) (own frame, complex):
+    where the reference goes by k's estimate, minus where k goes by its command and sensed heading."""
+    return v_hat * np.exp(1j * psi_hat) - v * np.exp(1j * psi)
+
+
+def matched_relative(then_s: float, sensed: Trail, key, motion: Trail, motion_key=None) -> complex | None:
+    """The sensed relative position r_jk of neighbour ``key`` to pair, in the observer (3.31), with data
+    whose values are for time ``then_s`` (beyond the thesis; ``observer = "matched"``).
+
+    The observer's consensus term for neighbour j, ê_j − ê_k + r_jk + d*_k Ĝ_k ĉ_k − d*_j Ĝ_j ĉ_j, is
+    zero at the truth only when every part is of one instant. A delayed row carries ê_j − d*_j Ĝ_j ĉ_j
+    of its time t − τ while r_jk is sensed now, so the term is biased by what j moved relative to the
+    reference in τ (up to the formation's speed × τ while it converges). Here r_jk is taken from the
+    sensing of t − τ (the newest not after it: that pairs j's own data with where j was) and moved to
+    now by what k itself moved relative to the reference since, ∫ (v̂_k u(ψ̂_k) − v_k u(ψ_k)) dt, the
+    motion part of (3.31)'s own feed, known to k without delay (``motion``: its running integral). The
+    term is then ê_j(t − τ) − d*_j Ĝ_j ĉ_j(t − τ) + r_jk(t − τ) + [k's motion] − ê_k(t) + d*_k Ĝ_k ĉ_k(t):
+    unbiased, with k's own estimate at t, so the consensus keeps the form x_j(t − τ) − x_k(t) whose
+    stability does not depend on a constant delay (L. Moreau, "Stability of continuous-time distributed
+    consensus algorithms", CDC 2004; U. Münz, A. Papachristodoulou, F. Allgöwer, "Delay robustness in
+    consensus problems", Automatica 46(8), 2010), instead of x_j(t − τ) − x_k(t − τ), whose delay
+    margin is π/(2 λ_max) (R. Olfati-Saber, R. M. Murray, IEEE TAC 49(9), 2004): 0.08 s for (3.31)'s
+    β5 = 5 over two neighbours. The idea, a prediction by the known own input over the delay, is the
+    one of predictor feedback (Z. Artstein, "Linear systems with delayed controls: a reduction", IEEE
+    TAC 27(4), 1982; M. Krstić, "Delay Compensation for Nonlinear, Adaptive, and PDE Systems", 2009).
+
+    ``sensed``: entries (t, values) with ``values[key]`` the sensed r_jk (own frame); ``motion``:
+    (t, integral) with ``integral[motion_key]`` (or the integral itself when ``motion_key`` is None).
+    None when there is nothing that old (or ``key`` was not sensed then): use the sensing as it is."""
+    got = sensed.at(then_s)
+    if got is None:
+        return None
+    t_seen, values = got
+    try:
+        rel = values[key]
+    except (KeyError, IndexError):
+        return None
+    now = motion.latest()
+    before = motion.at(t_seen)
+    if now is None or before is None:
+        return None
+    f_now, f_then = (now[1], before[1]) if motion_key is None else (now[1][motion_key], before[1][motion_key])
+    return complex(rel) + complex(f_now) - complex(f_then)
+
+
+def own_delayed_row(row: np.ndarray, O_rel: float, phi_k: float, own_now: np.ndarray, own_then: np.ndarray) -> np.ndarray:
+    """Neighbour ``row`` (its sender's frame) with the receiver's own change since the row's time added to
+    its estimates, so that (3.27)-(3.30)'s consensus differences become x_j(t − τ) − x_k(t − τ)
+    (``own = "delayed"``; beyond the thesis).
+
+    For the differences only: each term of (3.28)-(3.30) is ẋ_j + β (x_j − x_k), of (3.27)
+    R(φ*_kj)(ẑ̇_j + α1 ẑ_j + α2 ĉ_j) − α1 ẑ_k − α2 ĉ_k, and adding Δ = x_k(t) − x_k(t − τ) to x_j (for
+    ĉ, ẑ rotated back by R(−φ*_kj)) compares the neighbour with the agent as it was when the
+    neighbour's values were taken. With a constant delay and both sides equally old that consensus
+    has no lag bias, but a delay margin (π/(2 λ_max) for first-order consensus: R. Olfati-Saber,
+    R. M. Murray, IEEE TAC 49(9), 2004) where x_j(t − τ) − x_k(t) has none (L. Moreau, CDC 2004).
+    ``own_now``/``own_then``: the receiver's own packed rows (its frame, :func:`swarm.core.laws.pack_rows`)
+    now and at the neighbour row's time; ``O_rel`` = O_kj, ``phi_k`` = φ*_k. The derivatives, ê, θ̂ and the
+    pattern values are left as they are."""
+    from swarm.core import laws
+
+    out = np.array(row, dtype=float)
+    d = np.asarray(own_now, dtype=float) - np.asarray(own_then, dtype=float)
+    out[_V] += d[_V]
+    out[_PSI] += d[_PSI]
+    back = np.exp(1j * O_rel)  # own frame → the sender's (the inverse of unpack_neighbours)
+    vec = out[laws.VEC_BLOCK].view(complex)
+    dvec = d[laws.VEC_BLOCK].view(complex)
+    turn = back * np.exp(-1j * (phi_k - out[1]))  # and R(φ*_kj) undone: (3.27) compares R(φ*_kj) x_j with x_k
+    vec[0] += turn * dvec[0]  # ĉ
+    vec[1] += turn * dvec[1]  # ẑ
+    mats = out[laws.MAT_BLOCK].view(complex)
+    dmats = d[laws.MAT_BLOCK].view(complex)
+    for i in (0, 2):  # Ĝ, Ĝ̇ as [α, β]: β turns twice
+        mats[i] += dmats[i]
+        mats[i + 1] += back * back * dmats[i + 1]
+    return out
+
+
+_V, _PSI = 2, 4  # v̂, ψ̂ in the packed row (swarm.core.laws.SCALARS)
+
+
+_DERIVATIVES = None
+
+
+def feedforward_factor(behind_s: float, period_s: float, s: DelaySettings) -> float:
+    """The factor of :func:`feedforward_row` for a row whose moved values are ``behind_s`` older than now:
+    1 at 0 (the thesis's), ``s.feedforward`` from one period on, linear in between (continuous in the age)."""
+    if behind_s <= 0.0 or s.feedforward == 1.0:
+        return 1.0
+    x = min(1.0, behind_s / period_s) if period_s > 0.0 else 1.0
+    return 1.0 - x * (1.0 - s.feedforward)
+
+
+def feedforward_row(row: np.ndarray, factor: float) -> np.ndarray:
+    """``row`` with its neighbour-derivative terms v̂̇_j, ψ̂̇_j, ẑ̇_j, Ĝ̈_j scaled by ``factor`` (``feedforward``)."""
+    global _DERIVATIVES
+    if _DERIVATIVES is None:
+        from swarm.core import laws
+
+        ns = len(laws.SCALARS)
+        z = ns + 2 * laws.VECTORS.index("z_hat_dot")
+        g = laws.MAT_BLOCK.start + 4 * laws.MATRICES.index("G_hat_ddot")
+        _DERIVATIVES = np.array([laws.SCALARS.index("v_hat_dot"), laws.SCALARS.index("psi_hat_dot"), z, z + 1, g, g + 1, g + 2, g + 3])
+    out = np.array(row, dtype=float)
+    out[_DERIVATIVES] *= factor
+    return out

@@ -26,7 +26,19 @@ from typing import NamedTuple
 import msgspec
 import numpy as np
 
-from swarm.agent.delay import DelaySettings, age_weight, delay_settings, ramp_weight, shift_s
+from swarm.agent.delay import (
+    DelaySettings,
+    Trail,
+    age_weight,
+    delay_settings,
+    feedforward_factor,
+    feedforward_row,
+    matched_relative,
+    motion_rate,
+    own_delayed_row,
+    ramp_weight,
+    shift_s,
+)
 from swarm.agent.phases import PHASE_MODES, tick_phase
 from swarm.agent.table import NeighbourTable
 from swarm.compiled import choose_engine, compiled_laws_unsupported
@@ -290,6 +302,17 @@ class AgentProcess:
         self.ref_at = 0.0
         self.ref_back_since = -math.inf  # monotonic s: when the reference's data came back after a gap (ramp_weight)
         self.arrived = asyncio.Event()
+        # real time, [runtime.delay] observer = "matched": what this agent sensed and its own motion a
+        # short while back (swarm.agent.delay.matched_relative)
+        self.matched = opts.clock == "realtime" and self.delay.observer == "matched"
+        self.sensed_trail = Trail(self.delay.max_age_s + 0.1)
+        self.motion = Trail(self.delay.max_age_s + 0.1)
+        self.motion_integral = 0j
+        self.motion_at: float | None = None
+        self.motion_rate = 0j
+        self.own_delayed = opts.clock == "realtime" and self.delay.own == "delayed"
+        self.own_trail = Trail(self.delay.max_age_s + 0.1)  # (t, own published row): own = "delayed"
+        self.sensing_t = 0.0  # monotonic s: the time the latest sensing is of (its t_s on a shared epoch, else its arrival)
         self.counters: dict[str, int] = {"ticks": 0, "missed_ticks": 0, "holding_ticks": 0, "clamped_ticks": 0,
                                          "diverged": 0, "uses": 0, "uses_older_than_period": 0, "faded_uses": 0,
                                          "too_old": 0}
@@ -357,6 +380,13 @@ class AgentProcess:
             self.validator.counter["late_step"] += 1  # an older step's sensing arriving late: never step back
             return
         self.sensing, self.sensing_at = msg, time.monotonic() if arrived_s is None else arrived_s
+        if self.matched:
+            age = max(0.0, time.time() - self.epoch - msg.t_s) if self.dated_by_publication else 0.0
+            self.sensing_t = self.sensing_at - age
+            seen = {r.id: complex(*r.r_rel) for r in msg.neighbours}
+            if msg.reference is not None:
+                seen[0] = complex(*msg.reference.r_rel)
+            self.sensed_trail.add(self.sensing_t, seen)
         if self.follow_sensed:
             self._follow(msg)
         if _TRACE and msg.step % 50 == 0:
@@ -564,6 +594,20 @@ class AgentProcess:
                 weight.append(0.0)
                 if shift is not None:
                     shift.append(0.0)
+        matched = self.matched and realtime
+        if matched:
+            if self.motion_at is not None:
+                self.motion_integral += (now - self.motion_at) * self.motion_rate
+            self.motion_at = now
+            self.motion.add(now, self.motion_integral)
+            if mask[0] and now - self.sensing_t > period:  # the reference's sensing moved to now
+                got = matched_relative(self.sensing_t, self.sensed_trail, 0, self.motion)
+                if got is not None:
+                    r_rel[0] = got
+        own_delayed = self.own_delayed and realtime
+        if own_delayed:
+            self.own_trail.add(now, self.row)
+        phi_k = float(self.phi[0])
         ids = [0]
         flows = [0.0] if self.hands_out_flows else None
         k = self.k
@@ -582,11 +626,23 @@ class AgentProcess:
                 faded += w < 1.0
             ages.add(age)
             old += age > period
-            rows.append(e.row)
+            moved = 0.0
             if shift is not None:
-                shift.append(shift_s(age, now - e.received_s, period, delay))
+                moved = shift_s(age, now - e.received_s, period, delay)
+                shift.append(moved)
+            behind = age - period - moved  # s the moved row's values are still behind now
+            row = e.row
+            if realtime and behind > 1e-9:  # older than its move covers (swarm.agent.delay)
+                then = self.own_trail.at(now - behind) if own_delayed else None
+                if then is not None:
+                    row = own_delayed_row(row, rel.O_rel, phi_k, self.row, then[1])
+                c = feedforward_factor(behind, period, delay)
+                if c != 1.0:
+                    row = feedforward_row(row, c)
+            rows.append(row)
             O_rel.append(rel.O_rel)
-            r_rel.append(complex(*rel.r_rel))
+            got = matched_relative(now - behind, self.sensed_trail, rel.id, self.motion) if matched and behind > 1e-9 else None
+            r_rel.append(complex(*rel.r_rel) if got is None else got)
             ids.append(rel.id)
             if flows is not None:
                 flows.append(next((f for j, f in e.message.flows if j == k), 0.0))
@@ -618,6 +674,7 @@ class AgentProcess:
         flows_out. An update that is not sane, or any update after one, is the divergence guard's:
         the agent holds with its last sane state, for the rest of the run, and reports it."""
         s, ids = tin.sensing, tin.ids
+        before = self.state
         M = len(ids)
         v, om = float(u.v[0]), float(u.omega[0])
         holding = bool(u.holding[0])
@@ -654,6 +711,8 @@ class AgentProcess:
                     reason = f"{reason}; {SAFETY_REASONS[status]}" if reason else SAFETY_REASONS[status]
         v = min(max(v, self.v_lim[0]), self.v_lim[1])
         om = min(max(om, self.om_lim[0]), self.om_lim[1])
+        if self.matched:  # held until the next tick, as the command is (swarm.agent.delay.matched_relative)
+            self.motion_rate = complex(motion_rate(float(before.v_hat[0]), float(before.psi_hat[0]), v, float(tin.own.psi[0])))
         self.holding = holding
         self.last_reason = reason
         self.counters["ticks"] += 1

@@ -29,7 +29,8 @@ from swarm.sim.simulator import InitialConditions, SimRecord, SimSetup, Simulato
 # how the SimRecord fields merge across parts: seed axis 1 (T, S, ...), seed axis 0 (S, ...), the
 # same in every part (the reference and the time grid), or summed over parts
 PER_SEED_T = ("r", "psi", "v", "omega", "theta_hat", "w", "holding", "clamped", "n_neighbours")
-PER_SEED = ("v_extreme", "omega_extreme", "diverged_step", "safety_counts", "pair_min_m", "pair_min_t_s", "pair_min_pair")
+PER_SEED = ("v_extreme", "omega_extreme", "diverged_step", "safety_counts", "pair_min_m", "pair_min_t_s", "pair_min_pair",
+            "comm_age_ticks", "comm_messages")
 SHARED = ("t", "r0", "psi0", "psi_c", "G0", "pair_min_source")
 SUMMED = ("clamped_steps",)
 

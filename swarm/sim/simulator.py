@@ -31,6 +31,7 @@ from types import ModuleType
 
 import numpy as np
 
+from swarm.agent.delay import DelaySettings
 from swarm.compiled import aot, choose_engine, compiled_laws_unsupported
 from swarm.compiled.layout import MODE_ROTATING_FLOWS, RANDOM_SPLIT, law_mode, law_vector
 from swarm.core import coupling, laws, limits, order
@@ -38,6 +39,7 @@ from swarm.core.geometry import conjugate, real_vec, rotate, vec
 from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
 from swarm.core.safety import SafetyInput, SafetyParams
 from swarm.core.state import Derivatives, EstimatorState, LawParams, OwnData, euler_advance
+from swarm.sim.comm import CommSettings, Delivery
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 from swarm.sim.plant import step_unicycle_complex
 
@@ -77,6 +79,8 @@ class SimSetup:
     seeds: list[int] = field(default_factory=list)
     engine: str = "auto"  # "auto" | "numpy" | "compiled" (see the module docstring)
     safety: SafetyParams = field(default_factory=SafetyParams)  # the collision filter ([safety], docs/safety.md)
+    comm: CommSettings = field(default_factory=CommSettings)  # communication delay and loss ([sim.comm], swarm.sim.comm)
+    delay: DelaySettings = field(default_factory=DelaySettings)  # how aged data is used ([runtime.delay], with comm only)
 
 
 def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
@@ -84,6 +88,8 @@ def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
     why = compiled_laws_unsupported(setup.params)
     if why is not None:
         return why
+    if setup.comm.enabled:
+        return "$.sim.comm", "communication delay runs on the numpy engine only"
     return None
 
 
@@ -143,6 +149,11 @@ class SimRecord:
     """(S, 2) which pair: agents a < b, 1-based."""
     pair_min_source: str = ""
     """What :attr:`pair_min_m` was taken over (e.g. "every tick (numpy engine)"); "" if not measured."""
+    comm_age_ticks: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.int64))
+    """(S, B) with ``[sim.comm]``: how many uses of neighbour states (not the reference) were b ticks
+    old since publication (one tick: undelayed), the last bin all older; (0, 0) without."""
+    comm_messages: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    """(S, 2) with ``[sim.comm]``: neighbour-state messages sent (one per receiver) and lost."""
 
 
 def nearest_within(r: np.ndarray, range_m: float, k_max: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -246,6 +257,39 @@ class Simulator:
         flow_in = flow_table[s_ix, nbr, self.k_ix] if flow_table is not None else np.zeros(nbr.shape)
         return laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in), O_rel
 
+    def _comm_view(self, comm: Delivery, n, ref_row, r, r0, psi, nbr, mask, phase, flow_table, own_rows):
+        """:meth:`_view` and the own data through delayed links (:class:`swarm.sim.comm.Delivery`): each
+        agent's newest arrived sensing and neighbour rows, moved and weighted by their ages as the agent
+        runtime does."""
+        S, N = self.S, self.N
+        pos_all = np.empty((S, N + 1), dtype=complex)
+        pos_all[:, 0] = complex(r0[0], r0[1])
+        pos_all[:, 1:] = r
+        pos, psi_seen = comm.sensed(n, pos_all, psi)  # (S, N, N + 1), (S, N, N): as each agent sensed them
+        k0 = np.arange(N)[None, :, None]
+        s_ix = self.s_ix
+        rows, shift, weight, used = comm.neighbour_rows(n, ref_row, nbr, mask)
+        rel_world = pos[s_ix, k0, nbr] - pos[s_ix, k0, self.k_ix]
+        O_k = self.O[:, :, None]
+        O_rel = O_k - self.O_all[s_ix, nbr]
+        sig_p, sig_a = self.setup.sensing_noise_pos_m, self.setup.sensing_noise_angle_rad
+        if sig_p > 0.0:
+            nx, ny = self._noise(3, n, nbr)
+            rel_world = rel_world + sig_p * nx + 1j * (sig_p * ny)
+        if sig_a > 0.0:
+            O_rel = O_rel + sig_a * self._noise(4, n, nbr)[0]
+        r_rel = np.exp(-1j * O_k) * rel_world
+        if self.setup.delay.observer == "matched":
+            r_rel = comm.matched(n, r_rel, self.O, nbr, used)
+        if self.setup.delay.own == "delayed":
+            rows = comm.own_delayed(n, rows, own_rows, O_rel, self.phi_law, nbr, used)
+        if self.setup.delay.feedforward != 1.0:
+            rows = comm.feedforward(rows, nbr, used)
+        flow_in = flow_table[s_ix, nbr, self.k_ix] if flow_table is not None else np.zeros(nbr.shape)
+        view = laws.unpack_neighbours(laws.advance_rows(rows, shift), O_rel, r_rel, used, phase & used, flow_in, weight)
+        own_psi = psi_seen[np.arange(S)[:, None], np.arange(N)[None, :], np.arange(N)[None, :]]
+        return view, self._own(own_psi)
+
     def _own(self, psi):
         return OwnData(d_star=self.d_star, phi_star=self.phi_law, psi=psi - self.O)
 
@@ -337,6 +381,10 @@ class Simulator:
         pair_min = np.full(S, np.inf)
         pair_at = np.zeros((S, 3), dtype=np.int64)
         report_every = max(1, steps // 200)
+        comm = None
+        if st.comm.enabled:
+            pos0 = np.concatenate([np.full((S, 1), complex(ref.r0[0][0], ref.r0[0][1])), r], axis=1)
+            comm = Delivery(st.comm, st.delay, self.seeds, N, st.dt, published[:, 1:].copy(), ref_rows[0], pos0, psi)
         for n in range(steps + 1):
             t = n * st.dt
             nbr, mask, phase = self._graph(t, r, n)
@@ -363,8 +411,11 @@ class Simulator:
                 state, r, psi = new_state, r_new, psi_new
             else:
                 published[:, 0] = ref_rows[n]
-                own = self._own(psi)
-                view, _ = self._view(published, r, ref.r0[n], nbr, mask, phase, flow_table, n)
+                if comm is None:
+                    own = self._own(psi)
+                    view, _ = self._view(published, r, ref.r0[n], nbr, mask, phase, flow_table, n)
+                else:
+                    view, own = self._comm_view(comm, n, ref_rows[n], r, ref.r0[n], psi, nbr, mask, phase, flow_table, published[:, 1:])
                 guard, dist = self._guard_view(r, psi)
                 self._count_pairs(dist, n, pair_min, pair_at)
                 with np.errstate(all="ignore"):  # an overflow is caught by the divergence guard below
@@ -374,8 +425,13 @@ class Simulator:
                     sane = limits.sane_rows(rows, new_state.varpi_hat) & np.isfinite(u.v) & np.isfinite(u.omega)
                 if not sane.all() or diverged_step.max() >= 0:
                     u, new_state, rows = self._guard(n, sane, diverged_step, u, state, new_state, rows, published[:, 1:])
-                state = new_state
-                r, psi = step_unicycle_complex(r, psi, u.v, u.omega, st.dt)
+                state_before, state = state, new_state
+                if comm is None:
+                    r, psi = step_unicycle_complex(r, psi, u.v, u.omega, st.dt)
+                else:
+                    comm.moved(state_before, own, u.v)
+                    comm.published(n, rows)
+                    r, psi = step_unicycle_complex(r, psi, *comm.applied(n, u.v, u.omega), st.dt)
                 published[:, 1:] = rows
                 if self.p.mode == "rotating" and self.p.flow_exchange:
                     flow_table[:] = 0.0
@@ -428,6 +484,7 @@ class Simulator:
             pair_min_t_s=pair_at[:, 0] * st.dt,
             pair_min_pair=pair_at[:, 1:].copy(),
             pair_min_source="every tick (numpy engine)",
+            **({} if comm is None else comm.record_fields()),
         )
 
     @staticmethod
