@@ -139,3 +139,53 @@ def test_bad_delay_tables_name_the_field(table, field) -> None:
     with pytest.raises(ConfigError) as exc:
         delay_settings({"delay": table})
     assert exc.value.field == field
+
+
+def sensing_at(k: int, j: int, a: AgentProcess, clock, r_rel: tuple[float, float]) -> Sensing:
+    """Agent ``k``'s sensing of ``j`` at ``r_rel``, dated now on the swarm clock."""
+    rel = Relative(id=j, r_rel=r_rel, O_rel=0.2, range_m=math.hypot(*r_rel))
+    return Sensing(agent=k, seq=0, t_s=clock.time() - a.epoch, step=-1, psi=0.3, v_meas=0.0, omega_meas=0.0, neighbours=(rel,))
+
+
+def test_feedforward_scales_only_rows_older_than_their_move(frozen_clock) -> None:
+    from swarm.core import laws
+
+    cols = [laws.SCALARS.index("v_hat_dot"), laws.SCALARS.index("psi_hat_dot")]
+    d = DelaySettings(max_age_s=0.5, feedforward=0.25)
+    for link, c in ((0.0, 1.0), (0.03, 1.0), (0.3, 0.25), (PERIOD + 0.5 * PERIOD, None)):
+        group = make_agents(frozen_clock, d)
+        a, b = group[1], group[2]
+        msg = state_of(b, frozen_clock, link)
+        msg = msgspec.structs.replace(msg, v_hat_dot=0.4, psi_hat_dot=-0.2)
+        a.accept_state(msg)  # received now: a link of `link` s
+        tin = a.prepare(sensing(1, 2), None, -1, 0)
+        row = np.asarray(tin.rows[1])
+        behind = max(0.0, link - PERIOD)
+        want = c if c is not None else 1.0 - min(1.0, behind / PERIOD) * 0.75  # blended over the first period behind
+        np.testing.assert_allclose(row[cols], [0.4 * want, -0.2 * want], atol=1e-12, err_msg=str(link))
+
+
+def test_matched_observer_pairs_a_late_row_with_the_sensing_of_its_time(frozen_clock) -> None:
+    d = DelaySettings(max_age_s=0.5, observer="matched")
+    group = make_agents(frozen_clock, d)
+    a, b = group[1], group[2]
+    a.accept_sensing(sensing_at(1, 2, a, frozen_clock, (3.0, 1.0)))
+    a.prepare(sensing_at(1, 2, a, frozen_clock, (3.0, 1.0)), None, -1, 0)  # starts the own-motion integral (still: 0)
+    frozen_clock.t += 0.3
+    now = sensing_at(1, 2, a, frozen_clock, (4.0, 1.5))
+    a.accept_sensing(now)
+    a.accept_state(state_of(b, frozen_clock, 0.3 + PERIOD))  # its values are of 0.3 s ago, when j was sensed at (3, 1)
+    tin = a.prepare(now, None, -1, 0)
+    assert tin.r_rel[1] == pytest.approx(3.0 + 1.0j)
+    a.accept_state(state_of(b, frozen_clock, 0.0))  # fresh: the sensing as it is
+    assert a.prepare(now, None, -1, 0).r_rel[1] == pytest.approx(4.0 + 1.5j)
+    # and the own motion since is added: v̂ u(ψ̂) − v u(ψ) held since the last tick
+    a.motion_rate = 0.5 + 0.0j
+    a.accept_state(state_of(b, frozen_clock, 0.3 + PERIOD))
+    frozen_clock.t += 0.1
+    tin = a.prepare(now, None, -1, 0)
+    assert tin.r_rel[1] == pytest.approx(3.0 + 1.0j + 0.5 * 0.1)
+
+
+def test_as_sensed_is_the_default_and_keeps_the_sensing() -> None:
+    assert DelaySettings().observer == "as_sensed" and DelaySettings().own == "now" and DelaySettings().feedforward == 1.0
