@@ -66,6 +66,12 @@ class DelaySettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """The factor on the neighbour-derivative terms (ẑ̇_j, v̂̇_j, ψ̂̇_j, Ĝ̈_j of (3.27)-(3.30)) of a row
     a period or more older than its move covers, blended linearly to 1 at none (:func:`feedforward_factor`,
     :func:`feedforward_row`); 1: the thesis's."""
+    late: Literal["rate", "feedforward"] = "rate"
+    """The derivatives a row older than its move covers is used with: ``"rate"`` the ones it carries,
+    its sender's whole rates of (3.27)-(3.30) (the thesis's), ``"feedforward"`` their
+    neighbour-derivative part, which every agent also publishes (:func:`feedforward_terms`), and the
+    row is then moved along them over its whole lag (:func:`late_row`); blended over the first period
+    behind, so a row fresher than that is used exactly as with ``"rate"``."""
     own: Literal["now", "delayed"] = "now"
     """The agent's own estimates in the consensus terms of (3.27)-(3.30) against a neighbour's row that is
     older than its move covers: ``"now"`` its current ones (the thesis's x_j − x_k with x_j delayed),
@@ -273,6 +279,55 @@ def feedforward_factor(behind_s: float, period_s: float, s: DelaySettings) -> fl
 
 def feedforward_row(row: np.ndarray, factor: float) -> np.ndarray:
     """``row`` with its neighbour-derivative terms v̂̇_j, ψ̂̇_j, ẑ̇_j, Ĝ̈_j scaled by ``factor`` (``feedforward``)."""
+    out = np.array(row, dtype=float)
+    out[derivative_columns()] *= factor
+    return out
+
+
+def feedforward_terms(nbr, phi_star: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The neighbour-derivative part of (3.27)-(3.30) for ``late = "feedforward"`` (beyond the thesis):
+    (ẑ̇, v̂̇, ψ̂̇, Ĝ̈) = the weighted means over N̄_k of R(φ*_kj) ẑ̇_j, v̂̇_j, ψ̂̇_j, Ĝ̈_j (the reference's
+    slot with its exact derivatives), i.e. each rate of the thesis without its consensus correction.
+
+    Why: each published rate v̂̇_j = mean_i [v̂̇_i + β (v̂_i − v̂_j)] carries j's own correction, so with a
+    delay τ the terms v̂̇_j(t − τ) + β (v̂_j(t − τ) − v̂_k) pass a deviation of j on to k whole, at every
+    frequency (per hop e^{−sτ}(s + β)/(s + β)): deviations circulate around the graph's cycles and
+    decay only through the pinned agent, once per trip around a cycle, which takes τ per hop
+    instead of a tick (measured in ``swarm sim`` with ``[sim.comm]``: v̂ off v0 by 0.04-0.06 m/s on
+    average at 200 ms, against 0.0002 undelayed; docs/network.md). Published without the correction, the derivative is the swarm's estimate of
+    the reference's motion: a deviation of j then reaches k as e^{−sτ} β/(s + β), damped at every
+    frequency, as in the consensus tracking of a reference whose rate the followers estimate
+    (W. Ren, "Multi-vehicle consensus with a time-varying reference state", Systems & Control
+    Letters 56(7-8), 2007), and the row can be moved over its whole age along the reference's
+    estimated motion (predict) without the lead term that diverged. ``nbr``: the
+    :class:`~swarm.core.state.NeighbourView` the laws used; ``phi_star``: φ*_k (...)."""
+    from swarm.core.estimators import masked_mean
+
+    mask = nbr.mask if nbr.weight is None else nbr.weight * nbr.mask
+    inv_n = 1.0 / np.maximum(mask.sum(axis=-1), 1)
+    rot = np.exp(1j * (phi_star[..., None] - nbr.phi_star))
+    return (masked_mean(rot * nbr.z_hat_dot, mask, inv_n), masked_mean(nbr.v_hat_dot, mask, inv_n),
+            masked_mean(nbr.psi_hat_dot, mask, inv_n), masked_mean(nbr.G_hat_ddot, mask, inv_n))
+
+
+def late_row(row: np.ndarray, ff: np.ndarray | None, moved_s: float, behind_s: float, period_s: float,
+             s: DelaySettings) -> tuple[np.ndarray, float]:
+    """``late = "feedforward"``: a neighbour ``row`` whose move by ``moved_s`` (:func:`shift_s`) still leaves
+    it ``behind_s`` older than now, and its sender's published feedforward ``ff`` (the row's derivative
+    columns, :data:`DERIVATIVE_COLUMNS` order): (the row with x·ff + (1 − x)·its derivatives, the move
+    moved_s + x·behind_s), x = min(1, behind_s / period_s). Unchanged when ``ff`` is None, nothing is
+    behind or ``late`` is ``"rate"``."""
+    if s.late != "feedforward" or ff is None or behind_s <= 0.0:
+        return row, moved_s
+    x = min(1.0, behind_s / period_s) if period_s > 0.0 else 1.0
+    out = np.array(row, dtype=float)
+    cols = derivative_columns()
+    out[cols] += x * (np.asarray(ff, dtype=float) - out[cols])
+    return out, moved_s + x * behind_s
+
+
+def derivative_columns() -> np.ndarray:
+    """The packed row's derivative columns v̂̇, ψ̂̇, ẑ̇ (2), Ĝ̈ (4) (:mod:`swarm.core.laws`)."""
     global _DERIVATIVES
     if _DERIVATIVES is None:
         from swarm.core import laws
@@ -281,6 +336,4 @@ def feedforward_row(row: np.ndarray, factor: float) -> np.ndarray:
         z = ns + 2 * laws.VECTORS.index("z_hat_dot")
         g = laws.MAT_BLOCK.start + 4 * laws.MATRICES.index("G_hat_ddot")
         _DERIVATIVES = np.array([laws.SCALARS.index("v_hat_dot"), laws.SCALARS.index("psi_hat_dot"), z, z + 1, g, g + 1, g + 2, g + 3])
-    out = np.array(row, dtype=float)
-    out[_DERIVATIVES] *= factor
-    return out
+    return _DERIVATIVES

@@ -33,6 +33,8 @@ from swarm.agent.delay import (
     delay_settings,
     feedforward_factor,
     feedforward_row,
+    feedforward_terms,
+    late_row,
     matched_relative,
     motion_rate,
     own_delayed_row,
@@ -49,7 +51,7 @@ from swarm.core import safety as core_safety
 from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData, euler_advance
 from swarm.errors import ConfigError, MessageError
-from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_reference, state_message, swarm_name
+from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, ff_columns, row_from_reference, state_message, swarm_name
 from swarm.sim.graphs import RangeGraph
 from swarm.sim.simulator import state_to_local
 from swarm.transport.codec import Validator
@@ -312,6 +314,8 @@ class AgentProcess:
         self.motion_rate = 0j
         self.own_delayed = opts.clock == "realtime" and self.delay.own == "delayed"
         self.own_trail = Trail(self.delay.max_age_s + 0.1)  # (t, own published row): own = "delayed"
+        self.sends_ff = opts.clock == "realtime" and self.delay.late == "feedforward"
+        self.ff_row: np.ndarray | None = None  # the published row with the feedforward derivatives (AgentState.ff)
         self.sensing_t = 0.0  # monotonic s: the time the latest sensing is of (its t_s on a shared epoch, else its arrival)
         self.counters: dict[str, int] = {"ticks": 0, "missed_ticks": 0, "holding_ticks": 0, "clamped_ticks": 0,
                                          "diverged": 0, "uses": 0, "uses_older_than_period": 0, "faded_uses": 0,
@@ -627,11 +631,14 @@ class AgentProcess:
             ages.add(age)
             old += age > period
             moved = 0.0
+            row = e.row
             if shift is not None:
                 moved = shift_s(age, now - e.received_s, period, delay)
+                behind = min(age, delay.max_age_s) - period - moved  # s the moved row's values are still behind now
+                if delay.late == "feedforward" and behind > 1e-9:
+                    row, moved = late_row(row, ff_columns(e.message), moved, behind, period, delay)
                 shift.append(moved)
-            behind = age - period - moved  # s the moved row's values are still behind now
-            row = e.row
+            behind = min(age, delay.max_age_s) - period - moved
             if realtime and behind > 1e-9:  # older than its move covers (swarm.agent.delay)
                 then = self.own_trail.at(now - behind) if own_delayed else None
                 if then is not None:
@@ -692,6 +699,10 @@ class AgentProcess:
             holding = True
             reason = f"diverged at t = {self.diverged_at_s:.2f} s: state non-finite or beyond the magnitude limits; holding"
         else:
+            if self.sends_ff:  # swarm.agent.delay.feedforward_terms of the view the laws used
+                view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), tin.law_mask()[None] > 0,
+                                              np.zeros((1, M), bool), np.zeros((1, M)), None if tin.weight is None else np.array([tin.weight]))
+                self.ff_row = laws.pack_rows(self.p, tin.own, new_state, *feedforward_terms(view, tin.own.phi_star))[0]
             self.state = new_state
             self.row = row
             if self.hands_out_flows:  # f_kj of Definition 4.2 / (4.4): other modes hand out none
@@ -731,7 +742,7 @@ class AgentProcess:
 
     def publish_state(self, step: int, t_s: float) -> None:
         msg = state_message(self.k, self._seq("state"), max(0.0, t_s), step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
-                            self.flows, self.holding)
+                            self.flows, self.holding, self.ff_row if self.sends_ff else None)
         self.bus.publish(self.state_key, msg)
         self.published_step = max(self.published_step, step)
         if self.on_published is not None:

@@ -86,7 +86,7 @@ if (laws.VEC_BLOCK, laws.MAT_BLOCK) != _ROW_LAYOUT:
 
 def state_message(
     k: int, seq: int, t_s: float, step: int, mode: str, row: np.ndarray, varpi_hat: float,
-    flows: tuple[tuple[int, float], ...], holding: bool,
+    flows: tuple[tuple[int, float], ...], holding: bool, ff_row: np.ndarray | None = None,
 ) -> AgentState:
     """Agent k's packed row (WIDTH,) → AgentState; every vector/matrix/angle stays in k's frame.
 
@@ -99,8 +99,21 @@ def state_message(
         d_star=x[0], phi_star=x[1], v_hat=x[2], v_hat_dot=x[3], psi_hat=x[4], psi_hat_dot=x[5], theta_hat=x[6], w=x[7],
         c_hat=(x[8], x[9]), z_hat=(x[10], x[11]), z_hat_dot=(x[12], x[13]), e_hat=(x[14], x[15]),
         G_hat=_real4(x, 16), G_hat_dot=_real4(x, 20), G_hat_ddot=_real4(x, 24),
-        varpi_hat=float(varpi_hat), flows=flows, step=step, boot=boot_id(),
+        varpi_hat=float(varpi_hat), flows=flows, step=step, boot=boot_id(), ff=None if ff_row is None else _ff(ff_row.tolist()),
     )
+
+
+def _ff(x: list[float]) -> tuple[float, ...]:
+    """A packed row's derivative columns as AgentState.ff (v̂̇, ψ̂̇, ẑ̇x, ẑ̇y, Ĝ̈ row-major)."""
+    return (x[3], x[5], x[12], x[13], *_real4(x, 24))
+
+
+def ff_columns(m: AgentState) -> np.ndarray | None:
+    """AgentState.ff → the packed row's derivative columns (swarm.agent.delay.derivative_columns order), or None."""
+    f = m.ff
+    if f is None:
+        return None
+    return np.array((f[0], f[1], f[2], f[3], *_pair4(f[4:8])))
 
 
 def _real4(x: list[float], i: int) -> tuple[float, float, float, float]:

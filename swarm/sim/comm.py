@@ -181,7 +181,13 @@ class Delivery:
         S = len(seeds)
         ids = np.arange(1, N + 1)
         c = comm
-        self.states = Stream(seeds, ids, ids, c.delay_s, c.jitter_s, c.loss, dt, 1, rows0)
+        from swarm.agent.delay import derivative_columns
+
+        self.cols = derivative_columns()
+        self.width = rows0.shape[-1]
+        self.ff = delay.late == "feedforward"  # states carry their feedforward too (swarm.agent.delay.late_row)
+        first = np.concatenate([rows0, rows0[..., self.cols]], -1) if self.ff else rows0
+        self.states = Stream(seeds, ids, ids, c.delay_s, c.jitter_s, c.loss, dt, 1, first)
         self.ref = Stream(seeds, ids, np.zeros(1, np.int64), c.reference_delay_s, c.jitter_s, c.loss, dt, 0,
                           np.broadcast_to(ref_row0, (S, 1, ref_row0.shape[-1])))
         self.sense = Stream(seeds, ids, np.zeros(1, np.int64), c.sensing_delay_s, c.jitter_s, c.loss, dt, 0, self._snapshot(pos0, psi0),
@@ -216,14 +222,16 @@ class Delivery:
         """Tick ``n``: the rows (S, N, M, WIDTH) each agent has of its slots ``nbr`` (the reference at 0),
         with each slot's shift (s) and weight as the agent runtime computes them (:mod:`swarm.agent.delay`),
         and the mask without the slots of weight 0."""
-        from swarm.agent.delay import age_weight, ramp_weight, shift_s
+        from swarm.agent.delay import age_weight, late_row, ramp_weight, shift_s
 
         S, N = mask.shape[:2]
         if n > 0:
             self.ref.publish(n, np.broadcast_to(ref_row, (S, 1, ref_row.shape[-1])))
         self.ref.deliver(n, self.gap_ticks)
         self.states.deliver(n, self.gap_ticks)
-        rows_tab = np.concatenate([self.ref.data, self.states.data], axis=2)  # (S, N, N + 1, WIDTH)
+        W = self.width
+        rows_tab = np.concatenate([self.ref.data, self.states.data[..., :W]], axis=2)  # (S, N, N + 1, WIDTH)
+        ff_tab = self.states.data[..., W:] if self.ff else None
         latest = np.concatenate([self.ref.latest, self.states.latest], axis=2)
         received = np.concatenate([self.ref.received, self.states.received], axis=2)
         back = np.concatenate([self.ref.back_since, self.states.back_since], axis=2)
@@ -245,7 +253,11 @@ class Delivery:
             weight[s, k, m] = w
             shift[s, k, m] = shift_s(age, age_arr, dt, d, reference=reference)
             if not reference:
-                self.residual[s, k, m] = (ticks - 1) * dt - shift[s, k, m]
+                self.residual[s, k, m] = min(age, d.max_age_s) - dt - shift[s, k, m]
+                if ff_tab is not None and self.residual[s, k, m] > 1e-12:
+                    j = int(nbr[s, k, m]) - 1
+                    rows[s, k, m], shift[s, k, m] = late_row(rows[s, k, m], ff_tab[s, k, j], shift[s, k, m], self.residual[s, k, m], dt, d)
+                    self.residual[s, k, m] = min(age, d.max_age_s) - dt - shift[s, k, m]
                 self.age_hist[s, min(ticks, self.age_hist.shape[1] - 1)] += 1
         used = mask & (weight > 0.0)
         return rows, shift, weight, used
@@ -327,9 +339,10 @@ class Delivery:
         """The :class:`swarm.sim.simulator.SimRecord` fields of the delivery: ages at use, messages."""
         return {"comm_age_ticks": self.age_hist.copy(), "comm_messages": np.stack([self.states.sent, self.states.lost], -1)}
 
-    def published(self, n: int, rows: np.ndarray) -> None:
-        """After tick ``n``: every agent's row for t_{n+1} sent."""
-        self.states.publish(n + 1, rows)
+    def published(self, n: int, rows: np.ndarray, ff_rows: np.ndarray | None = None) -> None:
+        """After tick ``n``: every agent's row for t_{n+1} sent (with ``late = "feedforward"``: and the
+        derivative columns of ``ff_rows``, its feedforward)."""
+        self.states.publish(n + 1, np.concatenate([rows, ff_rows[..., self.cols]], -1) if self.ff else rows)
 
     def applied(self, n: int, v: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tick ``n``'s commands sent; what each vehicle applies now (the newest arrived, 0 when none is

@@ -31,7 +31,7 @@ from types import ModuleType
 
 import numpy as np
 
-from swarm.agent.delay import DelaySettings
+from swarm.agent.delay import DelaySettings, feedforward_terms
 from swarm.compiled import aot, choose_engine, compiled_laws_unsupported
 from swarm.compiled.layout import MODE_ROTATING_FLOWS, RANDOM_SPLIT, law_mode, law_vector
 from swarm.core import coupling, laws, limits, order
@@ -422,6 +422,9 @@ class Simulator:
                     u = laws.agent_update(self.p, own, state, view, self._split(nbr, n), guard)
                     new_state = laws.finish_step(self.p, euler_advance(state, u.deriv, st.dt), self._reset(n))
                     rows = laws.pack_published(self.p, own, new_state, u)
+                    ff_rows = None
+                    if comm is not None and comm.ff:  # swarm.agent.delay.feedforward_terms, published beside the rates
+                        ff_rows = laws.pack_rows(self.p, own, new_state, *feedforward_terms(view, own.phi_star))
                     sane = limits.sane_rows(rows, new_state.varpi_hat) & np.isfinite(u.v) & np.isfinite(u.omega)
                 if not sane.all() or diverged_step.max() >= 0:
                     u, new_state, rows = self._guard(n, sane, diverged_step, u, state, new_state, rows, published[:, 1:])
@@ -430,7 +433,7 @@ class Simulator:
                     r, psi = step_unicycle_complex(r, psi, u.v, u.omega, st.dt)
                 else:
                     comm.moved(state_before, own, u.v)
-                    comm.published(n, rows)
+                    comm.published(n, rows, ff_rows)
                     r, psi = step_unicycle_complex(r, psi, *comm.applied(n, u.v, u.omega), st.dt)
                 published[:, 1:] = rows
                 if self.p.mode == "rotating" and self.p.flow_exchange:

@@ -10,8 +10,8 @@
 | reshape   | :class:`Reshape`     | map      | ``reference/reshape/<operator>``       | rare      |
 | status    | :class:`Status`      | map      | ``agent/<k>/status``, ``proc/<p>/status`` | ~1 Hz  |
 
-Every struct starts with ``v``, the schema revision of that message type (2 today, Sensing 3:
-revision 2 appended ``boot`` to every message; Sensing's revision 3 appended ``safety``, and
+Every struct starts with ``v``, the schema revision of that message type (2 today, Sensing and AgentState 3:
+revision 2 appended ``boot`` to every message; Sensing's revision 3 appended ``safety``, AgentState's ``ff``, and
 :class:`Relative` its last field ``psi_rel_rad``). Fields are only ever *appended*, each with a
 default, and ``v`` is bumped; a breaking change gets a new tag. The high-rate (array) structs accept
 trailing elements they do not know (a newer sender's appended fields) and fill missing trailing ones
@@ -89,6 +89,7 @@ Vec2Speed = tuple[Speed, Speed]
 Vec2Dimensionless = tuple[Dimensionless, Dimensionless]
 Mat2 = tuple[MatrixEntry, MatrixEntry, MatrixEntry, MatrixEntry]
 Flow = tuple[AgentId, Dimensionless]
+Feedforward = tuple[Accel, Speed, Speed, Speed, MatrixEntry, MatrixEntry, MatrixEntry, MatrixEntry]
 Counters = Annotated[dict[ShortStr, Annotated[int, Meta(ge=0, le=MAX_SEQ)]], Meta(max_length=MAX_COUNTERS)]
 
 _FAST = {"array_like": True, "frozen": True, "gc": False, "kw_only": True, "tag_field": "type"}
@@ -125,7 +126,7 @@ class AgentState(Struct, tag="state", **_FAST):
     ``step``: lockstep step index, -1 in real time.
     """
 
-    v: Version = 2
+    v: Version = 3
     sender: AgentId
     seq: Seq
     t_s: TimeS
@@ -150,6 +151,9 @@ class AgentState(Struct, tag="state", **_FAST):
     flows: Annotated[tuple[Flow, ...], Meta(max_length=MAX_LIST)] = ()
     step: Step = -1
     boot: BootId = 0
+    ff: Feedforward | None = None
+    """Revision 3 (``[runtime.delay] late = "feedforward"``, swarm.agent.delay.feedforward_terms): the
+    neighbour-derivative part of (v̂̇, ψ̂̇, ẑ̇, Ĝ̈), ẑ̇ as (x, y), Ĝ̈ row-major; None: not sent."""
 
 
 class ReferenceState(Struct, tag="reference", **_FAST):

@@ -189,3 +189,45 @@ def test_matched_observer_pairs_a_late_row_with_the_sensing_of_its_time(frozen_c
 
 def test_as_sensed_is_the_default_and_keeps_the_sensing() -> None:
     assert DelaySettings().observer == "as_sensed" and DelaySettings().own == "now" and DelaySettings().feedforward == 1.0
+
+
+def test_late_feedforward_uses_the_published_feedforward_and_the_whole_lag(frozen_clock) -> None:
+    from swarm.agent.delay import derivative_columns
+
+    d = DelaySettings(max_age_s=0.5, late="feedforward")
+    group = make_agents(frozen_clock, d)
+    a, b = group[1], group[2]
+    assert a.sends_ff and b.sends_ff
+    b.ff_row = np.arange(28, dtype=float) * 0.01  # what b publishes as its feedforward (AgentState.ff)
+    msg = msgspec.structs.replace(state_of(b, frozen_clock, 0.0), v_hat_dot=0.4, psi_hat_dot=-0.2)
+    assert msg.ff is not None and msg.ff[0] == pytest.approx(0.03) and msg.ff[1] == pytest.approx(0.05)
+    cols = derivative_columns()
+    for link, x in ((0.0, 0.0), (0.03, 0.0), (PERIOD + 0.5 * PERIOD, 0.5), (0.3, 1.0)):
+        a.table.nbrs.clear()
+        a.accept_state(msgspec.structs.replace(msg, t_s=frozen_clock.time() - a.epoch - link))
+        tin = a.prepare(sensing(1, 2), None, -1, 0)
+        row = np.asarray(tin.rows[1])
+        rate = np.array(laws_row(msg))[cols]
+        np.testing.assert_allclose(row[cols], rate + x * (b.ff_row[cols] - rate), atol=1e-12, err_msg=str(link))
+        lag = link - PERIOD
+        assert tin.shift[1] == pytest.approx(lag if link <= PERIOD else x * lag, abs=1e-9), link  # the whole lag once a period behind
+    # "rate" (the default): the row as published, moved by the received wait only
+    c = make_agents(frozen_clock, DelaySettings(max_age_s=0.5))
+    assert not c[1].sends_ff and c[2].publish_state(-1, 0.0) is None and c[2].bus.out[c[2].keys.state(2)].ff is None
+
+
+def laws_row(msg):
+    from swarm.proc.common import row_from_state
+
+    return row_from_state(msg)
+
+
+def test_an_agent_publishes_its_feedforward_after_a_tick(frozen_clock) -> None:
+    group = make_agents(frozen_clock, DelaySettings(late="feedforward"))
+    a, b = group[1], group[2]
+    a.accept_state(state_of(b, frozen_clock, 0.0))
+    a.accept_sensing(sensing(1, 2))
+    a.realtime_step(frozen_clock.t, PERIOD, 0)
+    msg = a.bus.out[a.keys.state(1)]
+    # one neighbour (b, whose derivatives are 0 before its first tick): the feedforward is their mean, 0
+    assert msg.ff is not None and all(x == 0.0 for x in msg.ff)

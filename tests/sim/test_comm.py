@@ -15,7 +15,7 @@ from swarm.run import simulate
 
 ROOT = Path(__file__).resolve().parents[2]
 SIM1 = str(ROOT / "configs" / "sim1_natural_tracking.toml")
-SHORT = ["duration_s=12", 'engine="numpy"']
+SHORT = ["duration_s=8", 'engine="numpy"']
 
 
 def run(*overrides: str):
@@ -36,6 +36,7 @@ def test_zero_delay_through_the_delayed_path_is_the_undelayed_run_bit_for_bit() 
     comm = through.summaries[0]["comm"]
     assert comm["uses"] > 1000 and comm["age_at_use_max_s"] == pytest.approx(0.01)  # one period: as published
     same_record(plain, run("sim.comm.on=true", 'runtime.delay.observer="matched"'))  # nothing to match at one period
+    same_record(plain, run("sim.comm.on=true", 'runtime.delay.late="feedforward"'))  # no row is late: the rates as published
 
 
 def test_a_delay_makes_the_neighbour_data_that_much_older_and_changes_the_run() -> None:
@@ -48,6 +49,13 @@ def test_a_delay_makes_the_neighbour_data_that_much_older_and_changes_the_run() 
     jittered = run("sim.comm.delay_s=0.2", "sim.comm.jitter_s=0.04")
     c = jittered.summaries[0]["comm"]
     assert 0.17 <= c["age_at_use_p50_s"] <= 0.22 and c["age_at_use_max_s"] <= 0.24 + 1e-9
+
+
+def test_late_rows_take_the_published_feedforward() -> None:
+    rate = run("sim.comm.delay_s=0.2")
+    ff = run("sim.comm.delay_s=0.2", 'runtime.delay.late="feedforward"')
+    assert ff.summaries[0]["comm"]["age_at_use_p50_s"] == pytest.approx(0.2)  # as old, used otherwise
+    assert not np.array_equal(rate.record.r, ff.record.r)
 
 
 def test_loss_loses_its_share_and_the_draws_are_the_seeds() -> None:

@@ -114,7 +114,8 @@ def test_every_float_is_bounded_on_both_sides(cls: type) -> None:
         assert math.isfinite(low) and math.isfinite(high), path
 
 
-REVISIONS = {Sensing: 3}  # revision 2 appended `boot` to every message; Sensing's 3 `safety` (and Relative.psi_rel_rad)
+REVISIONS = {Sensing: 3, AgentState: 3}  # revision 2 appended `boot` to every message; Sensing's 3 `safety` (and
+# Relative.psi_rel_rad), AgentState's 3 `ff`
 
 
 @pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
@@ -128,7 +129,7 @@ def test_the_boot_id_is_the_field_revision_2_appended_and_defaults_to_0(cls: typ
     """Revision 2 appended ``boot``: last of the revision-2 fields, so a revision-1 array decodes with
     boot 0 (Sensing's revision 3 appended ``safety`` after it)."""
     names = [f.name for f in mi.type_info(cls).fields]
-    later = ["safety"] if cls is Sensing else []
+    later = ["safety"] if cls is Sensing else ["ff"] if cls is AgentState else []
     assert names[len(names) - 1 - len(later):] == ["boot", *later]
     assert mi.type_info(cls).fields[names.index("boot")].default == 0
 
@@ -143,18 +144,18 @@ def test_tags_are_unique_across_both_encodings() -> None:
 
 def test_array_messages_encode_as_arrays_with_the_tag_first() -> None:
     raw = msgspec.msgpack.decode(codec.encode(agent_state()))
-    assert isinstance(raw, list) and raw[:3] == ["state", 2, 3]
+    assert isinstance(raw, list) and raw[:3] == ["state", 3, 3]
     raw = msgspec.msgpack.decode(codec.encode(Status(who="world", seq=1, t_s=2.0, state="running")))
     assert raw["type"] == "status" and raw["v"] == 2
 
 
 def test_a_newer_senders_appended_fields_are_ignored() -> None:
-    """Forward compatibility: v3 of AgentState appends fields; a v2 receiver still decodes it."""
+    """Forward compatibility: v4 of AgentState appends fields; a v3 receiver still decodes it."""
     raw = msgspec.msgpack.decode(codec.encode(agent_state()))
-    raw[1] = 3
+    raw[1] = 4
     raw += [1.5, "new-field"]
     message = codec.decode(msgspec.msgpack.encode(raw), AgentState, 3)
-    assert message.v == 3 and message.sender == 3
+    assert message.v == 4 and message.sender == 3
 
 
 def test_an_older_senders_missing_trailing_fields_take_defaults() -> None:
@@ -164,7 +165,7 @@ def test_an_older_senders_missing_trailing_fields_take_defaults() -> None:
     message = codec.decode(msgspec.msgpack.encode(raw[:-3]), Command, 2)
     assert message.holding is False and message.reason == "" and message.boot == 0
     raw = msgspec.msgpack.decode(codec.encode(agent_state(boot=5)))
-    older = codec.decode(msgspec.msgpack.encode(raw[:-3]), AgentState, 3)  # without flows, step and boot
+    older = codec.decode(msgspec.msgpack.encode(raw[:-4]), AgentState, 3)  # without flows, step, boot and ff
     assert older.flows == () and older.step == -1 and older.boot == 0
 
 
@@ -226,3 +227,27 @@ def test_sensing_revision_3_carries_the_safety_neighbours_and_a_revision_1_sende
     raw[9] = [r[:4] for r in raw[9]]
     old = codec.decode(msgspec.msgpack.encode(raw), Sensing, 4)
     assert old.v == 1 and old.safety == () and old.neighbours[0].psi_rel_rad == 0.0
+
+
+def test_agent_state_revision_3_carries_the_feedforward_and_a_revision_2_sender_still_decodes() -> None:
+    import numpy as np
+
+    from swarm.proc.common import ff_columns, row_from_state, state_message
+
+    row = np.linspace(-0.5, 0.5, 28)
+    row[0] = 4.0  # d*
+    ff_row = np.linspace(0.1, 0.9, 28)
+    msg = state_message(3, 7, 1.0, -1, "tracking", row, 0.0, (), False, ff_row)
+    got = codec.decode(codec.encode(msg), AgentState, 3)
+    assert got == msg and got.v == 3
+    from swarm.agent.delay import derivative_columns
+
+    np.testing.assert_allclose(ff_columns(got), ff_row[derivative_columns()])  # the row's derivative columns, back
+    np.testing.assert_allclose(row_from_state(got), row)
+    raw = msgspec.msgpack.decode(codec.encode(state_message(3, 7, 1.0, -1, "tracking", row, 0.0, (), False)))
+    raw[1] = 2
+    raw = raw[:-1]  # a revision-2 sender: no `ff`
+    old = codec.decode(msgspec.msgpack.encode(raw), AgentState, 3)
+    assert old.v == 2 and old.ff is None and ff_columns(old) is None
+    with pytest.raises(codec.MessageError):  # bounded like every float
+        codec.decode(codec.encode(msgspec.structs.replace(msg, ff=(float("nan"),) * 8)), AgentState, 3)
