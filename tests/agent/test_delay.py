@@ -188,7 +188,8 @@ def test_matched_observer_pairs_a_late_row_with_the_sensing_of_its_time(frozen_c
 
 
 def test_as_sensed_is_the_default_and_keeps_the_sensing() -> None:
-    assert DelaySettings().observer == "as_sensed" and DelaySettings().own == "now" and DelaySettings().feedforward == 1.0
+    d = DelaySettings()
+    assert d.observer == "as_sensed" and d.own == "now" and d.feedforward == 1.0 and d.late == "feedforward"
 
 
 def test_late_feedforward_uses_the_published_feedforward_and_the_whole_lag(frozen_clock) -> None:
@@ -211,8 +212,8 @@ def test_late_feedforward_uses_the_published_feedforward_and_the_whole_lag(froze
         np.testing.assert_allclose(row[cols], rate + x * (b.ff_row[cols] - rate), atol=1e-12, err_msg=str(link))
         lag = link - PERIOD
         assert tin.shift[1] == pytest.approx(lag if link <= PERIOD else x * lag, abs=1e-9), link  # the whole lag once a period behind
-    # "rate" (the default): the row as published, moved by the received wait only
-    c = make_agents(frozen_clock, DelaySettings(max_age_s=0.5))
+    # "rate" (the thesis's): nothing published beside the rates
+    c = make_agents(frozen_clock, DelaySettings(max_age_s=0.5, late="rate"))
     assert not c[1].sends_ff and c[2].publish_state(-1, 0.0) is None and c[2].bus.out[c[2].keys.state(2)].ff is None
 
 
