@@ -23,6 +23,14 @@ since publication (``AgentProcess.accept_state``), transport included. With it t
   back over ``rejoin_s`` (:func:`ramp_weight`), so a rejoining neighbour, whose estimates moved on
   while it was away, enters the sums, and a holding agent leaves the hold, continuously.
 
+- uses a row still **late** after its move (its link took longer than a period) with its sender's
+  feedforward (``late = "feedforward"``, the default: :func:`feedforward_terms`, :func:`late_row`)
+  instead of its whole rates, moved over its whole lag. Measured candidates kept off by default:
+  ``observer = "matched"`` (:func:`matched_relative`), ``own = "delayed"`` (:func:`own_delayed_row`),
+  ``feedforward`` < 1 (:func:`feedforward_row`); docs/network.md, "The delay bound".
+
+``swarm sim`` with ``[sim.comm]`` (:mod:`swarm.sim.comm`) calls these same functions.
+
 Pure: no clock is read here; the agent passes ages and times.
 """
 

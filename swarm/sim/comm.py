@@ -24,9 +24,11 @@ reference's by its whole age) along its derivatives (:func:`swarm.core.laws.adva
 weighted by :func:`~swarm.agent.delay.age_weight` × :func:`~swarm.agent.delay.ramp_weight` (data
 back after a gap of more than ``max_age_s`` ramps in), left out at weight 0; the settings are the
 scenario's ``[runtime.delay]``, the same table the agent processes read. A neighbour state used
-at tick n is ``(n − p + 1)·dt`` old (one period without delay, as in real time); the law of a
-delayed own-state correction (``own = "delayed"``) reads the agent's own past rows here as the
-agent process does (:class:`swarm.agent.delay.OwnHistory`).
+at tick n is ``(n − p + 1)·dt`` old (one period without delay, as in real time). The candidates of
+``[runtime.delay]`` that need a short history (``observer = "matched"``: what each agent sensed
+and its own motion; ``own = "delayed"``: its own rows) keep it in :class:`swarm.agent.delay.Trail`
+here as the agent process does, and ``late = "feedforward"`` sends each agent's feedforward
+(:func:`swarm.agent.delay.feedforward_terms`) beside its row, as ``AgentState.ff`` does.
 
 With every delay, jitter and loss 0 the run is the undelayed simulator's bit for bit
 (``tests/sim/test_comm.py``). Not modelled: the neighbour set follows the graph at the tick, not

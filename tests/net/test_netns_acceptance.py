@@ -93,7 +93,10 @@ NOT_RUN = NOT_MET + "; 4-6 min of real time each: set SWARM_NETNS_ACCEPTANCE=1 t
 @pytest.mark.skipif(not RUN_IT, reason=NOT_RUN)
 def test_sim1_settles_through_radio_links_across_namespaces(tmp_path):
     settle_sim = _undisturbed_settle_s(tmp_path)
-    summary, rec = _run(tmp_path, 1.5 * settle_sim + 20.0)
+    # --lead: t = 0 (the reference's start) after the start-up, as in swarm sim; without it the
+    # reference had run for the start-up (21.9 s on 17 Dec) before the vehicles moved, which
+    # doubled the error they start from (22.1 m against swarm sim's 10.5 m)
+    summary, rec = _run(tmp_path, 1.5 * settle_sim + 20.0, "--lead", "60")
     _check_radio(summary)
     t0 = float(rec["t"][0])  # the vehicles' start (a real-time record starts at the start-up time)
     settle = summary["settle_time_0p5_s"]

@@ -36,7 +36,7 @@ def test_zero_delay_through_the_delayed_path_is_the_undelayed_run_bit_for_bit() 
     comm = through.summaries[0]["comm"]
     assert comm["uses"] > 1000 and comm["age_at_use_max_s"] == pytest.approx(0.01)  # one period: as published
     same_record(plain, run("sim.comm.on=true", 'runtime.delay.observer="matched"'))  # nothing to match at one period
-    same_record(plain, run("sim.comm.on=true", 'runtime.delay.late="feedforward"'))  # no row is late: the rates as published
+    same_record(plain, run("sim.comm.on=true", 'runtime.delay.late="rate"'))  # no row is late: either way the rates as published
 
 
 def test_a_delay_makes_the_neighbour_data_that_much_older_and_changes_the_run() -> None:
@@ -52,8 +52,8 @@ def test_a_delay_makes_the_neighbour_data_that_much_older_and_changes_the_run() 
 
 
 def test_late_rows_take_the_published_feedforward() -> None:
-    rate = run("sim.comm.delay_s=0.2")
-    ff = run("sim.comm.delay_s=0.2", 'runtime.delay.late="feedforward"')
+    rate = run("sim.comm.delay_s=0.2", 'runtime.delay.late="rate"')
+    ff = run("sim.comm.delay_s=0.2")  # the default: late = "feedforward"
     assert ff.summaries[0]["comm"]["age_at_use_p50_s"] == pytest.approx(0.2)  # as old, used otherwise
     assert not np.array_equal(rate.record.r, ff.record.r)
 
