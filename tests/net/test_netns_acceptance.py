@@ -82,8 +82,9 @@ def _check_radio(summary: dict) -> None:
         assert agent["uses"] > 0 and agent["age_at_use_p50_ms"] >= 200.0, (k, agent)  # two crossings of 100 ms
 
 
-NOT_MET = ("issue 16's acceptance is not met yet: through 100 ms per link Sim I does not settle within the run "
-           "(docs/performance.md, 'Network'); the test is the criterion, kept as it is")
+NOT_MET = ("issue 16's acceptance is not met yet: with [runtime.delay] late = 'feedforward' Sim I settled through the radio "
+           "links at 1.40x its undisturbed time (once, 17 Dec), but with 10 'seq' rejects (docs/network.md, 'The delay bound'); "
+           "the test is the criterion, kept as it is")
 
 
 RUN_IT = os.environ.get("SWARM_NETNS_ACCEPTANCE") == "1"
