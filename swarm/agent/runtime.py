@@ -26,7 +26,21 @@ from typing import NamedTuple
 import msgspec
 import numpy as np
 
-from swarm.agent.delay import DelaySettings, age_weight, delay_settings, ramp_weight, shift_s
+from swarm.agent.delay import (
+    DelaySettings,
+    Trail,
+    age_weight,
+    delay_settings,
+    feedforward_factor,
+    feedforward_row,
+    feedforward_terms,
+    late_row,
+    matched_relative,
+    motion_rate,
+    own_delayed_row,
+    ramp_weight,
+    shift_s,
+)
 from swarm.agent.phases import PHASE_MODES, tick_phase
 from swarm.agent.table import NeighbourTable
 from swarm.compiled import choose_engine, compiled_laws_unsupported
@@ -37,7 +51,7 @@ from swarm.core import safety as core_safety
 from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData, euler_advance
 from swarm.errors import ConfigError, MessageError
-from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_reference, state_message, swarm_name
+from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, ff_columns, row_from_reference, state_message, swarm_name
 from swarm.sim.graphs import RangeGraph
 from swarm.sim.simulator import state_to_local
 from swarm.transport.codec import Validator
@@ -290,6 +304,19 @@ class AgentProcess:
         self.ref_at = 0.0
         self.ref_back_since = -math.inf  # monotonic s: when the reference's data came back after a gap (ramp_weight)
         self.arrived = asyncio.Event()
+        # real time, [runtime.delay] observer = "matched": what this agent sensed and its own motion a
+        # short while back (swarm.agent.delay.matched_relative)
+        self.matched = opts.clock == "realtime" and self.delay.observer == "matched"
+        self.sensed_trail = Trail(self.delay.max_age_s + 0.1)
+        self.motion = Trail(self.delay.max_age_s + 0.1)
+        self.motion_integral = 0j
+        self.motion_at: float | None = None
+        self.motion_rate = 0j
+        self.own_delayed = opts.clock == "realtime" and self.delay.own == "delayed"
+        self.own_trail = Trail(self.delay.max_age_s + 0.1)  # (t, own published row): own = "delayed"
+        self.sends_ff = opts.clock == "realtime" and self.delay.late == "feedforward"
+        self.ff_row: np.ndarray | None = None  # the published row with the feedforward derivatives (AgentState.ff)
+        self.sensing_t = 0.0  # monotonic s: the time the latest sensing is of (its t_s on a shared epoch, else its arrival)
         self.counters: dict[str, int] = {"ticks": 0, "missed_ticks": 0, "holding_ticks": 0, "clamped_ticks": 0,
                                          "diverged": 0, "uses": 0, "uses_older_than_period": 0, "faded_uses": 0,
                                          "too_old": 0}
@@ -357,6 +384,13 @@ class AgentProcess:
             self.validator.counter["late_step"] += 1  # an older step's sensing arriving late: never step back
             return
         self.sensing, self.sensing_at = msg, time.monotonic() if arrived_s is None else arrived_s
+        if self.matched:
+            age = max(0.0, time.time() - self.epoch - msg.t_s) if self.dated_by_publication else 0.0
+            self.sensing_t = self.sensing_at - age
+            seen = {r.id: complex(*r.r_rel) for r in msg.neighbours}
+            if msg.reference is not None:
+                seen[0] = complex(*msg.reference.r_rel)
+            self.sensed_trail.add(self.sensing_t, seen)
         if self.follow_sensed:
             self._follow(msg)
         if _TRACE and msg.step % 50 == 0:
@@ -564,6 +598,20 @@ class AgentProcess:
                 weight.append(0.0)
                 if shift is not None:
                     shift.append(0.0)
+        matched = self.matched and realtime
+        if matched:
+            if self.motion_at is not None:
+                self.motion_integral += (now - self.motion_at) * self.motion_rate
+            self.motion_at = now
+            self.motion.add(now, self.motion_integral)
+            if mask[0] and now - self.sensing_t > period:  # the reference's sensing moved to now
+                got = matched_relative(self.sensing_t, self.sensed_trail, 0, self.motion)
+                if got is not None:
+                    r_rel[0] = got
+        own_delayed = self.own_delayed and realtime
+        if own_delayed:
+            self.own_trail.add(now, self.row)
+        phi_k = float(self.phi[0])
         ids = [0]
         flows = [0.0] if self.hands_out_flows else None
         k = self.k
@@ -582,11 +630,26 @@ class AgentProcess:
                 faded += w < 1.0
             ages.add(age)
             old += age > period
-            rows.append(e.row)
+            moved = 0.0
+            row = e.row
             if shift is not None:
-                shift.append(shift_s(age, now - e.received_s, period, delay))
+                moved = shift_s(age, now - e.received_s, period, delay)
+                behind = min(age, delay.max_age_s) - period - moved  # s the moved row's values are still behind now
+                if delay.late == "feedforward" and behind > 1e-9:
+                    row, moved = late_row(row, ff_columns(e.message), moved, behind, period, delay)
+                shift.append(moved)
+            behind = min(age, delay.max_age_s) - period - moved
+            if realtime and behind > 1e-9:  # older than its move covers (swarm.agent.delay)
+                then = self.own_trail.at(now - behind) if own_delayed else None
+                if then is not None:
+                    row = own_delayed_row(row, rel.O_rel, phi_k, self.row, then[1])
+                c = feedforward_factor(behind, period, delay)
+                if c != 1.0:
+                    row = feedforward_row(row, c)
+            rows.append(row)
             O_rel.append(rel.O_rel)
-            r_rel.append(complex(*rel.r_rel))
+            got = matched_relative(now - behind, self.sensed_trail, rel.id, self.motion) if matched and behind > 1e-9 else None
+            r_rel.append(complex(*rel.r_rel) if got is None else got)
             ids.append(rel.id)
             if flows is not None:
                 flows.append(next((f for j, f in e.message.flows if j == k), 0.0))
@@ -618,6 +681,7 @@ class AgentProcess:
         flows_out. An update that is not sane, or any update after one, is the divergence guard's:
         the agent holds with its last sane state, for the rest of the run, and reports it."""
         s, ids = tin.sensing, tin.ids
+        before = self.state
         M = len(ids)
         v, om = float(u.v[0]), float(u.omega[0])
         holding = bool(u.holding[0])
@@ -635,6 +699,10 @@ class AgentProcess:
             holding = True
             reason = f"diverged at t = {self.diverged_at_s:.2f} s: state non-finite or beyond the magnitude limits; holding"
         else:
+            if self.sends_ff:  # swarm.agent.delay.feedforward_terms of the view the laws used
+                view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), tin.law_mask()[None] > 0,
+                                              np.zeros((1, M), bool), np.zeros((1, M)), None if tin.weight is None else np.array([tin.weight]))
+                self.ff_row = laws.pack_rows(self.p, tin.own, new_state, *feedforward_terms(view, tin.own.phi_star))[0]
             self.state = new_state
             self.row = row
             if self.hands_out_flows:  # f_kj of Definition 4.2 / (4.4): other modes hand out none
@@ -654,6 +722,8 @@ class AgentProcess:
                     reason = f"{reason}; {SAFETY_REASONS[status]}" if reason else SAFETY_REASONS[status]
         v = min(max(v, self.v_lim[0]), self.v_lim[1])
         om = min(max(om, self.om_lim[0]), self.om_lim[1])
+        if self.matched:  # held until the next tick, as the command is (swarm.agent.delay.matched_relative)
+            self.motion_rate = complex(motion_rate(float(before.v_hat[0]), float(before.psi_hat[0]), v, float(tin.own.psi[0])))
         self.holding = holding
         self.last_reason = reason
         self.counters["ticks"] += 1
@@ -672,7 +742,7 @@ class AgentProcess:
 
     def publish_state(self, step: int, t_s: float) -> None:
         msg = state_message(self.k, self._seq("state"), max(0.0, t_s), step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
-                            self.flows, self.holding)
+                            self.flows, self.holding, self.ff_row if self.sends_ff else None)
         self.bus.publish(self.state_key, msg)
         self.published_step = max(self.published_step, step)
         if self.on_published is not None:

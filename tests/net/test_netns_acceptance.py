@@ -82,8 +82,9 @@ def _check_radio(summary: dict) -> None:
         assert agent["uses"] > 0 and agent["age_at_use_p50_ms"] >= 200.0, (k, agent)  # two crossings of 100 ms
 
 
-NOT_MET = ("issue 16's acceptance is not met yet: through 100 ms per link Sim I does not settle within the run "
-           "(docs/performance.md, 'Network'); the test is the criterion, kept as it is")
+NOT_MET = ("issue 16's acceptance is not met yet: with [runtime.delay] late = 'feedforward' Sim I settled through the radio "
+           "links at 1.40x its undisturbed time (once, 17 Dec), but with 10 'seq' rejects (docs/network.md, 'The delay bound'); "
+           "the test is the criterion, kept as it is")
 
 
 RUN_IT = os.environ.get("SWARM_NETNS_ACCEPTANCE") == "1"
@@ -93,7 +94,10 @@ NOT_RUN = NOT_MET + "; 4-6 min of real time each: set SWARM_NETNS_ACCEPTANCE=1 t
 @pytest.mark.skipif(not RUN_IT, reason=NOT_RUN)
 def test_sim1_settles_through_radio_links_across_namespaces(tmp_path):
     settle_sim = _undisturbed_settle_s(tmp_path)
-    summary, rec = _run(tmp_path, 1.5 * settle_sim + 20.0)
+    # --lead: t = 0 (the reference's start) after the start-up, as in swarm sim; without it the
+    # reference had run for the start-up (21.9 s on 17 Dec) before the vehicles moved, which
+    # doubled the error they start from (22.1 m against swarm sim's 10.5 m)
+    summary, rec = _run(tmp_path, 1.5 * settle_sim + 20.0, "--lead", "60")
     _check_radio(summary)
     t0 = float(rec["t"][0])  # the vehicles' start (a real-time record starts at the start-up time)
     settle = summary["settle_time_0p5_s"]
