@@ -74,15 +74,17 @@ class DelaySettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """The factor on the neighbour-derivative terms (ẑ̇_j, v̂̇_j, ψ̂̇_j, Ĝ̈_j of (3.27)-(3.30)) of a row
     a period or more older than its move covers, blended linearly to 1 at none (:func:`feedforward_factor`,
     :func:`feedforward_row`); 1: the thesis's."""
-    late: Literal["rate", "feedforward"] = "feedforward"
-    """The derivatives a row older than its move covers is used with: ``"feedforward"`` (default) the
+    late: Literal["rate", "feedforward"] = "rate"
+    """The derivatives a row older than its move covers is used with: ``"rate"`` (default) the whole
+    rates it carries (the thesis's); ``"feedforward"`` (for radio links: docs/network.md) the
     neighbour-derivative part of its sender's rates, which every agent publishes beside them
     (:func:`feedforward_terms`, ``AgentState.ff``), the row then moved along them over its whole lag
-    (:func:`late_row`), blended in over the first period behind; ``"rate"`` the whole rates it carries
-    (the thesis's; before 17 Dec). A row no later than its move covers (every row on one machine
-    whose link takes less than a period) is used exactly as with ``"rate"``. Measured in ``swarm sim``
-    (docs/network.md, "The delay bound"): Sim I at 200 ms agent to agent, ±40 ms, 20% loss settles at
-    155.8 s with it, 192.1 s without (undelayed: 128.3 s)."""
+    (:func:`late_row`), blended in over the first period behind. A row no later than its move covers
+    (every row on one machine whose link takes less than a period) is used exactly as with
+    ``"rate"``. Measured in ``swarm sim`` (docs/network.md, "The delay bound"): Sim I at 200 ms agent
+    to agent, ±40 ms, 20% loss settles at 155.8 s with it, 192.1 s without (undelayed: 128.3 s). Not
+    the default because every real-time agent then computes its feedforward at every tick: 23% of a
+    200-agent host's samples (py-spy, 17 Dec), a cost where no link is slow."""
     own: Literal["now", "delayed"] = "now"
     """The agent's own estimates in the consensus terms of (3.27)-(3.30) against a neighbour's row that is
     older than its move covers: ``"now"`` its current ones (the thesis's x_j − x_k with x_j delayed),

@@ -97,7 +97,8 @@ def test_sim1_settles_through_radio_links_across_namespaces(tmp_path):
     # --lead: t = 0 (the reference's start) after the start-up, as in swarm sim; without it the
     # reference had run for the start-up (21.9 s on 17 Dec) before the vehicles moved, which
     # doubled the error they start from (22.1 m against swarm sim's 10.5 m)
-    summary, rec = _run(tmp_path, 1.5 * settle_sim + 20.0, "--lead", "60")
+    # late = "feedforward": the delay-aware laws for radio links (swarm.agent.delay; not the default, it costs every tick)
+    summary, rec = _run(tmp_path, 1.5 * settle_sim + 20.0, "--lead", "60", "--set", 'runtime.delay.late="feedforward"')
     _check_radio(summary)
     t0 = float(rec["t"][0])  # the vehicles' start (a real-time record starts at the start-up time)
     settle = summary["settle_time_0p5_s"]
@@ -112,7 +113,8 @@ def test_a_partition_of_two_rovers_reconverges_after_the_heal(tmp_path):
     parts = f"[{{start_s={cut:.0f},duration_s={heal - cut:.0f}}}]"
     summary, rec = _run(tmp_path, heal + 75.0, "--lead", "90",
                         "--set", f"runtime.faults.link.agent1.partitions={parts}",
-                        "--set", f"runtime.faults.link.agent2.partitions={parts}")  # both links of each (tcp+udp)
+                        "--set", f"runtime.faults.link.agent2.partitions={parts}",  # both links of each (tcp+udp)
+                        "--set", 'runtime.delay.late="feedforward"')
     _check_radio(summary)
     t = rec["t"]
     assert t[0] < 5.0, f"start-up took longer than --lead: the vehicles started at t = {t[0]:.1f} s"

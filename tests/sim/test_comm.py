@@ -52,8 +52,8 @@ def test_a_delay_makes_the_neighbour_data_that_much_older_and_changes_the_run() 
 
 
 def test_late_rows_take_the_published_feedforward() -> None:
-    rate = run("sim.comm.delay_s=0.2", 'runtime.delay.late="rate"')
-    ff = run("sim.comm.delay_s=0.2")  # the default: late = "feedforward"
+    rate = run("sim.comm.delay_s=0.2")  # the default: late = "rate"
+    ff = run("sim.comm.delay_s=0.2", 'runtime.delay.late="feedforward"')
     assert ff.summaries[0]["comm"]["age_at_use_p50_s"] == pytest.approx(0.2)  # as old, used otherwise
     assert not np.array_equal(rate.record.r, ff.record.r)
 
