@@ -189,7 +189,7 @@ def test_matched_observer_pairs_a_late_row_with_the_sensing_of_its_time(frozen_c
 
 def test_as_sensed_is_the_default_and_keeps_the_sensing() -> None:
     d = DelaySettings()
-    assert d.observer == "as_sensed" and d.own == "now" and d.feedforward == 1.0 and d.late == "feedforward"
+    assert d.observer == "as_sensed" and d.own == "now" and d.feedforward == 1.0 and d.late == "rate"  # feedforward costs every tick: for radio links
 
 
 def test_late_feedforward_uses_the_published_feedforward_and_the_whole_lag(frozen_clock) -> None:
