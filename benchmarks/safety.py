@@ -1,4 +1,4 @@
-"""Issue 13's acceptance numbers for the collision safety filter: ``python benchmarks/safety.py [--only PARTS] [--seeds N]``.
+"""Issue 13's acceptance numbers for the collision safety filter: ``python benchmarks/safety.py [--only PARTS] [--seeds N] [--configs NAMES]``.
 
 Prints a table and writes ``benchmarks/results_safety.json`` (with the load average before each part).
 Every sweep is one batched :func:`swarm.run.simulate` call on the default engine (compiled for
@@ -60,9 +60,11 @@ def settle_list(summary: dict) -> list[float]:
     return [x["settle_time_0p1_s"] if x["settle_time_0p1_s"] is not None else math.inf for x in per]
 
 
-def tracking(seeds: list[int]) -> list[dict]:
+def tracking(seeds: list[int], only: set[str] | None = None) -> list[dict]:
     rows = []
     for name, duration in TRACKING:
+        if only is not None and name.removesuffix(".toml") not in only:
+            continue
         load = load_average()
         on, wall_on = sweep(name, ON, seeds, duration)
         off, wall_off = sweep(name, OFF, seeds, duration)
@@ -150,12 +152,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--only", default="tracking,rotating,cost", help="comma list of tracking, rotating, cost")
     ap.add_argument("--seeds", type=int, default=50)
+    ap.add_argument("--configs", default=None, help="tracking part: comma list of config names (e.g. range20), default all")
     args = ap.parse_args()
     parts = set(args.only.split(","))
     results: dict[str, object] = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     results["machine"] = {"python": platform.python_version(), "cpus": os.cpu_count()}
     if "tracking" in parts:
-        results["tracking"] = tracking(list(range(args.seeds)))
+        only = set(args.configs.split(",")) if args.configs else None
+        rows = tracking(list(range(args.seeds)), only)
+        if only is not None:  # keep the other configs' rows from the last full run
+            kept = [r for r in results.get("tracking", []) if r["config"].removesuffix(".toml") not in only]
+            rows = sorted(kept + rows, key=lambda r: [n for n, _ in TRACKING].index(r["config"]))
+        results["tracking"] = rows
     if "rotating" in parts:
         results["rotating"] = rotating()
     if "cost" in parts:

@@ -173,6 +173,8 @@ class Safety(Base):
     turn_weight_m2: Pos | None = None
     deadlock_ratio: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.1
     deadlock_turn_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi / 2)] = math.pi / 2
+    formation_frame: bool = True
+    deadlock_cone_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.5
 
 
 class Scenario(Base):
@@ -645,7 +647,8 @@ def safety_params(sc: Scenario, bounds: DerivedBounds, tick_s: float | None = No
     range_m = t.range_m if t.range_m is not None else default_range(distance, t.gamma, v_max, omega_max, t.lookahead_m)
     out = SafetyParams(enabled=t.enabled, radius_m=t.radius_m, lookahead_m=t.lookahead_m, margin_m=margin, gamma=t.gamma,
                        speed_weight=t.speed_weight, turn_weight_m2=t.turn_weight_m2, deadlock_ratio=t.deadlock_ratio,
-                       deadlock_turn_rad=t.deadlock_turn_rad, range_m=range_m, max_neighbours=t.max_neighbours)
+                       deadlock_turn_rad=t.deadlock_turn_rad, range_m=range_m, max_neighbours=t.max_neighbours,
+                       formation_frame=t.formation_frame, deadlock_cone_rad=t.deadlock_cone_rad)
     if not t.enabled:
         return out
     if t.gamma * h > 1.0:

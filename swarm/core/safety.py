@@ -6,7 +6,7 @@ that no pair of bodies (discs of radius R) overlaps, and the result stays in [v�
 | step                                             | equation (below)  | function                        |
 |--------------------------------------------------|-------------------|---------------------------------|
 | look-ahead point and its velocity                | (S1), (S2)        | :func:`lookahead_velocity`      |
-| pair barrier, agent k's half of its rate         | (S3), (S4)        | :func:`barrier_rows`            |
+| pair barrier, agent k's half of its rate         | (S3), (S4), (S4') | :func:`barrier_rows`, :func:`filter_one` |
 | the filter: weighted QP in (v, ω), exact         | (S5)              | :func:`filter_one` (scalar), :func:`safety_filter` (batched) |
 | 2-D QP over half-planes, closed form             | (S5)              | :func:`qp_on_lines`             |
 | infeasible: max-min barrier slack over the box   | (S6)              | :func:`maxmin_on_box`           |
@@ -38,6 +38,17 @@ is seen not to do its own (never less than its half, so two agents that both est
 relax). (S4) is linear in (v_k, ω_k): a_v v + a_ω ω ≥ b with a_v = 2 d·u(ψ_k),
 a_ω = 2 l d·R(π/2)u(ψ_k), d = p_k − p_j.
 
+The halves act on world-frame velocities, so a formation's common motion is charged to the agent
+behind: of two agents moving with the formation, the one ahead may close on the one behind at |d̂·c|
+in the formation's frame, and a passing agent drags a settled one off its slot. With
+``formation_frame`` each agent also keeps its half relative to its formation velocity q_ref of (S7):
+
+    2 d·ṗ_k ≥ max(b_kj, −(γ/2) h_kj + 2 d·q_ref)                                          (S4')
+
+which binds only for the agent ahead (d·q_ref > 0). It is never looser than (S4), for any q_ref, so
+the pair sum and forward invariance are those of (S4), and the two agents need not agree on q_ref.
+When the tightened rows admit no command, the plain rows (S4) are solved instead.
+
 **Stopping is always feasible while h ≥ 0.** (v, ω) = (0, 0) gives ṗ_k = 0, and 0 ≥ −(γ/2) h_kj holds
 for every neighbour with h_kj ≥ 0; (0, 0) lies in the box since v− < 0 < v+ and ω− < 0 < ω+
 (sec. 3.3). So (S5) is feasible whenever no pair has entered its inflated disc, unless an estimated
@@ -68,6 +79,9 @@ on its target (:func:`swarm.core.laws.agent_update` passes (sat v̌ + i l sat ω
 0 for a fixed goal). When the filter has cut ρ_nom to less than ``deadlock_ratio`` of its length
 along itself, and a neighbour ahead of ρ_nom is one that cut it, agent k rotates ρ_nom to its right
 by ``deadlock_turn_rad``, adds q_ref back and solves (S5) again (status :data:`DEADLOCK_BREAK`).
+The rule also fires when ρ_nom points within ``deadlock_cone_rad`` of a neighbour whose look-ahead
+point is closer than D + l, whatever the progress (an agent held at a stand-off behind a settled one
+with a weak nominal; tested on the violated row only, it fired for one tick and chattered).
 Deterministic in k's own frame, no messages: every agent keeps right, so a head-on pair passes left
 side to left side and a ring turns into a roundabout (the right-hand rule of Zhou, Wang,
 Bandyopadhyay, Schwager, IEEE RA-L 2017). Relative to the formation, because two agents that swap
@@ -112,8 +126,8 @@ DEADLOCK_BREAK = 3  # the right-hand rule rotated the nominal before the QP (S7)
 STATUS_NAMES = ("nominal", "modified", "infeasible", "deadlock_break")
 
 # indices of the float vector the scalar functions read (:meth:`SafetyParams.vector`)
-P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN = range(8)
-N_PARAMS = 8
+P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN, P_FRAME, P_DEAD_CONE = range(10)
+N_PARAMS = 10
 
 _REL_TOL = 1e-9  # feasibility tolerance, relative to the magnitude of a constraint's terms
 _ABS_TOL = 1e-12
@@ -135,6 +149,8 @@ class SafetyParams:
     safety sensing range, m: every agent within it (centre to centre) is a safety neighbour, whatever
     the communication graph (:func:`required_range` is the least that keeps (S8) meaningful).
     ``max_neighbours``: at most this many of them, the nearest, enter the filter.
+    ``formation_frame``: the agent ahead keeps its half relative to q_ref too (S4').
+    ``deadlock_cone_rad``: a nominal aimed within this of a neighbour in contact is a deadlock (S7; 0: off).
     """
 
     enabled: bool = False
@@ -148,6 +164,8 @@ class SafetyParams:
     deadlock_turn_rad: float = math.pi / 2
     range_m: float = 6.0
     max_neighbours: int = 8
+    formation_frame: bool = True
+    deadlock_cone_rad: float = 0.5
 
     def __post_init__(self) -> None:
         checks = (
@@ -159,6 +177,7 @@ class SafetyParams:
             ("turn_weight_m2", self.turn_weight_m2 is None or self.turn_weight_m2 > 0.0, "must be > 0"),
             ("deadlock_ratio", 0.0 <= self.deadlock_ratio < 1.0, "must be in [0, 1)"),
             ("deadlock_turn_rad", 0.0 < self.deadlock_turn_rad <= math.pi / 2, "must be in (0, π/2]"),
+            ("deadlock_cone_rad", 0.0 <= self.deadlock_cone_rad < math.pi / 2, "must be in [0, π/2)"),
             ("range_m", self.range_m > 0.0, "must be > 0"),
             ("max_neighbours", self.max_neighbours >= 1, "must be ≥ 1"),
         )
@@ -189,6 +208,8 @@ class SafetyParams:
         out[P_DEAD_RATIO] = self.deadlock_ratio
         out[P_DEAD_COS] = math.cos(beta)
         out[P_DEAD_SIN] = math.sin(beta)
+        out[P_FRAME] = 1.0 if self.formation_frame else 0.0
+        out[P_DEAD_CONE] = math.cos(self.deadlock_cone_rad) if self.deadlock_cone_rad > 0.0 else 2.0  # 2: never
         return out
 
 
@@ -473,6 +494,8 @@ def filter_one(
     nx = np.empty(n_lines)
     ny = np.empty(n_lines)
     nb = np.empty(n_lines)
+    nbp = np.empty(n_lines)  # the plain halves (S4), without the formation-frame tightening
+    frame_on = par[P_FRAME] > 0.0
     gv = np.empty(max(count, 1))  # barrier rows normalised by 2|d|, for (S6)
     gw = np.empty(max(count, 1))
     gc = np.empty(max(count, 1))
@@ -488,13 +511,16 @@ def filter_one(
         if vel_known[j]:
             full = -gamma * h + 2.0 * (dx * pdot_x[j] + dy * pdot_y[j])
             b = max(b, full)
-        nx[j] = a_v / swv
-        ny[j] = a_w / sww
-        nb[j] = b
         norm = 2.0 * max(math.sqrt(dx * dx + dy * dy), 1e-9)
         gv[j] = a_v / norm
         gw[j] = a_w / norm
         gc[j] = b / norm
+        nbp[j] = b
+        if frame_on:
+            b = max(b, -0.5 * gamma * h + 2.0 * (dx * ref_x + dy * ref_y))
+        nx[j] = a_v / swv
+        ny[j] = a_w / sww
+        nb[j] = b
         dxs[j] = dx
         dys[j] = dy
     # the box: v ≥ v_lo, −v ≥ −v_hi, ω ≥ ω_lo, −ω ≥ −ω_hi
@@ -502,18 +528,27 @@ def filter_one(
     nx[count + 1], ny[count + 1], nb[count + 1] = -1.0, 0.0, -swv * v_hi
     nx[count + 2], ny[count + 2], nb[count + 2] = 0.0, 1.0, sww * omega_lo
     nx[count + 3], ny[count + 3], nb[count + 3] = 0.0, -1.0, -sww * omega_hi
+    for i in range(count, n_lines):
+        nbp[i] = nb[i]
 
     x0 = swv * v_nom
     y0 = sww * omega_nom
     x, y, ok = qp_on_lines(nx, ny, nb, n_lines, x0, y0)
+    if not ok and frame_on:  # the tightened rows admit nothing: the plain halves (feasible while h ≥ 0)
+        for i in range(count):
+            nb[i] = nbp[i]
+        x, y, ok = qp_on_lines(nx, ny, nb, n_lines, x0, y0)
     if not ok:
         v, w = maxmin_on_box(gv, gw, gc, count, v_lo, v_hi, omega_lo, omega_hi, v_nom, omega_nom, swv, sww)
         return v, w, INFEASIBLE
     if x == x0 and y == y0:
-        return v_nom, omega_nom, NOMINAL
-    # back from the scaled coordinates; the clamp only removes the rounding of that division (≤ 1 ulp)
-    v = min(max(x / swv, v_lo), v_hi)
-    w = min(max(y / sww, omega_lo), omega_hi)
+        v = v_nom
+        w = omega_nom
+        status = NOMINAL
+    else:  # back from the scaled coordinates; the clamp only removes the rounding of that division (≤ 1 ulp)
+        v = min(max(x / swv, v_lo), v_hi)
+        w = min(max(y / sww, omega_lo), omega_hi)
+        status = MODIFIED
     # (S7): the nominal's look-ahead velocity relative to the formation, ρ0 = q_nom − q_ref (body
     # frame: q = v + i l ω), against the filtered one's, ρ = q − q_ref
     qrx = ref_x * c + ref_y * s  # q_ref in the body frame
@@ -522,13 +557,19 @@ def filter_one(
     q0y = look * omega_nom - qry
     q0n = q0x * q0x + q0y * q0y
     ratio = par[P_DEAD_RATIO]
-    if ratio > 0.0 and q0n > _MIN_SPEED * _MIN_SPEED and (v - qrx) * q0x + (look * w - qry) * q0y < ratio * q0n:
+    cone = par[P_DEAD_CONE]
+    if ratio > 0.0 and q0n > _MIN_SPEED * _MIN_SPEED:
+        slow = (v - qrx) * q0x + (look * w - qry) * q0y < ratio * q0n
         q0wx = q0x * c - q0y * s  # ρ0 in k's frame
         q0wy = q0x * s + q0y * c
+        q0abs = math.sqrt(q0n)
         blocked = False
         for j in range(count):
-            ahead = -(dxs[j] * q0wx + dys[j] * q0wy) > 0.0  # p_j − p_k has a component along ρ0
-            if ahead and not satisfies(nx[j:], ny[j:], nb[j:], 1, x0, y0):
+            along = -(dxs[j] * q0wx + dys[j] * q0wy)  # (p_j − p_k)·ρ0: j has a component along ρ0
+            # ρ0 cut to (almost) nothing by a row it violates, or aimed within the cone at a neighbour in contact
+            dn = math.sqrt(dxs[j] * dxs[j] + dys[j] * dys[j])
+            aimed = along > cone * q0abs * dn and dn < dist + look
+            if along > 0.0 and (aimed or (slow and not satisfies(nx[j:], ny[j:], nb[j:], 1, x0, y0))):
                 blocked = True
                 break
         if blocked:
@@ -538,7 +579,7 @@ def filter_one(
             w_rot = (qry + (q0y * cb - q0x * sb)) / look
             x, y, ok = qp_on_lines(nx, ny, nb, n_lines, swv * v_rot, sww * w_rot)  # feasible: same constraints
             return min(max(x / swv, v_lo), v_hi), min(max(y / sww, omega_lo), omega_hi), DEADLOCK_BREAK
-    return v, w, MODIFIED
+    return v, w, status
 
 
 SCALAR_HELPERS = (satisfies, qp_on_lines, min_slack, maxmin_on_box)
@@ -698,15 +739,32 @@ def safety_filter(
     v, w = v0.copy(), w0.copy()
     status = np.full(K, NOMINAL, dtype=np.int64)
     # the nominal where it satisfies everything (candidate 0 of the enumeration); the QP elsewhere
+    nb_plain = nb
+    if p.formation_frame:  # the front agent's half, relative to the formation (S4'): never looser than (S4)
+        ref_all = np.zeros(K, complex) if q_ref is None else np.broadcast_to(np.asarray(q_ref, dtype=complex), lead).reshape(K)
+        tight = np.maximum(flat.b, -0.5 * p.gamma * np.where(fmask, flat.h, 0.0)
+                           + 2.0 * (flat.d_x * ref_all.real[:, None] + flat.d_y * ref_all.imag[:, None]))
+        nb = np.concatenate((np.where(fmask, tight, flat.b), nb[:, n_slots:]), -1)
     cut = ~_satisfied_all(nx, ny, nb, x0[:, None], y0[:, None])[:, 0]
+    solved = np.ones(K, bool)  # the nominal or the QP's optimum (not infeasible)
     if np.any(cut):
         q = np.flatnonzero(cut)
         x, y, ok = qp_on_lines_batch(nx[q], ny[q], nb[q], x0[q], y0[q])
+        if p.formation_frame and not np.all(ok):  # tightened rows admit nothing: the plain halves there
+            bad = np.flatnonzero(~ok)
+            nb = nb.copy()
+            nb[q[bad]] = nb_plain[q[bad]]
+            xb, yb, okb = qp_on_lines_batch(nx[q[bad]], ny[q[bad]], nb[q[bad]], x0[q[bad]], y0[q[bad]])
+            x[bad], y[bad], ok[bad] = xb, yb, okb
         v[q] = np.clip(x / swv, v_lo, v_hi)  # the clip only removes the rounding of the division
         w[q] = np.clip(y / sww, w_lo, w_hi)
         status[q] = np.where(ok, MODIFIED, INFEASIBLE)
+        solved[q] = ok
 
-        # (S7) deadlock: progress of the motion relative to the formation, blocked by a violated row ahead
+    # (S7) deadlock: progress of the motion relative to the formation, blocked by a violated row ahead,
+    # or aimed within the cone at a neighbour in contact (nominal commands included)
+    if p.deadlock_ratio > 0.0 and (np.any(cut) or p.deadlock_cone_rad > 0.0):
+        q = np.flatnonzero(solved)
         look = p.lookahead_m
         c, s = np.cos(c_psi[q]), np.sin(c_psi[q])
         if q_ref is None:
@@ -716,13 +774,16 @@ def safety_filter(
             qrx, qry = ref.real * c + ref.imag * s, ref.imag * c - ref.real * s  # body frame
         q0x, q0y = v0[q] - qrx, look * w0[q] - qry
         q0n = q0x * q0x + q0y * q0y
-        slow = ok & (p.deadlock_ratio > 0.0) & (q0n > _MIN_SPEED * _MIN_SPEED)
-        slow &= (v[q] - qrx) * q0x + (look * w[q] - qry) * q0y < p.deadlock_ratio * q0n
+        test = q0n > _MIN_SPEED * _MIN_SPEED
+        slow = (v[q] - qrx) * q0x + (look * w[q] - qry) * q0y < p.deadlock_ratio * q0n
         q0wx, q0wy = q0x * c - q0y * s, q0x * s + q0y * c
-        ahead = -(flat.d_x[q] * q0wx[:, None] + flat.d_y[q] * q0wy[:, None]) > 0.0
-        tx, ty, b = nx[q, :n_slots] * x0[q, None], ny[q, :n_slots] * y0[q, None], flat.b[q]
+        along = -(flat.d_x[q] * q0wx[:, None] + flat.d_y[q] * q0wy[:, None])
+        cone = math.cos(p.deadlock_cone_rad) if p.deadlock_cone_rad > 0.0 else 2.0
+        dn = np.sqrt(flat.d_x[q] ** 2 + flat.d_y[q] ** 2)
+        aimed = (along > cone * np.sqrt(q0n)[:, None] * dn) & (dn < p.distance_m + look)
+        tx, ty, b = nx[q, :n_slots] * x0[q, None], ny[q, :n_slots] * y0[q, None], nb[q, :n_slots]
         violated = tx + ty < b - (_REL_TOL * (np.abs(tx) + np.abs(ty) + np.abs(b)) + _ABS_TOL)
-        dead = slow & (fmask[q] & ahead & violated).any(-1)
+        dead = test & (fmask[q] & (along > 0.0) & (aimed | (slow[:, None] & violated))).any(-1)
         if np.any(dead):
             d, qd = np.flatnonzero(dead), q[dead]
             cb, sb = math.cos(p.deadlock_turn_rad), math.sin(p.deadlock_turn_rad)
@@ -732,10 +793,10 @@ def safety_filter(
             v[qd] = np.clip(xr / swv, v_lo, v_hi)
             w[qd] = np.clip(yr / sww, w_lo, w_hi)
             status[qd] = DEADLOCK_BREAK
-        if not np.all(ok):
-            qi = q[~ok]
-            norm = 2.0 * np.maximum(np.sqrt(flat.d_x[qi] ** 2 + flat.d_y[qi] ** 2), 1e-9)
-            v[qi], w[qi] = maxmin_on_box_batch(
-                flat.a_v[qi] / norm, flat.a_omega[qi] / norm, flat.b[qi] / norm, fmask[qi], v_lo, v_hi, w_lo, w_hi, v0[qi], w0[qi], swv, sww
-            )
+    if not np.all(solved):
+        qi = np.flatnonzero(~solved)
+        norm = 2.0 * np.maximum(np.sqrt(flat.d_x[qi] ** 2 + flat.d_y[qi] ** 2), 1e-9)
+        v[qi], w[qi] = maxmin_on_box_batch(
+            flat.a_v[qi] / norm, flat.a_omega[qi] / norm, flat.b[qi] / norm, fmask[qi], v_lo, v_hi, w_lo, w_hi, v0[qi], w0[qi], swv, sww
+        )
     return SafetyResult(v=v.reshape(lead), omega=w.reshape(lead), status=status.reshape(lead), h_min=h_min)

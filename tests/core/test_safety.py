@@ -281,7 +281,11 @@ def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | Non
                             a["q_ref"])
 
 
-@pytest.mark.parametrize("params", [sf.SafetyParams(enabled=True), NO_TIE_BREAK], ids=["tie-break", "no-tie-break"])
+CONE = sf.SafetyParams(enabled=True, deadlock_cone_rad=0.5)
+
+
+@pytest.mark.parametrize("params", [sf.SafetyParams(enabled=True), NO_TIE_BREAK, CONE, dataclasses.replace(CONE, formation_frame=False)],
+                         ids=["tie-break", "no-tie-break", "cone", "cone-world-frame"])
 def test_batched_equals_scalar(params):
     cases = _mixed_cases(21, 1200)
     res = _batched(params, cases)
@@ -305,8 +309,7 @@ def test_numba_compiles_the_scalar_filter_unchanged():
     for f in sf.SCALAR_HELPERS:
         register_jitable(f)
     compiled = numba.njit(sf.filter_one)
-    p = sf.SafetyParams(enabled=True)
-    for c in _mixed_cases(8, 400):
+    for c, p in zip(_mixed_cases(8, 400), [sf.SafetyParams(enabled=True), CONE] * 200, strict=True):
         a = call_one(p, c)
         b = compiled(c["v_nom"], c["omega_nom"], c["psi"], c["rel_x"], c["rel_y"], c["psi_nbr"], c["pdot_x"], c["pdot_y"],
                      c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag)  # fmt: skip
@@ -424,3 +427,95 @@ def test_random_crossings(seed):
     out = closed_loop(r0, rng.uniform(-np.pi, np.pi, n), goals, LOOP, frames=rng.uniform(-np.pi, np.pi, n))
     assert_safe(out, LOOP, arrive_by=90.0)
 
+
+
+# ---- the front agent's half in the formation's frame (S4') -----------------------------------------------------
+
+
+def test_formation_frame_rows_never_looser_and_stopping_fallback():
+    """With a formation velocity q_ref the rows are max(plain half, half relative to q_ref): every plain
+    row (S4) is still kept, and while every h ≥ 0 the filter is never infeasible (when the tightened
+    rows admit nothing it falls back to the plain ones, which stopping satisfies)."""
+    p = sf.SafetyParams(enabled=True)
+    rng = np.random.default_rng(5)
+    fell_back = 0
+    for trial in range(1500):
+        c = random_case(rng, int(rng.integers(1, M + 1)), near=p.distance_m + 0.45, far=3.0)
+        c["q_ref"] = complex(*rng.normal(0.0, 1.0, 2))
+        v, w, status = call_one(p, c)
+        rows = rows_of(p, c)
+        assert np.all(rows.h >= 0.0)
+        assert status != sf.INFEASIBLE, trial
+        assert np.all(rows.a_v * v + rows.a_omega * w - rows.b >= -1e-9 * (1.0 + np.abs(rows.b))), trial
+        tight = np.maximum(rows.b, -0.5 * p.gamma * rows.h + 2.0 * (rows.d_x * c["q_ref"].real + rows.d_y * c["q_ref"].imag))
+        kept = np.all(rows.a_v * v + rows.a_omega * w - tight >= -1e-9 * (1.0 + np.abs(tight)))
+        fell_back += not kept
+        plain = call_one(dataclasses.replace(p, formation_frame=False), dict(c))
+        if np.all(tight == rows.b):  # nothing tightened: the plain filter exactly
+            assert (v, w, status) == plain
+    assert 0 < fell_back < 1500  # both branches were exercised
+
+
+def formation_pass(p: sf.SafetyParams, slots, starts, rho_max: float = 0.5, duration: float = 40.0) -> dict:
+    """Two agents of a formation moving at c = 0.5 m/s along +x, headings along it. Nominal of each: the
+    look-ahead velocity c + 0.5 (slot − p), its part relative to c clipped to ``rho_max``; q_ref = c.
+    Returns each agent's largest and final distance from its slot (look-ahead point), their arrival
+    times (within 0.1 m) and the minimum centre distance at the ticks."""
+    c, dt, l = 0.5 + 0j, 0.05, p.lookahead_m
+    slots, r, psi = np.asarray(slots, complex), np.asarray(starts, complex), np.zeros(2)
+    dev, arrived, d_min = np.zeros(2), np.full(2, np.nan), np.inf
+    for n in range(round(duration / dt)):
+        goal = slots + c * n * dt
+        rho = 0.5 * (goal - (r + l * np.exp(1j * psi)))
+        rho = np.where(np.abs(rho) > rho_max, rho_max * rho / np.maximum(np.abs(rho), 1e-12), rho)
+        q = (c + rho) * np.exp(-1j * psi)
+        v, w = np.clip(q.real, -V_MAX, V_MAX), np.clip(q.imag / l, -W_MAX, W_MAX)
+        rel = (r[::-1] - r)[:, None]
+        res = sf.safety_filter(p, v, w, psi, rel, psi[::-1, None], np.ones((2, 1), bool), (-V_MAX, V_MAX, -W_MAX, W_MAX),
+                               q_ref=np.full(2, c))
+        r = r + res.v * np.exp(1j * psi) * dt
+        psi = psi + res.omega * dt
+        e = np.abs(slots + c * (n + 1) * dt - (r + l * np.exp(1j * psi)))
+        dev = np.maximum(dev, e)
+        arrived = np.where(np.isnan(arrived) & (e < 0.1), (n + 1) * dt, arrived)
+        d_min = min(d_min, abs(r[0] - r[1]))
+    return dict(dev=dev, final=e, arrived=arrived, d_min=d_min)
+
+
+def test_a_settled_agent_is_not_dragged_by_one_passing_ahead():
+    """The world-frame halves charge the formation's motion to the agent behind: when agent 1 (ahead)
+    presses back towards agent 0, agent 0 must give way, so it is dragged off its slot by more than
+    2 m while agent 1 passes (formation_frame off). With the front agent's half taken relative to the
+    formation (S4'), agent 1 may not close on agent 0 in the formation's frame: agent 0 is pushed half
+    as far, both still arrive, and the bodies keep their distance. (Agent 0 sits on its slot; agent 1
+    starts 1.6 m ahead of it and its slot is 3 m behind agent 0.)"""
+    scene = dict(slots=[0j, -3.0 + 0j], starts=[0j, 1.6 + 0j])
+    plain = dataclasses.replace(LOOP, deadlock_cone_rad=0.0)  # the formation frame alone
+    dragged = formation_pass(dataclasses.replace(plain, formation_frame=False), **scene)
+    kept = formation_pass(plain, **scene)
+    defaults = formation_pass(LOOP, **scene)  # with the cone too, agent 1 turns away sooner
+    assert dragged["dev"][0] > 2.0
+    assert kept["dev"][0] < 0.6 * dragged["dev"][0]
+    assert defaults["dev"][0] < 0.2 * dragged["dev"][0]
+    for out in (dragged, kept, defaults):
+        assert not np.isnan(out["arrived"]).any(), out
+        assert out["d_min"] >= 2 * LOOP.radius_m
+
+
+def test_an_agent_stuck_behind_a_settled_one_gets_round_it():
+    """range20's moving local minimum in two agents: agent 1 drives 1.45 m behind a settled agent 0 (in
+    the formation's direction of travel) towards a slot 3 m ahead of agent 0 and 0.3 m to the side, with
+    a weak nominal (0.05 m/s relative to the formation, like (3.19)'s for a large lateral error). The
+    agent behind carries the formation's motion in its half, so it is held at a stand-off where the QP
+    leaves it a few mm/s: without the cone it is still 1.3 m from its slot after 120 s. With the nominal
+    aimed within ``deadlock_cone_rad`` at a neighbour in contact counting as a deadlock, the right-hand
+    rule takes it round agent 0."""
+    scene = dict(slots=[0j, 3.0 + 0.3j], starts=[0j, -1.45 + 0j], rho_max=0.05, duration=120.0)
+    stuck = formation_pass(dataclasses.replace(LOOP, deadlock_cone_rad=0.0), **scene)
+    freed = formation_pass(LOOP, **scene)
+    assert LOOP.deadlock_cone_rad == 0.5
+    assert stuck["final"][1] > 1.3
+    assert freed["final"][1] < 0.3
+    for out in (stuck, freed):
+        assert out["final"][0] < 0.05  # the settled agent stays on its slot
+        assert out["d_min"] >= 2 * LOOP.radius_m
