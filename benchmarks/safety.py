@@ -153,9 +153,13 @@ def main() -> None:
     ap.add_argument("--only", default="tracking,rotating,cost", help="comma list of tracking, rotating, cost")
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--configs", default=None, help="tracking part: comma list of config names (e.g. range20), default all")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override for the filter-on runs (repeatable)")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="results file (default benchmarks/results_safety.json)")
     args = ap.parse_args()
     parts = set(args.only.split(","))
-    results: dict[str, object] = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    ON.extend(args.set)
+    results: dict[str, object] = json.loads(args.out.read_text()) if args.out.exists() else {}
+    results["filter_overrides"] = list(ON)
     results["machine"] = {"python": platform.python_version(), "cpus": os.cpu_count()}
     if "tracking" in parts:
         only = set(args.configs.split(",")) if args.configs else None
@@ -168,7 +172,7 @@ def main() -> None:
         results["rotating"] = rotating()
     if "cost" in parts:
         results["cost"] = cost()
-    RESULTS.write_text(json.dumps(results, indent=2, default=str))
+    args.out.write_text(json.dumps(results, indent=2, default=str))
 
 
 if __name__ == "__main__":

@@ -173,8 +173,8 @@ class Safety(Base):
     turn_weight_m2: Pos | None = None
     deadlock_ratio: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.1
     deadlock_turn_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi / 2)] = math.pi / 2
-    formation_frame: bool = True
-    deadlock_cone_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.5
+    formation_frame: bool = False
+    deadlock_cone_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.0
 
 
 class Scenario(Base):

@@ -164,8 +164,8 @@ class SafetyParams:
     deadlock_turn_rad: float = math.pi / 2
     range_m: float = 6.0
     max_neighbours: int = 8
-    formation_frame: bool = True
-    deadlock_cone_rad: float = 0.5
+    formation_frame: bool = False
+    deadlock_cone_rad: float = 0.0
 
     def __post_init__(self) -> None:
         checks = (

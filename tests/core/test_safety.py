@@ -281,7 +281,7 @@ def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | Non
                             a["q_ref"])
 
 
-CONE = sf.SafetyParams(enabled=True, deadlock_cone_rad=0.5)
+CONE = sf.SafetyParams(enabled=True, deadlock_cone_rad=0.5, formation_frame=True)
 
 
 @pytest.mark.parametrize("params", [sf.SafetyParams(enabled=True), NO_TIE_BREAK, CONE, dataclasses.replace(CONE, formation_frame=False)],
@@ -436,7 +436,7 @@ def test_formation_frame_rows_never_looser_and_stopping_fallback():
     """With a formation velocity q_ref the rows are max(plain half, half relative to q_ref): every plain
     row (S4) is still kept, and while every h ≥ 0 the filter is never infeasible (when the tightened
     rows admit nothing it falls back to the plain ones, which stopping satisfies)."""
-    p = sf.SafetyParams(enabled=True)
+    p = sf.SafetyParams(enabled=True, formation_frame=True)
     rng = np.random.default_rng(5)
     fell_back = 0
     for trial in range(1500):
@@ -454,6 +454,9 @@ def test_formation_frame_rows_never_looser_and_stopping_fallback():
         if np.all(tight == rows.b):  # nothing tightened: the plain filter exactly
             assert (v, w, status) == plain
     assert 0 < fell_back < 1500  # both branches were exercised
+
+
+LOOP_ON = dataclasses.replace(LOOP, formation_frame=True, deadlock_cone_rad=0.5)
 
 
 def formation_pass(p: sf.SafetyParams, slots, starts, rho_max: float = 0.5, duration: float = 40.0) -> dict:
@@ -490,10 +493,9 @@ def test_a_settled_agent_is_not_dragged_by_one_passing_ahead():
     as far, both still arrive, and the bodies keep their distance. (Agent 0 sits on its slot; agent 1
     starts 1.6 m ahead of it and its slot is 3 m behind agent 0.)"""
     scene = dict(slots=[0j, -3.0 + 0j], starts=[0j, 1.6 + 0j])
-    plain = dataclasses.replace(LOOP, deadlock_cone_rad=0.0)  # the formation frame alone
-    dragged = formation_pass(dataclasses.replace(plain, formation_frame=False), **scene)
-    kept = formation_pass(plain, **scene)
-    defaults = formation_pass(LOOP, **scene)  # with the cone too, agent 1 turns away sooner
+    dragged = formation_pass(LOOP, **scene)  # the defaults: both off
+    kept = formation_pass(dataclasses.replace(LOOP, formation_frame=True), **scene)
+    defaults = formation_pass(LOOP_ON, **scene)  # with the cone too, agent 1 turns away sooner
     assert dragged["dev"][0] > 2.0
     assert kept["dev"][0] < 0.6 * dragged["dev"][0]
     assert defaults["dev"][0] < 0.2 * dragged["dev"][0]
@@ -511,9 +513,8 @@ def test_an_agent_stuck_behind_a_settled_one_gets_round_it():
     aimed within ``deadlock_cone_rad`` at a neighbour in contact counting as a deadlock, the right-hand
     rule takes it round agent 0."""
     scene = dict(slots=[0j, 3.0 + 0.3j], starts=[0j, -1.45 + 0j], rho_max=0.05, duration=120.0)
-    stuck = formation_pass(dataclasses.replace(LOOP, deadlock_cone_rad=0.0), **scene)
-    freed = formation_pass(LOOP, **scene)
-    assert LOOP.deadlock_cone_rad == 0.5
+    stuck = formation_pass(LOOP, **scene)
+    freed = formation_pass(LOOP_ON, **scene)
     assert stuck["final"][1] > 1.3
     assert freed["final"][1] < 0.3
     for out in (stuck, freed):
