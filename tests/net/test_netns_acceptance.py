@@ -83,8 +83,8 @@ def _check_radio(summary: dict) -> None:
 
 
 NOT_MET = ("issue 16's acceptance is not met yet: with [runtime.delay] late = 'feedforward' Sim I settled through the radio "
-           "links at 1.40x its undisturbed time (once, 17 Dec), but with 10 'seq' rejects (docs/network.md, 'The delay bound'); "
-           "the test is the criterion, kept as it is")
+           "links at 1.40x (17 Dec, helper) and 1.22x (17 Dec 21:14, with the session watchdog) its undisturbed time, but "
+           "with 10 and 4 'seq' rejects (out-of-order drops, docs/network.md, 'The delay bound'); the test is the criterion, kept as it is")
 
 
 RUN_IT = os.environ.get("SWARM_NETNS_ACCEPTANCE") == "1"
