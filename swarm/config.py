@@ -21,7 +21,6 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
-from swarm.agent.delay import delay_settings
 from swarm.core.bounds import DerivedBounds, derive_intervals
 from swarm.core.expr import Signal
 from swarm.core.geometry import mat
@@ -789,6 +788,8 @@ def build_setup(
                               guard.enabled)
         if why is not None:
             raise ConfigError(why[1], why[0])
+        from swarm.agent.delay import delay_settings  # only then: a plain swarm sim imports no agent layer
+
         setup.comm = sc.sim.comm
         setup.delay = delay_settings(sc.runtime)
     return setup, bounds

@@ -28,10 +28,10 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 
-from swarm.agent.delay import DelaySettings, feedforward_terms
 from swarm.compiled import aot, choose_engine, compiled_laws_unsupported
 from swarm.compiled.layout import MODE_ROTATING_FLOWS, RANDOM_SPLIT, law_mode, law_vector
 from swarm.core import coupling, laws, limits, order
@@ -80,7 +80,7 @@ class SimSetup:
     engine: str = "auto"  # "auto" | "numpy" | "compiled" (see the module docstring)
     safety: SafetyParams = field(default_factory=SafetyParams)  # the collision filter ([safety], docs/safety.md)
     comm: CommSettings = field(default_factory=CommSettings)  # communication delay and loss ([sim.comm], swarm.sim.comm)
-    delay: DelaySettings = field(default_factory=DelaySettings)  # how aged data is used ([runtime.delay], with comm only)
+    delay: Any = None  # swarm.agent.delay.DelaySettings: how aged data is used ([runtime.delay], with comm only; imported then)
 
 
 def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
@@ -424,6 +424,8 @@ class Simulator:
                     rows = laws.pack_published(self.p, own, new_state, u)
                     ff_rows = None
                     if comm is not None and comm.ff:  # swarm.agent.delay.feedforward_terms, published beside the rates
+                        from swarm.agent.delay import feedforward_terms
+
                         ff_rows = laws.pack_rows(self.p, own, new_state, *feedforward_terms(view, own.phi_star))
                     sane = limits.sane_rows(rows, new_state.varpi_hat) & np.isfinite(u.v) & np.isfinite(u.omega)
                 if not sane.all() or diverged_step.max() >= 0:
