@@ -75,7 +75,7 @@ from gateways.mavlink.gateway import (
     TelemetryRates,
 )
 from swarm.errors import ConfigError, MessageError
-from swarm.transport.codec import Validator
+from swarm.transport.codec import Validator, log_first_reject
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import Command, Pose, ReferenceState, Relative, Sensing, Status, boot_id
 from swarm.transport.session import Bus
@@ -431,7 +431,7 @@ class Bridge:
         self.gw = gateway
         self.bus = bus
         self.keys = settings.keys
-        self.validator = Validator(settings.keys, silence_s=2.0, on_first_reject=_log_first_reject)
+        self.validator = Validator(settings.keys, silence_s=2.0, on_first_reject=log_first_reject)
         self.counters: dict[str, int] = {
             "commands_received": 0,
             "commands_forwarded": 0,
@@ -635,7 +635,7 @@ class Bridge:
         c.update(rejects.as_status_counters())
         c.update(
             {
-                "commands_rejected": int(sum(rejects.values())) + st.commands_rejected_non_finite + st.commands_rejected_future,
+                "commands_rejected": int(sum(rejects.rejects().values())) + st.commands_rejected_non_finite + st.commands_rejected_future,
                 "setpoints_sent": st.setpoints_sent,
                 "setpoint_rate_mhz": round(st.setpoint_rate_hz * 1000.0),
                 "latency_samples": st.latency_samples,
@@ -751,11 +751,6 @@ class Bridge:
         finally:
             for sub in subs:
                 sub.undeclare()
-
-
-def _log_first_reject(key: str, error: MessageError) -> None:
-    """The first rejected message of each reason, with its key and the field that failed (once per reason)."""
-    log.warning("rejected (%s) %s: %s (logged once per reason; counted as reject_%s)", error.reason, key, error, error.reason)
 
 
 async def _wait(event: asyncio.Event, timeout_s: float) -> bool:

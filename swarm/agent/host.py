@@ -35,7 +35,7 @@ from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData
 from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_state, swarm_name
-from swarm.transport.codec import Validator
+from swarm.transport.codec import Validator, log_first_reject
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import AgentState, Status, boot_id
 from swarm.transport.session import Bus, Subscription
@@ -88,7 +88,7 @@ class AgentHost:
         self.keys = SwarmKeys(opts.name or swarm_name(loaded.scenario))
         self.loaded_runtime = loaded.scenario.runtime
         self.name = f"host-{ids[0]}-{ids[-1]}"
-        self.validator = Validator(self.keys, silence_s=2.0)
+        self.validator = Validator(self.keys, silence_s=2.0, on_first_reject=log_first_reject)
         self.watchers: dict[int, set[int]] = {}  # sender j → hosted agents that sense j
         self.sensed: dict[int, frozenset[int]] = {k: frozenset() for k in ids}
         self.recent: dict[int, deque] = {}  # sender j → its last states (message, row, received_s)

@@ -54,7 +54,7 @@ from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, ff_columns, row_from_reference, state_message, swarm_name
 from swarm.sim.graphs import RangeGraph
 from swarm.sim.simulator import state_to_local
-from swarm.transport.codec import Validator
+from swarm.transport.codec import Validator, log_first_reject
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import AgentState, Command, ReferenceState, Sensing, Status, agent_who, boot_id
 from swarm.transport.session import Bus, Subscription
@@ -286,7 +286,7 @@ class AgentProcess:
         else:
             self.table = NeighbourTable(k, stale_s=opts.stale_s, gap_s=gap)
             self.possible_neighbours = {j for graph in g.graphs for j in graph[k - 1] if j >= 1 and j != k}
-        self.validator = Validator(self.keys, silence_s=2.0)
+        self.validator = Validator(self.keys, silence_s=2.0, on_first_reject=log_first_reject)
         if opts.tick_phases not in PHASE_MODES:
             raise ConfigError(f"tick_phases {opts.tick_phases!r} must be one of {', '.join(PHASE_MODES)}", "tick_phases")
         self.tick_phase: float | None = None  # set by realtime() (a host ticks its agents in its own loop)

@@ -194,7 +194,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         tot = summary["messages"]["total"]
         rate, p99 = pr["sim_seconds_per_wall_second"], tot["age_at_use_p99_ms_max_over_agents"]
         print(f"  processes: {pr['clock']}, {'?' if rate is None else f'{rate:.2f}'} sim s per wall s; "
-              f"rejects {tot['rejects'] or 0}; missed ticks {tot['missed_ticks']}; "
+              f"rejects {tot['rejects'] or 0}; network drops {tot.get('network_drops') or 0}; missed ticks {tot['missed_ticks']}; "
               f"age at use p99 ≤ {'?' if p99 is None else f'{p99:.2f}'} ms")
         for e in pr["events"]:
             print(f"  event: {e}")

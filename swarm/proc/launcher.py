@@ -55,7 +55,7 @@ from swarm.net.launch import free_ports
 from swarm.proc.common import Lifecycle, Loaded, die_with_parent, freeze_heap, swarm_name
 from swarm.run import analyse, write_run_dir
 from swarm.sim.simulator import SimRecord
-from swarm.transport.codec import Validator
+from swarm.transport.codec import Validator, split_status_counters
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.session import Bus, Subscription
 
@@ -490,11 +490,13 @@ class Recorder:
     def message_stats(self, wall_s: float, dropped: dict[str, int]) -> dict:
         per_agent = {}
         total_rejects: Counter[str] = Counter()
+        total_drops: Counter[str] = Counter()  # the network's (codec.NETWORK_DROPS: reordered), not rejects
         for k in range(1, self.N + 1):
             m = self.statuses.get(f"agent/{k}")
             c = dict(m.counters) if m is not None else {}
-            rejects = {key[len("reject_"):]: n for key, n in c.items() if key.startswith("reject_")}
+            rejects, drops = split_status_counters(c)
             total_rejects.update(rejects)
+            total_drops.update(drops)
             per_agent[str(k)] = {
                 "last_status": m.state if m is not None else None,
                 "ticks": c.get("ticks"),
@@ -514,6 +516,7 @@ class Recorder:
                 "received": c.get("received"),
                 "session_reopens": c.get("session_reopens"),  # a multilink session reopened for a lost UDP link (Bus.watch_links)
                 "rejects": rejects,
+                "network_drops": drops,
                 "rates_hz": {kind: self.counts[(kind, k)] / wall_s for kind in ("state", "cmd", "sensing", "pose") if wall_s > 0},
             }
         gateways = {}
@@ -523,7 +526,9 @@ class Recorder:
         for who in ("world", "reference", *(f"gateway-{k}" for k in gateways)):
             m = self.statuses.get(who)
             if m is not None:
-                total_rejects.update({key[len("reject_"):]: n for key, n in m.counters.items() if key.startswith("reject_")})
+                rejects, drops = split_status_counters(dict(m.counters))
+                total_rejects.update(rejects)
+                total_drops.update(drops)
         total_msgs = sum(self.counts.values())
         p50 = [a["age_at_use_p50_ms"] for a in per_agent.values()]
         p99 = [a["age_at_use_p99_ms"] for a in per_agent.values()]
@@ -533,7 +538,9 @@ class Recorder:
                 "recorded_messages": total_msgs,
                 "recorded_rate_hz": total_msgs / wall_s if wall_s > 0 else None,
                 "rejects": dict(total_rejects),
-                "recorder_rejects": dict(self.validator.counter),
+                "network_drops": dict(total_drops),
+                "recorder_rejects": self.validator.counter.rejects(),
+                "recorder_network_drops": self.validator.counter.drops(),
                 "recorder_dropped": dropped,
                 "agent_inbox_dropped": sum(int(a["inbox_dropped"] or 0) for a in per_agent.values()),
                 "missed_ticks": sum(int(a["missed_ticks"] or 0) for a in per_agent.values()),

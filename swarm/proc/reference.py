@@ -29,7 +29,7 @@ import numpy as np
 from swarm.core.reference import ReshapeEvent, integrate_reference, sample_signals
 from swarm.errors import MessageError
 from swarm.proc.common import Lifecycle, Loaded, reference_message, swarm_name
-from swarm.transport.codec import Validator
+from swarm.transport.codec import Validator, log_first_reject
 from swarm.transport.keys import SwarmKeys
 from swarm.transport.messages import Reshape, Status, boot_id
 from swarm.transport.session import Bus
@@ -56,7 +56,7 @@ class ReferenceProcess:
         self.epoch = epoch if epoch is not None else time.time()
         self.keys = SwarmKeys(name or swarm_name(loaded.scenario))
         self.runtime = loaded.scenario.runtime
-        self.validator = Validator(self.keys)
+        self.validator = Validator(self.keys, on_first_reject=log_first_reject)
         self.r0 = np.asarray(self.spec.r0_0, dtype=float)
         self.psi0 = float(self.spec.psi0_0)
         self.t = 0.0

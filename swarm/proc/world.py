@@ -40,7 +40,7 @@ from swarm.errors import MessageError
 from swarm.proc.common import Lifecycle, Loaded, swarm_name
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 from swarm.sim.plant import step_unicycle_complex
-from swarm.transport.codec import Validator
+from swarm.transport.codec import Validator, log_first_reject
 from swarm.transport.keys import Kind, SwarmKeys
 from swarm.transport.messages import Command, Pose, ReferenceState, Relative, Sensing, Status, boot_id
 from swarm.transport.session import Bus
@@ -60,7 +60,7 @@ class WorldProcess:
         self.epoch = epoch if epoch is not None else time.time()
         self.loaded_runtime = loaded.scenario.runtime
         self.keys = SwarmKeys(name or swarm_name(loaded.scenario))
-        self.validator = Validator(self.keys)
+        self.validator = Validator(self.keys, on_first_reject=log_first_reject)
         ini = st.initial
         self.N = ini.psi.shape[1]
         self.r = ini.r[0, :, 0] + 1j * ini.r[0, :, 1]

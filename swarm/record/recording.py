@@ -164,6 +164,9 @@ def run_logs(track: Track, info: RunInfo, summary: Mapping[str, object], graph: 
         for what in ("rejects", "recorder_rejects"):
             for reason, n in (total.get(what) or {}).items():
                 out.append((t_end, "warning", what, f"{what.replace('_', ' ')}: {reason} × {n}"))
+        for what in ("network_drops", "recorder_network_drops"):  # the network's (a message overtaken), not bad input
+            for reason, n in (total.get(what) or {}).items():
+                out.append((t_end, "info", what, f"{what.replace('_', ' ')}: {reason} × {n}"))
         for k, g in (msgs.get("gateways") or {}).items():  # rover gateways (swarm sitl up): their last Status
             if isinstance(g, Mapping):
                 counters = ", ".join(f"{name} {value}" for name, value in g.items() if name not in ("last_status", "detail"))

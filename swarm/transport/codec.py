@@ -8,17 +8,24 @@
 | tag vs key     | ``type``      | a valid message of another type than the key carries                 |
 | sender vs key  | ``sender``    | the id in the message is not the id in the key                       |
 | age            | ``stale``     | optional: ``now_s − t_s > max_age_s``                                |
-| sequence       | ``seq``       | replayed, out-of-order or too far ahead (:class:`SequenceTracker`)    |
+| sequence       | ``seq``       | replayed, far out of order or too far ahead (:class:`SequenceTracker`) |
+| sequence       | ``reordered`` | a network drop, not a reject: at most :data:`REORDER_WINDOW` behind   |
 | key            | ``key``       | the key itself is malformed (:meth:`SwarmKeys.parse`)                |
 
 Checks run in that order and the first failure wins; the tracker only advances on a message that
 passed everything else. The happy path is two msgspec calls and a few comparisons: every
 range check is a msgspec constraint evaluated while decoding; only a rejected payload pays for
 finding out *why* (it is decoded a second time, untyped, to look for non-finite numbers).
+
+``reordered`` is dropped like a reject but counted apart (:data:`NETWORK_DROPS`, ``drop_<reason>``
+in a Status, ``network_drops`` in summary.json): a message overtaken by a newer one of the same
+stream is what a lossy radio link does (a best-effort state on the UDP link overtaking one that a
+TCP link held back), not bad input, and it is not used (a late state is worse than a lost one).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 import time
@@ -50,6 +57,12 @@ MAX_PAYLOAD_BYTES = 128 * 1024
 
 REASONS = ("decode", "non_finite", "magnitude", "type", "sender", "stale", "seq", "key")
 """Every reject reason, in the order the checks run (``key`` comes from key parsing)."""
+
+NETWORK_DROPS = frozenset({"reordered"})
+"""Reasons a message is dropped that are the network's doing, not bad input: counted as
+``drop_<reason>`` in a Status (:meth:`RejectCounter.as_status_counters`), not as a reject."""
+
+log = logging.getLogger("swarm.transport")
 
 ENCODER = msgspec.msgpack.Encoder()
 """The shared encoder (reuse it: building one per message costs more than encoding)."""
@@ -196,8 +209,18 @@ JUMP_SLACK = 64
 """Messages a stream may skip at once whatever the time since its last accepted message (a drained
 inbox, a dropped burst)."""
 
+REORDER_WINDOW = 64
+"""How far behind its stream's last accepted ``seq`` a message is still counted as ``reordered`` (a
+network drop) rather than ``seq`` (a reject): 3.2 s of a 20 Hz stream, longer than any link's
+hold-up that still leaves a formation to control; farther behind, or equal (a replay), is a reject."""
+
 CONFIRM = 3
 """Consecutive consistent messages after which a rejected stream replaces the accepted one."""
+
+TAKEOVER_QUIET_S = 0.1
+"""A rejected run *behind* the accepted stream replaces it only once the stream has accepted nothing
+for this long too (two periods at 20 Hz): a burst of old messages that a stalled TCP link delivers
+at once, while the UDP link keeps the stream advancing, is a reordering, not the genuine stream."""
 
 RESHAPE_SEQ_RATE_HZ = 1e6
 """``swarm reshape`` counts ``seq`` in microseconds of its clock (one message per process), so the
@@ -218,14 +241,16 @@ class _Stream:
 
 class _Candidate:
     """A run of rejected messages with consistently increasing ``seq``; ``count``: how many of them
-    arrived since the stream last accepted anything."""
+    arrived since the stream last accepted anything; ``reordered``: how many of those were dropped as
+    ``reordered`` (retracted to ``seq`` if the run takes the stream over: :meth:`SequenceTracker.pop_retracted`)."""
 
-    __slots__ = ("at", "count", "seq")
+    __slots__ = ("at", "count", "reordered", "seq")
 
     def __init__(self, seq: int, at: float) -> None:
         self.seq = seq
         self.at = at
         self.count = 1
+        self.reordered = 0
 
 
 class SequenceTracker:
@@ -241,11 +266,14 @@ class SequenceTracker:
       accepted one is forgotten; its sender's next message then starts it afresh).
     - **Bounded jumps.** A message advances its stream only if ``last < seq ≤ last + jump_slack +
       max_rate_hz·Δt`` (Δt: time since the stream last accepted, on ``clock``). Equal is a replay,
-      lower is out of order, beyond the bound is too far ahead: all rejected with
-      MessageError("seq"). So one forged ``seq = 2⁶³ − 1`` is refused and changes nothing.
+      lower is out of order, beyond the bound is too far ahead: none of them is used. A message at
+      most ``reorder_window`` behind is ``reordered`` (MessageError("reordered"), a network drop:
+      :data:`NETWORK_DROPS`); a replay, farther behind or too far ahead is MessageError("seq"), a
+      reject. So one forged ``seq = 2⁶³ − 1`` is refused and changes nothing.
     - **Recovery.** A rejected message starts or extends a *candidate* run (the one whose last seq
       precedes it within the same bound). A candidate that collects ``confirm`` consecutive
-      messages while the stream accepts nothing else replaces the stream's sequence (counted in
+      messages while the stream accepts nothing else (and, for a run behind the stream, once the
+      stream has accepted nothing for ``takeover_quiet_s``) replaces the stream's sequence (counted in
       :attr:`recoveries`). A forged message inside the bound is accepted once and makes the
       genuine messages look out of order, but the genuine run then takes the stream back after
       ``confirm`` messages (2 rejected at a 20 Hz tick: 100 ms), while a stream that keeps
@@ -254,6 +282,11 @@ class SequenceTracker:
       process counting from 0) is accepted when the sender's liveliness token re-appeared since
       (:meth:`note_restart`) or its stream accepted nothing for more than ``silence_s``; otherwise
       the recovery rule still takes the new count within ``confirm`` messages.
+    - **Reordered, or displaced?** A run that takes its stream back shows that what the stream had
+      accepted was not the sender's (a forgery inside the bound, or an old stream): its messages
+      dropped as ``reordered`` were not reordered, and :meth:`pop_retracted` says how many to count
+      as ``seq`` instead (:class:`Validator` and :func:`decode` do), so a forgery is never reported
+      as the network's doing.
 
     Memory is bounded: ``candidates_per_stream`` runs per stream (the shortest, then oldest, is
     dropped for a new one) and ``max_streams`` streams in all (beyond that the older half is
@@ -267,7 +300,9 @@ class SequenceTracker:
         silence_s: float = 2.0,
         max_rate_hz: float = MAX_RATE_HZ,
         jump_slack: int = JUMP_SLACK,
+        reorder_window: int = REORDER_WINDOW,
         confirm: int = CONFIRM,
+        takeover_quiet_s: float = TAKEOVER_QUIET_S,
         boots_per_sender: int = 4,
         candidates_per_stream: int = 4,
         max_streams: int = 1 << 16,
@@ -279,12 +314,16 @@ class SequenceTracker:
         self.silence_s = silence_s
         self.max_rate_hz = float(max_rate_hz)
         self.jump_slack = jump_slack
+        self.reorder_window = reorder_window
         self.confirm = confirm
+        self.takeover_quiet_s = takeover_quiet_s
         self.boots_per_sender = boots_per_sender
         self.candidates_per_stream = candidates_per_stream
         self.max_streams = max_streams
         self.restarts = 0
         self.recoveries = 0
+        self._retracted = 0  # drops counted as reordered that a takeover showed were not (pop_retracted)
+        self._joined: _Candidate | None = None  # the candidate the last rejected message joined
         self._clock = clock
         self._streams: dict[tuple[Hashable, int], _Stream] = {}
         self._boots: dict[Hashable, list[int]] = {}  # a sender's boot ids, in the order their streams began
@@ -310,6 +349,10 @@ class SequenceTracker:
         if self._follow(stream, seq, now):
             self.recoveries += 1
             return
+        if last - self.reorder_window <= seq < last:
+            if self._joined is not None:
+                self._joined.reordered += 1
+            raise MessageError("reordered", f"overtaken: seq {seq} from {sender!r} (boot {boot}) after {last}")
         what = "replayed" if seq == last else "out of order" if seq < last else "too far ahead"
         raise MessageError("seq", f"{what}: seq {seq} from {sender!r} (boot {boot}) after {last}")
 
@@ -329,13 +372,22 @@ class SequenceTracker:
             candidates.append(best)
         else:
             if best.at < stream.at:  # the stream accepted something since: count again from here
-                best.count = 0
+                best.count = best.reordered = 0
             best.count += 1
             best.seq, best.at = seq, now
-        if best.count < self.confirm:
+        if best.count < self.confirm or (seq < stream.seq and now - stream.at < self.takeover_quiet_s):
+            self._joined = best
             return False
+        self._joined = None
+        self._retracted += best.reordered
         stream.seq, stream.at, stream.candidates = seq, now, None
         return True
+
+    def pop_retracted(self) -> int:
+        """How many drops counted as ``reordered`` since the last call a takeover showed were not
+        (the stream had accepted a message not in its sender's run): count them as ``seq``."""
+        n, self._retracted = self._retracted, 0
+        return n
 
     def _begin(self, sender: Hashable, boot: int, seq: int, now: float) -> None:
         boots = self._boots.get(sender)
@@ -389,15 +441,48 @@ class SequenceTracker:
 
 
 class RejectCounter(Counter[str]):
-    """Rejected messages per reason (a :class:`collections.Counter`; missing reasons read 0)."""
+    """Dropped messages per reason (a :class:`collections.Counter`; missing reasons read 0): rejects,
+    and the network's drops (:data:`NETWORK_DROPS`), which :meth:`rejects` and :meth:`drops` split."""
 
     def record(self, error: MessageError) -> None:
         """Count ``error`` under its reason."""
         self[error.reason] += 1
 
+    def retract(self, n: int) -> None:
+        """``n`` drops counted as ``reordered`` were a displaced stream's (SequenceTracker.pop_retracted): count them as ``seq``."""
+        if n:
+            left = self["reordered"] - n
+            if left > 0:
+                self["reordered"] = left
+            else:
+                del self["reordered"]
+            self["seq"] += n
+
+    def rejects(self) -> dict[str, int]:
+        """The rejects (bad input) per reason, without the network's drops."""
+        return {reason: n for reason, n in self.items() if reason not in NETWORK_DROPS and n}
+
+    def drops(self) -> dict[str, int]:
+        """The network's drops per reason (:data:`NETWORK_DROPS`)."""
+        return {reason: n for reason, n in self.items() if reason in NETWORK_DROPS and n}
+
     def as_status_counters(self, prefix: str = "reject_") -> dict[str, int]:
-        """``{"reject_<reason>": n}`` for :attr:`Status.counters`."""
-        return {f"{prefix}{reason}": n for reason, n in self.items()}
+        """``{"reject_<reason>": n, "drop_<reason>": n}`` for :attr:`Status.counters`."""
+        return {f"{'drop_' if reason in NETWORK_DROPS else prefix}{reason}": n for reason, n in self.items()}
+
+
+def split_status_counters(counters: dict[str, int]) -> tuple[dict[str, int], dict[str, int]]:
+    """A Status's counters → (rejects per reason, network drops per reason), from their prefixes."""
+    rejects = {key[len("reject_"):]: n for key, n in counters.items() if key.startswith("reject_")}
+    drops = {key[len("drop_"):]: n for key, n in counters.items() if key.startswith("drop_")}
+    return rejects, drops
+
+
+def log_first_reject(key: str, error: MessageError) -> None:
+    """For :class:`Validator`'s ``on_first_reject``: the first dropped message of each reason, with its
+    key and why (the field and the bound), once per reason, to the process's log."""
+    kind = "dropped by the network" if error.reason in NETWORK_DROPS else "rejected"
+    log.warning("%s (%s) %s: %s (logged once per reason)", kind, error.reason, key, error)
 
 
 def decode(
@@ -426,6 +511,8 @@ def decode(
         if counter is not None:
             counter[error.reason] += 1
         raise
+    if tracker is not None and counter is not None:
+        counter.retract(tracker.pop_retracted())
     return message
 
 
@@ -486,10 +573,12 @@ class Validator:
                 raise MessageError("sender", f"Status from {message.who!r} on the key of {parsed.name!r}")
             if parsed.kind is Kind.RESHAPE and message.issued_by != parsed.name:
                 raise MessageError("sender", f"Reshape issued by {message.issued_by!r} on the key of operator {parsed.name!r}")
-            self.trackers[parsed.kind].check(sender, message.seq, message.boot)
+            tracker = self.trackers[parsed.kind]
+            tracker.check(sender, message.seq, message.boot)
         except MessageError as error:
             self._reject(key, error)
             raise
+        self.counter.retract(tracker.pop_retracted())
         return parsed, message
 
     def _reject(self, key: str, error: MessageError) -> None:

@@ -39,7 +39,7 @@ def test_bad_input_is_rejected_and_counted(tmp_path, reap):
         probe.subscribe(f"swarm/{name}/agent/2/state", lambda _k, p: captured.append(p))
         probe.subscribe(f"swarm/{name}/agent/*/status", on_status)
         probe.subscribe(f"swarm/{name}/agent/*/cmd", on_cmd)
-        wait_until(lambda: len(captured) >= 40, 60, "agent 2 publishing states")
+        wait_until(lambda: len(captured) >= 100, 60, "agent 2 publishing states")  # the first > 64 behind: see below
 
         def ticks() -> dict[str, int]:
             return {k: s.counters.get("ticks", 0) for k, s in dict(statuses).items()}
@@ -56,8 +56,9 @@ def test_bad_input_is_rejected_and_counted(tmp_path, reap):
         bus.put(state_key, encode(msgspec.structs.replace(good, seq=good.seq + 10**6, z_hat=(float("inf"), 0.0))))  # inf
         bus.put(state_key, encode(msgspec.structs.replace(good, seq=good.seq + 10**6, v_hat=1e9)))  # magnitude
         bus.put(state_key, encode(msgspec.structs.replace(good, sender=3, seq=good.seq + 10**6)))  # wrong sender id
-        bus.put(state_key, captured[-1])  # replay
-        bus.put(state_key, captured[-30])  # out of order
+        bus.put(state_key, captured[-1])  # a replay (or overtaken, if a newer one arrived meanwhile)
+        bus.put(state_key, captured[-30])  # overtaken: a network drop (reordered), not a reject
+        bus.put(state_key, captured[0])  # ≥ 99 behind, beyond the reorder window: a seq reject
         # a flood of ~1000 msgs/s for 3 s on agent 1's sensing key: garbage, NaN sensing, replays
         bad_sensing = encode(Sensing(agent=1, seq=10**12, t_s=1.0, step=-1, psi=float("nan"), v_meas=0.0, omega_meas=0.0))
         sensing_key = f"swarm/{name}/agent/1/sensing"
@@ -80,6 +81,8 @@ def test_bad_input_is_rejected_and_counted(tmp_path, reap):
     rejects = s["messages"]["total"]["rejects"]
     for reason in ("decode", "type", "non_finite", "magnitude", "sender", "seq"):
         assert rejects.get(reason, 0) > 0, (reason, rejects)
+    # the old state 30 behind was overtaken: a network drop, counted apart from the rejects
+    assert s["messages"]["total"]["network_drops"].get("reordered", 0) > 0, s["messages"]["total"]
     a1 = s["messages"]["per_agent"]["1"]["rejects"]
     assert a1.get("decode", 0) + a1.get("non_finite", 0) >= 2000, a1  # the flood reached agent 1 and was rejected
     assert s["bounds_respected"]

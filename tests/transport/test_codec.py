@@ -209,16 +209,26 @@ class FakeClock:
 
 
 def test_replayed_and_out_of_order_seq_are_rejected() -> None:
-    tracker = SequenceTracker()
+    tracker = SequenceTracker(clock=(clock := FakeClock()))
     counter = RejectCounter()
-    for seq in (0, 1, 5):
+    for seq in (0, 1, 5, 100):
+        clock.now += 1.0
         codec.decode(codec.encode(agent_state(seq=seq)), AgentState, 3, tracker=tracker, counter=counter)
-    for seq, what in ((5, "replayed"), (4, "out of order"), (0, "out of order")):
+    # a replay and anything farther behind than the reorder window are rejects
+    for seq, what in ((100, "replayed"), (100 - codec.REORDER_WINDOW - 1, "out of order"), (0, "out of order")):
         with pytest.raises(MessageError, match=what) as info:
             codec.decode(codec.encode(agent_state(seq=seq)), AgentState, 3, tracker=tracker, counter=counter)
         assert info.value.reason == "seq"
-    assert counter == {"seq": 3}
-    assert tracker.last(3) == 5
+    # overtaken by a newer message, at most the window behind: dropped as the network's doing, not a reject
+    for seq in (99, 100 - codec.REORDER_WINDOW):
+        with pytest.raises(MessageError, match="overtaken") as info:
+            codec.decode(codec.encode(agent_state(seq=seq)), AgentState, 3, tracker=tracker, counter=counter)
+        assert info.value.reason == "reordered"
+    assert counter == {"seq": 3, "reordered": 2}
+    assert counter.rejects() == {"seq": 3} and counter.drops() == {"reordered": 2}
+    assert counter.as_status_counters() == {"reject_seq": 3, "drop_reordered": 2}
+    assert codec.split_status_counters(counter.as_status_counters()) == ({"seq": 3}, {"reordered": 2})
+    assert tracker.last(3) == 100
     # Another sender has its own sequence.
     codec.decode(codec.encode(agent_state(sender=4, seq=0)), AgentState, 4, tracker=tracker)
 

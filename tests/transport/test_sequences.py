@@ -71,7 +71,7 @@ class Receiver:
         try:
             self.validator(self.key, codec.encode(message))
         except MessageError as error:
-            assert error.reason == "seq", error
+            assert error.reason in ("seq", "reordered"), error
             return False
         return True
 
@@ -118,6 +118,9 @@ def test_a_forged_seq_inside_the_bound_silences_for_three_genuine_messages_at_mo
     assert silence <= codec.CONFIRM * rx.period_s + 1e-9
     assert all(rx.genuine() for _ in range(100))
     assert rx.validator.trackers[rx.validator.keys.parse(rx.key).kind].recoveries == 1
+    # the genuine messages it made look overtaken were reported as reordered while it lasted; the
+    # takeover shows they were not: the forgery's doing is counted as rejects, none as the network's
+    assert rx.validator.counter == {"seq": codec.CONFIRM - 1}
 
 
 @pytest.mark.parametrize("kind", sorted(STREAMS))
@@ -239,3 +242,20 @@ def test_a_new_boot_is_not_confused_with_a_forged_boot_0_message() -> None:
     _, message = rx.validator(rx.key, legacy)
     assert message.boot == 0
     assert all(rx.genuine() for _ in range(5))
+
+
+def test_a_burst_of_overtaken_messages_is_the_networks_doing_and_takes_nothing_over() -> None:
+    """A radio link's reordering (issue 16): the UDP link keeps the stream advancing while a stalled TCP
+    link delivers five older messages at once, twice. They are dropped, counted as ``reordered`` (a
+    network drop, not a reject), and do not take the stream over: the next genuine message is accepted."""
+    rx = Receiver("state")
+    assert all(rx.genuine() for _ in range(50))
+    for _ in range(2):
+        behind = rx.seq - 12
+        for i in range(5):
+            assert not rx.forged(behind + i, after_s=0.001)
+        rx.clock.now -= 0.005
+        assert all(rx.genuine() for _ in range(10))
+    assert rx.validator.counter == {"reordered": 10}
+    assert rx.validator.counter.rejects() == {}
+    assert rx.validator.trackers[rx.validator.keys.parse(rx.key).kind].recoveries == 0
