@@ -9,7 +9,7 @@
 | sender vs key  | ``sender``    | the id in the message is not the id in the key                       |
 | age            | ``stale``     | optional: ``now_s − t_s > max_age_s``                                |
 | sequence       | ``seq``       | replayed, far out of order or too far ahead (:class:`SequenceTracker`) |
-| sequence       | ``reordered`` | a network drop, not a reject: at most :data:`REORDER_WINDOW` behind   |
+| sequence       | ``reordered`` | a network drop, not a reject: overtaken, at most ~5 s of the stream behind |
 | key            | ``key``       | the key itself is malformed (:meth:`SwarmKeys.parse`)                |
 
 Checks run in that order and the first failure wins; the tracker only advances on a message that
@@ -210,9 +210,15 @@ JUMP_SLACK = 64
 inbox, a dropped burst)."""
 
 REORDER_WINDOW = 64
-"""How far behind its stream's last accepted ``seq`` a message is still counted as ``reordered`` (a
-network drop) rather than ``seq`` (a reject): 3.2 s of a 20 Hz stream, longer than any link's
-hold-up that still leaves a formation to control; farther behind, or equal (a replay), is a reject."""
+"""Messages behind its stream's last accepted ``seq`` a message is always counted as ``reordered`` (a
+network drop) rather than ``seq`` (a reject); to it the stream's own messages of the last
+:data:`REORDER_WINDOW_S` are added. Farther behind, or equal (a replay), is a reject."""
+
+REORDER_WINDOW_S = 5.0
+"""Seconds of a stream's messages (at its mean rate since it began) a message may be behind and still
+be ``reordered``: a multilink session reopened for its lost UDP link (``Bus.watch_links``) keeps
+the old one 3 s, and its TCP link may release what it held ~1 s after the new link took over
+(measured: 97 behind at 100 Hz, issue 16's acceptance, 18 Dec)."""
 
 CONFIRM = 3
 """Consecutive consistent messages after which a rejected stream replaces the accepted one."""
@@ -229,14 +235,20 @@ reshape tracker's jump bound allows 10⁶ per second."""
 
 class _Stream:
     """One (sender, boot) sequence stream: the last accepted ``seq`` and when (tracker clock, s);
-    ``candidates``: rejected streams that might be the genuine one (None until one is seen)."""
+    ``candidates``: rejected streams that might be the genuine one (None until one is seen);
+    ``seq0``/``at0``: where and when it began (or was last taken over), for its mean rate."""
 
-    __slots__ = ("at", "candidates", "seq")
+    __slots__ = ("at", "at0", "candidates", "seq", "seq0")
 
     def __init__(self, seq: int, at: float) -> None:
-        self.seq = seq
-        self.at = at
+        self.seq = self.seq0 = seq
+        self.at = self.at0 = at
         self.candidates: list[_Candidate] | None = None
+
+    def restart(self, seq: int, at: float) -> None:
+        self.seq = self.seq0 = seq
+        self.at = self.at0 = at
+        self.candidates = None
 
 
 class _Candidate:
@@ -267,7 +279,7 @@ class SequenceTracker:
     - **Bounded jumps.** A message advances its stream only if ``last < seq ≤ last + jump_slack +
       max_rate_hz·Δt`` (Δt: time since the stream last accepted, on ``clock``). Equal is a replay,
       lower is out of order, beyond the bound is too far ahead: none of them is used. A message at
-      most ``reorder_window`` behind is ``reordered`` (MessageError("reordered"), a network drop:
+      most ``reorder_window`` + the stream's messages of ``reorder_window_s`` behind is ``reordered`` (MessageError("reordered"), a network drop:
       :data:`NETWORK_DROPS`); a replay, farther behind or too far ahead is MessageError("seq"), a
       reject. So one forged ``seq = 2⁶³ − 1`` is refused and changes nothing.
     - **Recovery.** A rejected message starts or extends a *candidate* run (the one whose last seq
@@ -301,6 +313,7 @@ class SequenceTracker:
         max_rate_hz: float = MAX_RATE_HZ,
         jump_slack: int = JUMP_SLACK,
         reorder_window: int = REORDER_WINDOW,
+        reorder_window_s: float = REORDER_WINDOW_S,
         confirm: int = CONFIRM,
         takeover_quiet_s: float = TAKEOVER_QUIET_S,
         boots_per_sender: int = 4,
@@ -315,6 +328,7 @@ class SequenceTracker:
         self.max_rate_hz = float(max_rate_hz)
         self.jump_slack = jump_slack
         self.reorder_window = reorder_window
+        self.reorder_window_s = reorder_window_s
         self.confirm = confirm
         self.takeover_quiet_s = takeover_quiet_s
         self.boots_per_sender = boots_per_sender
@@ -343,13 +357,13 @@ class SequenceTracker:
             return
         if seq < self.restart_below and seq <= last and (sender in self._armed or now - stream.at > self.silence_s):
             self._armed.discard(sender)
-            stream.seq, stream.at, stream.candidates = seq, now, None
+            stream.restart(seq, now)
             self.restarts += 1
             return
         if self._follow(stream, seq, now):
             self.recoveries += 1
             return
-        if last - self.reorder_window <= seq < last:
+        if last - self._reorder_window(stream) <= seq < last:
             if self._joined is not None:
                 self._joined.reordered += 1
             raise MessageError("reordered", f"overtaken: seq {seq} from {sender!r} (boot {boot}) after {last}")
@@ -380,8 +394,15 @@ class SequenceTracker:
             return False
         self._joined = None
         self._retracted += best.reordered
-        stream.seq, stream.at, stream.candidates = seq, now, None
+        stream.restart(seq, now)
         return True
+
+    def _reorder_window(self, stream: _Stream) -> float:
+        """How far behind ``stream``'s last ``seq`` a message is ``reordered``: ``reorder_window`` plus
+        the stream's mean rate since it began times ``reorder_window_s``."""
+        span = stream.at - stream.at0
+        rate = (stream.seq - stream.seq0) / span if span > 0.5 else 0.0
+        return self.reorder_window + min(rate, self.max_rate_hz) * self.reorder_window_s
 
     def pop_retracted(self) -> int:
         """How many drops counted as ``reordered`` since the last call a takeover showed were not

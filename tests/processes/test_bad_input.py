@@ -15,7 +15,7 @@ pytestmark = pytest.mark.processes
 
 
 def test_bad_input_is_rejected_and_counted(tmp_path, reap):
-    from swarm.transport.codec import decode_any, encode
+    from swarm.transport.codec import REORDER_WINDOW, REORDER_WINDOW_S, decode_any, encode
     from swarm.transport.messages import AgentState, Pose, Sensing
 
     out = tmp_path / "run"
@@ -39,7 +39,14 @@ def test_bad_input_is_rejected_and_counted(tmp_path, reap):
         probe.subscribe(f"swarm/{name}/agent/2/state", lambda _k, p: captured.append(p))
         probe.subscribe(f"swarm/{name}/agent/*/status", on_status)
         probe.subscribe(f"swarm/{name}/agent/*/cmd", on_cmd)
-        wait_until(lambda: len(captured) >= 100, 60, "agent 2 publishing states")  # the first > 64 behind: see below
+        def far_behind() -> bool:  # captured[0] beyond the reorder window of the receivers (codec.REORDER_WINDOW_S)
+            if len(captured) < 40:
+                return False
+            first, last = decode_any(captured[0]), decode_any(captured[-1])
+            rate = (last.seq - first.seq) / max(last.t_s - first.t_s, 1e-9)
+            return last.seq - first.seq > REORDER_WINDOW + rate * REORDER_WINDOW_S + 20
+
+        wait_until(far_behind, 90, "agent 2 publishing states for longer than the reorder window")
 
         def ticks() -> dict[str, int]:
             return {k: s.counters.get("ticks", 0) for k, s in dict(statuses).items()}
@@ -58,7 +65,7 @@ def test_bad_input_is_rejected_and_counted(tmp_path, reap):
         bus.put(state_key, encode(msgspec.structs.replace(good, sender=3, seq=good.seq + 10**6)))  # wrong sender id
         bus.put(state_key, captured[-1])  # a replay (or overtaken, if a newer one arrived meanwhile)
         bus.put(state_key, captured[-30])  # overtaken: a network drop (reordered), not a reject
-        bus.put(state_key, captured[0])  # ≥ 99 behind, beyond the reorder window: a seq reject
+        bus.put(state_key, captured[0])  # beyond the reorder window: a seq reject
         # a flood of ~1000 msgs/s for 3 s on agent 1's sensing key: garbage, NaN sensing, replays
         bad_sensing = encode(Sensing(agent=1, seq=10**12, t_s=1.0, step=-1, psi=float("nan"), v_meas=0.0, omega_meas=0.0))
         sensing_key = f"swarm/{name}/agent/1/sensing"

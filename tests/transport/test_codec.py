@@ -209,7 +209,7 @@ class FakeClock:
 
 
 def test_replayed_and_out_of_order_seq_are_rejected() -> None:
-    tracker = SequenceTracker(clock=(clock := FakeClock()))
+    tracker = SequenceTracker(clock=(clock := FakeClock()), reorder_window_s=0.0)  # the window in messages alone
     counter = RejectCounter()
     for seq in (0, 1, 5, 100):
         clock.now += 1.0
@@ -231,6 +231,23 @@ def test_replayed_and_out_of_order_seq_are_rejected() -> None:
     assert tracker.last(3) == 100
     # Another sender has its own sequence.
     codec.decode(codec.encode(agent_state(sender=4, seq=0)), AgentState, 4, tracker=tracker)
+
+
+def test_the_reorder_window_spans_seconds_of_the_streams_own_rate() -> None:
+    """A 100 Hz stream: a message ~1 s late (what a reopened session's old TCP link released in issue
+    16's acceptance: 97 behind) is the network's; one more than REORDER_WINDOW_S behind is a reject."""
+    tracker = SequenceTracker(clock=(clock := FakeClock()))
+    for seq in range(1000):
+        tracker.check(3, seq)
+        clock.now += 0.01
+    with pytest.raises(MessageError, match="overtaken"):
+        tracker.check(3, 999 - 97)
+    window = codec.REORDER_WINDOW + 100 * codec.REORDER_WINDOW_S
+    with pytest.raises(MessageError, match="overtaken"):
+        tracker.check(3, int(999 - window + 2))
+    with pytest.raises(MessageError, match="out of order") as info:
+        tracker.check(3, int(999 - window - 2))
+    assert info.value.reason == "seq"
 
 
 def test_a_rejected_message_does_not_advance_the_tracker() -> None:
