@@ -383,7 +383,7 @@ def _open(config: zenoh.Config, probe_key: str | None = None) -> zenoh.Session:
         tcp_first = "tcp" in first if ordered else first == {"tcp"}  # unordered, both seen at once: unknown, so again
         if last or (tcp_first and (probe_key is None or _hears(session, probe_key, MULTILINK_PROBE_S))):
             return session
-        print(f"multilink session: first links {sorted(first)}, reopening ({attempt + 1}/{attempts})", file=sys.stderr, flush=True)
+        print(f"{_wall()} multilink session: first links {sorted(first)}, reopening ({attempt + 1}/{attempts})", file=sys.stderr, flush=True)
         session.close()
     raise AssertionError("unreachable")
 
@@ -613,6 +613,12 @@ class Subscription:
         return f"Subscription({self.key_expr!r}, arrived={self.arrived}, delivered={self.delivered}, dropped={self.dropped})"
 
 
+def _wall() -> str:
+    """The wall clock for a line in a process's log (UTC, ms): lines of several processes line up."""
+    now = time.time()
+    return time.strftime("%H:%M:%S", time.gmtime(now)) + f".{int(now % 1 * 1000):03d}Z"
+
+
 class Bus:
     """A thin owner of one Zenoh session: publish messages, subscribe into an asyncio loop, liveliness.
 
@@ -741,12 +747,12 @@ class Bus:
             since = now if since is None else since
             if now - since < wait_s:
                 continue
-            print(f"multilink session: links {sorted(links)} for {now - since:.1f} s (no UDP link): reopening", file=sys.stderr,
+            print(f"{_wall()} multilink session: links {sorted(links)} for {now - since:.1f} s (no UDP link): reopening", file=sys.stderr,
                   flush=True)
             try:
                 session = await loop.run_in_executor(None, _open, self._config, self._probe_key)
             except TransportError as exc:
-                print(f"multilink session: reopening failed ({exc}); keeping the old one", file=sys.stderr, flush=True)
+                print(f"{_wall()} multilink session: reopening failed ({exc}); keeping the old one", file=sys.stderr, flush=True)
                 since = time.monotonic()
                 continue
             if self._closed:
