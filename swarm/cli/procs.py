@@ -330,7 +330,8 @@ def add_subcommands(sub) -> None:
     wd.add_argument("--rate-hz", type=positive_number("--rate-hz"), default=None, help="real time: sensing rate (default 1/dt_s)")
     wd.add_argument("--physics-hz", type=positive_number("--physics-hz"), default=50.0)
     wd.add_argument("--deadline", type=positive_number("--deadline"), default=2.0)
-    wd.add_argument("--cmd-timeout", type=positive_number("--cmd-timeout"), default=0.5)
+    wd.add_argument("--cmd-timeout", type=positive_number("--cmd-timeout"), default=0.5,
+                    help="a vehicle holds once its latest command is older than this (s)")
     wd.set_defaults(func=cmd_world)
 
     rs = sub.add_parser("reshape", help="publish a Reshape (G0 multiplier blend) to a running swarm")

@@ -38,6 +38,11 @@ DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 PR_SET_PDEATHSIG = 1
 
 
+CMD_TIMEOUT_S = 0.5
+"""A vehicle holds (v = ω = 0) once its latest command is older than this (``swarm world --cmd-timeout``;
+a gateway's ``stale_after_s`` is the same 0.5 s by default)."""
+
+
 @dataclass
 class Loaded:
     scenario: Scenario

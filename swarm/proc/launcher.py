@@ -52,7 +52,7 @@ from swarm.core.reference import ReshapeEvent
 from swarm.errors import ConfigError, MessageError, SwarmError
 from swarm.net.faults import faults_from_runtime
 from swarm.net.launch import free_ports
-from swarm.proc.common import Lifecycle, Loaded, die_with_parent, freeze_heap, swarm_name
+from swarm.proc.common import CMD_TIMEOUT_S, Lifecycle, Loaded, die_with_parent, freeze_heap, swarm_name
 from swarm.run import analyse, write_run_dir
 from swarm.sim.simulator import SimRecord
 from swarm.transport.codec import Validator, split_status_counters
@@ -109,6 +109,8 @@ class Recorder:
         self.poses: dict[int, dict[int, tuple]] = defaultdict(dict)  # step (or pose seq) → k → (t, x, y, psi, v, om)
         self.cmds: dict[int, dict[int, tuple]] = defaultdict(dict)  # step → k → (v, om, holding)
         self.cmd_latest: dict[int, tuple] = {}
+        self.cmd_arrived: dict[int, float] = {}  # k → monotonic arrival of its latest command (real time: is it stale?)
+        self.clock_s: Callable[[], float] = time.monotonic  # when a message is handled (a test may set its own)
         self.states: dict[int, dict[int, tuple]] = defaultdict(dict)  # step → k → (theta_hat, w)
         self.state_latest: dict[int, tuple] = {}
         self.nn: dict[int, dict[int, int]] = defaultdict(dict)
@@ -157,10 +159,22 @@ class Recorder:
             if m.step < 0 and len(poses) == self.N:  # a complete real-time round (the only ones recorded): what came with it
                 self.states[idx] = dict(self.state_latest)
                 self.nn[idx] = dict(self.nn_latest)
-                self.cmds[idx] = dict(self.cmd_latest)
+                self.cmds[idx] = self._applied_commands(poses)
         if m.step >= 0:
             self.world_step = max(self.world_step, m.step)
         self.world_t = max(self.world_t, m.t_s)
+
+    def _applied_commands(self, poses: dict[int, tuple]) -> dict[int, tuple]:
+        """Real time, the world plant: each vehicle's input at a complete round. Its latest command while
+        that is fresh; once older than the world's command timeout, what the world applied instead (the
+        pose's v, ω: a hold), marked holding. Repeating a command the recorder last heard (an agent cut off
+        by a partition) would record motion the vehicle did not make."""
+        now = self.clock_s()
+        out = dict(self.cmd_latest)
+        for k, arrived in self.cmd_arrived.items():
+            if now - arrived > CMD_TIMEOUT_S and k in poses:
+                out[k] = (poses[k][4], poses[k][5], True)
+        return out
 
     def _on_pose_grid(self, m) -> None:
         """:attr:`pose_grid_s`: interpolate agent k's motion between its last pose and this one onto
@@ -219,6 +233,7 @@ class Recorder:
         self.om_ext[i] = (min(self.om_ext[i, 0], m.omega_rad_s), max(self.om_ext[i, 1], m.omega_rad_s))
         entry = (m.v_m_s, m.omega_rad_s, m.holding)
         self.cmd_latest[m.agent] = entry
+        self.cmd_arrived[m.agent] = self.clock_s()
         if m.step >= 0 and (m.step % self.record_every == 0 or m.step == self._last_step() - 1):
             self.cmds[m.step][m.agent] = entry
 

@@ -37,7 +37,7 @@ import time
 import numpy as np
 
 from swarm.errors import MessageError
-from swarm.proc.common import Lifecycle, Loaded, swarm_name
+from swarm.proc.common import CMD_TIMEOUT_S, Lifecycle, Loaded, swarm_name
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 from swarm.sim.plant import step_unicycle_complex
 from swarm.transport.codec import Validator, log_first_reject
@@ -51,7 +51,7 @@ _TRACE = bool(os.environ.get("SWARM_TRACE"))
 class WorldProcess:
     def __init__(self, loaded: Loaded, bus: Bus, life: Lifecycle, *, clock: str = "lockstep", rate_hz: float = 20.0,
                  physics_hz: float = 50.0, epoch: float | None = None, name: str | None = None, deadline_s: float = 2.0,
-                 startup_timeout_s: float = 60.0, cmd_timeout_s: float = 0.5) -> None:
+                 startup_timeout_s: float = 60.0, cmd_timeout_s: float = CMD_TIMEOUT_S) -> None:
         st = loaded.setup
         self.st = st
         self.bus, self.life, self.clock = bus, life, clock
