@@ -6,7 +6,8 @@ both its TCP and its UDP link (``transport = "tcp+udp"``, docs/network.md "Trans
 - Sim I in real time settles below 0.5 m within 1.5× the undisturbed settle time (``swarm sim`` of
   the same scenario), with no command out of bounds and no rejected input;
 - a 10 s partition of two rovers (both their links cut: they lose the others and the reference)
-  reconverges within 60 s after the heal, the two holding (v = ω = 0) while cut.
+  reconverges within 60 s after the heal (back below 0.5 m, and no worse afterwards than in the
+  minute before the cut), the two holding (v = ω = 0, as the world applied it) while cut.
 
 Both are skipped with the reason unless SWARM_NETNS_ACCEPTANCE=1: the acceptance is not met yet
 (measured: docs/performance.md "Network"), and a known failure should not cost CI 10 minutes; set it to run
@@ -127,6 +128,17 @@ def test_a_partition_of_two_rovers_reconverges_after_the_heal(tmp_path):
     v, om = rec["v"][:, 0], rec["omega"][:, 0]
     assert during.sum() >= 5
     assert np.all(v[during][:, :2] == 0.0) and np.all(om[during][:, :2] == 0.0)
-    settle = summary["settle_time_0p5_s"]
-    assert settle is not None, f"not reconverged: final error {summary['final_error_m']:.3f} m"
-    assert settle <= heal + 60.0, settle
+    # reconverged: back below 0.5 m within 60 s of the heal, and from then on no worse than the same
+    # links allowed in the minute before the cut. Not "the last crossing of 0.5 m before heal + 60":
+    # through these links the error itself crosses 0.5 m again every few graph cycles without any
+    # partition (graph 4's directed cycles: swarm sim with [sim.comm] for 300 s, 0.74 m at 148 s and
+    # 0.59 m at 274 s; docs/network.md "Steady state through radio links"), so that would measure the
+    # links' steady state, not the partition
+    e = rec["error"][:, 0]
+    back = np.flatnonzero((t > heal) & (e < 0.5))
+    assert back.size, f"not back below 0.5 m after the heal: final error {summary['final_error_m']:.3f} m"
+    t_back = float(t[back[0]])
+    assert t_back <= heal + 60.0, (t_back, heal)
+    before = e[(t > cut - 60.0) & (t < cut)].max()
+    after = e[t > t_back].max()
+    assert after <= before, (after, before, t_back)
