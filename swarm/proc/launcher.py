@@ -530,6 +530,7 @@ class Recorder:
                 "too_old": c.get("too_old"),  # uses left out: data older than max_age_s
                 "received": c.get("received"),
                 "session_reopens": c.get("session_reopens"),  # a multilink session reopened for a lost UDP link (Bus.watch_links)
+                "seq_recoveries": c.get("seq_recoveries"),  # streams taken back: a path switch, or a forgery inside the bound
                 "rejects": rejects,
                 "network_drops": drops,
                 "rates_hz": {kind: self.counts[(kind, k)] / wall_s for kind in ("state", "cmd", "sensing", "pose") if wall_s > 0},
@@ -560,6 +561,7 @@ class Recorder:
                 "agent_inbox_dropped": sum(int(a["inbox_dropped"] or 0) for a in per_agent.values()),
                 "missed_ticks": sum(int(a["missed_ticks"] or 0) for a in per_agent.values()),
                 "session_reopens": sum(int(a["session_reopens"] or 0) for a in per_agent.values()),
+                "seq_recoveries": sum(int(a["seq_recoveries"] or 0) for a in per_agent.values()),
                 "uses_older_than_period_fraction": _fraction(sum(int(a["uses_older_than_period"] or 0) for a in per_agent.values()),
                                                              sum(int(a["uses"] or 0) for a in per_agent.values())),
                 "age_at_use_p50_ms_median_over_agents": float(np.median(p50)) if p50 else None,

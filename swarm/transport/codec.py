@@ -253,16 +253,14 @@ class _Stream:
 
 class _Candidate:
     """A run of rejected messages with consistently increasing ``seq``; ``count``: how many of them
-    arrived since the stream last accepted anything; ``reordered``: how many of those were dropped as
-    ``reordered`` (retracted to ``seq`` if the run takes the stream over: :meth:`SequenceTracker.pop_retracted`)."""
+    arrived since the stream last accepted anything."""
 
-    __slots__ = ("at", "count", "reordered", "seq")
+    __slots__ = ("at", "count", "seq")
 
     def __init__(self, seq: int, at: float) -> None:
         self.seq = seq
         self.at = at
         self.count = 1
-        self.reordered = 0
 
 
 class SequenceTracker:
@@ -294,11 +292,11 @@ class SequenceTracker:
       process counting from 0) is accepted when the sender's liveliness token re-appeared since
       (:meth:`note_restart`) or its stream accepted nothing for more than ``silence_s``; otherwise
       the recovery rule still takes the new count within ``confirm`` messages.
-    - **Reordered, or displaced?** A run that takes its stream back shows that what the stream had
-      accepted was not the sender's (a forgery inside the bound, or an old stream): its messages
-      dropped as ``reordered`` were not reordered, and :meth:`pop_retracted` says how many to count
-      as ``seq`` instead (:class:`Validator` and :func:`decode` do), so a forgery is never reported
-      as the network's doing.
+    - **Reordered, or displaced?** Nothing in a sequence tells a run that takes its stream back after
+      a forgery inside the bound from the live flow of a sender whose faster path died (its last
+      message via UDP, the rest ~0.5 s behind via TCP: measured, issue 16's partition run). Both
+      drop a few messages as ``reordered`` and end in a takeover, counted in :attr:`recoveries`
+      (``seq_recoveries`` in a Status and in summary.json), so either shows; neither is a reject.
 
     Memory is bounded: ``candidates_per_stream`` runs per stream (the shortest, then oldest, is
     dropped for a new one) and ``max_streams`` streams in all (beyond that the older half is
@@ -336,8 +334,6 @@ class SequenceTracker:
         self.max_streams = max_streams
         self.restarts = 0
         self.recoveries = 0
-        self._retracted = 0  # drops counted as reordered that a takeover showed were not (pop_retracted)
-        self._joined: _Candidate | None = None  # the candidate the last rejected message joined
         self._clock = clock
         self._streams: dict[tuple[Hashable, int], _Stream] = {}
         self._boots: dict[Hashable, list[int]] = {}  # a sender's boot ids, in the order their streams began
@@ -364,8 +360,6 @@ class SequenceTracker:
             self.recoveries += 1
             return
         if last - self._reorder_window(stream) <= seq < last:
-            if self._joined is not None:
-                self._joined.reordered += 1
             raise MessageError("reordered", f"overtaken: seq {seq} from {sender!r} (boot {boot}) after {last}")
         what = "replayed" if seq == last else "out of order" if seq < last else "too far ahead"
         raise MessageError("seq", f"{what}: seq {seq} from {sender!r} (boot {boot}) after {last}")
@@ -386,14 +380,11 @@ class SequenceTracker:
             candidates.append(best)
         else:
             if best.at < stream.at:  # the stream accepted something since: count again from here
-                best.count = best.reordered = 0
+                best.count = 0
             best.count += 1
             best.seq, best.at = seq, now
         if best.count < self.confirm or (seq < stream.seq and now - stream.at < self.takeover_quiet_s):
-            self._joined = best
             return False
-        self._joined = None
-        self._retracted += best.reordered
         stream.restart(seq, now)
         return True
 
@@ -403,12 +394,6 @@ class SequenceTracker:
         span = stream.at - stream.at0
         rate = (stream.seq - stream.seq0) / span if span > 0.5 else 0.0
         return self.reorder_window + min(rate, self.max_rate_hz) * self.reorder_window_s
-
-    def pop_retracted(self) -> int:
-        """How many drops counted as ``reordered`` since the last call a takeover showed were not
-        (the stream had accepted a message not in its sender's run): count them as ``seq``."""
-        n, self._retracted = self._retracted, 0
-        return n
 
     def _begin(self, sender: Hashable, boot: int, seq: int, now: float) -> None:
         boots = self._boots.get(sender)
@@ -469,16 +454,6 @@ class RejectCounter(Counter[str]):
         """Count ``error`` under its reason."""
         self[error.reason] += 1
 
-    def retract(self, n: int) -> None:
-        """``n`` drops counted as ``reordered`` were a displaced stream's (SequenceTracker.pop_retracted): count them as ``seq``."""
-        if n:
-            left = self["reordered"] - n
-            if left > 0:
-                self["reordered"] = left
-            else:
-                del self["reordered"]
-            self["seq"] += n
-
     def rejects(self) -> dict[str, int]:
         """The rejects (bad input) per reason, without the network's drops."""
         return {reason: n for reason, n in self.items() if reason not in NETWORK_DROPS and n}
@@ -532,8 +507,6 @@ def decode(
         if counter is not None:
             counter[error.reason] += 1
         raise
-    if tracker is not None and counter is not None:
-        counter.retract(tracker.pop_retracted())
     return message
 
 
@@ -594,12 +567,10 @@ class Validator:
                 raise MessageError("sender", f"Status from {message.who!r} on the key of {parsed.name!r}")
             if parsed.kind is Kind.RESHAPE and message.issued_by != parsed.name:
                 raise MessageError("sender", f"Reshape issued by {message.issued_by!r} on the key of operator {parsed.name!r}")
-            tracker = self.trackers[parsed.kind]
-            tracker.check(sender, message.seq, message.boot)
+            self.trackers[parsed.kind].check(sender, message.seq, message.boot)
         except MessageError as error:
             self._reject(key, error)
             raise
-        self.counter.retract(tracker.pop_retracted())
         return parsed, message
 
     def _reject(self, key: str, error: MessageError) -> None:

@@ -3,8 +3,8 @@ client of the swarm's router puts ONE copy of agent 3's latest state with ``seq 
 ``agent/3/state``, and one of agent 2's latest command with ``seq = 2⁶³ − 1`` on ``agent/2/cmd``.
 Before issue 14 every neighbour then rejected the real agent 3 for the rest of the run, and the
 world agent 2's commands. Now nobody is silenced for more than 1 s: at 20 Hz, 1 s of silence is
-20 genuine messages rejected as ``seq``, and each neighbour's (and the world's) ``reject_seq``
-counter grows by the forged message itself and at most that many more, observed over 3 s.
+20 genuine messages dropped by the sequence check, and each neighbour's (and the world's) ``reject_seq``
++ ``drop_reordered`` counters grow by the forged message itself and at most that many more, observed over 3 s.
 Then a forgery the jump bound cannot refuse (40 ahead of the genuine seq, i.e. 2 s of a 20 Hz
 stream) is accepted once, and the genuine stream takes its sequence back within 1 s."""
 
@@ -43,8 +43,9 @@ def test_one_forged_max_seq_silences_nobody_for_more_than_a_second(tmp_path, rea
 
     receivers = ["agent/1", "agent/2", "agent/4", "agent/5"]  # agent 3's neighbours
 
-    def rejects(who: str) -> int:
-        return statuses[who][-1].counters.get("reject_seq", 0)
+    def rejects(who: str) -> int:  # dropped by the sequence check: rejects, and messages it took for overtaken ones
+        c = statuses[who][-1].counters
+        return c.get("reject_seq", 0) + c.get("drop_reordered", 0)
 
     def reports(who: str) -> int:
         return len(statuses.get(who, ()))

@@ -118,9 +118,9 @@ def test_a_forged_seq_inside_the_bound_silences_for_three_genuine_messages_at_mo
     assert silence <= codec.CONFIRM * rx.period_s + 1e-9
     assert all(rx.genuine() for _ in range(100))
     assert rx.validator.trackers[rx.validator.keys.parse(rx.key).kind].recoveries == 1
-    # the genuine messages it made look overtaken were reported as reordered while it lasted; the
-    # takeover shows they were not: the forgery's doing is counted as rejects, none as the network's
-    assert rx.validator.counter == {"seq": codec.CONFIRM - 1}
+    # the genuine messages it made look overtaken are dropped as reordered (nothing tells them from a
+    # path switch's: test_a_sender_whose_fast_path_dies_is_taken_back_by_its_slow_one); the takeover shows
+    assert rx.validator.counter == {"reordered": codec.CONFIRM - 1}
 
 
 @pytest.mark.parametrize("kind", sorted(STREAMS))
@@ -259,3 +259,16 @@ def test_a_burst_of_overtaken_messages_is_the_networks_doing_and_takes_nothing_o
     assert rx.validator.counter == {"reordered": 10}
     assert rx.validator.counter.rejects() == {}
     assert rx.validator.trackers[rx.validator.keys.parse(rx.key).kind].recoveries == 0
+
+
+def test_a_sender_whose_fast_path_dies_is_taken_back_by_its_slow_one() -> None:
+    """The partition run of issue 16: a sender's states came by UDP until that link died; the same
+    stream then arrives by TCP half a second behind. Its first messages are dropped as reordered,
+    and at its third message (0.1 s without an accepted one by then) the run takes the stream over (a recovery, not a reject)."""
+    rx = Receiver("state")
+    assert all(rx.genuine() for _ in range(50))
+    rx.seq -= 10  # from here on every message is the TCP path's: 10 periods (0.5 s) behind the last accepted
+    accepted = [rx.genuine() for _ in range(10)]
+    assert accepted[:2] == [False, False] and all(accepted[2:])  # the third one, 0.15 s after the last accepted
+    assert rx.validator.counter == {"reordered": 2} and rx.validator.counter.rejects() == {}
+    assert rx.validator.trackers[rx.validator.keys.parse(rx.key).kind].recoveries == 1
