@@ -218,7 +218,7 @@ REORDER_WINDOW_S = 5.0
 """Seconds of a stream's messages (at its mean rate since it began) a message may be behind and still
 be ``reordered``: a multilink session reopened for its lost UDP link (``Bus.watch_links``) keeps
 the old one 3 s, and its TCP link may release what it held ~1 s after the new link took over
-(measured: 97 behind at 100 Hz, issue 16's acceptance, 18 Dec)."""
+(measured: 97 behind at 100 Hz, issue 16's acceptance, 17 Dec)."""
 
 CONFIRM = 3
 """Consecutive consistent messages after which a rejected stream replaces the accepted one."""
