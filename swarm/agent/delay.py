@@ -350,3 +350,30 @@ def derivative_columns() -> np.ndarray:
         g = laws.MAT_BLOCK.start + 4 * laws.MATRICES.index("G_hat_ddot")
         _DERIVATIVES = np.array([laws.SCALARS.index("v_hat_dot"), laws.SCALARS.index("psi_hat_dot"), z, z + 1, g, g + 1, g + 2, g + 3])
     return _DERIVATIVES
+
+
+def feedforward_published(row: np.ndarray, rows: np.ndarray, O_rel: np.ndarray, weight: np.ndarray, phi_star_k: float) -> np.ndarray:
+    """The published ``row`` with its derivative columns replaced by :func:`feedforward_terms` of one
+    agent's neighbours, computed from the packed rows directly (what an agent publishes as
+    ``AgentState.ff``): the same means, without building the whole neighbour view and packing the
+    row again (measured: most of the cost of ``late = "feedforward"`` in real time).
+
+    ``rows`` (M, WIDTH): the neighbours' rows in their frames, as the laws used them; ``O_rel`` (M,):
+    O_kj; ``weight`` (M,): each slot's weight in the means (the mask, times the fade where there is
+    one); ``phi_star_k``: φ*_k. Remark 3.5 as :func:`swarm.core.laws.unpack_neighbours`: ẑ̇_j ↦
+    e^{−iO_kj} ẑ̇_j, Ĝ̈_j = (α, β) ↦ (α, e^{−2iO_kj} β)."""
+    from swarm.core import laws
+
+    cols = derivative_columns()
+    inv_n = 1.0 / max(float(weight.sum()), 1.0)
+    out = np.array(row, dtype=float)
+    rot = np.exp(-1j * O_rel)
+    zc = cols[2]
+    z_dot = (rows[:, zc] + 1j * rows[:, zc + 1]) * rot * np.exp(1j * (phi_star_k - rows[:, laws.SCALARS.index("phi_star")]))
+    z = (z_dot * weight).sum() * inv_n
+    g = cols[4]
+    alpha = ((rows[:, g] + 1j * rows[:, g + 1]) * weight).sum() * inv_n
+    beta = ((rows[:, g + 2] + 1j * rows[:, g + 3]) * (rot * rot) * weight).sum() * inv_n
+    out[cols] = ((rows[:, cols[0]] * weight).sum() * inv_n, (rows[:, cols[1]] * weight).sum() * inv_n,
+                 z.real, z.imag, alpha.real, alpha.imag, beta.real, beta.imag)
+    return out

@@ -32,8 +32,8 @@ from swarm.agent.delay import (
     age_weight,
     delay_settings,
     feedforward_factor,
+    feedforward_published,
     feedforward_row,
-    feedforward_terms,
     late_row,
     matched_relative,
     motion_rate,
@@ -699,10 +699,9 @@ class AgentProcess:
             holding = True
             reason = f"diverged at t = {self.diverged_at_s:.2f} s: state non-finite or beyond the magnitude limits; holding"
         else:
-            if self.sends_ff:  # swarm.agent.delay.feedforward_terms of the view the laws used
-                view = laws.unpack_neighbours(tin.law_rows()[None], np.array([tin.O_rel]), np.array([tin.r_rel]), tin.law_mask()[None] > 0,
-                                              np.zeros((1, M), bool), np.zeros((1, M)), None if tin.weight is None else np.array([tin.weight]))
-                self.ff_row = laws.pack_rows(self.p, tin.own, new_state, *feedforward_terms(view, tin.own.phi_star))[0]
+            if self.sends_ff:  # swarm.agent.delay.feedforward_terms of the rows the laws used
+                self.ff_row = feedforward_published(row, tin.law_rows(), np.asarray(tin.O_rel, dtype=float),
+                                                    tin.law_mask().astype(float), float(tin.own.phi_star[0]))
             self.state = new_state
             self.row = row
             if self.hands_out_flows:  # f_kj of Definition 4.2 / (4.4): other modes hand out none

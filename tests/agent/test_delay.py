@@ -232,3 +232,42 @@ def test_an_agent_publishes_its_feedforward_after_a_tick(frozen_clock) -> None:
     msg = a.bus.out[a.keys.state(1)]
     # one neighbour (b, whose derivatives are 0 before its first tick): the feedforward is their mean, 0
     assert msg.ff is not None and all(x == 0.0 for x in msg.ff)
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_the_published_feedforward_is_feedforward_terms_of_the_view(weighted: bool) -> None:
+    """AgentState.ff as an agent computes it from the packed rows (feedforward_published) equals
+    feedforward_terms of the neighbour view the laws build, packed (to 1e-12), on random rows, frames
+    and weights, masked-out slots included; every column but the derivatives is the row's own."""
+    from swarm.agent.delay import derivative_columns, feedforward_published, feedforward_terms
+    from swarm.core import laws
+    from swarm.core.state import EstimatorState, OwnData
+
+    rng = np.random.default_rng(3)
+    M = 6
+    for _ in range(20):
+        rows = rng.normal(size=(M, laws.WIDTH))
+        O_rel = rng.uniform(-math.pi, math.pi, M)
+        mask = rng.random(M) < 0.7
+        weight = rng.uniform(0.0, 1.0, M) if weighted else None
+        law_mask = mask.astype(float) if weight is None else weight * mask
+        phi_k = float(rng.uniform(-3, 3))
+        view = laws.unpack_neighbours(rows[None], O_rel[None], np.zeros((1, M), complex), law_mask[None] > 0,
+                                      np.zeros((1, M), bool), np.zeros((1, M)), None if weight is None else weight[None])
+        own = OwnData(np.array([4.0]), np.array([phi_k]), np.array([0.3]))
+        cplx = {"c_hat", "z_hat", "e_hat"}
+        state = EstimatorState(**{f: (rng.normal(size=(1, 2)) + 1j * rng.normal(size=(1, 2))) if f.startswith("G_hat")
+                                  else (rng.normal(size=1) + 1j * rng.normal(size=1)) if f in cplx else rng.normal(size=1)
+                                  for f in EstimatorState._fields})
+        expected = laws.pack_rows(laws_params(), own, state, *feedforward_terms(view, own.phi_star))[0]
+        row = laws.pack_rows(laws_params(), own, state, *(np.zeros(1, complex), np.zeros(1), np.zeros(1), np.zeros((1, 2), complex)))[0]
+        got = feedforward_published(row, rows, O_rel, law_mask, phi_k)
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+        others = np.setdiff1d(np.arange(laws.WIDTH), derivative_columns())
+        assert np.array_equal(got[others], row[others])
+
+
+def laws_params():
+    from swarm.core.state import LawParams
+
+    return LawParams()
