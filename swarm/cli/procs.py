@@ -159,6 +159,13 @@ def cmd_world(args: argparse.Namespace) -> int:
 
     if args.rate_hz is None:
         args.rate_hz = 1.0 / _scenario_of(args).dt_s
+    if args.share is not None:  # one vehicle's share of the world, on its rover's host (swarm.proc.share)
+        from swarm.proc.share import WorldShare
+
+        return _serve(args, lambda loaded, bus, life: WorldShare(loaded, bus, life, args.share, clock=args.clock, rate_hz=args.rate_hz,
+                                                                physics_hz=args.physics_hz, epoch=args.epoch, name=args.name,
+                                                                deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout),
+                      "world")
     return _serve(args, lambda loaded, bus, life: WorldProcess(loaded, bus, life, clock=args.clock, rate_hz=args.rate_hz,
                                                               physics_hz=args.physics_hz, epoch=args.epoch, name=args.name,
                                                               deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout), "world")
@@ -179,7 +186,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     launcher = Launcher(loaded, args.config, args.set, out, clock=args.clock, duration=args.duration,
                         console=None if args.json else stderr_console(), rate_hz=args.rate_hz, deadline_s=args.deadline, hosts=args.hosts,
                         tick_phases=args.tick_phases, predict=not args.no_predict, live=args.live, keys_dir=args.keys,
-                        zenoh_config=args.zenoh_config, netns=args.netns, lead_s=args.lead)
+                        zenoh_config=args.zenoh_config, netns=args.netns, lead_s=args.lead, world_shares=args.world_shares)
     if args.live is not None:
         from swarm.record.live import parse_live
 
@@ -286,6 +293,9 @@ def add_subcommands(sub) -> None:
     run.add_argument("--netns", action="store_true",
                      help="real hosts on one machine (root): each agent (or --hosts host) process in a network namespace of its own, "
                           "the router, world, reference and fault proxy in a hub namespace, joined by veth pairs (docs/network.md)")
+    run.add_argument("--world-shares", action="store_true",
+                     help="real time, one process per agent: the world as one share per vehicle (`swarm world --share K`), each "
+                          "beside its agent (with --netns in its namespace, through its link), sensing the others from their poses")
     run.add_argument("--lead", type=non_negative_number("--lead"), default=0.0, metavar="S",
                      help="real time: put t = 0 (the vehicles' start) S seconds after the launch, so that times on the run's clock "
                           "(e.g. [runtime.faults] partitions) are times since the start when start-up takes less than S")
@@ -332,6 +342,8 @@ def add_subcommands(sub) -> None:
     wd.add_argument("--deadline", type=positive_number("--deadline"), default=2.0)
     wd.add_argument("--cmd-timeout", type=positive_number("--cmd-timeout"), default=0.5,
                     help="a vehicle holds once its latest command is older than this (s)")
+    wd.add_argument("--share", type=int, default=None, metavar="K",
+                    help="real time: only vehicle K, sensing the others from their poses (one share per rover's host; docs/network.md)")
     wd.set_defaults(func=cmd_world)
 
     rs = sub.add_parser("reshape", help="publish a Reshape (G0 multiplier blend) to a running swarm")

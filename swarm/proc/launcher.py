@@ -128,7 +128,9 @@ class Recorder:
         self.alive_events: list[str] = []
         self.world_step = 0
         self.world_t = 0.0
-        self.world_done = asyncio.Event()
+        self.world_done = asyncio.Event()  # every one of world_names reported done
+        self.world_names = {"world"}  # the world process, or one share per vehicle (Launcher world_shares: world-K)
+        self._worlds_done: set[str] = set()
         self.changed = asyncio.Event()
         self.record_every = max(1, round(loaded.setup.record_dt / loaded.setup.dt))
         self.drained: list[Subscription] = []
@@ -341,8 +343,10 @@ class Recorder:
         self.statuses[m.who] = m
         if parsed.kind is Kind.PROC_STATUS and m.who == "reference":
             self._note_reshape_acks(m)
-        if parsed.kind is Kind.PROC_STATUS and m.who == "world" and m.state == "done":
-            self.world_done.set()
+        if parsed.kind is Kind.PROC_STATUS and m.who in self.world_names and m.state == "done":
+            self._worlds_done.add(m.who)
+            if self._worlds_done == self.world_names:
+                self.world_done.set()
         self.changed.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
@@ -539,7 +543,8 @@ class Recorder:
         for who, m in sorted(self.statuses.items()):
             if who.startswith("gateway-"):
                 gateways[who[len("gateway-"):]] = {"last_status": m.state, "detail": m.detail, **dict(m.counters)}
-        for who in ("world", "reference", *(f"gateway-{k}" for k in gateways)):
+        shares = {who[len("world-"):]: dict(m.counters) for who, m in sorted(self.statuses.items()) if who.startswith("world-")}
+        for who in ("world", "reference", *(f"gateway-{k}" for k in gateways), *(f"world-{k}" for k in shares)):
             m = self.statuses.get(who)
             if m is not None:
                 rejects, drops = split_status_counters(dict(m.counters))
@@ -571,6 +576,7 @@ class Recorder:
             "reference": ({k: v for k, v in self.statuses["reference"].counters.items() if not k.startswith("reshape_")}
                           if "reference" in self.statuses else None),  # its reshape acknowledgements: process_run.reshapes
             **({"gateways": gateways} if gateways else {}),
+            **({"world_shares": shares} if shares else {}),  # --world-shares: each vehicle's share (swarm.proc.share)
         }
 
 
@@ -680,7 +686,7 @@ class Launcher:
     def __init__(self, loaded: Loaded, config_path: str, overrides: list[str], out: Path, *, clock: str, duration: float | None,
                  console=None, rate_hz: float = 20.0, deadline_s: float = 2.0, hosts: int = 0,
                  tick_phases: str = "spread", predict: bool = True, live: str | None = None, keys_dir: str | None = None,
-                 zenoh_config: str | None = None, netns: bool = False, lead_s: float = 0.0) -> None:
+                 zenoh_config: str | None = None, netns: bool = False, lead_s: float = 0.0, world_shares: bool = False) -> None:
         self.loaded = loaded
         self.config_path = str(Path(config_path).resolve())
         self.overrides = overrides
@@ -707,6 +713,15 @@ class Launcher:
         self.net = None  # the swarm.net.netns.Netns of the run while it runs
         self.bind_host = "127.0.0.1"  # where the router and the fault links listen (the hub's bridge address with --netns)
         self.failure: str | None = None  # why the run could not go on (a child it cannot do without exited)
+        self.world_shares = world_shares  # the world as one share per vehicle beside its agent (swarm.proc.share)
+        if world_shares:
+            if clock != "realtime":
+                raise ConfigError("world shares run in real time only (lockstep needs one world)", "--world-shares")
+            if hosts > 0:
+                raise ConfigError("world shares go beside one process per agent, not with --hosts", "--world-shares")
+            if keys_dir is not None or bool(((loaded.scenario.runtime or {}).get("security") or {}).get("enabled")):
+                raise ConfigError("world shares are not secured yet (a share would need its own certificate and rules: "
+                                  "docs/network.md, 'Not done yet')", "--world-shares")
         self.events: list[str] = []
         self.faults = faults_from_runtime(loaded.scenario.runtime)  # [runtime.faults]: children reach the router through it
         from swarm.agent.delay import delay_settings
@@ -719,8 +734,9 @@ class Launcher:
             check_links(self.faults, self._child_names())
 
     def _spawn(self, what: str, extra: list[str], endpoint: str) -> None:
+        beside = f"agent{what.removeprefix('world-')}" if what.startswith("world-") else what  # a share: its agent's host
         if self.fault_links is not None:
-            endpoint = self.fault_links.endpoint(what, endpoint)
+            endpoint = self.fault_links.endpoint(beside, endpoint)  # a share shares its rover's link
         cmd = [sys.executable, "-m", "swarm", *extra, "--config", self.config_path, "--router", endpoint,
                "--seed", str(self.loaded.seed), "--clock", self.clock, "--epoch", repr(self.epoch), "--name", self.name,
                "--parent-pid", str(os.getpid())]
@@ -730,10 +746,10 @@ class Launcher:
             cmd += ["--duration", repr(self.duration)]
         for item in self.overrides:
             cmd += ["--set", item]
-        if self.net is not None and what.startswith(("agent", "host")):  # its own "computer" (world, reference: the hub)
+        if self.net is not None and beside.startswith(("agent", "host")):  # its own "computer" (world, reference: the hub)
             import shutil
 
-            i = int(what.removeprefix("agent").removeprefix("host")) - (1 if what.startswith("agent") else 0)
+            i = int(beside.removeprefix("agent").removeprefix("host")) - (1 if beside.startswith("agent") else 0)
             cmd = [shutil.which("ip") or "/usr/sbin/ip", "netns", "exec", self.net.hosts[i].ns, *cmd]
         log = open(self.out / "logs" / f"{what}.log", "wb")  # noqa: SIM115 - owned by the child
         self.children[what] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -800,7 +816,13 @@ class Launcher:
                 (self.out / "live.txt").write_text(self.view.url + "\n")
             if self.faults is not None:
                 await self._start_faults(port, udp_port)
-            self._spawn("world", ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)], endpoint)
+            if self.world_shares:  # one share per vehicle, beside its agent: its namespace, its link
+                for k in range(1, N + 1):
+                    self._spawn(f"world-{k}", ["world", "--share", str(k), "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)],
+                                endpoint)
+                rec.world_names = {f"world-{k}" for k in range(1, N + 1)}
+            else:
+                self._spawn("world", ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)], endpoint)
             self._spawn("reference", ["reference"], endpoint)
             no_predict = [] if self.predict else ["--no-predict"]
             if self.hosts > 0:
@@ -936,7 +958,7 @@ class Launcher:
                 rec.drain()
                 if self.view is not None:
                     self.view.update(rec)
-                for what in ("world", "reference"):  # the run cannot go on without either
+                for what in (*sorted(rec.world_names), "reference"):  # the run cannot go on without any of them
                     code = self.children[what].poll()
                     if code is not None:
                         self.failure = f"the {what} process exited with code {code} at t = {rec.world_t:.1f} s (logs/{what}.log)"

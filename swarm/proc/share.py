@@ -1,5 +1,6 @@
-"""One vehicle's share of the world, on its own host (real time only; written, not yet on the CLI nor tested:
-docs/network.md "Not done").
+"""One vehicle's share of the world, on its own host (real time only): ``swarm world --share K``, and
+``swarm run --world-shares`` (one per vehicle, beside its agent; with ``--netns`` in its namespace,
+through its link; tests/processes/test_world_shares.py).
 
 In the field each rover carries its own vehicle and gateway (docs/companion.md): its commands never
 cross the radio, and it senses the others from their poses, which do (GNSS + heading of both
