@@ -876,7 +876,8 @@ class Launcher:
                 # --netns: where each process ran (world, reference, router, recorder and fault proxy: the hub)
                 "netns": None if self.net is None else {
                     "hub": self.net.hub.address,
-                    "hosts": {n: h.address for n, h in zip(self._child_names()[2:], self.net.hosts, strict=True)}},
+                    "hosts": {n: h.address for n, h in zip(self._child_names()[2:], self.net.hosts, strict=True)},
+                    **({"world_shares": {f"world-{k}": h.address for k, h in enumerate(self.net.hosts, 1)}} if self.world_shares else {})},
                 # every reshape the recorder saw and applied to what it measures against, with its issuer: the
                 # operator of its key (with security on, only that operator's certificate may put there)
                 "reshapes": reshapes,
