@@ -176,6 +176,11 @@ class Safety(Base):
     deadlock_turn_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi / 2)] = math.pi / 2
     formation_frame: bool = False
     deadlock_cone_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.0
+    commit_s: NonNeg = 0.0
+    commit_window_s: Pos = 2.0
+    commit_speed_m_s: Pos = 0.5
+    commit_reach_m: NonNeg = 0.6
+    commit_min_speed_m_s: NonNeg = 0.03
 
 
 class Scenario(Base):
@@ -650,7 +655,9 @@ def safety_params(sc: Scenario, bounds: DerivedBounds, tick_s: float | None = No
     out = SafetyParams(enabled=t.enabled, radius_m=t.radius_m, lookahead_m=t.lookahead_m, margin_m=margin, gamma=t.gamma,
                        speed_weight=t.speed_weight, turn_weight_m2=t.turn_weight_m2, deadlock_ratio=t.deadlock_ratio,
                        deadlock_turn_rad=t.deadlock_turn_rad, range_m=range_m, max_neighbours=t.max_neighbours,
-                       formation_frame=t.formation_frame, deadlock_cone_rad=t.deadlock_cone_rad)
+                       formation_frame=t.formation_frame, deadlock_cone_rad=t.deadlock_cone_rad, commit_s=t.commit_s,
+                       commit_window_s=t.commit_window_s, commit_speed_m_s=t.commit_speed_m_s, commit_reach_m=t.commit_reach_m,
+                       commit_min_speed_m_s=t.commit_min_speed_m_s)
     if not t.enabled:
         return out
     if t.gamma * h > 1.0:
@@ -756,6 +763,9 @@ def build_setup(
     every = max(1, round(sc.graph.update_every_s / sc.dt_s)) if sc.graph.kind == "range" else 1
     phi_r = sc.pattern.phi_r if sc.pattern.phi_r is not None else sc.pattern.phi_star  # tracking: unused, φ* stands in
     guard = safety_params(sc, bounds)
+    if guard.enabled and guard.commit_s > 0.0 and (discretisation or sc.discretisation) == "exact":
+        raise ConfigError("safety.commit_s > 0 (the filter's memory, S9) is held per tick; the exact discretisation's RK4 stages "
+                          "have none: set it to 0 for --exact", "$.safety.commit_s")
     # with the filter on, every pair starts outside its inflated disc whatever the headings: centres ≥ D + 2l
     separation = guard.distance_m + 2.0 * guard.lookahead_m if guard.enabled else 0.0
     initial = initial_conditions(sc, seeds, separation)

@@ -295,9 +295,12 @@ class AgentHost:
         h = np.array([d for _, _, d, _ in todo]) / n_sub
         if n_sub > 1:
             self.counters["substepped_rounds"] = self.counters.get("substepped_rounds", 0) + 1
+        guard = self._with_memory(guard, [a for a, _, _, _ in todo], h)
         new = state
         for _ in range(n_sub):
             u = laws.agent_update(first.p, own, new, view, split, guard)
+            if guard is not None:
+                guard = guard._replace(memory=u.safety_memory)
             moved = type(state)(*(x + h.reshape((-1,) + (1,) * (x.ndim - 1)) * d for x, d in zip(new, u.deriv, strict=True)))
             new = laws.finish_step(first.p, moved, draws)
         published = laws.pack_published(first.p, own, new, u)
@@ -306,6 +309,8 @@ class AgentHost:
         share = int(1e6 * (time.thread_time() - cpu0) / n)
         for i, (a, t, _, _) in enumerate(todo):
             c0 = time.thread_time()
+            if guard is not None:
+                a.safety_memory = np.array(u.safety_memory[i])
             a.complete(t, _take(few, i), _take(new, i), -1, bool(sane[i]), published[i].copy())
             a.counters["tick_cpu_us"] = a.counters.get("tick_cpu_us", 0) + share + int(1e6 * (time.thread_time() - c0))
         self.counters["batched_ticks"] = self.counters.get("batched_ticks", 0) + n
@@ -325,6 +330,13 @@ class AgentHost:
             psi[i, :m] = t.guard_psi
             mask[i, :m] = True
         return SafetyInput(first.guard, rel, psi, mask)
+
+    @staticmethod
+    def _with_memory(guard: SafetyInput | None, agents: list, h: np.ndarray) -> SafetyInput | None:
+        """``guard`` carrying the agents' filter memories (S9) and their sub-step ``h`` (s, per agent)."""
+        if guard is None:
+            return None
+        return guard._replace(memory=np.stack([a.safety_memory for a in agents]), dt=h)
 
     async def lockstep(self) -> None:
         async with asyncio.TaskGroup() as tg:

@@ -236,7 +236,8 @@ def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: cor
     x = np.zeros(compiled_laws.N_STATE) if state is None else state
     compiled_laws.agent_tick(np.zeros((1, laws.WIDTH)), np.zeros(1), np.zeros(1, complex), np.zeros(1, bool), 1.0, 0.0, 0.0, x, dt,
                              compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", law_mode(p), np.zeros(1),
-                             np.ones(1), 0.0, bool(g.enabled), g.vector(), np.full(1, 10.0 + 0j), np.zeros(1))
+                             np.ones(1), 0.0, bool(g.enabled), g.vector(), np.full(1, 10.0 + 0j), np.zeros(1),
+                             np.zeros(core_safety.N_MEMORY))
 
 
 class AgentProcess:
@@ -350,6 +351,8 @@ class AgentProcess:
             sc = loaded.scenario
             fixed = msgspec.structs.replace(sc, safety=msgspec.structs.replace(sc.safety, range_m=self.guard.range_m))
             self.guard = safety_params(fixed, loaded.bounds, tick_s=1.0 / opts.rate_hz)
+        self.safety_memory = np.zeros(core_safety.N_MEMORY)
+        """The collision filter's memory (S9, :func:`swarm.core.safety.filter_step`), carried from tick to tick."""
         if self.guard.enabled:
             self.counters.update(safety_ticks=0, safety_modified=0, safety_infeasible=0, safety_deadlock=0)
         self.engine = pick_engine(self.p, opts.engine)
@@ -528,11 +531,17 @@ class AgentProcess:
                                           weight)
             split = np.ones((1, M)) if tin.split is None else tin.split[None]
             guard = tin.guard(self.guard)
+            if guard is not None:  # the filter's memory (S9), advanced by every sub-step
+                guard = guard._replace(memory=self.safety_memory[None], dt=h)
             draw = order.reset_draw(self.seed, np.array([self.k]), draw_step)
             new_state = self.state
             for _ in range(n_sub):  # the neighbours' data held over the sub-steps (substeps)
                 u = laws.agent_update(self.p, tin.own, new_state, view, split, guard)
                 new_state = laws.finish_step(self.p, euler_advance(new_state, u.deriv, h), draw)
+                if guard is not None:
+                    guard = guard._replace(memory=u.safety_memory)
+            if guard is not None:
+                self.safety_memory = np.array(u.safety_memory[0])
             self.complete(tin, u, new_state, step)
         self.counters["tick_cpu_us"] = self.counters.get("tick_cpu_us", 0) + int(1e6 * (time.thread_time() - cpu0))
 
@@ -553,7 +562,7 @@ class AgentProcess:
             new, row, v, om, holding, clamped, finite, flows_out, status = self._laws.agent_tick(
                 rows, O_rel, r_rel, mask, self._d_star0, self._phi0, tin.sensing.psi,
                 flat, float(dt), self._law_vector, self._saturate, self._integrator, self._mode, flow_in, split, w_draw,
-                on, self._guard_vector, g_rel, g_psi)  # fmt: skip
+                on, self._guard_vector, g_rel, g_psi, self.safety_memory)  # fmt: skip
             all_finite = all_finite and finite
             flat = new
         finite = all_finite

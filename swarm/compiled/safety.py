@@ -21,5 +21,9 @@ if not _REGISTERED:  # once per process: numba keeps one overload per function
     _core._numba_registered = True  # type: ignore[attr-defined]
 
 filter_one = njit(cache=True)(_core.filter_one)
-"""(v_nom, ω_nom, ψ, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par, v−, v+, ω−, ω+) →
+"""(v_nom, ω_nom, ψ, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par, v−, v+, ω−, ω+, q_ref x, y) →
 (v, ω, status): :func:`swarm.core.safety.filter_one`, compiled."""
+
+filter_step = njit(cache=True)(_core.filter_step)
+""":func:`swarm.core.safety.filter_step` compiled: :data:`filter_one`'s arguments, then the agent's memory
+(updated in place) and the tick dt (S9)."""

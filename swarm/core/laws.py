@@ -38,7 +38,8 @@ class Update(NamedTuple):
     neighbours, so the agent holds (v = ω = 0) and freezes its estimates. ``clamped``: the final
     [v±]×[ω±] clamp was active. ``v_check``, ``omega_check``, ``zeta``: diagnostics.
     ``safety_status``: the collision filter's status (:data:`swarm.core.safety.STATUS_NAMES`;
-    :data:`~swarm.core.safety.NOMINAL` everywhere when it is off). ``v``, ``omega`` are the command
+    :data:`~swarm.core.safety.NOMINAL` everywhere when it is off); ``safety_memory``: its memory after
+    the tick (S9), when the guard carried one. ``v``, ``omega`` are the command
     after the filter, the one applied, and the observer (3.31) is fed with it.
     """
 
@@ -55,6 +56,8 @@ class Update(NamedTuple):
     omega_check: np.ndarray
     zeta: np.ndarray
     safety_status: np.ndarray | None = None
+    safety_memory: np.ndarray | None = None
+    """The filter's memory after this tick (S9; :func:`swarm.core.safety.filter_step`) when the guard carried one."""
 
 
 def agent_update(
@@ -68,6 +71,8 @@ def agent_update(
     the nominal command of (3.19) (0 for a holding agent) goes through
     :func:`swarm.core.safety.safety_filter` in the box [v−, v+] × [ω−, ω+], and the observer (3.31)
     uses the filtered v, the one the plant receives. The estimators (3.27)-(3.30) do not see it.
+    With ``guard.memory`` the filter's memory (S9) advances by ``guard.dt`` and comes back in
+    ``Update.safety_memory`` (the caller carries it to the next tick).
 
     Weighted neighbours (``nbr.weight``, beyond the thesis; a real-time agent fading old data,
     docs/runtime.md): slot j counts w_j ∈ [0, 1] in every sum of (3.27)-(3.31), and the means of
@@ -156,14 +161,15 @@ def agent_update(
         v = np.where(holding, 0.0, v)
         omega = np.where(holding, 0.0, omega)
     status = np.zeros(np.shape(v), dtype=np.int64)
+    memory = None if guard is None else guard.memory
     if guard is not None and guard.params.enabled:
         iv = p.intervals
         # (S7)'s q_ref: the look-ahead velocity on the target, (sat v̌ + i l sat ω̌) e^{iψ̌} (0 while holding)
         q_ref = (sat(v_check, iv.V_lo, iv.V_hi) + 1j * guard.params.lookahead_m * sat(omega_check, iv.W_lo, iv.W_hi)) * np.exp(1j * psi_check)
         q_ref = np.where(holding, 0j, q_ref)
         res = safety.safety_filter(guard.params, v, omega, own.psi, guard.r_rel, guard.psi_nbr, guard.mask,
-                                   (iv.v_lo, iv.v_hi, iv.omega_lo, iv.omega_hi), q_ref=q_ref)
-        v, omega, status = res.v, res.omega, res.status
+                                   (iv.v_lo, iv.v_hi, iv.omega_lo, iv.omega_hi), q_ref=q_ref, memory=guard.memory, dt=guard.dt)
+        v, omega, status, memory = res.v, res.omega, res.status, res.memory
     e_dot = e_dot_free - v * np.exp(1j * own.psi)
 
     deriv = Derivatives(
@@ -181,7 +187,7 @@ def agent_update(
     if np.any(holding):
         hold = holding
         deriv = Derivatives(*(np.where(hold.reshape(hold.shape + (1,) * (d.ndim - hold.ndim)), 0.0, d) for d in deriv))
-    return Update(deriv, v, omega, c_used, z_used, z_dot, flows_out, holding, clamped, v_check, omega_check, zeta, status)
+    return Update(deriv, v, omega, c_used, z_used, z_dot, flows_out, holding, clamped, v_check, omega_check, zeta, status, memory)
 
 
 def finish_step(p: LawParams, s: EstimatorState, w_reset_draw: np.ndarray | None) -> EstimatorState:

@@ -126,8 +126,15 @@ DEADLOCK_BREAK = 3  # the right-hand rule rotated the nominal before the QP (S7)
 STATUS_NAMES = ("nominal", "modified", "infeasible", "deadlock_break")
 
 # indices of the float vector the scalar functions read (:meth:`SafetyParams.vector`)
-P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN, P_FRAME, P_DEAD_CONE = range(10)
-N_PARAMS = 10
+(P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN, P_FRAME, P_DEAD_CONE,
+ P_COMMIT_S, P_COMMIT_WINDOW, P_COMMIT_SPEED, P_COMMIT_REACH, P_COMMIT_MIN) = range(15)
+N_PARAMS = 15
+
+# the filter's per-agent memory of (S9) (:func:`filter_step`): float vector, carried from tick to tick
+MEM_BLOCKED = 0  # running mean (time constant commit_window_s) of "blocked by a neighbour in contact ahead"
+MEM_COMMIT = 1  # seconds of the committed detour left (0: none)
+N_MEMORY = 2
+COMMIT_TRIGGER = 0.5  # the running mean at which the agent commits
 
 _REL_TOL = 1e-9  # feasibility tolerance, relative to the magnitude of a constraint's terms
 _ABS_TOL = 1e-12
@@ -151,6 +158,11 @@ class SafetyParams:
     ``max_neighbours``: at most this many of them, the nearest, enter the filter.
     ``formation_frame``: the agent ahead keeps its half relative to q_ref too (S4').
     ``deadlock_cone_rad``: a nominal aimed within this of a neighbour in contact is a deadlock (S7; 0: off).
+    ``commit_s``: T, how long a committed detour (S9) lasts, s (0: no memory, the filter is stateless);
+    ``commit_window_s``: W, the time constant of the blocked-progress mean that triggers it, s;
+    ``commit_speed_m_s``: the detour's speed about the neighbour, relative to the formation, m/s;
+    ``commit_reach_m``: a neighbour is in contact for (S9) when the look-ahead points are closer than D + this;
+    ``commit_min_speed_m_s``: a tick counts as blocked only if |ρ0| is at least this (a settled agent does not commit).
     """
 
     enabled: bool = False
@@ -166,6 +178,11 @@ class SafetyParams:
     max_neighbours: int = 8
     formation_frame: bool = False
     deadlock_cone_rad: float = 0.0
+    commit_s: float = 0.0
+    commit_window_s: float = 2.0
+    commit_speed_m_s: float = 0.5
+    commit_reach_m: float = 0.6
+    commit_min_speed_m_s: float = 0.03
 
     def __post_init__(self) -> None:
         checks = (
@@ -178,6 +195,11 @@ class SafetyParams:
             ("deadlock_ratio", 0.0 <= self.deadlock_ratio < 1.0, "must be in [0, 1)"),
             ("deadlock_turn_rad", 0.0 < self.deadlock_turn_rad <= math.pi / 2, "must be in (0, π/2]"),
             ("deadlock_cone_rad", 0.0 <= self.deadlock_cone_rad < math.pi / 2, "must be in [0, π/2)"),
+            ("commit_s", self.commit_s >= 0.0, "must be ≥ 0"),
+            ("commit_window_s", self.commit_window_s > 0.0, "must be > 0"),
+            ("commit_speed_m_s", self.commit_speed_m_s > 0.0, "must be > 0"),
+            ("commit_reach_m", self.commit_reach_m >= 0.0, "must be ≥ 0"),
+            ("commit_min_speed_m_s", self.commit_min_speed_m_s >= 0.0, "must be ≥ 0"),
             ("range_m", self.range_m > 0.0, "must be > 0"),
             ("max_neighbours", self.max_neighbours >= 1, "must be ≥ 1"),
         )
@@ -210,6 +232,11 @@ class SafetyParams:
         out[P_DEAD_SIN] = math.sin(beta)
         out[P_FRAME] = 1.0 if self.formation_frame else 0.0
         out[P_DEAD_CONE] = math.cos(self.deadlock_cone_rad) if self.deadlock_cone_rad > 0.0 else 2.0  # 2: never
+        out[P_COMMIT_S] = self.commit_s
+        out[P_COMMIT_WINDOW] = self.commit_window_s
+        out[P_COMMIT_SPEED] = self.commit_speed_m_s
+        out[P_COMMIT_REACH] = self.commit_reach_m
+        out[P_COMMIT_MIN] = self.commit_min_speed_m_s
         return out
 
 
@@ -253,12 +280,16 @@ def default_range(distance_m: float, gamma: float, v_max: float, omega_max: floa
 class SafetyInput(NamedTuple):
     """What the filter senses (leading shape …, K slots): ``r_rel`` complex r_jk^k, m, k's frame;
     ``psi_nbr`` the neighbours' headings in k's frame (ψ_j − O_k), rad; ``mask`` bool, which slots
-    are sensed agents. :func:`swarm.core.laws.agent_update` runs the filter with ``params`` on it."""
+    are sensed agents. :func:`swarm.core.laws.agent_update` runs the filter with ``params`` on it.
+    ``memory`` (…, :data:`N_MEMORY`): the agents' filter memory before this tick (S9), and ``dt`` the
+    tick, s; None: no memory (the filter as :func:`filter_one`)."""
 
     params: SafetyParams
     r_rel: np.ndarray
     psi_nbr: np.ndarray
     mask: np.ndarray
+    memory: np.ndarray | None = None
+    dt: float | np.ndarray = 0.0
 
 
 def lookahead_velocity(v: np.ndarray, omega: np.ndarray, psi: np.ndarray, lookahead_m: float) -> np.ndarray:
@@ -472,7 +503,7 @@ def filter_one(
     par: np.ndarray, v_lo: float, v_hi: float, omega_lo: float, omega_hi: float,
     ref_x: float, ref_y: float,
 ) -> tuple[float, float, int]:
-    """The filter for one agent: (S4)-(S7). Returns (v, ω, status).
+    """The filter for one agent: (S4)-(S7), without memory (``commit_s`` ignored). Returns (v, ω, status).
 
     ``v_nom`` m/s, ``omega_nom`` rad/s: the nominal command of (3.19). ``psi``: own heading, own frame.
     ``rel_x``, ``rel_y`` (≥ count,): sensed r_jk^k, m; ``psi_nbr``: neighbours' headings in k's frame;
@@ -482,6 +513,18 @@ def filter_one(
     ``ref_x``, ``ref_y``: q_ref of (S7), the formation's look-ahead velocity at k, own frame, m/s
     (0, 0 for a fixed goal: then the tie-break acts on the nominal itself).
     """
+    return filter_solve(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
+                        v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
+
+
+def filter_solve(
+    v_nom: float, omega_nom: float, psi: float,
+    rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray,
+    pdot_x: np.ndarray, pdot_y: np.ndarray, vel_known: np.ndarray, count: int,
+    par: np.ndarray, v_lo: float, v_hi: float, omega_lo: float, omega_hi: float,
+    ref_x: float, ref_y: float, tie_break: bool,
+) -> tuple[float, float, int]:
+    """:func:`filter_one`'s (S4)-(S6), then with ``tie_break`` the right-hand rule (S7); arguments as there."""
     dist = par[P_DIST]
     look = par[P_LOOK]
     gamma = par[P_GAMMA]
@@ -558,7 +601,7 @@ def filter_one(
     q0n = q0x * q0x + q0y * q0y
     ratio = par[P_DEAD_RATIO]
     cone = par[P_DEAD_CONE]
-    if ratio > 0.0 and q0n > _MIN_SPEED * _MIN_SPEED:
+    if tie_break and ratio > 0.0 and q0n > _MIN_SPEED * _MIN_SPEED:
         slow = (v - qrx) * q0x + (look * w - qry) * q0y < ratio * q0n
         q0wx = q0x * c - q0y * s  # ρ0 in k's frame
         q0wy = q0x * s + q0y * c
@@ -582,7 +625,87 @@ def filter_one(
     return v, w, status
 
 
-SCALAR_HELPERS = (satisfies, qp_on_lines, min_slack, maxmin_on_box)
+def filter_step(
+    v_nom: float, omega_nom: float, psi: float,
+    rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray,
+    pdot_x: np.ndarray, pdot_y: np.ndarray, vel_known: np.ndarray, count: int,
+    par: np.ndarray, v_lo: float, v_hi: float, omega_lo: float, omega_hi: float,
+    ref_x: float, ref_y: float, mem: np.ndarray, dt: float,
+) -> tuple[float, float, int]:
+    """One tick of the filter with its memory: :func:`filter_one`, then the committed detour (S9).
+
+    ``mem`` (:data:`N_MEMORY`,): the agent's own memory, updated in place (zeros at the start of a
+    run); ``dt``: the tick it is held for, s. Other arguments as :func:`filter_one`. With ``commit_s``
+    = 0 this is :func:`filter_one` exactly and ``mem`` is left alone.
+
+    A tick is *blocked* when the filter changed the nominal, |ρ0| ≥ ``commit_min_speed_m_s`` and a
+    neighbour in contact (look-ahead points closer than D + ``commit_reach_m``) lies ahead of
+    ρ0 = q_nom − q_ref of (S7). ``mem[MEM_BLOCKED]`` is the
+    running mean of that, b ← b + min(dt/W, 1) (blocked − b). When it reaches
+    :data:`COMMIT_TRIGGER` the agent commits for T = ``commit_s``: on each of the next ticks, while a
+    neighbour is in contact, its nominal becomes
+
+        q_c = q_ref + s_c i d̂,   d = p_k − p_j of the nearest neighbour j in contact          (S9)
+
+    (q_ref and s_c = ``commit_speed_m_s`` as above): it drives about j counter-clockwise, keeping j
+    on its left, at s_c relative to the formation, and (S5) is solved on q_c (status
+    :data:`DEADLOCK_BREAK`). i d̂ is perpendicular to d, so (S9) alone does not change |d| to first
+    order, and both agents of a pair that commit turn the same way about their midpoint: they cannot
+    lock on each other. The commitment ends after T, or on the first tick with no neighbour in
+    contact; b restarts from 0.
+    """
+    commit = par[P_COMMIT_S]
+    if commit <= 0.0:
+        return filter_solve(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
+                            v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
+    reach = par[P_DIST] + par[P_COMMIT_REACH]
+    look = par[P_LOOK]
+    c = math.cos(psi)
+    s = math.sin(psi)
+    # ρ0 = q_nom − q_ref in k's frame (q = (v + i l ω) e^{iψ})
+    r0x = (v_nom * c - look * omega_nom * s) - ref_x
+    r0y = (v_nom * s + look * omega_nom * c) - ref_y
+    least = max(par[P_COMMIT_MIN], _MIN_SPEED)
+    moving = r0x * r0x + r0y * r0y > least * least
+    near_d = math.inf
+    near_x = 0.0
+    near_y = 0.0
+    ahead = False
+    for j in range(count):
+        dx = look * c - (rel_x[j] + look * math.cos(psi_nbr[j]))
+        dy = look * s - (rel_y[j] + look * math.sin(psi_nbr[j]))
+        dn = math.sqrt(dx * dx + dy * dy)
+        if dn < reach:
+            if dn < near_d:
+                near_d = dn
+                near_x = dx
+                near_y = dy
+            if moving and dx * r0x + dy * r0y < 0.0:  # (p_j − p_k)·ρ0 > 0
+                ahead = True
+    if mem[MEM_COMMIT] > 0.0 and near_d < math.inf and near_d > 0.0:
+        sc = par[P_COMMIT_SPEED] / near_d
+        qx = ref_x - sc * near_y  # q_ref + s_c i d̂, k's frame
+        qy = ref_y + sc * near_x
+        v_c = qx * c + qy * s  # back to (v, ω) through (S2)
+        w_c = (qy * c - qx * s) / look
+        v, w, status = filter_solve(v_c, w_c, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
+                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, False)
+        mem[MEM_COMMIT] = max(mem[MEM_COMMIT] - dt, 0.0)
+        if status != INFEASIBLE:
+            status = DEADLOCK_BREAK
+        return v, w, status
+    mem[MEM_COMMIT] = 0.0
+    v, w, status = filter_solve(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
+                                v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
+    blocked = 1.0 if (status != NOMINAL and ahead) else 0.0
+    mem[MEM_BLOCKED] += min(dt / par[P_COMMIT_WINDOW], 1.0) * (blocked - mem[MEM_BLOCKED])
+    if mem[MEM_BLOCKED] >= COMMIT_TRIGGER:
+        mem[MEM_COMMIT] = commit
+        mem[MEM_BLOCKED] = 0.0
+    return v, w, status
+
+
+SCALAR_HELPERS = (satisfies, qp_on_lines, min_slack, maxmin_on_box, filter_solve)
 """The functions :func:`filter_one` calls: register them with ``numba.extending.register_jitable`` (in this
 order) before ``numba.njit(filter_one)``, so swarm/core stays free of numba."""
 
@@ -598,6 +721,8 @@ class SafetyResult(NamedTuple):
     omega: np.ndarray
     status: np.ndarray
     h_min: np.ndarray
+    memory: np.ndarray | None = None
+    """(…, :data:`N_MEMORY`): the filter's memory after this tick (S9), when it was given one."""
 
 
 def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -709,6 +834,8 @@ def safety_filter(
     p_dot_nbr: np.ndarray | None = None,
     vel_mask: np.ndarray | None = None,
     q_ref: np.ndarray | None = None,
+    memory: np.ndarray | None = None,
+    dt: float | np.ndarray = 0.0,
 ) -> SafetyResult:
     """The filter (S4)-(S7) for every agent of a leading shape (…): :func:`filter_one`, vectorised.
 
@@ -716,6 +843,8 @@ def safety_filter(
     neighbours' headings in k's frame; ``mask`` (…, M) which slots are sensed neighbours; ``limits``
     (v−, v+, ω−, ω+) of (3.19); ``p_dot_nbr`` (…, M) complex, ``vel_mask`` (…, M): estimated ṗ_j;
     ``q_ref`` (…) complex, own frame: the formation's look-ahead velocity of (S7) (None: 0).
+    ``memory`` (…, :data:`N_MEMORY`), ``dt`` (s, or (…)): the filter's memory and the tick, as :func:`filter_step`
+    (S9); the new memory is returned (not changed in place). None: no memory (:func:`filter_one`).
     """
     v_lo, v_hi, w_lo, w_hi = (float(x) for x in limits)
     v_nom = np.asarray(v_nom, dtype=float)
@@ -735,6 +864,34 @@ def safety_filter(
     nx = np.concatenate((flat.a_v / swv, np.broadcast_to(box[:, 0], (K, 4))), -1)
     ny = np.concatenate((flat.a_omega / sww, np.broadcast_to(box[:, 1], (K, 4))), -1)
     nb = np.concatenate((flat.b, np.broadcast_to(box[:, 2], (K, 4))), -1)
+    # (S9): the committed detour replaces the nominal where the memory says so (filter_step)
+    commit_on = p.commit_s > 0.0 and memory is not None
+    committed = np.zeros(K, bool)
+    if commit_on:
+        mem = np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY)
+        look = p.lookahead_m
+        ref_c = np.zeros(K, complex) if q_ref is None else np.broadcast_to(np.asarray(q_ref, dtype=complex), lead).reshape(K)
+        cc, ss = np.cos(c_psi), np.sin(c_psi)
+        r0x = (v0 * cc - look * w0 * ss) - ref_c.real
+        r0y = (v0 * ss + look * w0 * cc) - ref_c.imag
+        least = max(p.commit_min_speed_m_s, _MIN_SPEED)
+        moving = r0x * r0x + r0y * r0y > least * least
+        dn = np.sqrt(flat.d_x * flat.d_x + flat.d_y * flat.d_y)
+        contact = fmask & (dn < p.distance_m + p.commit_reach_m)
+        ahead = (contact & moving[:, None] & (flat.d_x * r0x[:, None] + flat.d_y * r0y[:, None] < 0.0)).any(-1)
+        near = np.argmin(np.where(contact, dn, np.inf), -1)[:, None]
+        near_d = np.take_along_axis(np.where(contact, dn, np.inf), near, -1)[:, 0]
+        committed = (mem[:, MEM_COMMIT] > 0.0) & np.isfinite(near_d) & (near_d > 0.0)
+        if np.any(committed):
+            cm = np.flatnonzero(committed)
+            sc = p.commit_speed_m_s / near_d[cm]
+            nxd = np.take_along_axis(flat.d_x, near, -1)[cm, 0]
+            nyd = np.take_along_axis(flat.d_y, near, -1)[cm, 0]
+            qx = ref_c.real[cm] - sc * nyd  # q_ref + s_c i d̂
+            qy = ref_c.imag[cm] + sc * nxd
+            v0, w0 = v0.copy(), w0.copy()
+            v0[cm] = qx * cc[cm] + qy * ss[cm]
+            w0[cm] = (qy * cc[cm] - qx * ss[cm]) / look
     x0, y0 = swv * v0, sww * w0
     v, w = v0.copy(), w0.copy()
     status = np.full(K, NOMINAL, dtype=np.int64)
@@ -764,7 +921,7 @@ def safety_filter(
     # (S7) deadlock: progress of the motion relative to the formation, blocked by a violated row ahead,
     # or aimed within the cone at a neighbour in contact (nominal commands included)
     if p.deadlock_ratio > 0.0 and (np.any(cut) or p.deadlock_cone_rad > 0.0):
-        q = np.flatnonzero(solved)
+        q = np.flatnonzero(solved & ~committed)
         look = p.lookahead_m
         c, s = np.cos(c_psi[q]), np.sin(c_psi[q])
         if q_ref is None:
@@ -799,4 +956,17 @@ def safety_filter(
         v[qi], w[qi] = maxmin_on_box_batch(
             flat.a_v[qi] / norm, flat.a_omega[qi] / norm, flat.b[qi] / norm, fmask[qi], v_lo, v_hi, w_lo, w_hi, v0[qi], w0[qi], swv, sww
         )
-    return SafetyResult(v=v.reshape(lead), omega=w.reshape(lead), status=status.reshape(lead), h_min=h_min)
+    new_mem = None
+    if memory is not None:
+        new_mem = np.array(np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY))
+        if commit_on:
+            status = np.where(committed & solved, DEADLOCK_BREAK, status)
+            blocked = np.where((status != NOMINAL) & ahead, 1.0, 0.0)
+            dt = np.broadcast_to(np.asarray(dt, dtype=float), lead).reshape(K)
+            b = new_mem[:, MEM_BLOCKED] + np.minimum(dt / p.commit_window_s, 1.0) * (blocked - new_mem[:, MEM_BLOCKED])
+            trig = b >= COMMIT_TRIGGER
+            left = np.where(trig, p.commit_s, 0.0)
+            new_mem[:, MEM_BLOCKED] = np.where(committed, new_mem[:, MEM_BLOCKED], np.where(trig, 0.0, b))
+            new_mem[:, MEM_COMMIT] = np.where(committed, np.maximum(new_mem[:, MEM_COMMIT] - dt, 0.0), left)
+        new_mem = new_mem.reshape(*lead, N_MEMORY)
+    return SafetyResult(v=v.reshape(lead), omega=w.reshape(lead), status=status.reshape(lead), h_min=h_min, memory=new_mem)

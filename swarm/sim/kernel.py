@@ -58,6 +58,7 @@ from swarm.compiled.laws import (
 )
 from swarm.compiled.layout import MODE_ROTATING_FLOWS, MODE_TRACKING, P_W_LOWER, P_W_UPPER, RANDOM_SPLIT
 from swarm.core import safety as core_safety
+from swarm.core.safety import N_MEMORY
 
 __all__ = ["WIDTH", "compiled_functions", "law_vector", "pure_python", "run_block", "run_exact_block", "unicycle_step"]
 
@@ -217,6 +218,7 @@ def run_block(
     g_range,
     g_max,
     safety_counts,
+    g_mem,
     pair_min,
     pair_at,
     every,
@@ -260,7 +262,8 @@ def run_block(
     K = min(``g_max``, N − 1) nearest other agents within ``g_range`` (:func:`guard_neighbours`, true
     positions); with ``guard_on`` the filter (``g_par``: :meth:`swarm.core.safety.SafetyParams.vector`)
     runs on them inside :func:`~swarm.compiled.laws.agent_step` and ``safety_counts`` (S, 4) counts
-    its statuses. Always: ``pair_min`` (S,) the smallest centre distance of any pair at a tick's start
+    its statuses; ``g_mem`` (S, N, :data:`~swarm.core.safety.N_MEMORY`) is every agent's filter memory
+    (S9), updated in place. Always: ``pair_min`` (S,) the smallest centre distance of any pair at a tick's start
     and ``pair_at`` (S, 3) where (:func:`closest_pair`), updated in place.
     """
     S, N, M = nbr.shape
@@ -345,7 +348,7 @@ def run_block(
                 x_new, v, omega, holding, clamped, status = agent_step(
                     rows, nbr[s, k], O_buf, r_buf, mask[s, k], d_star[s, k], phi_law[s, k], psi[s, k] - O_k, x,
                     dt, par, saturate, integrator, rot_mode, w_draw, new_rows[s, k], flow, scratch,
-                    (guard_on, g_par, g_x, g_y, g_psi, count, g_pd, g_pd, g_vel),
+                    (guard_on, g_par, g_x, g_y, g_psi, count, g_pd, g_pd, g_vel, g_mem[s, k], dt),
                 )  # fmt: skip
                 if guard_on:
                     safety_counts[s, status] += 1
@@ -490,6 +493,7 @@ def _exact_stage(
     g_cnt = np.zeros(N, dtype=np.int64)
     g_pd = np.zeros(max(K, 1))
     g_vel = np.zeros(max(K, 1), dtype=np.bool_)
+    g_nomem = np.zeros(N_MEMORY)  # no filter memory in the exact mode (S9 is refused there: commit_s = 0)
     for s in range(S):
         seed = seeds[s]
         pos0 = complex(ref_r0[i, 0], ref_r0[i, 1])
@@ -526,7 +530,7 @@ def _exact_stage(
             g_cnt[k] = guard_neighbours(rr, pp, s, k, O_k, K, g_range, g_d, g_j, g_x[k], g_y[k], g_psi[k]) if guard_on else 0
             rates = agent_rates(table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own,
                                 par, saturate, integrator, rot_mode, (no_flow, split[k], flows0[k]), scratch,
-                                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel))
+                                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel, g_nomem, dt))
             g_real[k, 0] = rates[0]
             g_real[k, 1] = rates[1]
             g_real[k, 2] = rates[4].real
@@ -582,7 +586,7 @@ def _exact_stage(
              holding, clamped, status) = agent_rates(
                 table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own, par, saturate,
                 integrator, rot_mode, (flow_in, split[k], flows_unused), scratch,
-                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel),
+                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel, g_nomem, dt),
             )  # fmt: skip
             kx, ky = KX[s, k], KY[s, k]
             kx[0], kx[1], kx[2], kx[3], kx[4], kx[5], kx[6] = c_dot, z_dot_state, e_dot, Gd_a, Gd_b, Gdd_a, Gdd_b

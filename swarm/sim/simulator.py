@@ -37,7 +37,7 @@ from swarm.compiled.layout import MODE_ROTATING_FLOWS, RANDOM_SPLIT, law_mode, l
 from swarm.core import coupling, laws, limits, order
 from swarm.core.geometry import conjugate, real_vec, rotate, vec
 from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
-from swarm.core.safety import SafetyInput, SafetyParams
+from swarm.core.safety import N_MEMORY, SafetyInput, SafetyParams
 from swarm.core.state import Derivatives, EstimatorState, LawParams, OwnData, euler_advance
 from swarm.sim.comm import CommSettings, Delivery
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
@@ -378,6 +378,7 @@ class Simulator:
         last_clamp = np.zeros((S, N), dtype=bool)
         diverged_step = np.full((S, N), -1, dtype=np.int64)  # the tick each agent diverged at, −1 if never
         safety_counts = np.zeros((S, 4), dtype=np.int64)
+        g_mem = np.zeros((S, N, N_MEMORY))  # the filter's memory (S9)
         pair_min = np.full(S, np.inf)
         pair_at = np.zeros((S, 3), dtype=np.int64)
         report_every = max(1, steps // 200)
@@ -417,6 +418,8 @@ class Simulator:
                 else:
                     view, own = self._comm_view(comm, n, ref_rows[n], r, ref.r0[n], psi, nbr, mask, phase, flow_table, published[:, 1:])
                 guard, dist = self._guard_view(r, psi)
+                if guard is not None:  # the filter's memory (S9), carried from tick to tick
+                    guard = guard._replace(memory=g_mem, dt=st.dt)
                 self._count_pairs(dist, n, pair_min, pair_at)
                 with np.errstate(all="ignore"):  # an overflow is caught by the divergence guard below
                     u = laws.agent_update(self.p, own, state, view, self._split(nbr, n), guard)
@@ -428,6 +431,8 @@ class Simulator:
 
                         ff_rows = laws.pack_rows(self.p, own, new_state, *feedforward_terms(view, own.phi_star))
                     sane = limits.sane_rows(rows, new_state.varpi_hat) & np.isfinite(u.v) & np.isfinite(u.omega)
+                if guard is not None:
+                    g_mem = u.safety_memory
                 if not sane.all() or diverged_step.max() >= 0:
                     u, new_state, rows = self._guard(n, sane, diverged_step, u, state, new_state, rows, published[:, 1:])
                 state_before, state = state, new_state
@@ -600,6 +605,7 @@ class Simulator:
         g_par = guard.vector()
         g_on, g_range, g_max = bool(guard.enabled), float(guard.range_m), int(guard.max_neighbours)
         safety_counts = np.zeros((S, 4), dtype=np.int64)
+        g_mem = np.zeros((S, N, N_MEMORY))  # the filter's memory (S9), carried over blocks
         pair_min = np.full(S, np.inf)
         pair_at = np.zeros((S, 3), dtype=np.int64)
         report_every = max(1, steps // 200)
@@ -622,7 +628,7 @@ class Simulator:
                     n0, n1, st.dt, _kernel_array(nbr, owned), _kernel_array(mask, owned), ref_rows, ref_r0, O, d_star, phi_law,
                     par, saturate, integrator, pub, c_hat, z_hat, v_hat, psi_hat, G_hat, G_hat_dot, e_hat, r, psi,
                     cmd, flags, extremes, row_limits, diverged_step, mode, seeds, varpi_hat, flows, flow_ids, sim_par,
-                    g_on, g_par, g_range, g_max, safety_counts, pair_min, pair_at, *recording,
+                    g_on, g_par, g_range, g_max, safety_counts, g_mem, pair_min, pair_at, *recording,
                 )  # fmt: skip
             if progress is not None:
                 first = -(-n0 // report_every) * report_every

@@ -17,7 +17,7 @@ from swarm.agent.runtime import AgentOptions, AgentProcess, _flat_state, _state_
 from swarm.compiled import laws as kernel
 from swarm.compiled.layout import law_mode
 from swarm.core import laws
-from swarm.core.safety import MODIFIED, NOMINAL, SafetyInput, SafetyParams
+from swarm.core.safety import DEADLOCK_BREAK, MEM_COMMIT, MODIFIED, N_MEMORY, NOMINAL, SafetyInput, SafetyParams
 from swarm.core.state import EstimatorState, OwnData, euler_advance
 from swarm.errors import ConfigError
 from swarm.proc.common import Lifecycle, load
@@ -57,7 +57,8 @@ OFF = SafetyParams()
 NO_BODIES = (np.zeros(0, complex), np.zeros(0))
 
 
-def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt, flow_in=None, split=None, draw=0.0, guard=OFF, bodies=NO_BODIES):
+def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt, flow_in=None, split=None, draw=0.0, guard=OFF, bodies=NO_BODIES,
+               memory=None):
     M = mask.size
     flow_in = np.zeros(M) if flow_in is None else flow_in
     split = np.ones(M) if split is None else split
@@ -67,21 +68,26 @@ def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt, flow_in=None, s
     view = laws.unpack_neighbours(rows[None], O_rel[None], r_rel[None], mask[None], phase, flow_in[None])
     K = bodies[0].size
     u = laws.agent_update(p, own, state, view, split[None],
-                          SafetyInput(guard, bodies[0][None], bodies[1][None], np.ones((1, K), bool)))
+                          SafetyInput(guard, bodies[0][None], bodies[1][None], np.ones((1, K), bool),
+                                      None if memory is None else memory[None], dt))
     new = laws.finish_step(p, euler_advance(state, u.deriv, dt), np.array([draw]))
     return new, laws.pack_published(p, own, new, u)[0], u
 
 
-def check_case(p, case, dt, fn, guard=OFF, bodies=NO_BODIES) -> tuple[bool, bool, int]:
+def check_case(p, case, dt, fn, guard=OFF, bodies=NO_BODIES, memory=None) -> tuple[bool, bool, int]:
+    """One tick on both paths; with ``memory`` (the filter's, S9) both start from it and must end equal."""
     rows, O_rel, r_rel, mask, own, state = case
     rng = np.random.default_rng(int(1e6 * abs(O_rel[0])))
     M = mask.size
     flow_in, split, draw = rng.uniform(0.0, 2.0, M), rng.uniform(0.0, 1.0, M), float(rng.uniform())
-    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt, flow_in, split, draw, guard, bodies)
+    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt, flow_in, split, draw, guard, bodies, memory)
+    mem = np.zeros(N_MEMORY) if memory is None else memory.copy()
     new, row, v, om, holding, clamped, finite, flows, status = fn(
         rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(p), bool(p.saturate), p.controller == "integrator",
-        law_mode(p), flow_in, split, draw, guard.enabled, guard.vector(), *bodies,
+        law_mode(p), flow_in, split, draw, guard.enabled, guard.vector(), *bodies, mem,
     )
+    if memory is not None and guard.enabled:
+        np.testing.assert_allclose(mem, u.safety_memory[0], rtol=TOL, atol=TOL)
     assert finite
     assert status == int(u.safety_status[0])
     assert holding == bool(u.holding[0]) == (not mask.any())
@@ -148,6 +154,27 @@ def test_agent_tick_with_the_safety_filter_matches_numpy_chain(params) -> None:
     assert {NOMINAL, MODIFIED} <= statuses  # both branches ran (INFEASIBLE and the tie-break: tests/core/test_safety.py)
 
 
+def test_agent_tick_with_the_filter_memory_matches_numpy_chain(params) -> None:
+    """The committed detour (S9) inside the compiled tick (filter_step, jitted) against agent_update's
+    batched filter: from random memories (some committed, some about to commit) both give the same
+    command, status and new memory."""
+    guard = SafetyParams(enabled=True, radius_m=0.4, margin_m=0.05, range_m=6.0, commit_s=2.0, commit_window_s=0.2,
+                         formation_frame=True, deadlock_cone_rad=0.5)
+    committed = triggered = 0
+    for seed in range(8):
+        rng = np.random.default_rng([seed, 9])
+        for K in (1, 3, 6):
+            for M, reference in ((3, True), (5, False)):
+                memory = np.array([rng.uniform(0.0, 1.0), rng.uniform(0.0, 2.0) if rng.random() < 0.5 else 0.0])
+                bodies = random_bodies(rng, K)
+                case = random_case(rng, M, reference, False)
+                _, _, status = check_case(params, case, 0.05, kernel.agent_tick, guard, bodies, memory)
+                u = numpy_tick(params, *case, 0.05, guard=guard, bodies=bodies, memory=memory)[2]
+                committed += memory[MEM_COMMIT] > 0.0 and status == DEADLOCK_BREAK
+                triggered += memory[MEM_COMMIT] == 0.0 and u.safety_memory[0, MEM_COMMIT] == guard.commit_s
+    assert committed > 0 and triggered > 0  # both branches of (S9) ran
+
+
 def test_the_observer_integrates_the_applied_command(params) -> None:
     """(3.31) with the filter: ê advances by dt (ê̇_free − v u(ψ)) with v the FILTERED command, not the nominal."""
     guard = SafetyParams(enabled=True, radius_m=0.4, margin_m=0.05, range_m=6.0)
@@ -167,7 +194,7 @@ def test_the_observer_integrates_the_applied_command(params) -> None:
         for name in ("c_hat", "z_hat", "v_hat", "psi_hat", "G_hat", "G_hat_dot"):  # the estimators do not see the filter
             assert np.array_equal(getattr(on, name), getattr(free, name)), name
         c_on = kernel.agent_tick(rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(params), True, False,
-                                 law_mode(params), np.zeros(3), np.ones(3), 0.0, True, guard.vector(), *bodies)
+                                 law_mode(params), np.zeros(3), np.ones(3), 0.0, True, guard.vector(), *bodies, np.zeros(N_MEMORY))
         np.testing.assert_allclose(_state_of_flat(c_on[0], state).e_hat, on.e_hat, rtol=TOL, atol=TOL)
         return
     pytest.fail("no random case was cut by the filter")

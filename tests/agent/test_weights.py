@@ -14,6 +14,7 @@ from swarm.agent.runtime import _flat_state, _state_of_flat
 from swarm.compiled import laws as kernel
 from swarm.compiled.layout import law_mode
 from swarm.core import laws
+from swarm.core.safety import N_MEMORY
 from swarm.core.state import EstimatorState, OwnData, euler_advance
 from swarm.proc.common import load
 
@@ -41,7 +42,8 @@ def compiled_tick(p, case, weight):
     m = mask if weight is None else np.asarray(weight, float) * mask
     M = mask.shape[0]
     return kernel.agent_tick(rows, O_rel, r_rel, m, *own, _flat_state(state), 0.01, kernel.law_vector(p), bool(p.saturate),
-                             p.controller == "integrator", law_mode(p), np.zeros(M), np.ones(M), 0.0, False, OFF.vector(), *NO_BODIES)
+                             p.controller == "integrator", law_mode(p), np.zeros(M), np.ones(M), 0.0, False, OFF.vector(), *NO_BODIES,
+                             np.zeros(N_MEMORY))
 
 
 def same(a, b) -> None:

@@ -268,8 +268,10 @@ def _mixed_cases(seed: int, n: int) -> list[dict]:
             for i in range(n)]
 
 
-def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | None = None) -> sf.SafetyResult:
-    """:func:`safety_filter` on the cases stacked along a leading axis (reshaped to ``shape``)."""
+def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | None = None, memory: np.ndarray | None = None,
+             dt: float = 0.0) -> sf.SafetyResult:
+    """:func:`safety_filter` on the cases stacked along a leading axis (reshaped to ``shape``), with the
+    filter's ``memory`` (cases, N_MEMORY) if given."""
     st = {k: np.array([c[k] for c in cases]) for k in cases[0]}
     st["mask"] = np.arange(M)[None, :] < st["count"][:, None]
     st["r_rel"] = st["rel_x"] + 1j * st["rel_y"]
@@ -277,8 +279,9 @@ def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | Non
     st["vel_mask"] = st["vel_known"] & st["mask"]
     shape = shape or (len(cases),)
     a = {k: x.reshape(shape + x.shape[1:]) for k, x in st.items()}
+    mem = None if memory is None else memory.reshape(shape + memory.shape[1:])
     return sf.safety_filter(p, a["v_nom"], a["omega_nom"], a["psi"], a["r_rel"], a["psi_nbr"], a["mask"], BOX, a["p_dot"], a["vel_mask"],
-                            a["q_ref"])
+                            a["q_ref"], memory=mem, dt=dt)
 
 
 CONE = sf.SafetyParams(enabled=True, deadlock_cone_rad=0.5, formation_frame=True)
@@ -298,7 +301,74 @@ def test_batched_equals_scalar(params):
     shaped = _batched(params, cases[:12], (3, 4))  # a leading (S, N) shape gives the same
     flat = _batched(params, cases[:12])
     for a, b in zip(shaped, flat, strict=True):
-        assert np.array_equal(a.ravel(), b)
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert np.array_equal(a.ravel(), b)
+
+
+COMMIT = dataclasses.replace(CONE, commit_s=2.0, commit_window_s=0.2)
+DT_MEM = 0.05
+
+
+def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, fn=sf.filter_step) -> tuple[float, float, int]:
+    return fn(
+        c["v_nom"], c["omega_nom"], c["psi"], c["rel_x"], c["rel_y"], c["psi_nbr"], c["pdot_x"], c["pdot_y"],
+        c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag, mem, dt,
+    )  # fmt: skip
+
+
+def random_memories(seed: int, n: int) -> np.ndarray:
+    """(n, N_MEMORY): the blocked mean anywhere in [0, 1), half of them committed for up to 2 s."""
+    rng = np.random.default_rng(seed)
+    return np.stack((rng.uniform(0.0, 1.0, n), np.where(rng.random(n) < 0.5, rng.uniform(0.0, 2.0, n), 0.0)), -1)
+
+
+@pytest.mark.parametrize("params", [COMMIT, dataclasses.replace(COMMIT, formation_frame=False, deadlock_cone_rad=0.0),
+                                    dataclasses.replace(COMMIT, deadlock_ratio=0.0)], ids=["cone", "plain", "no-tie-break"])
+def test_batched_equals_scalar_with_the_memory(params):
+    """(S9): filter_step (scalar, memory in place) against safety_filter (batched, memory returned): the
+    same commands, statuses and new memories, with committed agents and agents that commit among them."""
+    cases = _mixed_cases(23, 1200)
+    # a nominal on a constraint line within the feasibility tolerance can read NOMINAL in one version and
+    # MODIFIED (by 0) in the other, memory or not (rounding of the rows); (S9) counts the tick as blocked
+    # in one only. Such ties are rare: leave them out.
+    plain = np.array([call_one(params, c) for c in cases])
+    tie = _batched(params, cases).status != plain[:, 2]
+    assert tie.sum() <= 2
+    cases, plain = [c for c, t in zip(cases, tie, strict=True) if not t], plain[~tie]
+    mem = random_memories(5, len(cases))
+    res = _batched(params, cases, memory=mem, dt=DT_MEM)
+    new = mem.copy()
+    one = np.array([step_one(params, c, new[i]) for i, c in enumerate(cases)])
+    assert np.array_equal(res.status, one[:, 2].astype(int))
+    assert np.allclose(res.v, one[:, 0], rtol=1e-9, atol=1e-9)
+    assert np.allclose(res.omega, one[:, 1], rtol=1e-9, atol=1e-9)
+    assert np.allclose(res.memory, new, rtol=1e-12, atol=1e-12)
+    # committed with a neighbour in contact: the detour ran and the time left went down by dt
+    detoured = (mem[:, sf.MEM_COMMIT] > DT_MEM) & (new[:, sf.MEM_COMMIT] == mem[:, sf.MEM_COMMIT] - DT_MEM)
+    committed = (mem[:, sf.MEM_COMMIT] == 0.0) & (new[:, sf.MEM_COMMIT] == params.commit_s)
+    assert detoured.sum() > 50 and committed.sum() > 50  # both branches of (S9) ran, many times
+    changed = (np.abs(one[:, 0] - plain[:, 0]) + np.abs(one[:, 1] - plain[:, 1]) > 1e-6) & detoured
+    assert changed.sum() > 100  # the detour is not the memoryless command (random cases: often the same box corner)
+    assert np.all(one[detoured & (one[:, 2] != sf.INFEASIBLE), 2] == sf.DEADLOCK_BREAK)
+    for lo, hi, x in ((BOX[0], BOX[1], one[:, 0]), (BOX[2], BOX[3], one[:, 1])):
+        assert np.all((x >= lo) & (x <= hi))  # the box holds on the detour too
+    shaped = _batched(params, cases[:12], (3, 4), mem[:12], DT_MEM)
+    assert np.array_equal(shaped.memory.reshape(12, -1), _batched(params, cases[:12], memory=mem[:12], dt=DT_MEM).memory)
+
+
+def test_without_commit_time_the_memory_is_left_alone():
+    """commit_s = 0 (the default): filter_step is filter_one exactly and the memory does not move."""
+    p = dataclasses.replace(COMMIT, commit_s=0.0)
+    cases = _mixed_cases(29, 300)
+    mem = random_memories(7, len(cases))
+    new = mem.copy()
+    assert [step_one(p, c, new[i]) for i, c in enumerate(cases)] == [call_one(p, c) for c in cases]
+    assert np.array_equal(new, mem)
+    res = _batched(p, cases, memory=mem, dt=DT_MEM)
+    assert np.array_equal(res.memory, mem)
+    bare = _batched(p, cases)
+    assert np.array_equal(res.v, bare.v) and np.array_equal(res.omega, bare.omega) and np.array_equal(res.status, bare.status)
 
 
 @pytest.mark.slow
@@ -315,6 +385,16 @@ def test_numba_compiles_the_scalar_filter_unchanged():
                      c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag)  # fmt: skip
         assert a[2] == b[2]
         assert a[:2] == pytest.approx(b[:2], abs=1e-12)
+    stepped = numba.njit(sf.filter_step)  # with the memory of (S9), updated in place by both
+    cases = _mixed_cases(31, 400)
+    mem = random_memories(3, len(cases))
+    for i, c in enumerate(cases):
+        m_py, m_nb = mem[i].copy(), mem[i].copy()
+        a = step_one(COMMIT, c, m_py)
+        b = step_one(COMMIT, c, m_nb, fn=stepped)
+        assert a[2] == b[2]
+        assert a[:2] == pytest.approx(b[:2], abs=1e-12)
+        assert np.allclose(m_py, m_nb, rtol=0.0, atol=1e-12)
 
 
 # ---- closed loops: unicycles driven through each other ------------------------------------------------------
@@ -467,6 +547,7 @@ def formation_pass(p: sf.SafetyParams, slots, starts, rho_max: float = 0.5, dura
     c, dt, l = 0.5 + 0j, 0.05, p.lookahead_m
     slots, r, psi = np.asarray(slots, complex), np.asarray(starts, complex), np.zeros(2)
     dev, arrived, d_min = np.zeros(2), np.full(2, np.nan), np.inf
+    memory = np.zeros((2, sf.N_MEMORY))  # the filter's memory (S9), unused unless commit_s > 0
     for n in range(round(duration / dt)):
         goal = slots + c * n * dt
         rho = 0.5 * (goal - (r + l * np.exp(1j * psi)))
@@ -475,7 +556,8 @@ def formation_pass(p: sf.SafetyParams, slots, starts, rho_max: float = 0.5, dura
         v, w = np.clip(q.real, -V_MAX, V_MAX), np.clip(q.imag / l, -W_MAX, W_MAX)
         rel = (r[::-1] - r)[:, None]
         res = sf.safety_filter(p, v, w, psi, rel, psi[::-1, None], np.ones((2, 1), bool), (-V_MAX, V_MAX, -W_MAX, W_MAX),
-                               q_ref=np.full(2, c))
+                               q_ref=np.full(2, c), memory=memory, dt=dt)
+        memory = res.memory
         r = r + res.v * np.exp(1j * psi) * dt
         psi = psi + res.omega * dt
         e = np.abs(slots + c * (n + 1) * dt - (r + l * np.exp(1j * psi)))
@@ -520,3 +602,45 @@ def test_an_agent_stuck_behind_a_settled_one_gets_round_it():
     for out in (stuck, freed):
         assert out["final"][0] < 0.05  # the settled agent stays on its slot
         assert out["d_min"] >= 2 * LOOP.radius_m
+
+
+LOOP_COMMIT = dataclasses.replace(LOOP_ON, commit_s=4.0)
+
+
+@pytest.mark.parametrize("slot", [3.0 + 0.3j, 1.5 + 2.0j])
+def test_a_committed_detour_clears_the_stand_off_the_cone_leaves(slot):
+    """The stand-off of test_an_agent_stuck_behind_a_settled_one_gets_round_it with slots the cone does
+    not clear: agent 1 slides out of the cone, the nominal pulls it back, and it dithers 0.2-0.6 m short
+    of its slot for 120 s. With the memory (S9) it is blocked for long enough to commit, drives round
+    agent 0 for ``commit_s``, and both end on their slots, the bodies apart."""
+    scene = dict(slots=[0j, slot], starts=[0j, -1.45 + 0j], rho_max=0.05, duration=120.0)
+    cone = formation_pass(LOOP_ON, **scene)
+    committed = formation_pass(LOOP_COMMIT, **scene)
+    assert cone["final"][1] > 0.2
+    assert committed["final"].max() < 0.05
+    assert not np.isnan(committed["arrived"]).any()
+    assert committed["d_min"] >= 2 * LOOP.radius_m
+
+
+def test_the_commitment_alone_clears_the_plain_stand_off():
+    """Without the cone and (S4'), the stand-off holds agent 1 1.3 m from its slot; the memory alone frees it."""
+    scene = dict(slots=[0j, 3.0 + 0.3j], starts=[0j, -1.45 + 0j], rho_max=0.05, duration=120.0)
+    stuck = formation_pass(LOOP, **scene)
+    freed = formation_pass(dataclasses.replace(LOOP, commit_s=4.0), **scene)
+    assert stuck["final"][1] > 1.3
+    assert freed["final"].max() < 0.05 and freed["d_min"] >= 2 * LOOP.radius_m
+
+
+@pytest.mark.parametrize(("slots", "starts"), [([2.0 + 0j, -2.0 + 0j], [-1.0 + 0j, 1.0 + 0j]), ([3j, -1.5j], [0j, 1.5j])],
+                         ids=["along", "across"])
+def test_a_pair_that_must_swap_does_not_lock(slots, starts):
+    """Two agents of the moving formation whose slots lie beyond each other, head-on in the formation's
+    frame (along its motion, or across it as range20 seed 29's agents 5 and 14), weak nominals
+    (0.05 m/s): with the cone and (S4') they are still 0.6-1 m short after 60 s. Both commit, both turn
+    the same way about their midpoint (S9), and they swap."""
+    scene = dict(slots=slots, starts=starts, rho_max=0.05, duration=60.0)
+    cone = formation_pass(LOOP_ON, **scene)
+    committed = formation_pass(LOOP_COMMIT, **scene)
+    assert cone["final"].max() > 0.6
+    assert committed["final"].max() < 0.05
+    assert committed["d_min"] >= 2 * LOOP.radius_m

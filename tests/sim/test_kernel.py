@@ -191,6 +191,16 @@ def test_compiled_matches_numpy_with_the_safety_filter(name: str, overrides: tup
     assert np.all(reference.pair_min_m >= 0.8)  # and kept the bodies apart
 
 
+def test_compiled_matches_numpy_with_the_filter_memory() -> None:
+    """The filter's memory (S9) carried from tick to tick in the kernel (``g_mem``, filter_step jitted)
+    and in the numpy loop (SafetyInput.memory, safety_filter): the same runs, and the memory changed them."""
+    sc = load("crossing.toml", ("safety.commit_s=3", "safety.commit_window_s=0.5"))
+    compiled, reference = compare(sc, 25.0, seeds=[1, 2])
+    plain = run(load("crossing.toml"), "compiled", 25.0, [1, 2])
+    assert np.abs(plain.r - compiled.r).max() > 0.1  # the detours moved the rovers
+    assert np.all(reference.pair_min_m >= 0.8)
+
+
 def test_range_graph_crowd_with_the_safety_filter_matches_numpy() -> None:
     """Eleven agents on a 4 m ring (the crowd): up to 10 others within range, the K = 3 nearest taken."""
     sc = msgspec.structs.replace(crowd(), safety=msgspec.convert({"enabled": True, "max_neighbours": 3, "range_m": 6.0},

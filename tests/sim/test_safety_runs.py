@@ -92,3 +92,25 @@ def test_the_filter_off_leaves_the_laws_as_they_were():
     for name in ("r", "psi", "v", "omega"):
         assert np.array_equal(getattr(recs[0], name), getattr(recs[1], name)), name
     assert not recs[0].safety_counts.any()
+
+
+RANGE20_BOTH = ("safety.formation_frame=true", "safety.deadlock_cone_rad=0.5")
+
+
+def test_range20_seed_29s_head_on_pair_is_not_locked_with_the_memory():
+    """range20 seed 29 (compiled engine): agents 5 and 14 (indices) meet at t ≈ 5 s, each one's slot
+    beyond the other. With (S4') and the cone they lock on each other, ~1 m apart, and are dragged off
+    the ring (24 m and 20 m from their slots at t = 30 s; the full run then diverges). With the memory
+    (S9) both commit, turn round each other the same way, and head for their slots."""
+    out = {}
+    for tag, extra in (("locked", ()), ("commit", ("safety.commit_s=4",))):
+        res = simulate(load("range20.toml", (*RANGE20_BOTH, *extra)), seeds=[29], duration_s=30.0)
+        assert res.summaries[0]["engine"] == "compiled"
+        r = res.record.r[-1, 0]
+        err = np.hypot(*np.moveaxis(r - res.targets[-1, 0], -1, 0))
+        gap = float(np.hypot(*(r[5] - r[14])))
+        out[tag] = (err[[5, 14]], gap, res.summaries[0]["safety"])
+    (err_l, gap_l, _), (err_c, gap_c, g) = out["locked"], out["commit"]
+    assert err_l.min() > 15.0 and gap_l < 1.5  # locked together, far from the ring
+    assert err_c.max() < 6.0 and gap_c > 5.0  # apart, each near its own slot
+    assert g["min_pair_distance_m"] >= 0.8
