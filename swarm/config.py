@@ -12,6 +12,7 @@ refused where it is not finite (:func:`derive_bounds`), and so is every derived 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import sys
@@ -159,6 +160,10 @@ class Sensing(Base):
     noise_angle_rad: NonNeg = 0.0
 
 
+SAFETY_COMMIT_S = 0.0
+"""``[safety] commit_s`` when the table leaves it out (docs/safety.md, (S9))."""
+
+
 class Safety(Base):
     """The collision safety filter (swarm.core.safety, docs/safety.md). ``margin_m`` and ``range_m``
     default to values derived from the limits and the tick (:func:`safety_params`)."""
@@ -176,11 +181,13 @@ class Safety(Base):
     deadlock_turn_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi / 2)] = math.pi / 2
     formation_frame: bool = False
     deadlock_cone_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.0
-    commit_s: NonNeg = 0.0
+    commit_s: NonNeg | None = None  # None: SAFETY_COMMIT_S (0 in the exact discretisation, which has no per-tick memory)
     commit_window_s: Pos = 2.0
     commit_speed_m_s: Pos = 0.5
     commit_reach_m: NonNeg = 0.6
     commit_min_speed_m_s: NonNeg = 0.03
+    commit_until_clear: bool = False
+    commit_side_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.0
 
 
 class Scenario(Base):
@@ -655,9 +662,11 @@ def safety_params(sc: Scenario, bounds: DerivedBounds, tick_s: float | None = No
     out = SafetyParams(enabled=t.enabled, radius_m=t.radius_m, lookahead_m=t.lookahead_m, margin_m=margin, gamma=t.gamma,
                        speed_weight=t.speed_weight, turn_weight_m2=t.turn_weight_m2, deadlock_ratio=t.deadlock_ratio,
                        deadlock_turn_rad=t.deadlock_turn_rad, range_m=range_m, max_neighbours=t.max_neighbours,
-                       formation_frame=t.formation_frame, deadlock_cone_rad=t.deadlock_cone_rad, commit_s=t.commit_s,
+                       formation_frame=t.formation_frame, deadlock_cone_rad=t.deadlock_cone_rad,
+                       commit_s=t.commit_s if t.commit_s is not None else SAFETY_COMMIT_S,
                        commit_window_s=t.commit_window_s, commit_speed_m_s=t.commit_speed_m_s, commit_reach_m=t.commit_reach_m,
-                       commit_min_speed_m_s=t.commit_min_speed_m_s)
+                       commit_min_speed_m_s=t.commit_min_speed_m_s, commit_until_clear=t.commit_until_clear,
+                       commit_side_rad=t.commit_side_rad)
     if not t.enabled:
         return out
     if t.gamma * h > 1.0:
@@ -764,8 +773,10 @@ def build_setup(
     phi_r = sc.pattern.phi_r if sc.pattern.phi_r is not None else sc.pattern.phi_star  # tracking: unused, φ* stands in
     guard = safety_params(sc, bounds)
     if guard.enabled and guard.commit_s > 0.0 and (discretisation or sc.discretisation) == "exact":
-        raise ConfigError("safety.commit_s > 0 (the filter's memory, S9) is held per tick; the exact discretisation's RK4 stages "
-                          "have none: set it to 0 for --exact", "$.safety.commit_s")
+        if sc.safety.commit_s is not None:
+            raise ConfigError("safety.commit_s > 0 (the filter's memory, S9) is held per tick; the exact discretisation's RK4 "
+                              "stages have none: set it to 0 for --exact", "$.safety.commit_s")
+        guard = dataclasses.replace(guard, commit_s=0.0)  # the derived default there: no memory
     # with the filter on, every pair starts outside its inflated disc whatever the headings: centres ≥ D + 2l
     separation = guard.distance_m + 2.0 * guard.lookahead_m if guard.enabled else 0.0
     initial = initial_conditions(sc, seeds, separation)

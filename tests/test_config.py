@@ -704,12 +704,25 @@ def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name:
         (["safety.enabled=true", "safety.range_m=1.5"], "$.safety.range_m"),  # below D + 2l + 2 s̄ (τ + dt)
         (["safety.enabled=true", "baseline.saturate=false"], "$.safety.enabled"),  # no box to keep
         (["safety.enabled=true", "baseline.controller='integrator'"], "$.safety.enabled"),
+        (["safety.commit_s=-1.0"], "$.safety.commit_s"),
+        (["safety.commit_window_s=0.0"], "$.safety.commit_window_s"),
+        (["safety.commit_side_rad=2.0"], "$.safety.commit_side_rad"),
+        (["safety.enabled=true", "safety.commit_s=4.0", "discretisation='exact'"], "$.safety.commit_s"),  # no per-tick memory there
     ],
 )
 def test_bad_safety_values_name_the_field(overrides: list[str], field: str) -> None:
     with pytest.raises(ConfigError) as exc:
         resolve(SIM1, *overrides)
     assert exc.value.field == field, str(exc.value)
+
+
+def test_the_exact_discretisation_runs_the_filter_without_memory_by_default() -> None:
+    """commit_s left out: the default in the distributed discretisation, 0 in the exact one (its RK4 stages keep no memory)."""
+    from swarm.config import SAFETY_COMMIT_S
+
+    sc = parse_scenario(SIM1, overrides=["safety.enabled=true"])
+    assert build_setup(sc)[0].safety.commit_s == SAFETY_COMMIT_S
+    assert build_setup(sc, discretisation="exact")[0].safety.commit_s == 0.0
 
 
 def _pair_distances(r: np.ndarray) -> np.ndarray:

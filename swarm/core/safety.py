@@ -127,13 +127,14 @@ STATUS_NAMES = ("nominal", "modified", "infeasible", "deadlock_break")
 
 # indices of the float vector the scalar functions read (:meth:`SafetyParams.vector`)
 (P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN, P_FRAME, P_DEAD_CONE,
- P_COMMIT_S, P_COMMIT_WINDOW, P_COMMIT_SPEED, P_COMMIT_REACH, P_COMMIT_MIN) = range(15)
-N_PARAMS = 15
+ P_COMMIT_S, P_COMMIT_WINDOW, P_COMMIT_SPEED, P_COMMIT_REACH, P_COMMIT_MIN, P_COMMIT_CLEAR, P_COMMIT_SIDE) = range(17)
+N_PARAMS = 17
 
 # the filter's per-agent memory of (S9) (:func:`filter_step`): float vector, carried from tick to tick
 MEM_BLOCKED = 0  # running mean (time constant commit_window_s) of "blocked by a neighbour in contact ahead"
 MEM_COMMIT = 1  # seconds of the committed detour left (0: none)
-N_MEMORY = 2
+MEM_SENSE = 2  # the detour's sense about the neighbour: +1 counter-clockwise (or 0, not yet set), −1 clockwise
+N_MEMORY = 3
 COMMIT_TRIGGER = 0.5  # the running mean at which the agent commits
 
 _REL_TOL = 1e-9  # feasibility tolerance, relative to the magnitude of a constraint's terms
@@ -162,7 +163,10 @@ class SafetyParams:
     ``commit_window_s``: W, the time constant of the blocked-progress mean that triggers it, s;
     ``commit_speed_m_s``: the detour's speed about the neighbour, relative to the formation, m/s;
     ``commit_reach_m``: a neighbour is in contact for (S9) when the look-ahead points are closer than D + this;
-    ``commit_min_speed_m_s``: a tick counts as blocked only if |ρ0| is at least this (a settled agent does not commit).
+    ``commit_min_speed_m_s``: a tick counts as blocked only if |ρ0| is at least this (a settled agent does not commit);
+    ``commit_until_clear``: the commitment also ends once no neighbour in contact lies ahead of ρ0;
+    ``commit_side_rad``: > 0: the detour goes round on the side of ρ0 unless ρ0 is aimed within this of
+    the neighbour (then counter-clockwise); 0: always counter-clockwise.
     """
 
     enabled: bool = False
@@ -183,6 +187,8 @@ class SafetyParams:
     commit_speed_m_s: float = 0.5
     commit_reach_m: float = 0.6
     commit_min_speed_m_s: float = 0.03
+    commit_until_clear: bool = False
+    commit_side_rad: float = 0.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -200,6 +206,7 @@ class SafetyParams:
             ("commit_speed_m_s", self.commit_speed_m_s > 0.0, "must be > 0"),
             ("commit_reach_m", self.commit_reach_m >= 0.0, "must be ≥ 0"),
             ("commit_min_speed_m_s", self.commit_min_speed_m_s >= 0.0, "must be ≥ 0"),
+            ("commit_side_rad", 0.0 <= self.commit_side_rad < math.pi / 2, "must be in [0, π/2)"),
             ("range_m", self.range_m > 0.0, "must be > 0"),
             ("max_neighbours", self.max_neighbours >= 1, "must be ≥ 1"),
         )
@@ -237,6 +244,8 @@ class SafetyParams:
         out[P_COMMIT_SPEED] = self.commit_speed_m_s
         out[P_COMMIT_REACH] = self.commit_reach_m
         out[P_COMMIT_MIN] = self.commit_min_speed_m_s
+        out[P_COMMIT_CLEAR] = 1.0 if self.commit_until_clear else 0.0
+        out[P_COMMIT_SIDE] = math.cos(self.commit_side_rad) if self.commit_side_rad > 0.0 else -2.0  # −2: always counter-clockwise
         return out
 
 
@@ -652,7 +661,7 @@ def filter_step(
     :data:`DEADLOCK_BREAK`). i d̂ is perpendicular to d, so (S9) alone does not change |d| to first
     order, and both agents of a pair that commit turn the same way about their midpoint: they cannot
     lock on each other. The commitment ends after T, or on the first tick with no neighbour in
-    contact; b restarts from 0.
+    contact (with ``commit_until_clear``, also on the first with none ahead of ρ0); b restarts from 0.
     """
     commit = par[P_COMMIT_S]
     if commit <= 0.0:
@@ -682,9 +691,12 @@ def filter_step(
                 near_y = dy
             if moving and dx * r0x + dy * r0y < 0.0:  # (p_j − p_k)·ρ0 > 0
                 ahead = True
-    if mem[MEM_COMMIT] > 0.0 and near_d < math.inf and near_d > 0.0:
+    clear = par[P_COMMIT_CLEAR] > 0.0 and not ahead
+    if mem[MEM_COMMIT] > 0.0 and near_d < math.inf and near_d > 0.0 and not clear:
         sc = par[P_COMMIT_SPEED] / near_d
-        qx = ref_x - sc * near_y  # q_ref + s_c i d̂, k's frame
+        if mem[MEM_SENSE] < 0.0:
+            sc = -sc
+        qx = ref_x - sc * near_y  # q_ref ± s_c i d̂, k's frame
         qy = ref_y + sc * near_x
         v_c = qx * c + qy * s  # back to (v, ω) through (S2)
         w_c = (qy * c - qx * s) / look
@@ -702,6 +714,12 @@ def filter_step(
     if mem[MEM_BLOCKED] >= COMMIT_TRIGGER:
         mem[MEM_COMMIT] = commit
         mem[MEM_BLOCKED] = 0.0
+        # the sense: counter-clockwise, or towards ρ0's side of the neighbour when ρ0 is not aimed at it
+        toward = -(near_x * r0x + near_y * r0y)  # (p_j − p_k)·ρ0
+        side = near_x * r0y - near_y * r0x  # (i d̂)·ρ0 |d|
+        mem[MEM_SENSE] = 1.0
+        if toward < par[P_COMMIT_SIDE] * near_d * math.sqrt(r0x * r0x + r0y * r0y) and side < 0.0:
+            mem[MEM_SENSE] = -1.0
     return v, w, status
 
 
@@ -881,13 +899,14 @@ def safety_filter(
         ahead = (contact & moving[:, None] & (flat.d_x * r0x[:, None] + flat.d_y * r0y[:, None] < 0.0)).any(-1)
         near = np.argmin(np.where(contact, dn, np.inf), -1)[:, None]
         near_d = np.take_along_axis(np.where(contact, dn, np.inf), near, -1)[:, 0]
-        committed = (mem[:, MEM_COMMIT] > 0.0) & np.isfinite(near_d) & (near_d > 0.0)
+        committed = (mem[:, MEM_COMMIT] > 0.0) & np.isfinite(near_d) & (near_d > 0.0) & (ahead | (not p.commit_until_clear))
         if np.any(committed):
             cm = np.flatnonzero(committed)
             sc = p.commit_speed_m_s / near_d[cm]
             nxd = np.take_along_axis(flat.d_x, near, -1)[cm, 0]
             nyd = np.take_along_axis(flat.d_y, near, -1)[cm, 0]
-            qx = ref_c.real[cm] - sc * nyd  # q_ref + s_c i d̂
+            sc = np.where(mem[cm, MEM_SENSE] < 0.0, -sc, sc)
+            qx = ref_c.real[cm] - sc * nyd  # q_ref ± s_c i d̂
             qy = ref_c.imag[cm] + sc * nxd
             v0, w0 = v0.copy(), w0.copy()
             v0[cm] = qx * cc[cm] + qy * ss[cm]
@@ -968,5 +987,14 @@ def safety_filter(
             left = np.where(trig, p.commit_s, 0.0)
             new_mem[:, MEM_BLOCKED] = np.where(committed, new_mem[:, MEM_BLOCKED], np.where(trig, 0.0, b))
             new_mem[:, MEM_COMMIT] = np.where(committed, np.maximum(new_mem[:, MEM_COMMIT] - dt, 0.0), left)
+            trig &= ~committed
+            if np.any(trig):
+                nx_all = np.take_along_axis(flat.d_x, near, -1)[:, 0]
+                ny_all = np.take_along_axis(flat.d_y, near, -1)[:, 0]
+                toward = -(nx_all * r0x + ny_all * r0y)
+                side = nx_all * r0y - ny_all * r0x
+                cos_side = math.cos(p.commit_side_rad) if p.commit_side_rad > 0.0 else -2.0
+                cw = np.isfinite(near_d) & (toward < cos_side * near_d * np.sqrt(r0x * r0x + r0y * r0y)) & (side < 0.0)
+                new_mem[:, MEM_SENSE] = np.where(trig, np.where(cw, -1.0, 1.0), new_mem[:, MEM_SENSE])
         new_mem = new_mem.reshape(*lead, N_MEMORY)
     return SafetyResult(v=v.reshape(lead), omega=w.reshape(lead), status=status.reshape(lead), h_min=h_min, memory=new_mem)

@@ -159,13 +159,14 @@ def test_agent_tick_with_the_filter_memory_matches_numpy_chain(params) -> None:
     batched filter: from random memories (some committed, some about to commit) both give the same
     command, status and new memory."""
     guard = SafetyParams(enabled=True, radius_m=0.4, margin_m=0.05, range_m=6.0, commit_s=2.0, commit_window_s=0.2,
-                         formation_frame=True, deadlock_cone_rad=0.5)
+                         formation_frame=True, deadlock_cone_rad=0.5, commit_side_rad=0.3)
     committed = triggered = 0
     for seed in range(8):
         rng = np.random.default_rng([seed, 9])
         for K in (1, 3, 6):
             for M, reference in ((3, True), (5, False)):
-                memory = np.array([rng.uniform(0.0, 1.0), rng.uniform(0.0, 2.0) if rng.random() < 0.5 else 0.0])
+                memory = np.array([rng.uniform(0.0, 1.0), rng.uniform(0.0, 2.0) if rng.random() < 0.5 else 0.0,
+                                   rng.choice([0.0, 1.0, -1.0])])
                 bodies = random_bodies(rng, K)
                 case = random_case(rng, M, reference, False)
                 _, _, status = check_case(params, case, 0.05, kernel.agent_tick, guard, bodies, memory)

@@ -318,13 +318,16 @@ def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, f
 
 
 def random_memories(seed: int, n: int) -> np.ndarray:
-    """(n, N_MEMORY): the blocked mean anywhere in [0, 1), half of them committed for up to 2 s."""
+    """(n, N_MEMORY): the blocked mean anywhere in [0, 1), half of them committed for up to 2 s, either sense."""
     rng = np.random.default_rng(seed)
-    return np.stack((rng.uniform(0.0, 1.0, n), np.where(rng.random(n) < 0.5, rng.uniform(0.0, 2.0, n), 0.0)), -1)
+    return np.stack((rng.uniform(0.0, 1.0, n), np.where(rng.random(n) < 0.5, rng.uniform(0.0, 2.0, n), 0.0),
+                     rng.choice([0.0, 1.0, -1.0], n)), -1)
 
 
 @pytest.mark.parametrize("params", [COMMIT, dataclasses.replace(COMMIT, formation_frame=False, deadlock_cone_rad=0.0),
-                                    dataclasses.replace(COMMIT, deadlock_ratio=0.0)], ids=["cone", "plain", "no-tie-break"])
+                                    dataclasses.replace(COMMIT, deadlock_ratio=0.0),
+                                    dataclasses.replace(COMMIT, commit_side_rad=0.3, commit_until_clear=True)],
+                         ids=["cone", "plain", "no-tie-break", "side-clear"])
 def test_batched_equals_scalar_with_the_memory(params):
     """(S9): filter_step (scalar, memory in place) against safety_filter (batched, memory returned): the
     same commands, statuses and new memories, with committed agents and agents that commit among them."""

@@ -91,3 +91,28 @@ def test_lockstep_run_with_the_safety_filter_matches_the_simulator(tmp_path, hos
         assert s_run[key] == s_sim[key], key  # the agents' counts (their answers to the final sensing, never applied, left out)
     msgs = summary(run_out)["messages"]["total"]
     assert msgs["missed_ticks"] == 0 and not msgs["rejects"]
+
+
+COMMIT = ("--set", "safety.commit_s=3", "--set", "safety.commit_window_s=0.5")
+
+
+@pytest.mark.parametrize("hosts", [0, 1], ids=["one-process-per-agent", "one-host"])
+def test_lockstep_run_with_the_filter_memory_matches_the_simulator(tmp_path, hosts):
+    """The filter's memory (S9) in the agents (AgentProcess.safety_memory: the compiled tick's, or the
+    host's batched filter) carried tick to tick as `swarm sim` carries it: the crossing with committed
+    detours gives the same paths and filter counts, and the detours changed the run."""
+    cfg = str(CONFIGS / "crossing.toml")
+    duration = "30"
+    sim_out, run_out, plain_out = tmp_path / "sim", tmp_path / "run", tmp_path / "plain"
+    run_ok(swarm("sim", cfg, "--duration", duration, "--out", str(sim_out), "--no-plots", *COMMIT), 300)
+    run_ok(swarm("sim", cfg, "--duration", duration, "--out", str(plain_out), "--no-plots"), 300)
+    run_ok(swarm("run", cfg, "--clock", "lockstep", "--duration", duration, "--hosts", str(hosts), "--out", str(run_out), "--json",
+                 *COMMIT), 900)  # fmt: skip
+    a, b = trajectories(run_out), trajectories(sim_out)
+    assert a["r"].shape == b["r"].shape
+    assert np.abs(a["r"] - b["r"]).max() < 1e-6
+    assert np.abs(b["r"] - trajectories(plain_out)["r"]).max() > 0.1  # the memory did something
+    s_run, s_sim = summary(run_out)["safety"], summary(sim_out)["safety"]
+    for key in ("filtered_steps", "changed_steps", "modified_steps", "deadlock_break_steps", "infeasible_steps"):
+        assert s_run[key] == s_sim[key], key
+    assert s_sim["min_pair_distance_m"] >= s_sim["safety_distance_m"]
