@@ -11,6 +11,7 @@ that no pair of bodies (discs of radius R) overlaps, and the result stays in [v�
 | 2-D QP over half-planes, closed form             | (S5)              | :func:`qp_on_lines`             |
 | infeasible: max-min barrier slack over the box   | (S6)              | :func:`maxmin_on_box`           |
 | deadlock tie-break (right-hand rule)             | (S7)              | :func:`filter_one`              |
+| memory: a committed detour after blocked progress | (S9)             | :func:`filter_step`, :func:`safety_filter` (``memory=``) |
 | margin for one sampled, delayed tick             | (S8)              | :func:`required_margin`         |
 
 **Construction.** The unicycle (3.1) cannot move sideways, so the barrier is put on the look-ahead
@@ -88,6 +89,16 @@ Bandyopadhyay, Schwager, IEEE RA-L 2017). Relative to the formation, because two
 places inside a moving formation both keep its velocity: measured on q_nom the cut is small (only
 the part toward each other goes), so no deadlock would be seen while the pair drives side by side
 for good (configs/crossing.toml did, with q_ref = 0).                                      (S7)
+
+**Memory** (:func:`filter_step`, off unless ``commit_s`` > 0): the rules above are memoryless, so an
+agent held at a stand-off, or two agents aimed through each other, are let go and caught again tick
+after tick. Each agent keeps a running mean of "blocked" (the filter changed its nominal while a
+neighbour in contact lies ahead of ρ_nom); when it reaches 1/2 the agent commits for T = ``commit_s``
+to the nominal q_ref + σ s_c i d̂ (d = p_k − p_j, j the nearest neighbour in contact): it drives round
+j at s_c relative to the formation, counter-clockwise (σ = +1) or, with ``commit_side_rad``, on the
+side of j that ρ_nom points to. Only the nominal entering (S5) changes, never the rows, so every
+guarantee above holds with it. With σ = +1 on both sides a committed pair turns about its midpoint
+and cannot push along the same direction (the lock of range20 seed 29).                     (S9)
 
 **Discrete time** (:func:`required_margin`, docs/safety.md): with data τ old and the command held
 for dt, a tick whose sample has h ≥ 0 keeps |p_k − p_j| ≥ D − m_req over its whole application when

@@ -647,3 +647,17 @@ def test_a_pair_that_must_swap_does_not_lock(slots, starts):
     assert cone["final"].max() > 0.6
     assert committed["final"].max() < 0.05
     assert committed["d_min"] >= 2 * LOOP.radius_m
+
+
+def test_the_detour_goes_round_on_the_nominals_side():
+    """commit_side_rad (S9): an agent whose slot lies beyond a neighbour but clearly to one side of it
+    goes round on that side, not always counter-clockwise (the long way about half the time). Agent 0
+    starts below agent 1 with its slot up and to the right of it, agent 1's slot is below: counter-clockwise
+    about each other is the long way, and both arrive at 72 s; on the nominals' sides, at 46 s.
+    (Measured, not guaranteed: with other geometries the side made no difference.)"""
+    scene = dict(slots=[3 + 3j, 3 - 1.5j], starts=[0j, 1.5j], rho_max=0.05, duration=90.0)
+    a = formation_pass(LOOP_COMMIT, **scene)
+    b = formation_pass(dataclasses.replace(LOOP_COMMIT, commit_side_rad=0.5), **scene)
+    assert not np.isnan(a["arrived"]).any() and not np.isnan(b["arrived"]).any()
+    assert b["arrived"].max() < 0.8 * a["arrived"].max(), (a["arrived"], b["arrived"])
+    assert b["d_min"] >= 2 * LOOP.radius_m
