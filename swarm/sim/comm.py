@@ -61,7 +61,7 @@ class CommSettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     The real-time radio runs of docs/network.md (every agent's link d ± j with loss ℓ, the world and
     the reference in the hub) correspond to ``delay_s`` = 2d (two crossings), ``reference_delay_s``
     = ``sensing_delay_s`` = ``command_delay_s`` = d, ``jitter_s`` ≈ 2j, and a state lost on either
-    link (1 − (1 − ℓ)² for states, ℓ for the rest; here one ``loss`` for every stream)."""
+    link (``state_loss`` = 1 − (1 − ℓ)² for states, ``loss`` = ℓ for the rest)."""
 
     delay_s: _Delay = 0.0
     """Neighbour states: publication to arrival (agent to agent)."""
@@ -69,6 +69,9 @@ class CommSettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """Every stream: the delay is uniform on delay ± jitter, clamped at 0."""
     loss: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.0
     """Every stream: each message lost with this probability, independently."""
+    state_loss: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] | None = None
+    """Neighbour states only, instead of ``loss`` (default None: ``loss``): a state that crosses two
+    lossy links, agent → router → agent, is lost with 1 − (1 − ℓ)² when each loses ℓ."""
     reference_delay_s: _Delay = 0.0
     sensing_delay_s: _Delay = 0.0
     """The world's sensing (positions, headings, relative orientations) of each agent."""
@@ -84,7 +87,12 @@ class CommSettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         if self.on is not None:
             return self.on
         return any(x > 0.0 for x in (self.delay_s, self.jitter_s, self.loss, self.reference_delay_s, self.sensing_delay_s,
-                                     self.command_delay_s))
+                                     self.command_delay_s, self.state_loss or 0.0))
+
+    @property
+    def states_loss(self) -> float:
+        """The neighbour states' loss: ``state_loss``, or ``loss`` when that is unset."""
+        return self.loss if self.state_loss is None else self.state_loss
 
 
 class SimTable(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -189,7 +197,7 @@ class Delivery:
         self.width = rows0.shape[-1]
         self.ff = delay.late == "feedforward"  # states carry their feedforward too (swarm.agent.delay.late_row)
         first = np.concatenate([rows0, rows0[..., self.cols]], -1) if self.ff else rows0
-        self.states = Stream(seeds, ids, ids, c.delay_s, c.jitter_s, c.loss, dt, 1, first)
+        self.states = Stream(seeds, ids, ids, c.delay_s, c.jitter_s, c.states_loss, dt, 1, first)
         self.ref = Stream(seeds, ids, np.zeros(1, np.int64), c.reference_delay_s, c.jitter_s, c.loss, dt, 0,
                           np.broadcast_to(ref_row0, (S, 1, ref_row0.shape[-1])))
         self.sense = Stream(seeds, ids, np.zeros(1, np.int64), c.sensing_delay_s, c.jitter_s, c.loss, dt, 0, self._snapshot(pos0, psi0),

@@ -71,6 +71,18 @@ def test_loss_loses_its_share_and_the_draws_are_the_seeds() -> None:
     assert b.summaries[0]["comm"]["states_lost"] != lost
 
 
+def test_state_loss_is_the_states_own_and_loss_the_other_streams() -> None:
+    a = run("sim.comm.delay_s=0.1", "sim.comm.loss=0.2", "sim.comm.state_loss=0.36")  # 20% on each of two crossings
+    c = a.summaries[0]["comm"]
+    sent, lost = c["states_sent"], c["states_lost"]
+    assert sent > 5000 and abs(lost / sent - 0.36) < 4.5 * np.sqrt(0.36 * 0.64 / sent), (sent, lost)
+    assert c["settings"]["state_loss"] == 0.36
+    # the other streams keep ``loss``: only the states' draws changed, so the run differs from one with 36% everywhere
+    assert not np.array_equal(a.record.r, run("sim.comm.delay_s=0.1", "sim.comm.loss=0.36").record.r)
+    b = run("sim.comm.delay_s=0.1", "sim.comm.state_loss=0.36")  # on by itself
+    assert b.summaries[0]["comm"]["states_lost"] == lost  # the same draws: the loss of each state does not depend on the others'
+
+
 def test_sensing_and_command_delays_delay_the_vehicle() -> None:
     plain = run()
     late = run("sim.comm.command_delay_s=0.1")
@@ -82,6 +94,7 @@ def test_sensing_and_command_delays_delay_the_vehicle() -> None:
 
 @pytest.mark.parametrize(("overrides", "field"), [
     (["sim.comm.loss=1.0"], "$.sim.comm.loss"),
+    (["sim.comm.state_loss=-0.1"], "$.sim.comm.state_loss"),
     (["sim.comm.delay_s=-0.1"], "$.sim.comm.delay_s"),
     (["sim.comm.delay=0.1"], "$.sim.comm"),
     (["sim.comm.delay_s=0.1", 'engine="compiled"'], "$.sim.comm"),
