@@ -1,10 +1,11 @@
 """Benchmarks of the swarm over faulty links (docs/network.md, docs/performance.md "Network").
 
     .venv/bin/python benchmarks/network.py transport [--seconds 20] [--delay-ms 100 --jitter-ms 20 --loss 0.2]
-    .venv/bin/python benchmarks/network.py sweep [--quick]
+    nice .venv/bin/python benchmarks/network.py sweep --engine sim [--delays 0,50,100 --losses 0,0.2 --settings none,rate,feedforward]
+    .venv/bin/python benchmarks/network.py sweep --engine realtime [--delays 0,100,200,300 --losses 0,0.2,0.4]
 
-Writes ``benchmarks/results_network.json`` (each part its own key) and, for ``sweep``,
-``docs/img/network_sweep.png``.
+Writes ``benchmarks/results_network.json`` (each part its own key) and, for ``sweep``, a heat map
+PNG in ``docs/img/``.
 
 - ``transport``: which Zenoh link carries a state best between two hosts. Two routers in this
   process, as on two rovers (docs/network.md, "Field harness"): router A connects to router B
@@ -28,12 +29,25 @@ Writes ``benchmarks/results_network.json`` (each part its own key) and, for ``sw
   QUIC connection with a second, best-effort link of QUIC datagrams: the publisher marked
   ``Reliability.BEST_EFFORT`` goes there, declarations stay reliable), ``quic`` and
   ``quic?mixed_rel=1`` (the same with TLS: a throwaway CA from ``swarm keys``).
-- ``sweep``: Sim I in real time (``swarm run``, one process per agent) through every agent's
-  ``tcp+udp`` link of the fault proxy, on a grid of one-way delay (jitter ± 20% of it) × independent
-  loss, for each ``predict`` mode given (``publication``: the delay-aware shift by the measured age;
-  ``arrival``: the default, by the age since arrival); per cell the settle time below 0.5 m from the
-  vehicles' start, the final error, divergence, bounds, missed ticks and the load average. Writes
-  ``sweep`` in the JSON and the heat maps ``docs/img/network_sweep.png``.
+- ``sweep --engine sim`` (the model): Sim I in ``swarm sim`` with ``[sim.comm]`` (swarm.sim.comm; the
+  numpy engine, deterministic, seed 1, 200 s), on a grid of **one-way delay per crossing** d (jitter
+  ± 20% of it) × **independent loss per crossing** ℓ, for each delay-aware setting of ``--settings``
+  (:data:`SIM_SETTINGS`): ``none`` (``predict = "none"``: rows used as they arrived, the thesis's
+  laws on delayed data), ``rate`` (the default shift: ``predict = "publication"``, ``late = "rate"``)
+  and ``feedforward`` (the shift with ``late = "feedforward"``). A crossing is one link of the
+  real-time harness (agent → router or router → agent): a neighbour state crosses two (2d ± 0.4d,
+  lost with 1 − (1 − ℓ)²), the reference's state, the sensing and the command one (d, the same
+  jitter, ℓ; comm_delay.radio_overrides). Per cell: the settle times below 0.5 m and 0.1 m, the final
+  error, divergence, bounds, holding and the status (comm_delay.status: diverged, non-finite, not
+  settled or settled). Cells run in ``--workers`` processes at ``--nice``. Writes ``sweep_sim`` in the
+  JSON and ``docs/img/network_sweep_sim.png``.
+- ``sweep --engine realtime`` (the real network): Sim I in real time (``swarm run``, one process per agent)
+  through every agent's ``tcp+udp`` link of the fault proxy, on a grid of one-way delay per link
+  (jitter ± 20% of it) × independent loss, for each ``predict`` mode given (``publication``: the
+  delay-aware shift by the measured age; ``arrival``: by the age since arrival); per cell the settle
+  time below 0.5 m from the vehicles' start, the final error, divergence, bounds, missed ticks and the
+  load average (~4 min a cell). Writes ``sweep`` in the JSON and the heat maps
+  ``docs/img/network_sweep.png``.
 """
 
 from __future__ import annotations
@@ -367,10 +381,206 @@ def sweep(args) -> dict:
             print(json.dumps(cell), flush=True)
             results["cells"].append(cell)
             _save(args.tag, {**results, "load_average_after": _load_average(), "complete": False})
-            sweep_plot(results["cells"], delays, losses, modes, args.duration, SWEEP_PNG)
+            sweep_plot(results["cells"], delays, losses, modes, args.duration, Path(args.png) if args.png else SWEEP_PNG)
     results["load_average_after"] = _load_average()
     results["complete"] = True
     return results
+
+
+# ---- sweep --engine sim: the model ------------------------------------------------------------------------
+SIM_SWEEP_PNG = ROOT / "docs" / "img" / "network_sweep_sim.png"
+SIM_SETTINGS = {  # name: ([runtime.delay] overrides, what it is)
+    "none": (['runtime.delay.predict="none"'], 'no shift: predict = "none", rows used as they arrived (the thesis\'s laws on delayed data)'),
+    "rate": (['runtime.delay.predict="publication"', 'runtime.delay.late="rate"'],
+             'the default shift: predict = "publication", late = "rate" (the thesis\'s rates)'),
+    "feedforward": (['runtime.delay.predict="publication"', 'runtime.delay.late="feedforward"'],
+                    'the shift with late = "feedforward" (the radio setting)'),
+}
+SIM_DELAYS = "0,50,100,125,150,200,300"
+SIM_LOSSES = "0,0.1,0.2,0.3,0.4"
+JITTER_FRACTION = 0.2
+
+
+def sim_cell(config: str, delay_ms: float, loss: float, setting: str, duration_s: float | None = None) -> dict:
+    """One ``swarm sim`` run of ``config`` with ``[sim.comm]`` radio links of ``delay_ms`` ± 20% and ``loss``
+    per crossing and the delay-aware ``setting`` (module docstring)."""
+    from comm_delay import one, radio_overrides
+
+    over = [*radio_overrides(delay_ms / 1e3, JITTER_FRACTION * delay_ms / 1e3, loss), *SIM_SETTINGS[setting][0]]
+    if duration_s is not None:
+        over.append(f"duration_s={duration_s:g}")
+    return {"delay_ms": delay_ms, "loss": loss, "setting": setting, **one(config, over)}
+
+
+def _nice_worker(niceness: int) -> None:
+    os.nice(niceness)
+
+
+def sim_sweep(args, save: bool = True) -> dict:
+    """The model's grid (module docstring): every cell in ``args.workers`` processes; the JSON and the heat
+    map rewritten as cells finish (``save``), so a stopped sweep keeps what it had."""
+    import concurrent.futures
+    import multiprocessing
+
+    from comm_delay import one
+
+    delays = [float(x) for x in (args.delays or SIM_DELAYS).split(",")]
+    losses = [float(x) for x in (args.losses or SIM_LOSSES).split(",")]
+    settings = args.settings.split(",")
+    unknown = [x for x in settings if x not in SIM_SETTINGS]
+    if unknown:
+        raise SystemExit(f"unknown setting(s) {unknown}; known: {', '.join(SIM_SETTINGS)}")
+    config = str(args.config)
+    png = Path(args.png) if args.png else SIM_SWEEP_PNG
+    dur = [f"duration_s={args.duration:g}"] if args.duration is not None else []
+    t0 = time.monotonic()
+    results = {
+        "engine": "swarm sim (numpy engine) with [sim.comm]: the model, not the real network",
+        "scenario": str(Path(config).resolve().relative_to(ROOT)) if Path(config).resolve().is_relative_to(ROOT) else config,
+        "duration_s": args.duration, "delays_ms": delays, "losses": losses,
+        "delay_axis": "one-way delay d per crossing (one link agent -> router or router -> agent, as in the real-time harness); "
+                      "a neighbour state crosses two: 2d agent to agent; the reference's state, the sensing and the command one: d",
+        "jitter": f"uniform ± {2 * JITTER_FRACTION:g}·d on every stream (± {JITTER_FRACTION:g}·d per crossing, twice for a state; "
+                  "the model has one jitter for every stream, so the one-crossing streams get a state's)",
+        "loss_axis": "independent loss ℓ per crossing: a state is lost with 1 − (1 − ℓ)², the reference, sensing and command with ℓ",
+        "settings": {k: {"overrides": SIM_SETTINGS[k][0], "meaning": SIM_SETTINGS[k][1]} for k in settings},
+        "settled_means": "below 0.5 m from then to the end of the run, not diverged, final error finite",
+        "workers": args.workers, "nice": args.nice, "load_average_before": _load_average(), "cells": [],
+    }
+    base = one(config, dur)  # undelayed, comm off: the reference settle time
+    results["undelayed"] = base
+    results["duration_s"] = base["duration_s"]
+    print(f"undelayed: {base['status']}, settle {base['settle_time_0p5_s']} s, final {base['final_error_m']}", flush=True)
+    plan = [(d, lo, m) for m in settings for lo in losses for d in delays]
+    ctx = multiprocessing.get_context("fork")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx, initializer=_nice_worker,
+                                                initargs=(args.nice,)) as pool:
+        futures = {pool.submit(sim_cell, config, d, lo, m, args.duration): (d, lo, m) for d, lo, m in plan}
+        for fut in concurrent.futures.as_completed(futures):
+            d, lo, m = futures[fut]
+            try:
+                cell = fut.result()
+            except Exception as exc:  # a cell that failed is reported as failed, never as a result
+                cell = {"delay_ms": d, "loss": lo, "setting": m, "status": "failed", "failure": repr(exc)}
+            b = base["settle_time_0p5_s"]
+            settle = cell.get("settle_time_0p5_s")
+            cell["ratio_to_undelayed"] = round(settle / b, 4) if cell["status"] == "settled" and b else None
+            print(json.dumps({k: cell.get(k) for k in ("setting", "delay_ms", "loss", "status", "settle_time_0p5_s",
+                                                        "final_error_m", "ratio_to_undelayed", "wall_s")}), flush=True)
+            results["cells"].append(cell)
+            if save:
+                results["cells"].sort(key=lambda c: (settings.index(c["setting"]), c["loss"], c["delay_ms"]))
+                _save(args.tag or "sweep_sim", {**results, "complete": False})
+                sim_sweep_plot(results, png)
+    results["cells"].sort(key=lambda c: (settings.index(c["setting"]), c["loss"], c["delay_ms"]))
+    results["convergence_lost_ms"] = convergence_lost(results["cells"], delays, losses, settings)
+    results["load_average_after"] = _load_average()
+    results["wall_s"] = round(time.monotonic() - t0, 1)
+    results["complete"] = len(results["cells"]) == len(plan)
+    if save:
+        sim_sweep_plot(results, png)
+    return results
+
+
+def convergence_lost(cells: list[dict], delays: list[float], losses: list[float], settings: list[str]) -> dict:
+    """Per setting and loss: the last delay of the grid up to which every delay settled
+    (``last_settled_ms``), the first that did not (``first_lost_ms``, None: all settled) and what it did,
+    and any larger delay that settled again (``settled_beyond_ms``: the loss of convergence is then
+    not monotonic in the delay)."""
+    out: dict = {}
+    for m in settings:
+        out[m] = {}
+        for lo in losses:
+            by_d = {c["delay_ms"]: c for c in cells if c["setting"] == m and c["loss"] == lo}
+            last, lost, what = None, None, None
+            for d in delays:
+                c = by_d.get(d)
+                if c is None:
+                    break
+                if c["status"] != "settled":
+                    lost, what = d, c["status"]
+                    break
+                last = d
+            beyond = [d for d in delays if lost is not None and d > lost and d in by_d and by_d[d]["status"] == "settled"]
+            out[m][f"{lo:g}"] = {"last_settled_ms": last, "first_lost_ms": lost, "first_lost_status": what, "settled_beyond_ms": beyond}
+    return out
+
+
+def sim_sweep_plot(results: dict, path: Path) -> None:
+    """Rows: the settings; columns: settle time below 0.5 m and final error; every cell that did not
+    settle is grey with what it did written in it (DIVERGED, NON-FINITE, not settled, held)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    delays, losses, settings = results["delays_ms"], results["losses"], list(results["settings"])
+    cells = results["cells"]
+    dur = results["duration_s"] or (results.get("undelayed") or {}).get("duration_s")
+    base = (results.get("undelayed") or {}).get("settle_time_0p5_s")
+    fig, axes = plt.subplots(len(settings), 2, figsize=(11.5, 3.3 * len(settings) + 0.6), squeeze=False)
+    settled = [c["settle_time_0p5_s"] for c in cells if c["status"] == "settled"]
+    finals = [c["final_error_m"] for c in cells if c["status"] in ("settled", "not settled") and c.get("final_error_m")]
+    settle_lim = (min(settled, default=0.0), max(max(settled, default=1.0), dur or 1.0))  # one scale for every row
+    final_lim = (max(1e-4, min(finals, default=1e-3)), max(finals, default=1.0) * 1.01)
+    for row, m in enumerate(settings):
+        settle = np.full((len(losses), len(delays)), np.nan)
+        final = np.full_like(settle, np.nan)
+        texts = [["not run"] * len(delays) for _ in losses]
+        ftexts = [["not run"] * len(delays) for _ in losses]
+        for c in cells:
+            if c["setting"] != m or c["loss"] not in losses or c["delay_ms"] not in delays:
+                continue
+            i, j = losses.index(c["loss"]), delays.index(c["delay_ms"])
+            st = c["status"]
+            fe = c.get("final_error_m")
+            if st in ("settled", "not settled") and fe is not None:
+                final[i, j] = fe
+                ftexts[i][j] = f"{fe:.2g} m"
+            if st == "settled":
+                settle[i, j] = c["settle_time_0p5_s"]
+                texts[i][j] = f"{c['settle_time_0p5_s']:.0f} s" + (f"\n×{c['ratio_to_undelayed']:.2f}" if c.get("ratio_to_undelayed") else "")
+            else:
+                word = {"diverged": "DIVERGED", "non-finite": "NON-FINITE", "failed": "FAILED"}.get(st, "not\nsettled")
+                if st == "not settled" and (c.get("holding_fraction") or 0) > 0.5:
+                    word = "not settled\n(held)"
+                texts[i][j] = word
+                if st != "not settled":
+                    ftexts[i][j] = word
+            if c.get("bounds_respected") is False and st in ("settled", "not settled"):
+                texts[i][j] += "\nBOUNDS"
+        for col, (data, txt, title, cmap_name, lim) in enumerate((
+                (settle, texts, "settle below 0.5 m (s; grey: not settled)", "viridis", settle_lim),
+                (final, ftexts, "final error (m, log colour)", "magma_r", final_lim))):
+            ax = axes[row][col]
+            cmap = plt.get_cmap(cmap_name).copy()
+            cmap.set_bad("#d9d9d9")
+            log = col == 1
+            norm = matplotlib.colors.LogNorm(*lim) if log else matplotlib.colors.Normalize(*lim)
+            im = ax.imshow(np.ma.masked_invalid(data), origin="lower", aspect="auto", cmap=cmap, norm=norm)
+            for i in range(len(losses)):
+                for j in range(len(delays)):
+                    bold = txt[i][j].startswith(("DIVERGED", "NON-FINITE", "FAILED"))
+                    if bold:
+                        colour = "crimson"
+                    elif np.isnan(data[i, j]):
+                        colour = "k"
+                    else:  # black on light colours, white on dark ones
+                        r, g, b, _ = cmap(norm(data[i, j]))
+                        colour = "k" if 0.299 * r + 0.587 * g + 0.114 * b > 0.5 else "w"
+                    ax.text(j, i, txt[i][j], ha="center", va="center", fontsize=6.5, color=colour, fontweight="bold" if bold else "normal")
+            ax.set_xticks(range(len(delays)), [f"{d:g}" for d in delays])
+            ax.set_yticks(range(len(losses)), [f"{100 * x:g}%" for x in losses])
+            ax.set_xlabel("one-way delay per crossing d, ms (±20%); agent to agent 2d")
+            ax.set_ylabel("loss per crossing")
+            ax.set_title(f"{m}: {title}", fontsize=9)
+            fig.colorbar(im, ax=ax)
+    fig.suptitle(f"Model: Sim I in swarm sim with [sim.comm], {dur:g} s (undelayed settles at {base} s); "
+                 "rows: none = no shift, rate = default shift, feedforward = late = \"feedforward\"", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -386,18 +596,31 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--seed", type=int, default=1)
     t.add_argument("--tag", default="transport", help="key in results_network.json")
     w = sub.add_parser("sweep")
-    w.add_argument("--delays", default="0,100,200,300", help="one-way delay per link, ms (comma list)")
-    w.add_argument("--losses", default="0,0.2,0.4", help="loss per link (comma list)")
-    w.add_argument("--predict", default="arrival,publication", help="predict modes (comma list)")
-    w.add_argument("--only-no-loss-for", default="publication", help="modes run on the loss-free row only ('' for all)")
-    w.add_argument("--only-delays", default="", help="the delays of those modes (default all)")
-    w.add_argument("--duration", type=float, default=160.0)
-    w.add_argument("--tag", default="sweep")
+    w.add_argument("--engine", choices=("sim", "realtime"), default="sim",
+                   help="sim: swarm sim with [sim.comm] (the model); realtime: swarm run through the fault proxy")
+    w.add_argument("--delays", help="one-way delay per link (crossing), ms (comma list; default sim "
+                   f"{SIM_DELAYS}, realtime 0,100,200,300)")
+    w.add_argument("--losses", help=f"loss per link (crossing) (comma list; default sim {SIM_LOSSES}, realtime 0,0.2,0.4)")
+    w.add_argument("--settings", default=",".join(SIM_SETTINGS), help="sim: delay-aware settings (comma list)")
+    w.add_argument("--workers", type=int, default=2, help="sim: processes over cells")
+    w.add_argument("--nice", type=int, default=10, help="sim: niceness of the worker processes")
+    w.add_argument("--config", default=str(SIM1), help="sim: the scenario")
+    w.add_argument("--predict", default="arrival,publication", help="realtime: predict modes (comma list)")
+    w.add_argument("--only-no-loss-for", default="publication", help="realtime: modes run on the loss-free row only ('' for all)")
+    w.add_argument("--only-delays", default="", help="realtime: the delays of those modes (default all)")
+    w.add_argument("--duration", type=float, help="s (default sim: the scenario's; realtime 160)")
+    w.add_argument("--tag", help="key in results_network.json (default sim: sweep_sim; realtime: sweep)")
+    w.add_argument("--png", help="the heat map (default docs/img/network_sweep_sim.png or network_sweep.png)")
     args = ap.parse_args(argv)
     if args.part == "transport":
         _save(args.tag, transport(args))
+    elif args.part == "sweep" and args.engine == "sim":
+        _save(args.tag or "sweep_sim", sim_sweep(args))
     elif args.part == "sweep":
-        _save(args.tag, sweep(args))
+        args.delays = args.delays or "0,100,200,300"
+        args.losses = args.losses or "0,0.2,0.4"
+        args.duration = 160.0 if args.duration is None else args.duration
+        _save(args.tag or "sweep", sweep(args))
     return 0
 
 
