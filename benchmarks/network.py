@@ -336,8 +336,7 @@ def sweep_plot(cells: list[dict], delays: list[float], losses: list[float], mode
         for row, (data, title, unit) in enumerate(((settle, "settle below 0.5 m", "s"), (final, "final error", "m"))):
             ax = axes[row][col]
             shown = np.log10(data) if row == 1 else data
-            cmap = plt.get_cmap("viridis").copy()
-            cmap.set_bad("lightgrey")  # not settled, diverged, not run: said in the cell
+            cmap = plt.get_cmap("viridis").with_extremes(bad="lightgrey")  # not settled, diverged, not run: said in the cell
             im = ax.imshow(np.ma.masked_invalid(shown), origin="lower", aspect="auto", cmap=cmap)
             for i in range(len(losses)):
                 for j in range(len(delays)):
@@ -401,19 +400,18 @@ SIM_LOSSES = "0,0.1,0.2,0.3,0.4"
 JITTER_FRACTION = 0.2
 
 
-def sim_cell(config: str, delay_ms: float, loss: float, setting: str, duration_s: float | None = None) -> dict:
+def sim_cell(config: str, delay_ms: float, loss: float, setting: str, extra: list[str] = ()) -> dict:
     """One ``swarm sim`` run of ``config`` with ``[sim.comm]`` radio links of ``delay_ms`` ± 20% and ``loss``
-    per crossing and the delay-aware ``setting`` (module docstring)."""
+    per crossing, the delay-aware ``setting`` (module docstring) and the ``extra`` overrides."""
     from comm_delay import one, radio_overrides
 
-    over = [*radio_overrides(delay_ms / 1e3, JITTER_FRACTION * delay_ms / 1e3, loss), *SIM_SETTINGS[setting][0]]
-    if duration_s is not None:
-        over.append(f"duration_s={duration_s:g}")
+    over = [*radio_overrides(delay_ms / 1e3, JITTER_FRACTION * delay_ms / 1e3, loss), *SIM_SETTINGS[setting][0], *extra]
     return {"delay_ms": delay_ms, "loss": loss, "setting": setting, **one(config, over)}
 
 
 def _nice_worker(niceness: int) -> None:
-    os.nice(niceness)
+    """At least ``niceness`` (not added to the parent's: ``nice -n 10 … --nice 10`` is 10)."""
+    os.nice(max(0, niceness - os.nice(0)))
 
 
 def sim_sweep(args, save: bool = True) -> dict:
@@ -432,12 +430,12 @@ def sim_sweep(args, save: bool = True) -> dict:
         raise SystemExit(f"unknown setting(s) {unknown}; known: {', '.join(SIM_SETTINGS)}")
     config = str(args.config)
     png = Path(args.png) if args.png else SIM_SWEEP_PNG
-    dur = [f"duration_s={args.duration:g}"] if args.duration is not None else []
+    extra = [*(args.set or []), *([f"duration_s={args.duration:g}"] if args.duration is not None else [])]
     t0 = time.monotonic()
     results = {
         "engine": "swarm sim (numpy engine) with [sim.comm]: the model, not the real network",
         "scenario": str(Path(config).resolve().relative_to(ROOT)) if Path(config).resolve().is_relative_to(ROOT) else config,
-        "duration_s": args.duration, "delays_ms": delays, "losses": losses,
+        "overrides": extra, "delays_ms": delays, "losses": losses,
         "delay_axis": "one-way delay d per crossing (one link agent -> router or router -> agent, as in the real-time harness); "
                       "a neighbour state crosses two: 2d agent to agent; the reference's state, the sensing and the command one: d",
         "jitter": f"uniform ± {2 * JITTER_FRACTION:g}·d on every stream (± {JITTER_FRACTION:g}·d per crossing, twice for a state; "
@@ -447,15 +445,17 @@ def sim_sweep(args, save: bool = True) -> dict:
         "settled_means": "below 0.5 m from then to the end of the run, not diverged, final error finite",
         "workers": args.workers, "nice": args.nice, "load_average_before": _load_average(), "cells": [],
     }
-    base = one(config, dur)  # undelayed, comm off: the reference settle time
+    base = one(config, extra)  # undelayed, comm off: the reference settle time
     results["undelayed"] = base
     results["duration_s"] = base["duration_s"]
     print(f"undelayed: {base['status']}, settle {base['settle_time_0p5_s']} s, final {base['final_error_m']}", flush=True)
-    plan = [(d, lo, m) for m in settings for lo in losses for d in delays]
+    # the rows of 0, 20 and 40% loss first, each delay for every setting: a stopped sweep has whole rows of them
+    first = [lo for lo in losses if lo in (0.0, 0.2, 0.4)] + [lo for lo in losses if lo not in (0.0, 0.2, 0.4)]
+    plan = [(d, lo, m) for lo in first for d in delays for m in settings]
     ctx = multiprocessing.get_context("fork")
     with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx, initializer=_nice_worker,
                                                 initargs=(args.nice,)) as pool:
-        futures = {pool.submit(sim_cell, config, d, lo, m, args.duration): (d, lo, m) for d, lo, m in plan}
+        futures = {pool.submit(sim_cell, config, d, lo, m, extra): (d, lo, m) for d, lo, m in plan}
         for fut in concurrent.futures.as_completed(futures):
             d, lo, m = futures[fut]
             try:
@@ -553,8 +553,7 @@ def sim_sweep_plot(results: dict, path: Path) -> None:
                 (settle, texts, "settle below 0.5 m (s; grey: not settled)", "viridis", settle_lim),
                 (final, ftexts, "final error (m, log colour)", "magma_r", final_lim))):
             ax = axes[row][col]
-            cmap = plt.get_cmap(cmap_name).copy()
-            cmap.set_bad("#d9d9d9")
+            cmap = plt.get_cmap(cmap_name).with_extremes(bad="#d9d9d9")
             log = col == 1
             norm = matplotlib.colors.LogNorm(*lim) if log else matplotlib.colors.Normalize(*lim)
             im = ax.imshow(np.ma.masked_invalid(data), origin="lower", aspect="auto", cmap=cmap, norm=norm)
@@ -575,7 +574,7 @@ def sim_sweep_plot(results: dict, path: Path) -> None:
             ax.set_ylabel("loss per crossing")
             ax.set_title(f"{m}: {title}", fontsize=9)
             fig.colorbar(im, ax=ax)
-    fig.suptitle(f"Model: Sim I in swarm sim with [sim.comm], {dur:g} s (undelayed settles at {base} s); "
+    fig.suptitle(f"Model: {Path(results['scenario']).stem} in swarm sim with [sim.comm], {dur:g} s (undelayed settles at {base} s); "
                  "rows: none = no shift, rate = default shift, feedforward = late = \"feedforward\"", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -605,6 +604,7 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--workers", type=int, default=2, help="sim: processes over cells")
     w.add_argument("--nice", type=int, default=10, help="sim: niceness of the worker processes")
     w.add_argument("--config", default=str(SIM1), help="sim: the scenario")
+    w.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="sim: a scenario override for every run")
     w.add_argument("--predict", default="arrival,publication", help="realtime: predict modes (comma list)")
     w.add_argument("--only-no-loss-for", default="publication", help="realtime: modes run on the loss-free row only ('' for all)")
     w.add_argument("--only-delays", default="", help="realtime: the delays of those modes (default all)")
