@@ -3,7 +3,8 @@
 For each agent-to-agent delay τ (the other streams at τ/2, as through the radio links of
 docs/network.md: two crossings for a state, one for the reference, the sensing and the command),
 run the scenario on the numpy engine with the delivery model and report when it settles below
-0.5 m against the undelayed run's settle time. ``--set`` items go to every run (``[runtime.delay]``
+0.5 m against the undelayed run's settle time. ``benchmarks/network.py sweep --engine sim`` uses
+:func:`radio_overrides`, :func:`one` and :func:`status` over a delay × loss grid. ``--set`` items go to every run (``[runtime.delay]``
 candidates, jitter, loss). Deterministic: the draws are the scenario seed's.
 
     python benchmarks/comm_delay.py configs/sim1_natural_tracking.toml --delays 0,0.1,0.2,0.3 \\
