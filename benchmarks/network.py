@@ -443,15 +443,33 @@ def sim_sweep(args, save: bool = True) -> dict:
         "loss_axis": "independent loss ℓ per crossing: a state is lost with 1 − (1 − ℓ)², the reference, sensing and command with ℓ",
         "settings": {k: {"overrides": SIM_SETTINGS[k][0], "meaning": SIM_SETTINGS[k][1]} for k in settings},
         "settled_means": "below 0.5 m from then to the end of the run, not diverged, final error finite",
-        "workers": args.workers, "nice": args.nice, "load_average_before": _load_average(), "cells": [],
+        "workers": args.workers, "nice": args.nice, "cells": [],
     }
-    base = one(config, extra)  # undelayed, comm off: the reference settle time
-    results["undelayed"] = base
-    results["duration_s"] = base["duration_s"]
+    tag = args.tag or "sweep_sim"
+    old = json.loads(RESULTS.read_text()).get(tag) if getattr(args, "resume", False) and RESULTS.exists() else None
+    runs = []
+    if old is not None:  # add to an earlier sweep of the same scenario and overrides: its cells kept, its axes merged
+        if old.get("scenario") != results["scenario"] or old.get("overrides") != extra:
+            raise SystemExit(f"--resume: {tag} in {RESULTS} is of {old.get('scenario')} with {old.get('overrides')}, not this sweep")
+        results["cells"] = [c for c in old["cells"] if c.get("status") != "failed"]
+        results["undelayed"], results["duration_s"] = old["undelayed"], old["duration_s"]
+        runs = old.get("runs", [])
+        results["settings"] = {**old["settings"], **results["settings"]}
+        settings = list(results["settings"])
+        results["delays_ms"] = sorted({*old["delays_ms"], *delays})
+        results["losses"] = sorted({*old["losses"], *losses})
+    else:
+        results["undelayed"] = one(config, extra)  # undelayed, comm off: the reference settle time
+        results["duration_s"] = results["undelayed"]["duration_s"]
+    base = results["undelayed"]
     print(f"undelayed: {base['status']}, settle {base['settle_time_0p5_s']} s, final {base['final_error_m']}", flush=True)
     # the rows of 0, 20 and 40% loss first, each delay for every setting: a stopped sweep has whole rows of them
     first = [lo for lo in losses if lo in (0.0, 0.2, 0.4)] + [lo for lo in losses if lo not in (0.0, 0.2, 0.4)]
-    plan = [(d, lo, m) for lo in first for d in delays for m in settings]
+    done = {(c["delay_ms"], c["loss"], c["setting"]) for c in results["cells"]}
+    plan = [(d, lo, m) for lo in first for d in delays for m in args.settings.split(",") if (d, lo, m) not in done]
+    this_run = {"delays_ms": delays, "losses": losses, "settings": args.settings.split(","), "cells_planned": len(plan),
+                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average_before": _load_average()}
+    results["runs"] = [*runs, this_run]
     ctx = multiprocessing.get_context("fork")
     with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx, initializer=_nice_worker,
                                                 initargs=(args.nice,)) as pool:
@@ -468,21 +486,25 @@ def sim_sweep(args, save: bool = True) -> dict:
             print(json.dumps({k: cell.get(k) for k in ("setting", "delay_ms", "loss", "status", "settle_time_0p5_s",
                                                         "final_error_m", "ratio_to_undelayed", "wall_s")}), flush=True)
             results["cells"].append(cell)
+            this_run["cells_done"] = this_run.get("cells_done", 0) + 1
             if save:
                 results["cells"].sort(key=lambda c: (settings.index(c["setting"]), c["loss"], c["delay_ms"]))
-                _save(args.tag or "sweep_sim", {**results, "complete": False})
+                results["convergence_lost_ms"] = convergence_lost(results["cells"], results["losses"], settings)
+                _save(tag, {**results, "complete": False})
                 sim_sweep_plot(results, png)
     results["cells"].sort(key=lambda c: (settings.index(c["setting"]), c["loss"], c["delay_ms"]))
-    results["convergence_lost_ms"] = convergence_lost(results["cells"], delays, losses, settings)
-    results["load_average_after"] = _load_average()
-    results["wall_s"] = round(time.monotonic() - t0, 1)
-    results["complete"] = len(results["cells"]) == len(plan)
+    results["convergence_lost_ms"] = convergence_lost(results["cells"], results["losses"], settings)
+    this_run["load_average_after"] = _load_average()
+    this_run["wall_s"] = round(time.monotonic() - t0, 1)
+    n_grid = len(results["delays_ms"]) * len(results["losses"]) * len(settings)
+    results["complete"] = len(results["cells"]) == n_grid  # False: a coarser grid in some rows ("not run" cells)
+    results.pop("load_average_before", None)
     if save:
         sim_sweep_plot(results, png)
     return results
 
 
-def convergence_lost(cells: list[dict], delays: list[float], losses: list[float], settings: list[str]) -> dict:
+def convergence_lost(cells: list[dict], losses: list[float], settings: list[str]) -> dict:
     """Per setting and loss: the last delay of the grid up to which every delay settled
     (``last_settled_ms``), the first that did not (``first_lost_ms``, None: all settled) and what it did,
     and any larger delay that settled again (``settled_beyond_ms``: the loss of convergence is then
@@ -493,15 +515,13 @@ def convergence_lost(cells: list[dict], delays: list[float], losses: list[float]
         for lo in losses:
             by_d = {c["delay_ms"]: c for c in cells if c["setting"] == m and c["loss"] == lo}
             last, lost, what = None, None, None
-            for d in delays:
-                c = by_d.get(d)
-                if c is None:
-                    break
+            for d in sorted(by_d):  # the delays run in that row (a row may be coarser than the grid)
+                c = by_d[d]
                 if c["status"] != "settled":
                     lost, what = d, c["status"]
                     break
                 last = d
-            beyond = [d for d in delays if lost is not None and d > lost and d in by_d and by_d[d]["status"] == "settled"]
+            beyond = [d for d in sorted(by_d) if lost is not None and d > lost and by_d[d]["status"] == "settled"]
             out[m][f"{lo:g}"] = {"last_settled_ms": last, "first_lost_ms": lost, "first_lost_status": what, "settled_beyond_ms": beyond}
     return out
 
@@ -604,6 +624,8 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--workers", type=int, default=2, help="sim: processes over cells")
     w.add_argument("--nice", type=int, default=10, help="sim: niceness of the worker processes")
     w.add_argument("--config", default=str(SIM1), help="sim: the scenario")
+    w.add_argument("--resume", action="store_true", help="sim: add to the tag's earlier sweep (same scenario and overrides): "
+                   "its cells are kept, only the missing ones run")
     w.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="sim: a scenario override for every run")
     w.add_argument("--predict", default="arrival,publication", help="realtime: predict modes (comma list)")
     w.add_argument("--only-no-loss-for", default="publication", help="realtime: modes run on the loss-free row only ('' for all)")

@@ -28,15 +28,23 @@ def test_a_diverged_cell_is_reported_diverged_and_counts_as_lost(tmp_path) -> No
     assert cell["status"] == "diverged" and cell["diverged"] is True
     assert [d["agent"] for d in cell["divergence"]] == [5, 6]
     assert cell["settle_time_0p5_s"] is None and cell["bounds_respected"] is False
-    lost = network.convergence_lost([cell], [0.0], [0.0], ["rate"])["rate"]["0"]
+    lost = network.convergence_lost([cell], [0.0], ["rate"])["rate"]["0"]
     assert lost == {"last_settled_ms": None, "first_lost_ms": 0.0, "first_lost_status": "diverged", "settled_beyond_ms": []}
+    # the classifier's order: divergence and a non-finite error before any settle time a summary might carry
+    from comm_delay import status
+
+    assert status({"diverged": True, "final_error_m": 0.01, "settle_time_0p5_s": 1.0}) == "diverged"
+    assert status({"diverged": False, "final_error_m": None, "settle_time_0p5_s": 1.0}) == "non-finite"
 
 
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
-    args = argparse.Namespace(delays="0,50,300", losses="0", settings="rate", workers=2, nice=5, config=ROVERS5, set=QUICK,
-                              duration=None, tag=None, png=None)
-    return network.sim_sweep(args, save=False)
+    return network.sim_sweep(quick_args("0,50,300"), save=False)
+
+
+def quick_args(delays: str, **kw) -> argparse.Namespace:
+    return argparse.Namespace(**{"delays": delays, "losses": "0", "settings": "rate", "workers": 2, "nice": 5, "config": ROVERS5,
+                                 "set": QUICK, "duration": None, "tag": None, "png": None, **kw})
 
 
 def test_each_cell_says_what_it_did(sweep) -> None:
@@ -66,3 +74,15 @@ def test_the_heat_map_is_written(sweep, tmp_path) -> None:
     png = tmp_path / "sweep.png"
     network.sim_sweep_plot(sweep, png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_keeps_the_cells_and_runs_only_the_missing_ones(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(network, "RESULTS", tmp_path / "results.json")
+    png = str(tmp_path / "sweep.png")
+    first = network.sim_sweep(quick_args("300", png=png))
+    again = network.sim_sweep(quick_args("0,300", png=png, resume=True))
+    assert again["undelayed"] == first["undelayed"] and len(again["runs"]) == 2
+    assert again["runs"][1]["cells_planned"] == 1  # 300 ms was there already
+    assert [(c["delay_ms"], c["status"]) for c in again["cells"]] == [(0.0, "settled"), (300.0, "not settled")]
+    assert again["cells"][1] == first["cells"][0]
+    assert again["convergence_lost_ms"]["rate"]["0"]["first_lost_ms"] == 300.0
