@@ -508,7 +508,7 @@ def convergence_lost(cells: list[dict], losses: list[float], settings: list[str]
     """Per setting and loss: the last delay of the grid up to which every delay settled
     (``last_settled_ms``), the first that did not (``first_lost_ms``, None: all settled) and what it did,
     and any larger delay that settled again (``settled_beyond_ms``: the loss of convergence is then
-    not monotonic in the delay)."""
+    not monotonic in the delay); None for a row with no cell run."""
     out: dict = {}
     for m in settings:
         out[m] = {}
@@ -522,7 +522,8 @@ def convergence_lost(cells: list[dict], losses: list[float], settings: list[str]
                     break
                 last = d
             beyond = [d for d in sorted(by_d) if lost is not None and d > lost and by_d[d]["status"] == "settled"]
-            out[m][f"{lo:g}"] = {"last_settled_ms": last, "first_lost_ms": lost, "first_lost_status": what, "settled_beyond_ms": beyond}
+            row = {"last_settled_ms": last, "first_lost_ms": lost, "first_lost_status": what, "settled_beyond_ms": beyond}
+            out[m][f"{lo:g}"] = row if by_d else None
     return out
 
 
@@ -624,6 +625,8 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--workers", type=int, default=2, help="sim: processes over cells")
     w.add_argument("--nice", type=int, default=10, help="sim: niceness of the worker processes")
     w.add_argument("--config", default=str(SIM1), help="sim: the scenario")
+    w.add_argument("--replot", action="store_true", help="sim: run nothing; recompute convergence_lost_ms and redraw the "
+                   "heat map from the JSON (after a stopped sweep)")
     w.add_argument("--resume", action="store_true", help="sim: add to the tag's earlier sweep (same scenario and overrides): "
                    "its cells are kept, only the missing ones run")
     w.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="sim: a scenario override for every run")
@@ -636,6 +639,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.part == "transport":
         _save(args.tag, transport(args))
+    elif args.part == "sweep" and args.engine == "sim" and args.replot:
+        tag = args.tag or "sweep_sim"
+        res = json.loads(RESULTS.read_text())[tag]
+        res["convergence_lost_ms"] = convergence_lost(res["cells"], res["losses"], list(res["settings"]))
+        _save(tag, res)
+        sim_sweep_plot(res, Path(args.png) if args.png else SIM_SWEEP_PNG)
     elif args.part == "sweep" and args.engine == "sim":
         _save(args.tag or "sweep_sim", sim_sweep(args))
     elif args.part == "sweep":
