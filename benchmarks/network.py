@@ -395,7 +395,7 @@ SIM_SETTINGS = {  # name: ([runtime.delay] overrides, what it is)
     "feedforward": (['runtime.delay.predict="publication"', 'runtime.delay.late="feedforward"'],
                     'the shift with late = "feedforward" (the radio setting)'),
 }
-SIM_DELAYS = "0,50,100,125,150,200,300"
+SIM_DELAYS = "0,50,75,100,125,150,200,300"
 SIM_LOSSES = "0,0.1,0.2,0.3,0.4"
 JITTER_FRACTION = 0.2
 
@@ -651,7 +651,8 @@ def main(argv: list[str] | None = None) -> int:
         args.delays = args.delays or "0,100,200,300"
         args.losses = args.losses or "0,0.2,0.4"
         args.duration = 160.0 if args.duration is None else args.duration
-        _save(args.tag or "sweep", sweep(args))
+        args.tag = args.tag or "sweep"
+        _save(args.tag, sweep(args))
     return 0
 
 
