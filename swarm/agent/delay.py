@@ -352,6 +352,10 @@ def derivative_columns() -> np.ndarray:
     return _DERIVATIVES
 
 
+PHI_STAR_COLUMN = 1
+"""φ*_j's column of a packed row (``swarm.core.laws.SCALARS``; tests/agent/test_delay.py checks it)."""
+
+
 def feedforward_published(row: np.ndarray, rows: np.ndarray, O_rel: np.ndarray, weight: np.ndarray, phi_star_k: float) -> np.ndarray:
     """The published ``row`` with its derivative columns replaced by :func:`feedforward_terms` of one
     agent's neighbours, computed from the packed rows directly (what an agent publishes as
@@ -362,14 +366,12 @@ def feedforward_published(row: np.ndarray, rows: np.ndarray, O_rel: np.ndarray, 
     O_kj; ``weight`` (M,): each slot's weight in the means (the mask, times the fade where there is
     one); ``phi_star_k``: φ*_k. Remark 3.5 as :func:`swarm.core.laws.unpack_neighbours`: ẑ̇_j ↦
     e^{−iO_kj} ẑ̇_j, Ĝ̈_j = (α, β) ↦ (α, e^{−2iO_kj} β)."""
-    from swarm.core import laws
-
     cols = derivative_columns()
     inv_n = 1.0 / max(float(weight.sum()), 1.0)
     out = np.array(row, dtype=float)
     rot = np.exp(-1j * O_rel)
     zc = cols[2]
-    z_dot = (rows[:, zc] + 1j * rows[:, zc + 1]) * rot * np.exp(1j * (phi_star_k - rows[:, laws.SCALARS.index("phi_star")]))
+    z_dot = (rows[:, zc] + 1j * rows[:, zc + 1]) * rot * np.exp(1j * (phi_star_k - rows[:, PHI_STAR_COLUMN]))
     z = (z_dot * weight).sum() * inv_n
     g = cols[4]
     alpha = ((rows[:, g] + 1j * rows[:, g + 1]) * weight).sum() * inv_n

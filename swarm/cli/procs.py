@@ -159,16 +159,14 @@ def cmd_world(args: argparse.Namespace) -> int:
 
     if args.rate_hz is None:
         args.rate_hz = 1.0 / _scenario_of(args).dt_s
+    make, which = WorldProcess, ()
     if args.share is not None:  # one vehicle's share of the world, on its rover's host (swarm.proc.share)
         from swarm.proc.share import WorldShare
 
-        return _serve(args, lambda loaded, bus, life: WorldShare(loaded, bus, life, args.share, clock=args.clock, rate_hz=args.rate_hz,
-                                                                physics_hz=args.physics_hz, epoch=args.epoch, name=args.name,
-                                                                deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout),
-                      "world")
-    return _serve(args, lambda loaded, bus, life: WorldProcess(loaded, bus, life, clock=args.clock, rate_hz=args.rate_hz,
-                                                              physics_hz=args.physics_hz, epoch=args.epoch, name=args.name,
-                                                              deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout), "world")
+        make, which = WorldShare, (args.share,)
+    return _serve(args, lambda loaded, bus, life: make(loaded, bus, life, *which, clock=args.clock, rate_hz=args.rate_hz,
+                                                      physics_hz=args.physics_hz, epoch=args.epoch, name=args.name,
+                                                      deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout), "world")
 
 
 def cmd_run(args: argparse.Namespace) -> int:

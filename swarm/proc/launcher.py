@@ -719,7 +719,9 @@ class Launcher:
                 raise ConfigError("world shares run in real time only (lockstep needs one world)", "--world-shares")
             if hosts > 0:
                 raise ConfigError("world shares go beside one process per agent, not with --hosts", "--world-shares")
-            if keys_dir is not None or bool(((loaded.scenario.runtime or {}).get("security") or {}).get("enabled")):
+            from swarm.security.settings import parse_security
+
+            if keys_dir is not None or parse_security(loaded.scenario.runtime).enabled:
                 raise ConfigError("world shares are not secured yet (a share would need its own certificate and rules: "
                                   "docs/network.md, 'Not done yet')", "--world-shares")
         self.events: list[str] = []
@@ -816,13 +818,13 @@ class Launcher:
                 (self.out / "live.txt").write_text(self.view.url + "\n")
             if self.faults is not None:
                 await self._start_faults(port, udp_port)
+            world = ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)]
             if self.world_shares:  # one share per vehicle, beside its agent: its namespace, its link
-                for k in range(1, N + 1):
-                    self._spawn(f"world-{k}", ["world", "--share", str(k), "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)],
-                                endpoint)
                 rec.world_names = {f"world-{k}" for k in range(1, N + 1)}
+                for k in range(1, N + 1):
+                    self._spawn(f"world-{k}", [*world, "--share", str(k)], endpoint)
             else:
-                self._spawn("world", ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)], endpoint)
+                self._spawn("world", world, endpoint)
             self._spawn("reference", ["reference"], endpoint)
             no_predict = [] if self.predict else ["--no-predict"]
             if self.hosts > 0:

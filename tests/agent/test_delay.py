@@ -239,9 +239,11 @@ def test_the_published_feedforward_is_feedforward_terms_of_the_view(weighted: bo
     """AgentState.ff as an agent computes it from the packed rows (feedforward_published) equals
     feedforward_terms of the neighbour view the laws build, packed (to 1e-12), on random rows, frames
     and weights, masked-out slots included; every column but the derivatives is the row's own."""
-    from swarm.agent.delay import derivative_columns, feedforward_published, feedforward_terms
+    from swarm.agent.delay import PHI_STAR_COLUMN, derivative_columns, feedforward_published, feedforward_terms
     from swarm.core import laws
     from swarm.core.state import EstimatorState, OwnData
+
+    assert laws.SCALARS.index("phi_star") == PHI_STAR_COLUMN
 
     rng = np.random.default_rng(3)
     M = 6
