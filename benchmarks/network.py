@@ -33,8 +33,10 @@ PNG in ``docs/img/``.
   numpy engine, deterministic, seed 1, 200 s), on a grid of **one-way delay per crossing** d (jitter
   ± 20% of it) × **independent loss per crossing** ℓ, for each delay-aware setting of ``--settings``
   (:data:`SIM_SETTINGS`): ``none`` (``predict = "none"``: rows used as they arrived, the thesis's
-  laws on delayed data), ``rate`` (the default shift: ``predict = "publication"``, ``late = "rate"``)
-  and ``feedforward`` (the shift with ``late = "feedforward"``). A crossing is one link of the
+  laws on delayed data), ``rate`` (the default shift: ``predict = "publication"``, ``late = "rate"``),
+  ``feedforward`` (the shift with ``late = "feedforward"``), and ``tree`` / ``tree_feedforward``
+  (``rate`` / ``feedforward`` with the laws on shortest paths to the reference, ``graph.consensus =
+  "tree"``: swarm.core.tree). A crossing is one link of the
   real-time harness (agent → router or router → agent): a neighbour state crosses two (2d ± 0.4d,
   lost with 1 − (1 − ℓ)²), the reference's state, the sensing and the command one (d, the same
   jitter, ℓ; comm_delay.radio_overrides). Per cell: the settle times below 0.5 m and 0.1 m, the final
@@ -393,7 +395,11 @@ SIM_SETTINGS = {  # name: ([runtime.delay] overrides, what it is)
     "rate": (['runtime.delay.predict="publication"', 'runtime.delay.late="rate"'],
              'the default shift: predict = "publication", late = "rate" (the thesis\'s rates)'),
     "feedforward": (['runtime.delay.predict="publication"', 'runtime.delay.late="feedforward"'],
-                    'the shift with late = "feedforward" (the radio setting)'),
+                    'the shift with late = "feedforward"'),
+    "tree": (['runtime.delay.predict="publication"', 'runtime.delay.late="rate"', 'graph.consensus="tree"'],
+             'the default shift on shortest paths to the reference (graph.consensus = "tree", swarm.core.tree)'),
+    "tree_feedforward": (['runtime.delay.predict="publication"', 'runtime.delay.late="feedforward"', 'graph.consensus="tree"'],
+                         'late = "feedforward" on shortest paths to the reference (the radio setting)'),
 }
 SIM_DELAYS = "0,50,75,100,125,150,200,300"
 SIM_LOSSES = "0,0.1,0.2,0.3,0.4"
@@ -596,7 +602,7 @@ def sim_sweep_plot(results: dict, path: Path) -> None:
             ax.set_title(f"{m}: {title}", fontsize=9)
             fig.colorbar(im, ax=ax)
     fig.suptitle(f"Model: {Path(results['scenario']).stem} in swarm sim with [sim.comm], {dur:g} s (undelayed settles at {base} s); "
-                 "rows: none = no shift, rate = default shift, feedforward = late = \"feedforward\"", fontsize=9)
+                 "rows: none = no shift, rate = default shift, feedforward = late = \"feedforward\", tree = on shortest paths", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

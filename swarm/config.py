@@ -135,6 +135,10 @@ class Graph(Base):
     max_neighbours: Annotated[int, msgspec.Meta(ge=1)] = 8
     pinned: list[Annotated[int, msgspec.Meta(ge=1)]] = []
     update_every_s: Annotated[float, msgspec.Meta(ge=0, le=MAX_DURATION_S)] = 0.0
+    consensus: Literal["graph", "tree"] = "graph"
+    """Whose data the laws use: ``"graph"`` every neighbour (the thesis's N̄_k); ``"tree"`` only the neighbours
+    on a shortest path to the reference, from hop counts the agents publish (beyond the thesis, for
+    delayed links: :mod:`swarm.core.tree`, docs/network.md)."""
 
 
 class Initial(Base):
@@ -337,6 +341,9 @@ def _check(sc: Scenario) -> None:
     if isinstance(od.w_initial, float) and not od.w_lower <= od.w_initial < od.w_upper:
         raise ConfigError("w_initial must lie in [w_lower, w_upper)", "$.order.w_initial")
     g = sc.graph
+    if g.consensus == "tree" and sc.mode == "rotating":
+        raise ConfigError("consensus = \"tree\" is for tracking (chapter 3); the order estimator and flows of chapter 4 "
+                          "need every neighbour", "$.graph.consensus")
     if g.kind == "switching":
         if not g.graphs:
             raise ConfigError("switching graphs need at least one graph", "$.graph.graphs")
@@ -803,7 +810,11 @@ def build_setup(
         seeds=list(seeds),
         engine=engine or sc.engine,
         safety=guard,
+        consensus=sc.graph.consensus,
     )
+    if setup.consensus == "tree" and setup.discretisation == "exact":
+        raise ConfigError("consensus = \"tree\" is per tick (hop counts published tick by tick); use the distributed "
+                          "discretisation", "$.graph.consensus")
     if sc.sim.comm.enabled:  # [runtime.delay] says how the agents use aged data, in the sim as in real time
         why = check_supported(sc.sim.comm, sc.mode, params.mode == "rotating" and params.flow_exchange, setup.discretisation,
                               guard.enabled)

@@ -46,7 +46,7 @@ from swarm.agent.table import NeighbourTable
 from swarm.compiled import choose_engine, compiled_laws_unsupported
 from swarm.compiled.layout import law_mode
 from swarm.config import safety_params
-from swarm.core import laws, limits, order
+from swarm.core import laws, limits, order, tree
 from swarm.core import safety as core_safety
 from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData, euler_advance
@@ -296,6 +296,9 @@ class AgentProcess:
         self.row = laws.pack_rows(self.p, own0, self.state, np.zeros(1, complex), z, z, np.zeros((1, 2), complex))[0]
         self.flows: tuple[tuple[int, float], ...] = ()
         self.holding = False
+        self.on_tree = st.consensus == "tree"  # the laws on shortest paths to the reference (swarm.core.tree)
+        self.hop_unreached = tree.unreached(n_agents)
+        self.hop = self.hop_unreached  # published; unknown until the first tick
         self.published_step = -1
         self.seq = {"state": 0, "cmd": 0, "status": 0}
         self.sensing: Sensing | None = None
@@ -622,6 +625,7 @@ class AgentProcess:
             self.own_trail.add(now, self.row)
         phi_k = float(self.phi[0])
         ids = [0]
+        hop_l: list[int | None] | None = [] if self.on_tree else None
         flows = [0.0] if self.hands_out_flows else None
         k = self.k
         old = faded = 0
@@ -660,10 +664,17 @@ class AgentProcess:
             got = matched_relative(now - behind, self.sensed_trail, rel.id, self.motion) if matched and behind > 1e-9 else None
             r_rel.append(complex(*rel.r_rel) if got is None else got)
             ids.append(rel.id)
+            if hop_l is not None:
+                hop_l.append(e.message.hop)
             if flows is not None:
                 flows.append(next((f for j, f in e.message.flows if j == k), 0.0))
         used = len(ids) - 1
         mask += [True] * used
+        if self.on_tree:  # only the parents' data (swarm.core.tree): counts of the slots in ids' order, 0 the reference's
+            H = self.hop_unreached
+            h, parents = tree.hops_and_parents(np.array([0] + [H if x is None else x for x in hop_l]), np.array(mask), H)
+            self.hop = int(h)
+            mask = parents.tolist()
         counters["uses"] += used
         counters["uses_older_than_period"] += old
         counters["faded_uses"] += faded
@@ -750,7 +761,7 @@ class AgentProcess:
 
     def publish_state(self, step: int, t_s: float) -> None:
         msg = state_message(self.k, self._seq("state"), max(0.0, t_s), step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
-                            self.flows, self.holding, self.ff_row if self.sends_ff else None)
+                            self.flows, self.holding, self.ff_row if self.sends_ff else None, self.hop if self.on_tree else None)
         self.bus.publish(self.state_key, msg)
         self.published_step = max(self.published_step, step)
         if self.on_published is not None:
@@ -876,6 +887,8 @@ class AgentProcess:
         c["state_unsubscribes"] = r["state_unsubscribes"]
         c["stale_uses"] = self.table.stale_uses
         c["session_reopens"] = getattr(self.bus, "reopens", 0)  # Bus.watch_links (a test's bus may not have it)
+        if self.on_tree:
+            c["hop"] = self.hop  # its shortest path to the reference (swarm.core.tree; N + 1: none known)
         if percentiles or not self._percentiles:
             p = self._percentiles = {}
             age_p50, age_p99 = self.ages.percentiles((50, 99))

@@ -91,7 +91,7 @@ if (laws.VEC_BLOCK, laws.MAT_BLOCK) != _ROW_LAYOUT:
 
 def state_message(
     k: int, seq: int, t_s: float, step: int, mode: str, row: np.ndarray, varpi_hat: float,
-    flows: tuple[tuple[int, float], ...], holding: bool, ff_row: np.ndarray | None = None,
+    flows: tuple[tuple[int, float], ...], holding: bool, ff_row: np.ndarray | None = None, hop: int | None = None,
 ) -> AgentState:
     """Agent k's packed row (WIDTH,) → AgentState; every vector/matrix/angle stays in k's frame.
 
@@ -105,6 +105,7 @@ def state_message(
         c_hat=(x[8], x[9]), z_hat=(x[10], x[11]), z_hat_dot=(x[12], x[13]), e_hat=(x[14], x[15]),
         G_hat=_real4(x, 16), G_hat_dot=_real4(x, 20), G_hat_ddot=_real4(x, 24),
         varpi_hat=float(varpi_hat), flows=flows, step=step, boot=boot_id(), ff=None if ff_row is None else _ff(ff_row.tolist()),
+        hop=hop,
     )
 
 

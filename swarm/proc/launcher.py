@@ -535,6 +535,7 @@ class Recorder:
                 "received": c.get("received"),
                 "session_reopens": c.get("session_reopens"),  # a multilink session reopened for a lost UDP link (Bus.watch_links)
                 "seq_recoveries": c.get("seq_recoveries"),  # streams taken back: a path switch, or a forgery inside the bound
+                **({"hop": c["hop"]} if "hop" in c else {}),  # [graph] consensus = "tree": its last hop count (swarm.core.tree)
                 "rejects": rejects,
                 "network_drops": drops,
                 "rates_hz": {kind: self.counts[(kind, k)] / wall_s for kind in ("state", "cmd", "sensing", "pose") if wall_s > 0},

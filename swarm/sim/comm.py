@@ -186,7 +186,7 @@ class Delivery:
     complex (the reference's position first), ``psi0`` (S, N): the state at t = 0."""
 
     def __init__(self, comm: CommSettings, delay, seeds: np.ndarray, N: int, dt: float, rows0: np.ndarray, ref_row0: np.ndarray,
-                 pos0: np.ndarray, psi0: np.ndarray) -> None:
+                 pos0: np.ndarray, psi0: np.ndarray, hops0: np.ndarray | None = None) -> None:
         self.comm, self.delay, self.N, self.dt = comm, delay, N, dt
         S = len(seeds)
         ids = np.arange(1, N + 1)
@@ -197,6 +197,9 @@ class Delivery:
         self.width = rows0.shape[-1]
         self.ff = delay.late == "feedforward"  # states carry their feedforward too (swarm.agent.delay.late_row)
         first = np.concatenate([rows0, rows0[..., self.cols]], -1) if self.ff else rows0
+        self.hops = hops0 is not None  # states carry their sender's hop count too ([graph] consensus = "tree")
+        if self.hops:
+            first = np.concatenate([first, np.asarray(hops0, float)[..., None]], -1)
         self.states = Stream(seeds, ids, ids, c.delay_s, c.jitter_s, c.states_loss, dt, 1, first)
         self.ref = Stream(seeds, ids, np.zeros(1, np.int64), c.reference_delay_s, c.jitter_s, c.loss, dt, 0,
                           np.broadcast_to(ref_row0, (S, 1, ref_row0.shape[-1])))
@@ -241,7 +244,7 @@ class Delivery:
         self.states.deliver(n, self.gap_ticks)
         W = self.width
         rows_tab = np.concatenate([self.ref.data, self.states.data[..., :W]], axis=2)  # (S, N, N + 1, WIDTH)
-        ff_tab = self.states.data[..., W:] if self.ff else None
+        ff_tab = self.states.data[..., W:W + len(self.cols)] if self.ff else None
         latest = np.concatenate([self.ref.latest, self.states.latest], axis=2)
         received = np.concatenate([self.ref.received, self.states.received], axis=2)
         back = np.concatenate([self.ref.back_since, self.states.back_since], axis=2)
@@ -349,10 +352,20 @@ class Delivery:
         """The :class:`swarm.sim.simulator.SimRecord` fields of the delivery: ages at use, messages."""
         return {"comm_age_ticks": self.age_hist.copy(), "comm_messages": np.stack([self.states.sent, self.states.lost], -1)}
 
-    def published(self, n: int, rows: np.ndarray, ff_rows: np.ndarray | None = None) -> None:
+    def published(self, n: int, rows: np.ndarray, ff_rows: np.ndarray | None = None, hops: np.ndarray | None = None) -> None:
         """After tick ``n``: every agent's row for t_{n+1} sent (with ``late = "feedforward"``: and the
-        derivative columns of ``ff_rows``, its feedforward)."""
-        self.states.publish(n + 1, np.concatenate([rows, ff_rows[..., self.cols]], -1) if self.ff else rows)
+        derivative columns of ``ff_rows``, its feedforward; with hop counts: ``hops`` (S, N) as well)."""
+        data = np.concatenate([rows, ff_rows[..., self.cols]], -1) if self.ff else rows
+        if self.hops:
+            data = np.concatenate([data, np.asarray(hops, float)[..., None]], -1)
+        self.states.publish(n + 1, data)
+
+    def slot_hops(self, nbr: np.ndarray) -> np.ndarray:
+        """The hop counts (S, N, M) in the newest state each agent has of its slots ``nbr`` (0 for the
+        reference's slot; :mod:`swarm.core.tree`)."""
+        S, N = nbr.shape[:2]
+        tab = np.concatenate([np.zeros((S, N, 1)), self.states.data[..., -1]], axis=2)  # (S, N, N + 1)
+        return tab[np.arange(S)[:, None, None], np.arange(N)[None, :, None], nbr].astype(np.int64)
 
     def applied(self, n: int, v: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tick ``n``'s commands sent; what each vehicle applies now (the newest arrived, 0 when none is

@@ -34,7 +34,7 @@ import numpy as np
 
 from swarm.compiled import aot, choose_engine, compiled_laws_unsupported
 from swarm.compiled.layout import MODE_ROTATING_FLOWS, RANDOM_SPLIT, law_mode, law_vector
-from swarm.core import coupling, laws, limits, order
+from swarm.core import coupling, laws, limits, order, tree
 from swarm.core.geometry import conjugate, real_vec, rotate, vec
 from swarm.core.reference import ReferenceSpec, pack_reference, reference_on_grid
 from swarm.core.safety import N_MEMORY, SafetyInput, SafetyParams
@@ -80,6 +80,7 @@ class SimSetup:
     engine: str = "auto"  # "auto" | "numpy" | "compiled" (see the module docstring)
     safety: SafetyParams = field(default_factory=SafetyParams)  # the collision filter ([safety], docs/safety.md)
     comm: CommSettings = field(default_factory=CommSettings)  # communication delay and loss ([sim.comm], swarm.sim.comm)
+    consensus: str = "graph"  # "tree": the laws on shortest paths to the reference ([graph] consensus, swarm.core.tree)
     delay: Any = None  # swarm.agent.delay.DelaySettings: how aged data is used ([runtime.delay], with comm only; imported then)
 
 
@@ -90,6 +91,8 @@ def compiled_unsupported(setup: SimSetup) -> tuple[str, str] | None:
         return why
     if setup.comm.enabled:
         return "$.sim.comm", "communication delay runs on the numpy engine only"
+    if setup.consensus == "tree":
+        return "$.graph.consensus", "consensus = \"tree\" runs on the numpy engine only"
     return None
 
 
@@ -257,10 +260,12 @@ class Simulator:
         flow_in = flow_table[s_ix, nbr, self.k_ix] if flow_table is not None else np.zeros(nbr.shape)
         return laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in), O_rel
 
-    def _comm_view(self, comm: Delivery, n, ref_row, r, r0, psi, nbr, mask, phase, flow_table, own_rows):
+    def _comm_view(self, comm: Delivery, n, ref_row, r, r0, psi, nbr, mask, phase, flow_table, own_rows, H=None):
         """:meth:`_view` and the own data through delayed links (:class:`swarm.sim.comm.Delivery`): each
         agent's newest arrived sensing and neighbour rows, moved and weighted by their ages as the agent
-        runtime does."""
+        runtime does. With ``H`` (``consensus = "tree"``) the slots used are the parents among those with
+        data, from the hop counts delivered with the rows (:mod:`swarm.core.tree`); returns (view, own,
+        the agents' hop counts (S, N) or None)."""
         S, N = self.S, self.N
         pos_all = np.empty((S, N + 1), dtype=complex)
         pos_all[:, 0] = complex(r0[0], r0[1])
@@ -269,6 +274,10 @@ class Simulator:
         k0 = np.arange(N)[None, :, None]
         s_ix = self.s_ix
         rows, shift, weight, used = comm.neighbour_rows(n, ref_row, nbr, mask)
+        hops = None
+        if H is not None:
+            hops, used = tree.hops_and_parents(comm.slot_hops(nbr), used, H)
+            weight = np.where(used, weight, 0.0)
         rel_world = pos[s_ix, k0, nbr] - pos[s_ix, k0, self.k_ix]
         O_k = self.O[:, :, None]
         O_rel = O_k - self.O_all[s_ix, nbr]
@@ -288,7 +297,7 @@ class Simulator:
         flow_in = flow_table[s_ix, nbr, self.k_ix] if flow_table is not None else np.zeros(nbr.shape)
         view = laws.unpack_neighbours(laws.advance_rows(rows, shift), O_rel, r_rel, used, phase & used, flow_in, weight)
         own_psi = psi_seen[np.arange(S)[:, None], np.arange(N)[None, :], np.arange(N)[None, :]]
-        return view, self._own(own_psi)
+        return view, self._own(own_psi), hops
 
     def _own(self, psi):
         return OwnData(d_star=self.d_star, phi_star=self.phi_law, psi=psi - self.O)
@@ -382,10 +391,16 @@ class Simulator:
         pair_min = np.full(S, np.inf)
         pair_at = np.zeros((S, 3), dtype=np.int64)
         report_every = max(1, steps // 200)
+        on_tree = st.consensus == "tree"  # hop counts as published (the reference's 0), unknown before the first tick
+        H = tree.unreached(N)
+        hops_pub = np.zeros((S, N + 1), dtype=np.int64)
+        hops_pub[:, 1:] = H
         comm = None
         if st.comm.enabled:
             pos0 = np.concatenate([np.full((S, 1), complex(ref.r0[0][0], ref.r0[0][1])), r], axis=1)
-            comm = Delivery(st.comm, st.delay, self.seeds, N, st.dt, published[:, 1:].copy(), ref_rows[0], pos0, psi)
+            comm = Delivery(st.comm, st.delay, self.seeds, N, st.dt, published[:, 1:].copy(), ref_rows[0], pos0, psi,
+                            hops_pub[:, 1:] if on_tree else None)
+        hops = None
         for n in range(steps + 1):
             t = n * st.dt
             nbr, mask, phase = self._graph(t, r, n)
@@ -412,11 +427,15 @@ class Simulator:
                 state, r, psi = new_state, r_new, psi_new
             else:
                 published[:, 0] = ref_rows[n]
+                if on_tree and comm is None:  # the laws on the parents (swarm.core.tree); with comm: of the delivered counts
+                    hops, mask = tree.hops_and_parents(hops_pub[self.s_ix[..., 0], nbr], mask, H)
+                    phase = phase & mask
                 if comm is None:
                     own = self._own(psi)
                     view, _ = self._view(published, r, ref.r0[n], nbr, mask, phase, flow_table, n)
                 else:
-                    view, own = self._comm_view(comm, n, ref_rows[n], r, ref.r0[n], psi, nbr, mask, phase, flow_table, published[:, 1:])
+                    view, own, hops = self._comm_view(comm, n, ref_rows[n], r, ref.r0[n], psi, nbr, mask, phase, flow_table,
+                                                      published[:, 1:], H if on_tree else None)
                 guard, dist = self._guard_view(r, psi)
                 if guard is not None:  # the filter's memory (S9), carried from tick to tick
                     guard = guard._replace(memory=g_mem, dt=st.dt)
@@ -440,9 +459,11 @@ class Simulator:
                     r, psi = step_unicycle_complex(r, psi, u.v, u.omega, st.dt)
                 else:
                     comm.moved(state_before, own, u.v)
-                    comm.published(n, rows, ff_rows)
+                    comm.published(n, rows, ff_rows, hops)
                     r, psi = step_unicycle_complex(r, psi, *comm.applied(n, u.v, u.omega), st.dt)
                 published[:, 1:] = rows
+                if hops is not None:
+                    hops_pub[:, 1:] = hops
                 if self.p.mode == "rotating" and self.p.flow_exchange:
                     flow_table[:] = 0.0
                     flow_table[self.s_ix, self.k_ix, nbr] = np.where(phase, u.flows_out, 0.0)

@@ -10,8 +10,9 @@
 | reshape   | :class:`Reshape`     | map      | ``reference/reshape/<operator>``       | rare      |
 | status    | :class:`Status`      | map      | ``agent/<k>/status``, ``proc/<p>/status`` | ~1 Hz  |
 
-Every struct starts with ``v``, the schema revision of that message type (2 today, Sensing and AgentState 3:
-revision 2 appended ``boot`` to every message; Sensing's revision 3 appended ``safety``, AgentState's ``ff``, and
+Every struct starts with ``v``, the schema revision of that message type (2 today, Sensing 3, AgentState 4:
+revision 2 appended ``boot`` to every message; Sensing's revision 3 appended ``safety``, AgentState's ``ff`` (and
+its revision 4 ``hop``), and
 :class:`Relative` its last field ``psi_rel_rad``). Fields are only ever *appended*, each with a
 default, and ``v`` is bumped; a breaking change gets a new tag. The high-rate (array) structs accept
 trailing elements they do not know (a newer sender's appended fields) and fill missing trailing ones
@@ -58,6 +59,8 @@ TIME_LIMIT_S = 1e10
 STEP_LIMIT_S = 1e3
 MAX_SEQ = 2**63 - 1
 MAX_LIST = 1024
+MAX_HOP = MAX_AGENT_ID + 1
+"""The largest hop count an AgentState carries (swarm.core.tree: N + 1 means no path known)."""
 MAX_COUNTERS = 256
 
 
@@ -126,7 +129,7 @@ class AgentState(Struct, tag="state", **_FAST):
     ``step``: lockstep step index, -1 in real time.
     """
 
-    v: Version = 3
+    v: Version = 4
     sender: AgentId
     seq: Seq
     t_s: TimeS
@@ -154,6 +157,9 @@ class AgentState(Struct, tag="state", **_FAST):
     ff: Feedforward | None = None
     """Revision 3 (``[runtime.delay] late = "feedforward"``, swarm.agent.delay.feedforward_terms): the
     neighbour-derivative part of (v̂̇, ψ̂̇, ẑ̇, Ĝ̈), ẑ̇ as (x, y), Ĝ̈ row-major; None: not sent."""
+    hop: Annotated[int, Meta(ge=1, le=MAX_HOP)] | None = None
+    """Revision 4 (``[graph] consensus = "tree"``, swarm.core.tree): the sender's hop count to the reference
+    (N + 1: none known); None: not sent (a receiver takes it as unknown)."""
 
 
 class ReferenceState(Struct, tag="reference", **_FAST):

@@ -4,14 +4,15 @@ every agent's link to it through the fault proxy with 100 ± 20 ms one-way delay
 both its TCP and its UDP link (``transport = "tcp+udp"``, docs/network.md "Transport choices").
 
 - Sim I in real time settles below 0.5 m within 1.5× the undisturbed settle time (``swarm sim`` of
-  the same scenario), with no command out of bounds and no rejected input;
+  the same scenario) and stays below to the end of 300 s of motion, with no command out of bounds
+  and no rejected input;
 - a 10 s partition of two rovers (both their links cut: they lose the others and the reference)
-  reconverges within 60 s after the heal (back below 0.5 m, and no worse afterwards than in the
-  minute before the cut), the two holding (v = ω = 0, as the world applied it) while cut.
+  reconverges within 60 s after the heal (below 0.5 m for good: the last crossing), the two holding
+  (v = ω = 0, as the world applied it) while cut.
 
-Both are skipped with the reason unless SWARM_NETNS_ACCEPTANCE=1 (5-6 min of real time each, 11 min
-of CI for a criterion that holds for the run it names but not as a steady state: docs/network.md,
-"Steady state through radio links"); marked slow.
+Both run the delay-aware laws for radio links (``graph.consensus = "tree"``, ``late = "feedforward"``:
+docs/network.md, "Shortest-path consensus"). They are skipped with the reason unless
+SWARM_NETNS_ACCEPTANCE=1 (6-7 and 5-6 min of real time: 12 min of CI); marked slow.
 Real time on a shared 2-core machine: a failure under heavy load should be re-run alone before it
 is believed (docs/network.md has the load averages measured)."""
 
@@ -83,13 +84,16 @@ def _check_radio(summary: dict) -> None:
         assert agent["uses"] > 0 and agent["age_at_use_p50_ms"] >= 200.0, (k, agent)  # two crossings of 100 ms
 
 
-NOT_MET = ("issue 16's acceptance: both met on 17 Dec, one run each (radio links: settled at 1.22x the undisturbed time, "
-           "nothing rejected; partition: back below 0.5 m 25.8 s after the heal), but the radio run's error does not stay "
-           "below 0.5 m past its 212 s (docs/network.md, 'Steady state through radio links')")
+MEASURED = ("issue 16's acceptance: both met on 18 Dec with the laws on shortest paths (graph.consensus = \"tree\"), one "
+           "run each (radio links, 300 s: settled at 0.92x the undisturbed time and stayed below 0.5 m, nothing rejected; "
+           "partition: below 0.5 m for good 25.8 s after the heal)")
 
+
+RADIO_LAWS = ("--set", 'graph.consensus="tree"', "--set", 'runtime.delay.late="feedforward"')
+"""The delay-aware laws the radio runs use (docs/network.md, "Shortest-path consensus")."""
 
 RUN_IT = os.environ.get("SWARM_NETNS_ACCEPTANCE") == "1"
-NOT_RUN = NOT_MET + "; 5-6 min of real time each, so opt-in: set SWARM_NETNS_ACCEPTANCE=1 to run them"
+NOT_RUN = MEASURED + "; 5-7 min of real time each, so opt-in: set SWARM_NETNS_ACCEPTANCE=1 to run them"
 
 
 @pytest.mark.skipif(not RUN_IT, reason=NOT_RUN)
@@ -98,10 +102,14 @@ def test_sim1_settles_through_radio_links_across_namespaces(tmp_path):
     # --lead: t = 0 (the reference's start) after the start-up, as in swarm sim; without it the
     # reference had run for the start-up (21.9 s on 17 Dec) before the vehicles moved, which
     # doubled the error they start from (22.1 m against swarm sim's 10.5 m)
-    # late = "feedforward": the delay-aware laws for radio links (swarm.agent.delay; not the default, it costs every tick)
-    summary, rec = _run(tmp_path, 1.5 * settle_sim + 20.0, "--lead", "60", "--set", 'runtime.delay.late="feedforward"')
+    # the delay-aware laws for radio links: consensus on shortest paths to the reference (swarm.core.tree)
+    # and late = "feedforward" (swarm.agent.delay); neither is the thesis's default. 300 s of motion, so
+    # "settled" (the last crossing of 0.5 m) means staying below for 100 s past 1.5x, through every graph
+    # of Sim I's switching 2.5 times (without the tree the error rose above 0.5 m in graphs 3 and 4)
+    summary, rec = _run(tmp_path, 300.0, "--lead", "60", *RADIO_LAWS)
     _check_radio(summary)
     t0 = float(rec["t"][0])  # the vehicles' start (a real-time record starts at the start-up time)
+    assert rec["t"][-1] - t0 >= 290.0
     settle = summary["settle_time_0p5_s"]
     assert settle is not None, f"not settled: final error {summary['final_error_m']:.3f} m"
     assert settle - t0 <= 1.5 * settle_sim, (settle - t0, settle_sim)
@@ -115,7 +123,7 @@ def test_a_partition_of_two_rovers_reconverges_after_the_heal(tmp_path):
     summary, rec = _run(tmp_path, heal + 75.0, "--lead", "90",
                         "--set", f"runtime.faults.link.agent1.partitions={parts}",
                         "--set", f"runtime.faults.link.agent2.partitions={parts}",  # both links of each (tcp+udp)
-                        "--set", 'runtime.delay.late="feedforward"')
+                        *RADIO_LAWS)
     _check_radio(summary)
     t = rec["t"]
     assert t[0] < 5.0, f"start-up took longer than --lead: the vehicles started at t = {t[0]:.1f} s"
@@ -128,17 +136,10 @@ def test_a_partition_of_two_rovers_reconverges_after_the_heal(tmp_path):
     v, om = rec["v"][:, 0], rec["omega"][:, 0]
     assert during.sum() >= 5
     assert np.all(v[during][:, :2] == 0.0) and np.all(om[during][:, :2] == 0.0)
-    # reconverged: back below 0.5 m within 60 s of the heal, and from then on no worse than the same
-    # links allowed in the minute before the cut. Not "the last crossing of 0.5 m before heal + 60":
-    # through these links the error itself crosses 0.5 m again every few graph cycles without any
-    # partition (graph 4's directed cycles: swarm sim with [sim.comm] for 300 s, 0.74 m at 148 s and
-    # 0.59 m at 274 s; docs/network.md "Steady state through radio links"), so that would measure the
-    # links' steady state, not the partition
+    # reconverged: below 0.5 m for good within 60 s of the heal (the last crossing of 0.5 m; before the
+    # tree, 17 Dec, the error crossed 0.5 m again in graph 4's phases without any partition, and this
+    # test asked only for "back below 0.5 m and no worse than the minute before the cut")
     e = rec["error"][:, 0]
-    back = np.flatnonzero((t > heal) & (e < 0.5))
-    assert back.size, f"not back below 0.5 m after the heal: final error {summary['final_error_m']:.3f} m"
-    t_back = float(t[back[0]])
-    assert t_back <= heal + 60.0, (t_back, heal)
-    before = e[(t > cut - 60.0) & (t < cut)].max()
-    after = e[t > t_back].max()
-    assert after <= before, (after, before, t_back)
+    above = np.flatnonzero((t > heal) & (e >= 0.5))
+    t_back = heal if not above.size else float(t[above[-1] + 1]) if above[-1] + 1 < t.size else float("inf")
+    assert t_back <= heal + 60.0, (t_back, heal, summary["final_error_m"])

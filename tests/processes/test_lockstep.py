@@ -122,3 +122,28 @@ def test_lockstep_run_with_the_filter_memory_matches_the_simulator(tmp_path, hos
         assert s_run[key] == s_sim[key], key
     assert s_sim["min_pair_distance_m"] >= s_sim["safety_distance_m"]
     assert summary(run_out)["messages"]["total"]["missed_ticks"] == 0
+
+
+TREE = ("--set", 'graph.consensus="tree"')
+
+
+@pytest.mark.parametrize("hosts", [0, 1], ids=["one-process-per-agent", "one-host"])
+def test_lockstep_run_on_the_tree_matches_the_simulator(tmp_path, hosts):
+    """Shortest-path consensus (swarm.core.tree) in the agents: each publishes its hop count in its
+    AgentState, counts its own from its neighbours' and runs the laws on its parents, as `swarm sim`
+    does; the same paths as the simulator's, and not the graph's (the tree changed the run)."""
+    cfg = str(CONFIGS / "sim1_natural_tracking.toml")
+    duration = "30"
+    sim_out, run_out, graph_out = tmp_path / "sim", tmp_path / "run", tmp_path / "graph"
+    run_ok(swarm("sim", cfg, "--duration", duration, "--out", str(sim_out), "--no-plots", *TREE), 300)
+    run_ok(swarm("sim", cfg, "--duration", duration, "--out", str(graph_out), "--no-plots"), 300)
+    run_ok(swarm("run", cfg, "--clock", "lockstep", "--duration", duration, "--hosts", str(hosts), "--out", str(run_out), "--json",
+                 *TREE), 900)  # fmt: skip
+    a, b = trajectories(run_out), trajectories(sim_out)
+    assert a["r"].shape == b["r"].shape
+    assert np.abs(a["r"] - b["r"]).max() < 1e-6
+    assert np.abs(b["r"] - trajectories(graph_out)["r"]).max() > 0.1
+    msgs = summary(run_out)["messages"]
+    assert msgs["total"]["missed_ticks"] == 0 and not msgs["total"]["rejects"]
+    # their last counts: graph 3 (the path, agent 1 pinned) until 30 s, and graph 4 then: 1..5 in both
+    assert {k: a["hop"] for k, a in msgs["per_agent"].items()} == {str(k): k for k in range(1, 6)}

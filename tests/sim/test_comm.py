@@ -92,7 +92,20 @@ def test_sensing_and_command_delays_delay_the_vehicle() -> None:
     assert not np.array_equal(run("sim.comm.sensing_delay_s=0.1").record.r, plain.record.r)
 
 
+def test_the_tree_through_the_delayed_path_counts_hops_from_the_delivered_states() -> None:
+    """``[graph] consensus = "tree"`` (swarm.core.tree): through the delivery model with no delay it is
+    the undelayed tree run bit for bit (the hop counts travel with the states), and it is not the graph's."""
+    tree = run('graph.consensus="tree"')
+    assert not np.array_equal(tree.record.r, run().record.r)
+    same_record(tree, run('graph.consensus="tree"', "sim.comm.on=true"))
+    late = run('graph.consensus="tree"', "sim.comm.delay_s=0.2")
+    assert not np.array_equal(tree.record.r, late.record.r)
+
+
 @pytest.mark.parametrize(("overrides", "field"), [
+    (['graph.consensus="tree"', 'engine="compiled"'], "$.graph.consensus"),
+    (['graph.consensus="tree"', 'discretisation="exact"'], "$.graph.consensus"),
+    (['graph.consensus="all"'], "$.graph.consensus"),
     (["sim.comm.loss=1.0"], "$.sim.comm.loss"),
     (["sim.comm.state_loss=-0.1"], "$.sim.comm.state_loss"),
     (["sim.comm.delay_s=-0.1"], "$.sim.comm.delay_s"),

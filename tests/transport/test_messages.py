@@ -114,8 +114,8 @@ def test_every_float_is_bounded_on_both_sides(cls: type) -> None:
         assert math.isfinite(low) and math.isfinite(high), path
 
 
-REVISIONS = {Sensing: 3, AgentState: 3}  # revision 2 appended `boot` to every message; Sensing's 3 `safety` (and
-# Relative.psi_rel_rad), AgentState's 3 `ff`
+REVISIONS = {Sensing: 3, AgentState: 4}  # revision 2 appended `boot` to every message; Sensing's 3 `safety` (and
+# Relative.psi_rel_rad), AgentState's 3 `ff` and 4 `hop`
 
 
 @pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
@@ -127,9 +127,9 @@ def test_version_comes_first_and_defaults_to_the_current_revision(cls: type) -> 
 @pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
 def test_the_boot_id_is_the_field_revision_2_appended_and_defaults_to_0(cls: type) -> None:
     """Revision 2 appended ``boot``: last of the revision-2 fields, so a revision-1 array decodes with
-    boot 0 (Sensing's revision 3 appended ``safety`` after it)."""
+    boot 0 (Sensing's revision 3 appended ``safety`` after it, AgentState's 3 and 4 ``ff`` and ``hop``)."""
     names = [f.name for f in mi.type_info(cls).fields]
-    later = ["safety"] if cls is Sensing else ["ff"] if cls is AgentState else []
+    later = ["safety"] if cls is Sensing else ["ff", "hop"] if cls is AgentState else []
     assert names[len(names) - 1 - len(later):] == ["boot", *later]
     assert mi.type_info(cls).fields[names.index("boot")].default == 0
 
@@ -144,7 +144,7 @@ def test_tags_are_unique_across_both_encodings() -> None:
 
 def test_array_messages_encode_as_arrays_with_the_tag_first() -> None:
     raw = msgspec.msgpack.decode(codec.encode(agent_state()))
-    assert isinstance(raw, list) and raw[:3] == ["state", 3, 3]
+    assert isinstance(raw, list) and raw[:3] == ["state", 4, 3]
     raw = msgspec.msgpack.decode(codec.encode(Status(who="world", seq=1, t_s=2.0, state="running")))
     assert raw["type"] == "status" and raw["v"] == 2
 
@@ -165,7 +165,7 @@ def test_an_older_senders_missing_trailing_fields_take_defaults() -> None:
     message = codec.decode(msgspec.msgpack.encode(raw[:-3]), Command, 2)
     assert message.holding is False and message.reason == "" and message.boot == 0
     raw = msgspec.msgpack.decode(codec.encode(agent_state(boot=5)))
-    older = codec.decode(msgspec.msgpack.encode(raw[:-4]), AgentState, 3)  # without flows, step, boot and ff
+    older = codec.decode(msgspec.msgpack.encode(raw[:-5]), AgentState, 3)  # without flows, step, boot, ff and hop
     assert older.flows == () and older.step == -1 and older.boot == 0
 
 
@@ -239,15 +239,22 @@ def test_agent_state_revision_3_carries_the_feedforward_and_a_revision_2_sender_
     ff_row = np.linspace(0.1, 0.9, 28)
     msg = state_message(3, 7, 1.0, -1, "tracking", row, 0.0, (), False, ff_row)
     got = codec.decode(codec.encode(msg), AgentState, 3)
-    assert got == msg and got.v == 3
+    assert got == msg and got.v == 4
     from swarm.agent.delay import derivative_columns
 
     np.testing.assert_allclose(ff_columns(got), ff_row[derivative_columns()])  # the row's derivative columns, back
     np.testing.assert_allclose(row_from_state(got), row)
     raw = msgspec.msgpack.decode(codec.encode(state_message(3, 7, 1.0, -1, "tracking", row, 0.0, (), False)))
     raw[1] = 2
-    raw = raw[:-1]  # a revision-2 sender: no `ff`
+    raw = raw[:-2]  # a revision-2 sender: no `ff`, no `hop`
     old = codec.decode(msgspec.msgpack.encode(raw), AgentState, 3)
-    assert old.v == 2 and old.ff is None and ff_columns(old) is None
+    assert old.v == 2 and old.ff is None and ff_columns(old) is None and old.hop is None
     with pytest.raises(codec.MessageError):  # bounded like every float
         codec.decode(codec.encode(msgspec.structs.replace(msg, ff=(float("nan"),) * 8)), AgentState, 3)
+    from swarm.transport.messages import MAX_HOP
+
+    with_hop = state_message(3, 7, 1.0, -1, "tracking", row, 0.0, (), False, None, 2)
+    assert codec.decode(codec.encode(with_hop), AgentState, 3).hop == 2  # revision 4: the hop count (swarm.core.tree)
+    for bad in (0, -1, MAX_HOP + 1):  # an agent is at least one hop from the reference; the count is bounded
+        with pytest.raises(codec.MessageError, match="hop"):
+            codec.decode(codec.encode(msgspec.structs.replace(with_hop, hop=bad)), AgentState, 3)
