@@ -11,8 +11,9 @@ both its TCP and its UDP link (``transport = "tcp+udp"``, docs/network.md "Trans
   (v = ω = 0, as the world applied it) while cut.
 
 Both run the delay-aware laws for radio links (``graph.consensus = "tree"``, ``late = "feedforward"``:
-docs/network.md, "Shortest-path consensus"). They are skipped with the reason unless
-SWARM_NETNS_ACCEPTANCE=1 (6-7 and 5-6 min of real time: 12 min of CI); marked slow.
+docs/network.md, "Shortest-path consensus"). They run in CI (``CI=true``) and with
+SWARM_NETNS_ACCEPTANCE=1, and are skipped with the reason otherwise (6-7 and 5-6 min of real time:
+12 min of CI); marked slow.
 Real time on a shared 2-core machine: a failure under heavy load should be re-run alone before it
 is believed (docs/network.md has the load averages measured)."""
 
@@ -92,8 +93,9 @@ MEASURED = ("issue 16's acceptance: both met on 18 Dec with the laws on shortest
 RADIO_LAWS = ("--set", 'graph.consensus="tree"', "--set", 'runtime.delay.late="feedforward"')
 """The delay-aware laws the radio runs use (docs/network.md, "Shortest-path consensus")."""
 
-RUN_IT = os.environ.get("SWARM_NETNS_ACCEPTANCE") == "1"
-NOT_RUN = MEASURED + "; 5-7 min of real time each, so opt-in: set SWARM_NETNS_ACCEPTANCE=1 to run them"
+RUN_IT = os.environ.get("SWARM_NETNS_ACCEPTANCE", "1" if os.environ.get("CI") == "true" else "0") == "1"
+NOT_RUN = MEASURED + ("; 5-7 min of real time each: they run in CI (CI=true) and with SWARM_NETNS_ACCEPTANCE=1, "
+                      "SWARM_NETNS_ACCEPTANCE=0 skips them")
 
 
 @pytest.mark.skipif(not RUN_IT, reason=NOT_RUN)
