@@ -188,6 +188,10 @@ class Safety(Base):
     commit_min_speed_m_s: NonNeg = 0.03
     commit_until_clear: bool = False
     commit_side_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.0
+    yield_speed_m_s: NonNeg = 0.0
+    yield_reach_m: Pos = 0.2
+    yield_error_m: Pos = 0.3
+    yield_turn_rad: Annotated[float, msgspec.Meta(ge=0.0, le=math.pi / 2)] = 0.0
 
 
 class Scenario(Base):
@@ -666,7 +670,8 @@ def safety_params(sc: Scenario, bounds: DerivedBounds, tick_s: float | None = No
                        commit_s=t.commit_s if t.commit_s is not None else SAFETY_COMMIT_S,
                        commit_window_s=t.commit_window_s, commit_speed_m_s=t.commit_speed_m_s, commit_reach_m=t.commit_reach_m,
                        commit_min_speed_m_s=t.commit_min_speed_m_s, commit_until_clear=t.commit_until_clear,
-                       commit_side_rad=t.commit_side_rad)
+                       commit_side_rad=t.commit_side_rad, yield_speed_m_s=t.yield_speed_m_s, yield_reach_m=t.yield_reach_m,
+                       yield_error_m=t.yield_error_m, yield_turn_rad=t.yield_turn_rad)
     if not t.enabled:
         return out
     if t.gamma * h > 1.0:

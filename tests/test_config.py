@@ -707,6 +707,10 @@ def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name:
         (["safety.commit_s=-1.0"], "$.safety.commit_s"),
         (["safety.commit_window_s=0.0"], "$.safety.commit_window_s"),
         (["safety.commit_side_rad=2.0"], "$.safety.commit_side_rad"),
+        (["safety.yield_speed_m_s=-0.1"], "$.safety.yield_speed_m_s"),
+        (["safety.yield_reach_m=0.0"], "$.safety.yield_reach_m"),
+        (["safety.yield_error_m=0.0"], "$.safety.yield_error_m"),
+        (["safety.yield_turn_rad=2.0"], "$.safety.yield_turn_rad"),
         (["safety.enabled=true", "safety.commit_s=4.0", "discretisation='exact'"], "$.safety.commit_s"),  # no per-tick memory there
     ],
 )

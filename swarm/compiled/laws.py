@@ -551,7 +551,8 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
             sw = min(max(omega_check, par[P_W_LO]), par[P_W_HI])
             q_ref = complex(sv, g_par[core_safety.P_LOOK] * sw) * complex(math.cos(psi_check), math.sin(psi_check))
         v, omega, status = filter_step(v, omega, psi_own, g_x, g_y, g_psi, g_pdx, g_pdy, g_vel, g_count, g_par,
-                                       par[P_V_LO], par[P_V_HI], par[P_OM_LO], par[P_OM_HI], q_ref.real, q_ref.imag, g_mem, g_dt)
+                                       par[P_V_LO], par[P_V_HI], par[P_OM_LO], par[P_OM_HI], q_ref.real, q_ref.imag, g_mem, g_dt,
+                                       abs(e_k))
     e_dot = e_dot_free - v * u_own  # (3.31): its −v_k u(ψ_k) term
 
     # -- holding: no neighbours ⇒ frozen estimates --

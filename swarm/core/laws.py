@@ -168,7 +168,8 @@ def agent_update(
         q_ref = (sat(v_check, iv.V_lo, iv.V_hi) + 1j * guard.params.lookahead_m * sat(omega_check, iv.W_lo, iv.W_hi)) * np.exp(1j * psi_check)
         q_ref = np.where(holding, 0j, q_ref)
         res = safety.safety_filter(guard.params, v, omega, own.psi, guard.r_rel, guard.psi_nbr, guard.mask,
-                                   (iv.v_lo, iv.v_hi, iv.omega_lo, iv.omega_hi), q_ref=q_ref, memory=guard.memory, dt=guard.dt)
+                                   (iv.v_lo, iv.v_hi, iv.omega_lo, iv.omega_hi), q_ref=q_ref, memory=guard.memory, dt=guard.dt,
+                                   err_m=np.abs(s.e_hat))
         v, omega, status, memory = res.v, res.omega, res.status, res.memory
     e_dot = e_dot_free - v * np.exp(1j * own.psi)
 

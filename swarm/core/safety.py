@@ -138,8 +138,9 @@ STATUS_NAMES = ("nominal", "modified", "infeasible", "deadlock_break")
 
 # indices of the float vector the scalar functions read (:meth:`SafetyParams.vector`)
 (P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN, P_FRAME, P_DEAD_CONE,
- P_COMMIT_S, P_COMMIT_WINDOW, P_COMMIT_SPEED, P_COMMIT_REACH, P_COMMIT_MIN, P_COMMIT_CLEAR, P_COMMIT_SIDE) = range(17)
-N_PARAMS = 17
+ P_COMMIT_S, P_COMMIT_WINDOW, P_COMMIT_SPEED, P_COMMIT_REACH, P_COMMIT_MIN, P_COMMIT_CLEAR, P_COMMIT_SIDE,
+ P_YIELD_SPEED, P_YIELD_REACH, P_YIELD_ERROR, P_YIELD_COS, P_YIELD_SIN) = range(22)
+N_PARAMS = 22
 
 # the filter's per-agent memory of (S9) (:func:`filter_step`): float vector, carried from tick to tick
 MEM_BLOCKED = 0  # running mean (time constant commit_window_s) of "blocked by a neighbour in contact ahead"
@@ -200,6 +201,10 @@ class SafetyParams:
     commit_min_speed_m_s: float = 0.03
     commit_until_clear: bool = False
     commit_side_rad: float = 0.0
+    yield_speed_m_s: float = 0.0
+    yield_reach_m: float = 0.2
+    yield_error_m: float = 0.3
+    yield_turn_rad: float = 0.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -218,6 +223,10 @@ class SafetyParams:
             ("commit_reach_m", self.commit_reach_m >= 0.0, "must be ≥ 0"),
             ("commit_min_speed_m_s", self.commit_min_speed_m_s >= 0.0, "must be ≥ 0"),
             ("commit_side_rad", 0.0 <= self.commit_side_rad < math.pi / 2, "must be in [0, π/2)"),
+            ("yield_speed_m_s", self.yield_speed_m_s >= 0.0, "must be ≥ 0"),
+            ("yield_reach_m", self.yield_reach_m > 0.0, "must be > 0"),
+            ("yield_error_m", self.yield_error_m > 0.0, "must be > 0"),
+            ("yield_turn_rad", 0.0 <= self.yield_turn_rad <= math.pi / 2, "must be in [0, π/2]"),
             ("range_m", self.range_m > 0.0, "must be > 0"),
             ("max_neighbours", self.max_neighbours >= 1, "must be ≥ 1"),
         )
@@ -257,6 +266,11 @@ class SafetyParams:
         out[P_COMMIT_MIN] = self.commit_min_speed_m_s
         out[P_COMMIT_CLEAR] = 1.0 if self.commit_until_clear else 0.0
         out[P_COMMIT_SIDE] = math.cos(self.commit_side_rad) if self.commit_side_rad > 0.0 else -2.0  # −2: always counter-clockwise
+        out[P_YIELD_SPEED] = self.yield_speed_m_s
+        out[P_YIELD_REACH] = self.yield_reach_m
+        out[P_YIELD_ERROR] = self.yield_error_m
+        out[P_YIELD_COS] = math.cos(self.yield_turn_rad)
+        out[P_YIELD_SIN] = math.sin(self.yield_turn_rad)
         return out
 
 
@@ -645,18 +659,75 @@ def filter_solve(
     return v, w, status
 
 
+def make_room(
+    v_nom: float, omega_nom: float, psi: float,
+    rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray, count: int, par: np.ndarray, err_m: float,
+) -> tuple[float, float, bool]:
+    """(S10): an agent at its slot makes room for a neighbour pressed against it. Returns (v, ω, active).
+
+    With g = max(0, 1 − |ê_k|/e_y) (``err_m`` = |ê_k| of (3.31), e_y = ``yield_error_m``) and, for each
+    sensed j with |d_j| < D + r_y (d_j = p_k − p_j, r_y = ``yield_reach_m``), w_j = (D + r_y − |d_j|)/r_y,
+    the nominal's look-ahead velocity gains
+
+        q_y = g s_y e^{iθ_y} Σ_j w_j d̂_j, capped at |q_y| ≤ g s_y,   s_y = ``yield_speed_m_s``       (S10)
+
+    (k moves away from the neighbours inside D + r_y, turned counter-clockwise by θ_y = ``yield_turn_rad``,
+    by (S2)'s inverse: Δv = q_y·u(ψ), Δω = q_y·iu(ψ)/l). The turn is (S9)'s sense: a neighbour aimed
+    straight at k pushes it along its own line unless k steps aside, and stepping to the neighbour's
+    left lets it pass on its right, which is the way its counter-clockwise detour goes round k.
+    It changes only the nominal that enters (S5), never the rows. It vanishes for an agent farther than
+    e_y from its slot (the one that is pressing) and wherever every neighbour is beyond D + r_y (a
+    formation whose slots are ≥ D + r_y apart is not disturbed once settled).
+    """
+    sy = par[P_YIELD_SPEED]
+    ey = par[P_YIELD_ERROR]
+    if sy <= 0.0 or count == 0 or err_m >= ey:
+        return v_nom, omega_nom, False
+    dist = par[P_DIST]
+    look = par[P_LOOK]
+    reach = par[P_YIELD_REACH]
+    c = math.cos(psi)
+    s = math.sin(psi)
+    qx = 0.0
+    qy = 0.0
+    for j in range(count):
+        dx = look * c - (rel_x[j] + look * math.cos(psi_nbr[j]))
+        dy = look * s - (rel_y[j] + look * math.sin(psi_nbr[j]))
+        dn = math.sqrt(dx * dx + dy * dy)
+        if dn < dist + reach and dn > 0.0:
+            wj = (dist + reach - dn) / reach
+            if wj > 1.0:
+                wj = 1.0
+            qx += wj * dx / dn
+            qy += wj * dy / dn
+    qn = math.sqrt(qx * qx + qy * qy)
+    if qn <= 0.0:
+        return v_nom, omega_nom, False
+    scale = sy * (1.0 - err_m / ey)
+    if qn > 1.0:
+        scale = scale / qn
+    tx = scale * (par[P_YIELD_COS] * qx - par[P_YIELD_SIN] * qy)
+    ty = scale * (par[P_YIELD_SIN] * qx + par[P_YIELD_COS] * qy)
+    qx = tx
+    qy = ty
+    return v_nom + (qx * c + qy * s), omega_nom + (qy * c - qx * s) / look, True
+
+
 def filter_step(
     v_nom: float, omega_nom: float, psi: float,
     rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray,
     pdot_x: np.ndarray, pdot_y: np.ndarray, vel_known: np.ndarray, count: int,
     par: np.ndarray, v_lo: float, v_hi: float, omega_lo: float, omega_hi: float,
-    ref_x: float, ref_y: float, mem: np.ndarray, dt: float,
+    ref_x: float, ref_y: float, mem: np.ndarray, dt: float, err_m: float,
 ) -> tuple[float, float, int]:
     """One tick of the filter with its memory: :func:`filter_one`, then the committed detour (S9).
 
     ``mem`` (:data:`N_MEMORY`,): the agent's own memory, updated in place (zeros at the start of a
-    run); ``dt``: the tick it is held for, s. Other arguments as :func:`filter_one`. With ``commit_s``
-    = 0 this is :func:`filter_one` exactly and ``mem`` is left alone.
+    run); ``dt``: the tick it is held for, s; ``err_m``: |ê_k|, the agent's estimated distance from its
+    slot (3.31), m, for (S10) :func:`make_room` (applied first, to the nominal; the memory's ρ0 is
+    the law's). Other arguments as :func:`filter_one`. With ``commit_s`` = 0 and ``yield_speed_m_s``
+    = 0 this is :func:`filter_one` exactly and ``mem`` is left alone. A tick where (S10) moved the
+    nominal and (S5) returned it reads :data:`MODIFIED`.
 
     A tick is *blocked* when the filter changed the nominal, |ρ0| ≥ ``commit_min_speed_m_s`` and a
     neighbour in contact (look-ahead points closer than D + ``commit_reach_m``) lies ahead of
@@ -674,10 +745,14 @@ def filter_step(
     lock on each other. The commitment ends after T, or on the first tick with no neighbour in
     contact (with ``commit_until_clear``, also on the first with none ahead of ρ0); b restarts from 0.
     """
+    v_y, w_y, yielded = make_room(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, count, par, err_m)
     commit = par[P_COMMIT_S]
     if commit <= 0.0:
-        return filter_solve(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                            v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
+        v, w, status = filter_solve(v_y, w_y, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
+                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
+        if yielded and status == NOMINAL:
+            status = MODIFIED
+        return v, w, status
     reach = par[P_DIST] + par[P_COMMIT_REACH]
     look = par[P_LOOK]
     c = math.cos(psi)
@@ -718,9 +793,11 @@ def filter_step(
             status = DEADLOCK_BREAK
         return v, w, status
     mem[MEM_COMMIT] = 0.0
-    v, w, status = filter_solve(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
+    v, w, status = filter_solve(v_y, w_y, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
                                 v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
     blocked = 1.0 if (status != NOMINAL and ahead) else 0.0
+    if yielded and status == NOMINAL:
+        status = MODIFIED
     mem[MEM_BLOCKED] += min(dt / par[P_COMMIT_WINDOW], 1.0) * (blocked - mem[MEM_BLOCKED])
     if mem[MEM_BLOCKED] >= COMMIT_TRIGGER:
         mem[MEM_COMMIT] = commit
@@ -734,7 +811,7 @@ def filter_step(
     return v, w, status
 
 
-SCALAR_HELPERS = (satisfies, qp_on_lines, min_slack, maxmin_on_box, filter_solve)
+SCALAR_HELPERS = (satisfies, qp_on_lines, min_slack, maxmin_on_box, filter_solve, make_room)
 """The functions :func:`filter_one` calls: register them with ``numba.extending.register_jitable`` (in this
 order) before ``numba.njit(filter_one)``, so swarm/core stays free of numba."""
 
@@ -865,6 +942,7 @@ def safety_filter(
     q_ref: np.ndarray | None = None,
     memory: np.ndarray | None = None,
     dt: float | np.ndarray = 0.0,
+    err_m: np.ndarray | None = None,
 ) -> SafetyResult:
     """The filter (S4)-(S7) for every agent of a leading shape (…): :func:`filter_one`, vectorised.
 
@@ -874,6 +952,7 @@ def safety_filter(
     ``q_ref`` (…) complex, own frame: the formation's look-ahead velocity of (S7) (None: 0).
     ``memory`` (…, :data:`N_MEMORY`), ``dt`` (s, or (…)): the filter's memory and the tick, as :func:`filter_step`
     (S9); the new memory is returned (not changed in place). None: no memory (:func:`filter_one`).
+    ``err_m`` (…): |ê_k| of (3.31), m, for (S10) :func:`make_room` (None: no room made), as :func:`filter_step`.
     """
     v_lo, v_hi, w_lo, w_hi = (float(x) for x in limits)
     v_nom = np.asarray(v_nom, dtype=float)
@@ -893,6 +972,26 @@ def safety_filter(
     nx = np.concatenate((flat.a_v / swv, np.broadcast_to(box[:, 0], (K, 4))), -1)
     ny = np.concatenate((flat.a_omega / sww, np.broadcast_to(box[:, 1], (K, 4))), -1)
     nb = np.concatenate((flat.b, np.broadcast_to(box[:, 2], (K, 4))), -1)
+    # (S10): an agent at its slot makes room for the neighbours inside D + r_y (make_room)
+    v_law, w_law = v0, w0
+    yielded = np.zeros(K, bool)
+    if p.yield_speed_m_s > 0.0 and err_m is not None and n_slots > 0:
+        err = np.broadcast_to(np.asarray(err_m, dtype=float), lead).reshape(K)
+        dn = np.sqrt(flat.d_x * flat.d_x + flat.d_y * flat.d_y)
+        reach = p.distance_m + p.yield_reach_m
+        inside = fmask & (dn < reach) & (dn > 0.0)
+        wj = np.where(inside, np.minimum((reach - dn) / p.yield_reach_m, 1.0) / np.where(inside, dn, 1.0), 0.0)
+        qx, qy = (wj * flat.d_x).sum(-1), (wj * flat.d_y).sum(-1)
+        qn = np.sqrt(qx * qx + qy * qy)
+        yielded = (err < p.yield_error_m) & (qn > 0.0)
+        if np.any(yielded):
+            scale = np.where(yielded, p.yield_speed_m_s * (1.0 - err / p.yield_error_m), 0.0)
+            scale = np.where(qn > 1.0, scale / np.where(qn > 0.0, qn, 1.0), scale)
+            ct, st = math.cos(p.yield_turn_rad), math.sin(p.yield_turn_rad)
+            qx, qy = scale * (ct * qx - st * qy), scale * (st * qx + ct * qy)
+            cy, sy = np.cos(c_psi), np.sin(c_psi)
+            v0 = np.where(yielded, v0 + (qx * cy + qy * sy), v0)
+            w0 = np.where(yielded, w0 + (qy * cy - qx * sy) / p.lookahead_m, w0)
     # (S9): the committed detour replaces the nominal where the memory says so (filter_step)
     commit_on = p.commit_s > 0.0 and memory is not None
     committed = np.zeros(K, bool)
@@ -901,8 +1000,8 @@ def safety_filter(
         look = p.lookahead_m
         ref_c = np.zeros(K, complex) if q_ref is None else np.broadcast_to(np.asarray(q_ref, dtype=complex), lead).reshape(K)
         cc, ss = np.cos(c_psi), np.sin(c_psi)
-        r0x = (v0 * cc - look * w0 * ss) - ref_c.real
-        r0y = (v0 * ss + look * w0 * cc) - ref_c.imag
+        r0x = (v_law * cc - look * w_law * ss) - ref_c.real
+        r0y = (v_law * ss + look * w_law * cc) - ref_c.imag
         least = max(p.commit_min_speed_m_s, _MIN_SPEED)
         moving = r0x * r0x + r0y * r0y > least * least
         dn = np.sqrt(flat.d_x * flat.d_x + flat.d_y * flat.d_y)
@@ -986,12 +1085,17 @@ def safety_filter(
         v[qi], w[qi] = maxmin_on_box_batch(
             flat.a_v[qi] / norm, flat.a_omega[qi] / norm, flat.b[qi] / norm, fmask[qi], v_lo, v_hi, w_lo, w_hi, v0[qi], w0[qi], swv, sww
         )
+    if np.any(yielded):  # (S10) moved the nominal: the command is not the law's (MODIFIED where it read NOMINAL)
+        status_law = status.copy()
+        status = np.where(yielded & ~committed & (status == NOMINAL), MODIFIED, status)
+    else:
+        status_law = status
     new_mem = None
     if memory is not None:
         new_mem = np.array(np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY))
         if commit_on:
             status = np.where(committed & solved, DEADLOCK_BREAK, status)
-            blocked = np.where((status != NOMINAL) & ahead, 1.0, 0.0)
+            blocked = np.where((status_law != NOMINAL) & ahead, 1.0, 0.0)
             dt = np.broadcast_to(np.asarray(dt, dtype=float), lead).reshape(K)
             b = new_mem[:, MEM_BLOCKED] + np.minimum(dt / p.commit_window_s, 1.0) * (blocked - new_mem[:, MEM_BLOCKED])
             trig = b >= COMMIT_TRIGGER

@@ -269,7 +269,7 @@ def _mixed_cases(seed: int, n: int) -> list[dict]:
 
 
 def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | None = None, memory: np.ndarray | None = None,
-             dt: float = 0.0) -> sf.SafetyResult:
+             dt: float = 0.0, err: np.ndarray | None = None) -> sf.SafetyResult:
     """:func:`safety_filter` on the cases stacked along a leading axis (reshaped to ``shape``), with the
     filter's ``memory`` (cases, N_MEMORY) if given."""
     st = {k: np.array([c[k] for c in cases]) for k in cases[0]}
@@ -281,7 +281,7 @@ def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | Non
     a = {k: x.reshape(shape + x.shape[1:]) for k, x in st.items()}
     mem = None if memory is None else memory.reshape(shape + memory.shape[1:])
     return sf.safety_filter(p, a["v_nom"], a["omega_nom"], a["psi"], a["r_rel"], a["psi_nbr"], a["mask"], BOX, a["p_dot"], a["vel_mask"],
-                            a["q_ref"], memory=mem, dt=dt)
+                            a["q_ref"], memory=mem, dt=dt, err_m=None if err is None else err.reshape(shape))
 
 
 CONE = sf.SafetyParams(enabled=True, deadlock_cone_rad=0.5, formation_frame=True)
@@ -310,10 +310,10 @@ COMMIT = dataclasses.replace(CONE, commit_s=2.0, commit_window_s=0.2)
 DT_MEM = 0.05
 
 
-def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, fn=sf.filter_step) -> tuple[float, float, int]:
+def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, fn=sf.filter_step, err: float = 1e9) -> tuple[float, float, int]:
     return fn(
         c["v_nom"], c["omega_nom"], c["psi"], c["rel_x"], c["rel_y"], c["psi_nbr"], c["pdot_x"], c["pdot_y"],
-        c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag, mem, dt,
+        c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag, mem, dt, err,
     )  # fmt: skip
 
 
@@ -324,25 +324,30 @@ def random_memories(seed: int, n: int) -> np.ndarray:
                      rng.choice([0.0, 1.0, -1.0], n)), -1)
 
 
+YIELD = dataclasses.replace(COMMIT, commit_side_rad=0.5, yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5, yield_turn_rad=1.2)
+
+
 @pytest.mark.parametrize("params", [COMMIT, dataclasses.replace(COMMIT, formation_frame=False, deadlock_cone_rad=0.0),
                                     dataclasses.replace(COMMIT, deadlock_ratio=0.0),
-                                    dataclasses.replace(COMMIT, commit_side_rad=0.3, commit_until_clear=True)],
-                         ids=["cone", "plain", "no-tie-break", "side-clear"])
+                                    dataclasses.replace(COMMIT, commit_side_rad=0.3, commit_until_clear=True), YIELD],
+                         ids=["cone", "plain", "no-tie-break", "side-clear", "make-room"])
 def test_batched_equals_scalar_with_the_memory(params):
-    """(S9): filter_step (scalar, memory in place) against safety_filter (batched, memory returned): the
-    same commands, statuses and new memories, with committed agents and agents that commit among them."""
+    """(S9), (S10): filter_step (scalar, memory in place) against safety_filter (batched, memory returned):
+    the same commands, statuses and new memories, with committed agents and agents that commit among
+    them, and (make-room) agents near and far from their slots."""
     cases = _mixed_cases(23, 1200)
+    errs = np.random.default_rng(9).uniform(0.0, 0.8, len(cases))  # |ê|: half of them inside yield_error_m
     # a nominal on a constraint line within the feasibility tolerance can read NOMINAL in one version and
     # MODIFIED (by 0) in the other, memory or not (rounding of the rows); (S9) counts the tick as blocked
     # in one only. Such ties are rare: leave them out.
     plain = np.array([call_one(params, c) for c in cases])
     tie = _batched(params, cases).status != plain[:, 2]
     assert tie.sum() <= 2
-    cases, plain = [c for c, t in zip(cases, tie, strict=True) if not t], plain[~tie]
+    cases, plain, errs = [c for c, t in zip(cases, tie, strict=True) if not t], plain[~tie], errs[~tie]
     mem = random_memories(5, len(cases))
-    res = _batched(params, cases, memory=mem, dt=DT_MEM)
+    res = _batched(params, cases, memory=mem, dt=DT_MEM, err=errs)
     new = mem.copy()
-    one = np.array([step_one(params, c, new[i]) for i, c in enumerate(cases)])
+    one = np.array([step_one(params, c, new[i], err=errs[i]) for i, c in enumerate(cases)])
     assert np.array_equal(res.status, one[:, 2].astype(int))
     assert np.allclose(res.v, one[:, 0], rtol=1e-9, atol=1e-9)
     assert np.allclose(res.omega, one[:, 1], rtol=1e-9, atol=1e-9)
@@ -356,8 +361,13 @@ def test_batched_equals_scalar_with_the_memory(params):
     assert np.all(one[detoured & (one[:, 2] != sf.INFEASIBLE), 2] == sf.DEADLOCK_BREAK)
     for lo, hi, x in ((BOX[0], BOX[1], one[:, 0]), (BOX[2], BOX[3], one[:, 1])):
         assert np.all((x >= lo) & (x <= hi))  # the box holds on the detour too
-    shaped = _batched(params, cases[:12], (3, 4), mem[:12], DT_MEM)
-    assert np.array_equal(shaped.memory.reshape(12, -1), _batched(params, cases[:12], memory=mem[:12], dt=DT_MEM).memory)
+    shaped = _batched(params, cases[:12], (3, 4), mem[:12], DT_MEM, errs[:12])
+    assert np.array_equal(shaped.memory.reshape(12, -1), _batched(params, cases[:12], memory=mem[:12], dt=DT_MEM, err=errs[:12]).memory)
+    if params.yield_speed_m_s > 0.0:  # (S10) moved many nominals, and only agents within yield_error_m of their slot
+        again = mem.copy()
+        far = np.array([step_one(params, c, again[i], err=1e9) for i, c in enumerate(cases)])
+        moved = np.abs(one[:, 0] - far[:, 0]) + np.abs(one[:, 1] - far[:, 1]) > 1e-9
+        assert moved.sum() > 100 and np.all(errs[moved] < params.yield_error_m)
 
 
 def test_without_commit_time_the_memory_is_left_alone():
@@ -391,10 +401,12 @@ def test_numba_compiles_the_scalar_filter_unchanged():
     stepped = numba.njit(sf.filter_step)  # with the memory of (S9), updated in place by both
     cases = _mixed_cases(31, 400)
     mem = random_memories(3, len(cases))
+    errs = np.random.default_rng(4).uniform(0.0, 0.8, len(cases))
     for i, c in enumerate(cases):
         m_py, m_nb = mem[i].copy(), mem[i].copy()
-        a = step_one(COMMIT, c, m_py)
-        b = step_one(COMMIT, c, m_nb, fn=stepped)
+        par = YIELD if i % 2 else COMMIT  # with (S10) on every other case
+        a = step_one(par, c, m_py, err=errs[i])
+        b = step_one(par, c, m_nb, fn=stepped, err=errs[i])
         assert a[2] == b[2]
         assert a[:2] == pytest.approx(b[:2], abs=1e-12)
         assert np.allclose(m_py, m_nb, rtol=0.0, atol=1e-12)
@@ -661,3 +673,50 @@ def test_the_detour_goes_round_on_the_nominals_side():
     assert not np.isnan(a["arrived"]).any() and not np.isnan(b["arrived"]).any()
     assert b["arrived"].max() < 0.8 * a["arrived"].max(), (a["arrived"], b["arrived"])
     assert b["d_min"] >= 2 * LOOP.radius_m
+
+
+def gap_pass(p: sf.SafetyParams, gap: float, duration: float = 60.0) -> dict:
+    """Three agents of a formation moving at c = 0.5 m/s along +x, headings along it: agents 0 and 1 on
+    their slots (0, ±gap/2), agent 2 starting 2.5 m behind the gap with its slot 4 m beyond it. Nominals
+    as :func:`formation_pass` (c + 0.5 (slot − p), relative part clipped to 0.5 m/s), |ê| = the
+    look-ahead point's distance from its slot. Returns :func:`formation_pass`'s dict for the three."""
+    c, dt, l = 0.5 + 0j, 0.05, p.lookahead_m
+    slots = np.array([0.5j * gap, -0.5j * gap, 4.0 + 0j])
+    r, psi = slots - l + np.array([0j, 0j, -6.5 + 0j]), np.zeros(3)
+    dev, arrived, d_min = np.zeros(3), np.full(3, np.nan), np.inf
+    memory = np.zeros((3, sf.N_MEMORY))
+    others = np.array([[1, 2], [0, 2], [0, 1]])
+    e = np.abs(slots - (r + l))
+    for n in range(round(duration / dt)):
+        goal = slots + c * n * dt
+        rho = 0.5 * (goal - (r + l * np.exp(1j * psi)))
+        rho = np.where(np.abs(rho) > 0.5, 0.5 * rho / np.maximum(np.abs(rho), 1e-12), rho)
+        q = (c + rho) * np.exp(-1j * psi)
+        v, w = np.clip(q.real, -V_MAX, V_MAX), np.clip(q.imag / l, -W_MAX, W_MAX)
+        res = sf.safety_filter(p, v, w, psi, r[others] - r[:, None], psi[others], np.ones((3, 2), bool), (-V_MAX, V_MAX, -W_MAX, W_MAX),
+                               q_ref=np.full(3, c), memory=memory, dt=dt, err_m=e)
+        memory = res.memory
+        r = r + res.v * np.exp(1j * psi) * dt
+        psi = psi + res.omega * dt
+        e = np.abs(slots + c * (n + 1) * dt - (r + l * np.exp(1j * psi)))
+        dev = np.maximum(dev, e)
+        arrived = np.where(np.isnan(arrived) & (e < 0.1), (n + 1) * dt, arrived)
+        d_min = min(d_min, np.abs(r[others] - r[:, None]).min())
+    return dict(dev=dev, final=e, arrived=arrived, d_min=d_min)
+
+
+def test_settled_agents_make_room_in_a_gap_too_narrow():
+    """(S10): two settled agents whose look-ahead points are 2D − 4 cm apart, and a third whose slot lies
+    straight through the gap (the tie-break off, so it cannot go round). No command of agent 2 alone
+    gets it through: without (S10) it stands 1 m behind the gap for good. With (S10) the two settled
+    agents step apart (each at most yield_error_m off its slot), agent 2 passes, and all three end
+    on their slots with the bodies apart."""
+    p = dataclasses.replace(LOOP, formation_frame=True, deadlock_ratio=0.0)
+    gap = 2 * p.distance_m - 0.04
+    stuck = gap_pass(p, gap)
+    made = gap_pass(dataclasses.replace(p, yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5), gap)
+    assert stuck["final"][2] > 3.0 and np.all(stuck["final"][:2] < 0.1)
+    assert not np.isnan(made["arrived"]).any() and np.all(made["final"] < 0.1), made
+    assert np.all(made["dev"][:2] < 0.5) and np.all(made["dev"][:2] > 0.1)  # they did step aside, bounded by the gate
+    for out in (stuck, made):
+        assert out["d_min"] >= 2 * LOOP.radius_m
