@@ -12,6 +12,7 @@ that no pair of bodies (discs of radius R) overlaps, and the result stays in [v�
 | infeasible: max-min barrier slack over the box   | (S6)              | :func:`maxmin_on_box`           |
 | deadlock tie-break (right-hand rule)             | (S7)              | :func:`filter_one`              |
 | memory: a committed detour after blocked progress | (S9)             | :func:`filter_step`, :func:`safety_filter` (``memory=``) |
+| a settled agent makes room                       | (S10)             | :func:`make_room`, :func:`filter_step`, :func:`safety_filter` (``err_m=``) |
 | margin for one sampled, delayed tick             | (S8)              | :func:`required_margin`         |
 
 **Construction.** The unicycle (3.1) cannot move sideways, so the barrier is put on the look-ahead
@@ -100,6 +101,13 @@ side of j that ρ_nom points to. Only the nominal entering (S5) changes, never t
 guarantee above holds with it. With σ = +1 on both sides a committed pair turns about its midpoint
 and cannot push along the same direction (the lock of range20 seed 29).                     (S9)
 
+**Making room** (:func:`make_room`, off unless ``yield_speed_m_s`` > 0): the rules above move only the
+agent that presses, and an agent pressed into a gap between two settled agents barely wider than 2D
+cannot pass on its own: the gap must open. An agent within ``yield_error_m`` of its slot (by its own
+|ê_k| of (3.31)) adds to its nominal a push away from the neighbours closer than D + ``yield_reach_m``,
+turned counter-clockwise by ``yield_turn_rad`` (it steps to the presser's left, the side (S9)'s detour
+passes on); the gate closes as its own error grows. Only the nominal changes, never the rows.   (S10)
+
 **Discrete time** (:func:`required_margin`, docs/safety.md): with data τ old and the command held
 for dt, a tick whose sample has h ≥ 0 keeps |p_k − p_j| ≥ D − m_req over its whole application when
 γ dt ≤ 1, with
@@ -139,14 +147,15 @@ STATUS_NAMES = ("nominal", "modified", "infeasible", "deadlock_break")
 # indices of the float vector the scalar functions read (:meth:`SafetyParams.vector`)
 (P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN, P_FRAME, P_DEAD_CONE,
  P_COMMIT_S, P_COMMIT_WINDOW, P_COMMIT_SPEED, P_COMMIT_REACH, P_COMMIT_MIN, P_COMMIT_CLEAR, P_COMMIT_SIDE,
- P_YIELD_SPEED, P_YIELD_REACH, P_YIELD_ERROR, P_YIELD_COS, P_YIELD_SIN) = range(22)
-N_PARAMS = 22
+ P_YIELD_SPEED, P_YIELD_REACH, P_YIELD_ERROR, P_YIELD_COS, P_YIELD_SIN, P_YIELD_WINDOW) = range(23)
+N_PARAMS = 23
 
 # the filter's per-agent memory of (S9) (:func:`filter_step`): float vector, carried from tick to tick
 MEM_BLOCKED = 0  # running mean (time constant commit_window_s) of "blocked by a neighbour in contact ahead"
 MEM_COMMIT = 1  # seconds of the committed detour left (0: none)
 MEM_SENSE = 2  # the detour's sense about the neighbour: +1 counter-clockwise (or 0, not yet set), −1 clockwise
-N_MEMORY = 3
+MEM_PRESSED = 3  # running mean (time constant yield_window_s) of "a neighbour within D + yield_reach_m" (S10)
+N_MEMORY = 4
 COMMIT_TRIGGER = 0.5  # the running mean at which the agent commits
 
 _REL_TOL = 1e-9  # feasibility tolerance, relative to the magnitude of a constraint's terms
@@ -205,6 +214,7 @@ class SafetyParams:
     yield_reach_m: float = 0.2
     yield_error_m: float = 0.3
     yield_turn_rad: float = 0.0
+    yield_window_s: float = 0.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -227,6 +237,7 @@ class SafetyParams:
             ("yield_reach_m", self.yield_reach_m > 0.0, "must be > 0"),
             ("yield_error_m", self.yield_error_m > 0.0, "must be > 0"),
             ("yield_turn_rad", 0.0 <= self.yield_turn_rad <= math.pi / 2, "must be in [0, π/2]"),
+            ("yield_window_s", self.yield_window_s >= 0.0, "must be ≥ 0"),
             ("range_m", self.range_m > 0.0, "must be > 0"),
             ("max_neighbours", self.max_neighbours >= 1, "must be ≥ 1"),
         )
@@ -271,6 +282,7 @@ class SafetyParams:
         out[P_YIELD_ERROR] = self.yield_error_m
         out[P_YIELD_COS] = math.cos(self.yield_turn_rad)
         out[P_YIELD_SIN] = math.sin(self.yield_turn_rad)
+        out[P_YIELD_WINDOW] = self.yield_window_s
         return out
 
 
@@ -661,7 +673,7 @@ def filter_solve(
 
 def make_room(
     v_nom: float, omega_nom: float, psi: float,
-    rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray, count: int, par: np.ndarray, err_m: float,
+    rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray, count: int, par: np.ndarray, err_m: float, pressed: float,
 ) -> tuple[float, float, bool]:
     """(S10): an agent at its slot makes room for a neighbour pressed against it. Returns (v, ω, active).
 
@@ -679,8 +691,10 @@ def make_room(
     e_y from its slot (the one that is pressing) and wherever every neighbour is beyond D + r_y (a
     formation whose slots are ≥ D + r_y apart is not disturbed once settled).
     """
-    sy = par[P_YIELD_SPEED]
     ey = par[P_YIELD_ERROR]
+    sy = par[P_YIELD_SPEED]
+    if par[P_YIELD_WINDOW] > 0.0:  # the persistence gate: p = min(1, max(0, 2 b_p − 1)) of the pressed mean
+        sy *= min(1.0, max(0.0, 2.0 * pressed - 1.0))
     if sy <= 0.0 or count == 0 or err_m >= ey:
         return v_nom, omega_nom, False
     dist = par[P_DIST]
@@ -745,7 +759,18 @@ def filter_step(
     lock on each other. The commitment ends after T, or on the first tick with no neighbour in
     contact (with ``commit_until_clear``, also on the first with none ahead of ρ0); b restarts from 0.
     """
-    v_y, w_y, yielded = make_room(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, count, par, err_m)
+    if par[P_YIELD_SPEED] > 0.0 and par[P_YIELD_WINDOW] > 0.0:  # (S10)'s pressed mean, before it is used
+        reach_y = par[P_DIST] + par[P_YIELD_REACH]
+        cy = math.cos(psi)
+        sy = math.sin(psi)
+        near = 0.0
+        for j in range(count):
+            dx = par[P_LOOK] * cy - (rel_x[j] + par[P_LOOK] * math.cos(psi_nbr[j]))
+            dy = par[P_LOOK] * sy - (rel_y[j] + par[P_LOOK] * math.sin(psi_nbr[j]))
+            if dx * dx + dy * dy < reach_y * reach_y:
+                near = 1.0
+        mem[MEM_PRESSED] += min(dt / par[P_YIELD_WINDOW], 1.0) * (near - mem[MEM_PRESSED])
+    v_y, w_y, yielded = make_room(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, count, par, err_m, mem[MEM_PRESSED])
     commit = par[P_COMMIT_S]
     if commit <= 0.0:
         v, w, status = filter_solve(v_y, w_y, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
@@ -975,7 +1000,14 @@ def safety_filter(
     # (S10): an agent at its slot makes room for the neighbours inside D + r_y (make_room)
     v_law, w_law = v0, w0
     yielded = np.zeros(K, bool)
-    if p.yield_speed_m_s > 0.0 and err_m is not None and n_slots > 0:
+    pressed_new = None
+    if p.yield_speed_m_s > 0.0 and p.yield_window_s > 0.0 and memory is not None:  # (S10)'s pressed mean
+        reach_y = p.distance_m + p.yield_reach_m
+        near_y = (fmask & (flat.d_x * flat.d_x + flat.d_y * flat.d_y < reach_y * reach_y)).any(-1)
+        old = np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY)[:, MEM_PRESSED]
+        dt_y = np.broadcast_to(np.asarray(dt, dtype=float), lead).reshape(K)
+        pressed_new = old + np.minimum(dt_y / p.yield_window_s, 1.0) * (np.where(near_y, 1.0, 0.0) - old)
+    if p.yield_speed_m_s > 0.0 and err_m is not None and n_slots > 0 and (p.yield_window_s <= 0.0 or pressed_new is not None):
         err = np.broadcast_to(np.asarray(err_m, dtype=float), lead).reshape(K)
         dn = np.sqrt(flat.d_x * flat.d_x + flat.d_y * flat.d_y)
         reach = p.distance_m + p.yield_reach_m
@@ -985,7 +1017,9 @@ def safety_filter(
         qn = np.sqrt(qx * qx + qy * qy)
         yielded = (err < p.yield_error_m) & (qn > 0.0)
         if np.any(yielded):
-            scale = np.where(yielded, p.yield_speed_m_s * (1.0 - err / p.yield_error_m), 0.0)
+            speed = p.yield_speed_m_s if pressed_new is None else p.yield_speed_m_s * np.clip(2.0 * pressed_new - 1.0, 0.0, 1.0)
+            yielded &= speed > 0.0
+            scale = np.where(yielded, speed * (1.0 - err / p.yield_error_m), 0.0)
             scale = np.where(qn > 1.0, scale / np.where(qn > 0.0, qn, 1.0), scale)
             ct, st = math.cos(p.yield_turn_rad), math.sin(p.yield_turn_rad)
             qx, qy = scale * (ct * qx - st * qy), scale * (st * qx + ct * qy)
@@ -1093,6 +1127,8 @@ def safety_filter(
     new_mem = None
     if memory is not None:
         new_mem = np.array(np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY))
+        if pressed_new is not None:
+            new_mem[:, MEM_PRESSED] = pressed_new
         if commit_on:
             status = np.where(committed & solved, DEADLOCK_BREAK, status)
             blocked = np.where((status_law != NOMINAL) & ahead, 1.0, 0.0)

@@ -166,7 +166,7 @@ def test_agent_tick_with_the_filter_memory_matches_numpy_chain(params) -> None:
         for K in (1, 3, 6):
             for M, reference in ((3, True), (5, False)):
                 memory = np.array([rng.uniform(0.0, 1.0), rng.uniform(0.0, 2.0) if rng.random() < 0.5 else 0.0,
-                                   rng.choice([0.0, 1.0, -1.0])])
+                                   rng.choice([0.0, 1.0, -1.0]), rng.uniform(0.0, 1.0)])
                 bodies = random_bodies(rng, K)
                 case = random_case(rng, M, reference, False)
                 _, _, status = check_case(params, case, 0.05, kernel.agent_tick, guard, bodies, memory)
@@ -174,6 +174,27 @@ def test_agent_tick_with_the_filter_memory_matches_numpy_chain(params) -> None:
                 committed += memory[MEM_COMMIT] > 0.0 and status == DEADLOCK_BREAK
                 triggered += memory[MEM_COMMIT] == 0.0 and u.safety_memory[0, MEM_COMMIT] == guard.commit_s
     assert committed > 0 and triggered > 0  # both branches of (S9) ran
+
+
+def test_agent_tick_making_room_matches_numpy_chain(params) -> None:
+    """(S10) inside the compiled tick (filter_step gets |ê| from the state) against agent_update's batched
+    filter (|ê| from EstimatorState.e_hat): the same command, status and memory, and the room made moved
+    commands (a gate wide enough that every random ê opens it partly)."""
+    base = SafetyParams(enabled=True, radius_m=0.4, margin_m=0.05, range_m=6.0, commit_s=2.0, commit_window_s=0.2,
+                        formation_frame=True, deadlock_cone_rad=0.5, commit_side_rad=0.5)
+    guard = dataclasses.replace(base, yield_speed_m_s=0.3, yield_reach_m=3.0, yield_error_m=50.0, yield_turn_rad=1.2)
+    moved = 0
+    for seed in range(8):
+        rng = np.random.default_rng([seed, 13])
+        for K in (1, 3, 6):
+            for M, reference in ((3, True), (5, False)):
+                bodies = random_bodies(rng, K)
+                case = random_case(rng, M, reference, False)
+                check_case(params, case, 0.05, kernel.agent_tick, guard, bodies, np.zeros(N_MEMORY))
+                with_room = numpy_tick(params, *case, 0.05, guard=guard, bodies=bodies, memory=np.zeros(N_MEMORY))[2]
+                without = numpy_tick(params, *case, 0.05, guard=base, bodies=bodies, memory=np.zeros(N_MEMORY))[2]
+                moved += abs(with_room.v[0] - without.v[0]) + abs(with_room.omega[0] - without.omega[0]) > 1e-9
+    assert moved > 10
 
 
 def test_the_observer_integrates_the_applied_command(params) -> None:

@@ -318,19 +318,21 @@ def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, f
 
 
 def random_memories(seed: int, n: int) -> np.ndarray:
-    """(n, N_MEMORY): the blocked mean anywhere in [0, 1), half of them committed for up to 2 s, either sense."""
+    """(n, N_MEMORY): the blocked mean anywhere in [0, 1), half of them committed for up to 2 s, either sense;
+    the pressed mean of (S10) anywhere in [0, 1)."""
     rng = np.random.default_rng(seed)
     return np.stack((rng.uniform(0.0, 1.0, n), np.where(rng.random(n) < 0.5, rng.uniform(0.0, 2.0, n), 0.0),
-                     rng.choice([0.0, 1.0, -1.0], n)), -1)
+                     rng.choice([0.0, 1.0, -1.0], n), rng.uniform(0.0, 1.0, n)), -1)
 
 
 YIELD = dataclasses.replace(COMMIT, commit_side_rad=0.5, yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5, yield_turn_rad=1.2)
+YIELD_W = dataclasses.replace(YIELD, yield_window_s=0.2)  # with the persistence gate of the pressed mean
 
 
 @pytest.mark.parametrize("params", [COMMIT, dataclasses.replace(COMMIT, formation_frame=False, deadlock_cone_rad=0.0),
                                     dataclasses.replace(COMMIT, deadlock_ratio=0.0),
-                                    dataclasses.replace(COMMIT, commit_side_rad=0.3, commit_until_clear=True), YIELD],
-                         ids=["cone", "plain", "no-tie-break", "side-clear", "make-room"])
+                                    dataclasses.replace(COMMIT, commit_side_rad=0.3, commit_until_clear=True), YIELD, YIELD_W],
+                         ids=["cone", "plain", "no-tie-break", "side-clear", "make-room", "make-room-pressed"])
 def test_batched_equals_scalar_with_the_memory(params):
     """(S9), (S10): filter_step (scalar, memory in place) against safety_filter (batched, memory returned):
     the same commands, statuses and new memories, with committed agents and agents that commit among
@@ -367,7 +369,7 @@ def test_batched_equals_scalar_with_the_memory(params):
         again = mem.copy()
         far = np.array([step_one(params, c, again[i], err=1e9) for i, c in enumerate(cases)])
         moved = np.abs(one[:, 0] - far[:, 0]) + np.abs(one[:, 1] - far[:, 1]) > 1e-9
-        assert moved.sum() > 100 and np.all(errs[moved] < params.yield_error_m)
+        assert moved.sum() > 50 and np.all(errs[moved] < params.yield_error_m)
 
 
 def test_without_commit_time_the_memory_is_left_alone():
@@ -404,7 +406,7 @@ def test_numba_compiles_the_scalar_filter_unchanged():
     errs = np.random.default_rng(4).uniform(0.0, 0.8, len(cases))
     for i, c in enumerate(cases):
         m_py, m_nb = mem[i].copy(), mem[i].copy()
-        par = YIELD if i % 2 else COMMIT  # with (S10) on every other case
+        par = (COMMIT, YIELD, YIELD_W)[i % 3]  # with (S10) on two of three cases
         a = step_one(par, c, m_py, err=errs[i])
         b = step_one(par, c, m_nb, fn=stepped, err=errs[i])
         assert a[2] == b[2]
@@ -708,15 +710,18 @@ def gap_pass(p: sf.SafetyParams, gap: float, duration: float = 60.0) -> dict:
 def test_settled_agents_make_room_in_a_gap_too_narrow():
     """(S10): two settled agents whose look-ahead points are 2D − 4 cm apart, and a third whose slot lies
     straight through the gap (the tie-break off, so it cannot go round). No command of agent 2 alone
-    gets it through: without (S10) it stands 1 m behind the gap for good. With (S10) the two settled
+    gets it through: without (S10) it stands 1 m behind the gap for good. With (S10) (and with its
+    persistence gate, ``yield_window_s``) the two settled
     agents step apart (each at most yield_error_m off its slot), agent 2 passes, and all three end
     on their slots with the bodies apart."""
     p = dataclasses.replace(LOOP, formation_frame=True, deadlock_ratio=0.0)
     gap = 2 * p.distance_m - 0.04
     stuck = gap_pass(p, gap)
     made = gap_pass(dataclasses.replace(p, yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5), gap)
+    held = gap_pass(dataclasses.replace(p, yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5, yield_window_s=2.0), gap)
     assert stuck["final"][2] > 3.0 and np.all(stuck["final"][:2] < 0.1)
-    assert not np.isnan(made["arrived"]).any() and np.all(made["final"] < 0.1), made
-    assert np.all(made["dev"][:2] < 0.5) and np.all(made["dev"][:2] > 0.1)  # they did step aside, bounded by the gate
-    for out in (stuck, made):
+    for out in (made, held):  # at once, or once the neighbour has pressed for about a window (the persistence gate)
+        assert not np.isnan(out["arrived"]).any() and np.all(out["final"] < 0.1), out
+        assert np.all(out["dev"][:2] < 0.5) and np.all(out["dev"][:2] > 0.1)  # they did step aside, bounded by the gate
+    for out in (stuck, made, held):
         assert out["d_min"] >= 2 * LOOP.radius_m

@@ -114,3 +114,26 @@ def test_range20_seed_29s_head_on_pair_is_not_locked_with_the_memory():
     assert err_l.min() > 15.0 and gap_l < 1.5  # locked together, far from the ring
     assert err_c.max() < 6.0 and gap_c > 5.0  # apart, each near its own slot
     assert g["min_pair_distance_m"] >= 0.8
+
+
+RANGE20_COMMIT = (*RANGE20_BOTH, "safety.commit_s=4", "safety.commit_side_rad=0.5")
+RANGE20_ROOM = (*RANGE20_COMMIT, "safety.yield_speed_m_s=0.3", "safety.yield_reach_m=0.4", "safety.yield_error_m=0.5",
+                "safety.yield_turn_rad=1.2")
+
+
+@pytest.mark.slow
+def test_range20_seed_40s_intruder_gets_through_when_the_ring_makes_room():
+    """range20 seed 40 (compiled engine): agent 7 (index) ends up outside the settled ring, against
+    agent 13, with its slot straight across the ring; the gaps to 12 and 14 leave its look-ahead point
+    no slack to D. With (S4'), the cone and the memory (S9) it is still about 14 m from its slot at
+    240 s; when the settled agents make room (S10) it passes and the seed settles (measured at 220.8 s)."""
+    out = {}
+    for tag, extra in (("stuck", RANGE20_COMMIT), ("room", RANGE20_ROOM)):
+        res = simulate(load("range20.toml", extra), seeds=[40], duration_s=240.0)
+        assert res.summaries[0]["engine"] == "compiled"
+        r = res.record.r[-1, 0]
+        out[tag] = (np.hypot(*np.moveaxis(r - res.targets[-1, 0], -1, 0)), res.summaries[0])
+    (err_s, _), (err_r, s_r) = out["stuck"], out["room"]
+    assert err_s[7] > 10.0
+    assert err_r.max() < 0.1 and s_r["settle_time_0p1_s"] is not None
+    assert s_r["safety"]["min_pair_distance_m"] >= 0.8 and s_r["bounds_respected"] and not s_r["diverged"]
