@@ -201,6 +201,17 @@ def test_compiled_matches_numpy_with_the_filter_memory() -> None:
     assert np.all(reference.pair_min_m >= 0.8)
 
 
+def test_compiled_matches_numpy_making_room() -> None:
+    """(S10) in the kernel (filter_step with |ê_k| of the state, the pressed mean in ``g_mem``) and in the
+    numpy loop (safety_filter with |EstimatorState.e_hat|): the same runs, and the room made changed them."""
+    room = ("safety.commit_s=3", "safety.commit_window_s=0.5", "safety.yield_speed_m_s=0.3", "safety.yield_reach_m=0.6",
+            "safety.yield_error_m=1.0", "safety.yield_turn_rad=1.2", "safety.yield_window_s=0.5")
+    compiled, reference = compare(load("crossing.toml", room), 25.0, seeds=[1, 2])
+    plain = run(load("crossing.toml", room[:2]), "compiled", 25.0, [1, 2])
+    assert np.abs(plain.r - compiled.r).max() > 0.01  # the room made moved the rovers (measured: 4.1 cm at most in 25 s)
+    assert np.all(reference.pair_min_m >= 0.8)
+
+
 def test_range_graph_crowd_with_the_safety_filter_matches_numpy() -> None:
     """Eleven agents on a 4 m ring (the crowd): up to 10 others within range, the K = 3 nearest taken."""
     sc = msgspec.structs.replace(crowd(), safety=msgspec.convert({"enabled": True, "max_neighbours": 3, "range_m": 6.0},
