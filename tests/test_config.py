@@ -711,6 +711,8 @@ def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name:
         (["safety.yield_reach_m=0.0"], "$.safety.yield_reach_m"),
         (["safety.yield_error_m=0.0"], "$.safety.yield_error_m"),
         (["safety.yield_turn_rad=2.0"], "$.safety.yield_turn_rad"),
+        (["safety.enabled=true", "safety.yield_speed_m_s=0.3", "safety.yield_window_s=2.0", "discretisation='exact'"],
+         "$.safety.yield_window_s"),  # the pressed mean is per-tick memory
         (["safety.enabled=true", "safety.commit_s=4.0", "discretisation='exact'"], "$.safety.commit_s"),  # no per-tick memory there
     ],
 )
