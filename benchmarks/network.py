@@ -602,7 +602,7 @@ def sim_sweep_plot(results: dict, path: Path) -> None:
             ax.set_title(f"{m}: {title}", fontsize=9)
             fig.colorbar(im, ax=ax)
     fig.suptitle(f"Model: {Path(results['scenario']).stem} in swarm sim with [sim.comm], {dur:g} s (undelayed settles at {base} s); "
-                 "rows: none = no shift, rate = default shift, feedforward = late = \"feedforward\", tree = on shortest paths", fontsize=9)
+                 "rows: the delay-aware settings (SIM_SETTINGS)", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
