@@ -282,13 +282,28 @@ def reset_weight(w, w_lower, w_upper, draw):
 
 
 @njit(cache=True)
-def neighbour_view(row, O_kj):
-    """Remark 3.5: neighbour j's published ``row`` (in j's frame) seen in k's frame, O_kj = O_k − O_j.
+def slot_rotations(rows, idx, O_rel, mask, phi_k, rot_rel, rot_phi):
+    """The two turns of each slot in use (``mask`` nonzero) that :func:`consensus_terms` applies, into
+    ``rot_rel`` (M) ℂ: e^{−iO_kj} (Remark 3.5), and ``rot_phi`` (M) ℂ: e^{i(φ*_k − φ*_j)} (3.27), φ*_j
+    read from ``rows[idx[m]]``. A caller whose O_kj and rows hold still over ticks (the simulator's
+    kernel) may keep them instead of calling this each tick: the values are the same bit for bit."""
+    M = mask.shape[0]
+    for m in range(M):
+        if mask[m]:
+            o = O_rel[m]
+            rot_rel[m] = complex(math.cos(-o), math.sin(-o))
+            ph = phi_k - rows[idx[m]][R_PHI]
+            rot_phi[m] = complex(math.cos(ph), math.sin(ph))
+
+
+@njit(cache=True)
+def neighbour_view(row, rot):
+    """Remark 3.5: neighbour j's published ``row`` (in j's frame) seen in k's frame, O_kj = O_k − O_j,
+    ``rot`` = e^{−iO_kj} (:func:`slot_rotations`).
 
     Vectors turn by e^{−iO_kj}; a matrix [α, β] keeps α and turns β by e^{−2iO_kj}. Returns d*_j, φ*_j,
     ĉ_j, ẑ_j, ẑ̇_j, ê_j, then (α, β) of Ĝ_j, Ĝ̇_j, Ĝ̈_j.
     """
-    rot = complex(math.cos(-O_kj), math.sin(-O_kj))  # e^{−iO_kj}
     rot2 = rot * rot  # e^{−2iO_kj}
     n_c = complex(row[R_C], row[R_C + 1]) * rot
     n_z = complex(row[R_Z], row[R_Z + 1]) * rot
@@ -304,11 +319,13 @@ def neighbour_view(row, O_kj):
 
 
 @njit(cache=True)
-def consensus_terms(rows, idx, O_rel, r_rel, mask, phi_k, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, par, t_v, t_psi, t_c, t_e):
+def consensus_terms(rows, idx, O_rel, r_rel, mask, rot_rel, rot_phi, phi_k, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, par, t_v,
+                    t_psi, t_c, t_e):  # fmt: skip
     """The per-neighbour terms of (3.27)-(3.31) into ``t_v``, ``t_psi``, ``t_c``, ``t_e`` (0 where masked out).
 
     Slot m (of M = ``mask.size``) reads ``rows[idx[m]]`` (in the sender's frame, :func:`neighbour_view`),
-    ``O_rel[m]`` = O_kj and ``r_rel[m]`` = r_jk^k (own frame); masked-out slots are not read. The terms
+    ``O_rel[m]`` = O_kj, ``r_rel[m]`` = r_jk^k (own frame) and the slot's turns ``rot_rel[m]`` =
+    e^{−iO_kj}, ``rot_phi[m]`` = e^{i(φ*_k − φ*_j)} (:func:`slot_rotations`); masked-out slots are not read. The terms
     of (3.30) are summed here, in slot order. Returns |N̄_k| and the two sums of (3.30).
 
     ``mask`` may hold weights in [0, 1] instead (a float array; ``swarm.core.laws.agent_update``'s
@@ -335,14 +352,12 @@ def consensus_terms(rows, idx, O_rel, r_rel, mask, phi_k, c_k, z_k, v_k, p_k, Ga
         count += wgt
         row = rows[idx[m]]
         O_kj = O_rel[m]
-        n_d, n_phi, n_c, n_z, n_zd, n_e, n_Ga, n_Gb, n_Gda, n_Gdb, n_Gdda, n_Gddb = neighbour_view(row, O_kj)
+        n_d, n_phi, n_c, n_z, n_zd, n_e, n_Ga, n_Gb, n_Gda, n_Gdb, n_Gdda, n_Gddb = neighbour_view(row, rot_rel[m])
         # (3.28), (3.29): v̂̇_j + β1 (v̂_j − v̂_k), ψ̂̇_j + β2 (ψ̂_j − ψ̂_k), ψ̂_j already shifted by −O_kj
         t_v[m] = row[R_VD] + b1 * (row[R_V] - v_k)
         t_psi[m] = row[R_PSID] + b2 * ((row[R_PSI] - O_kj) - p_k)
         # (3.27): R(φ*_kj)(ẑ̇_j + α1 ẑ_j + α2 ĉ_j) − (α1 ẑ_k + α2 ĉ_k)
-        phi_kj = phi_k - n_phi
-        rot_phi = complex(math.cos(phi_kj), math.sin(phi_kj))
-        t_c[m] = rot_phi * (n_zd + a1 * n_z + a2 * n_c) - own_c
+        t_c[m] = rot_phi[m] * (n_zd + a1 * n_z + a2 * n_c) - own_c  # rot_phi[m] = e^{i(φ*_k − φ*_j)}
         # (3.30): Ĝ̈_j + β3 Ĝ̇_j + β4 Ĝ_j − (β3 Ĝ̇_k + β4 Ĝ_k), summed in slot order
         term_G_a = n_Gdda + b3 * n_Gda + b4 * n_Ga - own_G_a
         term_G_b = n_Gddb + b3 * n_Gdb + b4 * n_Gb - own_G_b
@@ -411,17 +426,18 @@ def observer_rate(t_e, M, count, d_k, Ga_k, Gb_k, c_k, e_k, v_k, u, feed_fwd, b5
 
 
 @njit(cache=True)
-def constrained_control(e_k, psi_own, v_check, omega_check, psi_check, par, saturate):
+def constrained_control(e_k, psi_own, u_own, v_check, omega_check, psi_check, par, saturate):
     """(3.17) and the constrained controller (3.19), then the final clamp to [v−, v+] × [ω−, ω+].
 
-    x̃ + iỹ = e^{−iψ_k} ê_k, ψ̃ = ψ̌ − ψ_k wrapped to (−π, π]; ``saturate`` False drops every sat (the
-    Sim V baseline). Returns v, ω and whether the final clamp changed either.
+    x̃ + iỹ = e^{−iψ_k} ê_k (``u_own`` = u(ψ_k) = e^{iψ_k}, so e^{−iψ_k} is its conjugate: cos and sin of
+    −ψ_k are those of ψ_k, the sine negated, bit for bit), ψ̃ = ψ̌ − ψ_k wrapped to (−π, π]; ``saturate``
+    False drops every sat (the Sim V baseline). Returns v, ω and whether the final clamp changed either.
     """
     g1, g2, g3 = par[P_GAMMA1], par[P_GAMMA2], par[P_GAMMA3]
     pi = math.pi
     tau = 2.0 * math.pi
     # (3.17)
-    body = complex(math.cos(-psi_own), math.sin(-psi_own)) * e_k
+    body = u_own.conjugate() * e_k
     x_t = body.real
     y_t = body.imag
     psi_t = (psi_check - psi_own + pi) % tau - pi
@@ -494,7 +510,8 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
     (ĉ, ẑ, v̂, ψ̂, Ĝ α, Ĝ β, Ĝ̇ α, Ĝ̇ β, ê, θ̂, ϖ̂, w); ``integrator``: the Sim VIII baseline instead of
     (3.19); ``mode``: ``MODE_*``; ``flow`` (chapter 4; tracking reads none): the flows f_jk received
     (M), the fractions partitioning Φ_k (M), and where the f_kj handed out go (M), (4.4)-(4.5),
-    (4.13); ``scratch``: ``t_v``, ``t_psi`` (M), ``t_c``, ``t_e`` (M) ℂ, ``t_rot`` (3, M). A holding
+    (4.13); ``scratch``: ``t_v``, ``t_psi`` (M), ``t_c``, ``t_e`` (M) ℂ, ``t_rot`` (3, M), then the slots'
+    turns ``rot_rel``, ``rot_phi`` (M) ℂ, filled by the caller (:func:`slot_rotations`). A holding
     agent (no neighbours) has every rate 0 and a nominal v = ω = 0. ``guard``: (``guard_on``,
     ``g_par``, ``g_x``, ``g_y``, ``g_psi``, ``g_count``, ``g_pdx``, ``g_pdy``, ``g_vel``, ``g_mem``, ``g_dt``): with
     ``guard_on`` the collision filter :func:`swarm.core.safety.filter_step` with ``g_par``
@@ -512,13 +529,13 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
     """
     c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, e_k, theta_k, varpi_k, w_k = x
     flow_in, split, flows_out = flow
-    t_v, t_psi, t_c, t_e, t_rot = scratch
+    t_v, t_psi, t_c, t_e, t_rot, rot_rel, rot_phi = scratch
     guard_on, g_par, g_x, g_y, g_psi, g_count, g_pdx, g_pdy, g_vel, g_mem, g_dt = guard
     M = mask.shape[0]
     eps = par[P_EPS]
     eps2 = eps * eps
-    count, sum_G_a, sum_G_b = consensus_terms(rows, idx, O_rel, r_rel, mask, phi_k, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k,
-                                              par, t_v, t_psi, t_c, t_e)
+    count, sum_G_a, sum_G_b = consensus_terms(rows, idx, O_rel, r_rel, mask, rot_rel, rot_phi, phi_k, c_k, z_k, v_k, p_k, Ga_k, Gb_k,
+                                              Gda_k, Gdb_k, par, t_v, t_psi, t_c, t_e)
     holding = count == 0
     v_dot, psi_dot, Gdd_a, Gdd_b, z_dot = estimator_rates(count, sum_G_a, sum_G_b, t_v, t_psi, t_c, M)
     c_use, z_use = c_k, z_k  # tracking: the estimates of (3.27)
@@ -536,7 +553,7 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
     if integrator:
         v, omega = integrator_control(w, w_dot, e_k, e_dot_free, psi_own, u_own, par, eps2)
     else:
-        v, omega, clamped = constrained_control(e_k, psi_own, v_check, omega_check, psi_check, par, saturate)
+        v, omega, clamped = constrained_control(e_k, psi_own, u_own, v_check, omega_check, psi_check, par, saturate)
     if 0 < count < 1:  # weights summing below 1: the command fades with the data (laws.agent_update)
         v = min(max(v * count, par[P_V_LO]), par[P_V_HI])
         omega = min(max(omega * count, par[P_OM_LO]), par[P_OM_HI])
@@ -649,6 +666,9 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     t_c = np.zeros(M, dtype=np.complex128)
     t_e = np.zeros(M, dtype=np.complex128)
     t_rot = np.zeros((3, M))
+    rot_rel = np.zeros(M, dtype=np.complex128)
+    rot_phi = np.zeros(M, dtype=np.complex128)
+    slot_rotations(rows, idx, O_rel, mask, phi_star, rot_rel, rot_phi)
     flows_out = np.zeros(M)
     x = state
     row = np.empty(WIDTH)
@@ -658,7 +678,7 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
            complex(x[ST_E], x[ST_E + 1]), x[ST_THETA], x[ST_VARPI], x[ST_W])  # fmt: skip
     x_new, v, omega, holding, clamped, status = agent_step(
         rows, idx, O_rel, r_rel, mask, d_star, phi_star, psi, own, dt, par, saturate, integrator, mode, w_draw, row,
-        (flow_in, split, flows_out), (t_v, t_psi, t_c, t_e, t_rot), (guard_on, g_par, g_x, g_y, g_psi, K, g_pd, g_pd, g_vel, g_mem, dt),
+        (flow_in, split, flows_out), (t_v, t_psi, t_c, t_e, t_rot, rot_rel, rot_phi), (guard_on, g_par, g_x, g_y, g_psi, K, g_pd, g_pd, g_vel, g_mem, dt),
     )  # fmt: skip
     c, z, vh, ph, Ga, Gb, Gda, Gdb, e, th, vp, wt = x_new
     new = np.empty(N_STATE)

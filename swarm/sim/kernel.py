@@ -43,6 +43,7 @@ from numba import njit
 from swarm import compiled
 from swarm.compiled import laws, layout
 from swarm.compiled.laws import (
+    R_PHI,
     R_THETA,
     R_W,
     WIDTH,
@@ -53,6 +54,7 @@ from swarm.compiled.laws import (
     normal_pair,
     publish_row,
     reset_weight,
+    slot_rotations,
     split_index,
     uniform_draw,
 )
@@ -64,20 +66,26 @@ __all__ = ["WIDTH", "compiled_functions", "law_vector", "pure_python", "run_bloc
 
 
 @njit(cache=True)
-def unicycle_step(r, psi, v, omega, dt):
+def unicycle_step(r, psi, v, omega, dt, e0):
     """(3.1) integrated exactly over a tick with (v, ω) held: the position moves along the arc
-    r + v dt (e^{iψ1} − e^{iψ0})/(iΔ), Δ = ω dt (its series below |Δ| 1e-6). Returns (r, ψ) after it."""
+    r + v dt (e^{iψ1} − e^{iψ0})/(iΔ), Δ = ω dt (its series below |Δ| 1e-6). ``e0``: e^{iψ0} as
+    complex(cos ψ0, sin ψ0) if the caller has it (the previous tick's e^{iψ1}), else NaN. Returns (r, ψ)
+    after the tick and e^{iψ1} (NaN where the series was used: it needs no e^{iψ1})."""
     dpsi = omega * dt
     p1 = psi + dpsi
+    e1 = complex(math.nan, math.nan)
     if abs(dpsi) < 1e-6:
         half = psi + 0.5 * dpsi
         arc = complex(math.cos(half), math.sin(half)) * (1.0 - dpsi * dpsi / 24.0)
     else:
         # (e1 − e0)/(iΔ), written as numpy divides by the purely imaginary iΔ
-        diff = complex(math.cos(p1), math.sin(p1)) - complex(math.cos(psi), math.sin(psi))
+        if not math.isfinite(e0.real):
+            e0 = complex(math.cos(psi), math.sin(psi))
+        e1 = complex(math.cos(p1), math.sin(p1))
+        diff = e1 - e0
         scale = 1.0 / dpsi
         arc = complex(diff.imag * scale, -diff.real * scale)
-    return r + (v * dt) * arc, p1
+    return r + (v * dt) * arc, p1, e1
 
 
 @njit(cache=True)
@@ -88,7 +96,12 @@ def closest_pair(r, s, n, pair_min, pair_at):
     N = r.shape[1]
     for k in range(N):
         for j in range(k + 1, N):
-            dist = abs(r[s, j] - r[s, k])
+            d = r[s, j] - r[s, k]
+            # |d| ≥ max(|Δx|, |Δy|) (hypot rounds faithfully, and the max is a double): a pair that far is
+            # not closer than the minimum, so its |d| is not needed (NaN and inf fall through to it)
+            if max(abs(d.real), abs(d.imag)) >= pair_min[s]:
+                continue
+            dist = abs(d)
             if dist < pair_min[s]:
                 pair_min[s] = dist
                 pair_at[s, 0] = n
@@ -293,7 +306,22 @@ def run_block(
     split_key = np.full((S, N, M, 2), -1, dtype=np.int64)
     flows_out = np.zeros(M)
     flow = (flow_in, split, flows_out)
-    scratch = (t_v, t_psi, t_c, t_e, t_rot)
+    rot_rel = np.zeros(M, dtype=np.complex128)  # the slots' turns e^{−iO_kj}, e^{i(φ*_k − φ*_j)} (laws.slot_rotations)
+    rot_phi = np.zeros(M, dtype=np.complex128)
+    scratch = (t_v, t_psi, t_c, t_e, t_rot, rot_rel, rot_phi)
+    # Turns that hold still over ticks are kept, keyed by their angle (a new angle, or NaN, computes
+    # them again), so each is the same cos and sin of the same double as at every tick, bit for bit:
+    # e^{−iO_k} per agent, the slots' e^{−iO_kj} and e^{i(φ*_k − φ*_j)}, and each agent's e^{iψ} (its
+    # heading's, from the plant step of the previous tick).
+    to_own_all = np.empty((S, N), dtype=np.complex128)
+    for s in range(S):
+        for k in range(N):
+            to_own_all[s, k] = complex(math.cos(-O[s, k]), math.sin(-O[s, k]))
+    rot_key = np.full((S, N, M), np.nan)
+    rot_val = np.zeros((S, N, M), dtype=np.complex128)
+    phi_key = np.full((S, N, M), np.nan)
+    phi_val = np.zeros((S, N, M), dtype=np.complex128)
+    heading = np.full((S, N), complex(math.nan, math.nan))  # e^{iψ} of the plant's heading (NaN: not known)
 
     for n in range(n0, n1):
         i_rec = n // every if n % every == 0 else -1
@@ -309,7 +337,8 @@ def run_block(
             for k in range(N):
                 O_k = O[s, k]
                 r_k = r[s, k]
-                to_own = complex(math.cos(-O_k), math.sin(-O_k))  # e^{−iO_k}
+                to_own = to_own_all[s, k]  # e^{−iO_k}
+                phi_k = phi_law[s, k]
                 for m in range(M):
                     if mask[s, k, m]:
                         j = nbr[s, k, m]
@@ -326,6 +355,16 @@ def run_block(
                             na, _ = normal_pair(seed, 4, k + 1, n, j)
                             O_buf[m] = O_buf[m] + noise_ang * na
                         r_buf[m] = to_own * rel  # r_jk^k = R(−O_k)(r_j − r_k)
+                        o = O_buf[m]
+                        if o != rot_key[s, k, m]:
+                            rot_key[s, k, m] = o
+                            rot_val[s, k, m] = complex(math.cos(-o), math.sin(-o))
+                        rot_rel[m] = rot_val[s, k, m]
+                        ph = phi_k - rows[j, R_PHI]
+                        if ph != phi_key[s, k, m]:
+                            phi_key[s, k, m] = ph
+                            phi_val[s, k, m] = complex(math.cos(ph), math.sin(ph))
+                        rot_phi[m] = phi_val[s, k, m]
                         if rot_mode == MODE_ROTATING_FLOWS and m > 0:  # the flow f_jk that j handed k at the previous tick
                             flow_in[m] = 0.0
                             for i in range(M):
@@ -388,7 +427,7 @@ def run_block(
         # -- plant (3.1), exact over the tick with (v, ω) held; then everyone's rows go out together --
         for s in range(S):
             for k in range(N):
-                r[s, k], psi[s, k] = unicycle_step(r[s, k], psi[s, k], cmd[0, s, k], cmd[1, s, k], dt)
+                r[s, k], psi[s, k], heading[s, k] = unicycle_step(r[s, k], psi[s, k], cmd[0, s, k], cmd[1, s, k], dt, heading[s, k])
                 pub[s, k + 1, :] = new_rows[s, k, :]
         if rot_mode == MODE_ROTATING_FLOWS:
             flows[0, :, :, :] = flows[1, :, :, :]
@@ -469,7 +508,9 @@ def _exact_stage(
     t_c = np.zeros(M, dtype=np.complex128)
     t_e = np.zeros(M, dtype=np.complex128)
     t_rot = np.zeros((3, M))
-    scratch = (t_v, t_psi, t_c, t_e, t_rot)
+    rot_rel = np.zeros(M, dtype=np.complex128)
+    rot_phi = np.zeros(M, dtype=np.complex128)
+    scratch = (t_v, t_psi, t_c, t_e, t_rot, rot_rel, rot_phi)
     no_flow = np.zeros(M)
     flow_in = np.zeros(M)
     flows_unused = np.zeros(M)  # the second pass's flows: not handed on (numpy's are not either)
@@ -528,6 +569,7 @@ def _exact_stage(
             x, y = X[s, k], Y[s, k]
             own = (x[0], x[1], y[0], y[1], x[3], x[4], x[5], x[6], x[2], y[2], y[3], y[4])
             g_cnt[k] = guard_neighbours(rr, pp, s, k, O_k, K, g_range, g_d, g_j, g_x[k], g_y[k], g_psi[k]) if guard_on else 0
+            slot_rotations(table, nbr[s, k], O_rel[k], mask[s, k], phi_law[s, k], rot_rel, rot_phi)
             rates = agent_rates(table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own,
                                 par, saturate, integrator, rot_mode, (no_flow, split[k], flows0[k]), scratch,
                                 (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel, g_nomem, dt))
@@ -582,6 +624,7 @@ def _exact_stage(
                                 break
             x, y = X[s, k], Y[s, k]
             own = (x[0], x[1], y[0], y[1], x[3], x[4], x[5], x[6], x[2], y[2], y[3], y[4])
+            slot_rotations(table, nbr[s, k], O_rel[k], mask[s, k], phi_law[s, k], rot_rel, rot_phi)
             (v_dot, psi_dot, Gd_a, Gd_b, Gdd_a, Gdd_b, c_dot, z_dot_state, e_dot, th_dot, vp_dot, wt_dot, z_dot, v, omega,
              holding, clamped, status) = agent_rates(
                 table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own, par, saturate,
