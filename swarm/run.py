@@ -58,22 +58,53 @@ def simulate(
     """Run ``sc`` in-process for each seed (batched) and analyse the result. ``engine`` overrides
     the scenario's (``auto``, ``numpy`` or ``compiled``; see :mod:`swarm.sim.simulator`).
     ``workers``: processes the seeds are split over (:func:`swarm.sim.parallel.run_batch`; ``auto``:
-    every core when the sweep is worth it); the record is the same either way. ``on_record`` is called
-    with the record (and the seeds) before the analysis (:class:`TrajectoryWriter` starts writing then)."""
+    every core when the sweep is worth it); the record is the same either way. Each process analyses
+    the seeds it ran (:func:`analyse_part`), the parent merges. ``on_record`` is called with the merged
+    record (and the seeds) as soon as there is one (:class:`TrajectoryWriter` starts writing then); the
+    wall time ends there (in a sweep over processes the parent's part's analysis may fall within it)."""
     seeds = seeds if seeds is not None else [sc.seed]
     setup, bounds = build_setup(sc, seeds=seeds, duration_s=duration_s, discretisation=discretisation, frames=frames, engine=engine)
     engine_used = resolve_engine(setup)
     t0 = time.perf_counter()
     kernel = compiled_kernel()[1] if engine_used == "compiled" else None  # loads it: part of the wall time, as before
-    rec, used = parallel.run_batch(setup, workers, progress)
-    wall = time.perf_counter() - t0
-    if on_record is not None:
-        on_record(rec, seeds)
-    result = analyse(sc, setup, bounds, rec, seeds, wall, engine=engine_used)
-    for s in result.summaries:
+
+    def per_part(part: SimSetup, part_rec: SimRecord) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+        return analyse_part(sc, part, bounds, part_rec, engine_used)
+
+    recorded_at = [0.0]
+
+    def have_record(r: SimRecord) -> None:
+        recorded_at[0] = time.perf_counter()
+        if on_record is not None:
+            on_record(r, seeds)
+
+    rec, used, parts = parallel.run_parts(setup, workers, progress, per_part, have_record)
+    wall = recorded_at[0] - t0
+    err = np.concatenate([p[0] for p in parts], axis=1) if len(parts) > 1 else parts[0][0]
+    targets = np.concatenate([p[1] for p in parts], axis=1) if len(parts) > 1 else parts[0][1]
+    summaries = [x for p in parts for x in p[2]]
+    for s in summaries:
+        _timing(s, setup, rec, seeds, wall)
         s["processes"] = used
         s["kernel"] = kernel
-    return result
+    return RunResult(sc, setup, bounds, rec, seeds, wall, err, targets, summaries)
+
+
+def analyse_part(sc: Scenario, part: SimSetup, bounds: DerivedBounds, rec: SimRecord, engine: str | None) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """:func:`analyse` of one part of a sweep (``part.seeds``, the part's record): its error, targets and
+    summaries, what a worker process hands back (:func:`swarm.sim.parallel.run_parts`). Seeds are analysed
+    one by one, so a seed's numbers do not depend on the part it ran in; the timing fields are filled in
+    by the caller (:func:`_timing`)."""
+    res = analyse(sc, part, bounds, rec, list(part.seeds), 0.0, engine=engine)
+    return res.error, res.targets, res.summaries
+
+
+def _timing(summary: dict, setup: SimSetup, rec: SimRecord, seeds: list[int], wall: float) -> None:
+    """The fields of a summary that are about the whole run, not its seed: the wall time, the simulated
+    seconds per wall second, and the final clamp's count (one-seed runs only)."""
+    summary["wall_time_s"] = wall
+    summary["sim_seconds_per_wall_second"] = setup.duration * len(seeds) / wall if wall > 0 else None
+    summary["final_clamp_active_steps"] = int(rec.clamped_steps) if len(seeds) == 1 else None
 
 
 def comm_summary(setup: SimSetup, rec: SimRecord, i: int) -> dict[str, object]:
@@ -416,13 +447,47 @@ NPZ_LEVEL = 1
 """zlib level of ``trajectories.npz``: float trajectories compress little at any level (42 → 17.6 MB at 1,
 17.4 MB at numpy's default 6 for a 50-seed Sim I sweep), and level 1 takes two thirds of the time."""
 
+NPZ_DEFLATE_BELOW = 0.75
+"""An array of ``trajectories.npz`` is deflated only if samples of it deflate below this fraction of their
+size, else stored as it is (:func:`npz_entry`). The trajectories themselves (positions, headings, commands,
+the error: 80-94 % at level 1) took 0.58 of the 0.62 s of CPU compressing a 50-seed Sim I sweep
+saved, for 4.1 of the 24 MB they would have saved; the constant and slowly varying arrays (θ̂, w, the
+neighbour counts, the targets: 0.5-3 %) stay deflated. The file is read by :func:`numpy.load` either way."""
+
+_NPZ_SAMPLE = 1 << 16
+
+
+def npz_entry(name: str, a: np.ndarray) -> zipfile.ZipInfo:
+    """The zip entry of array ``name`` (``name.npy``): deflated at :data:`NPZ_LEVEL` if three samples of
+    its bytes (start, middle, end, 64 kB each) deflate below :data:`NPZ_DEFLATE_BELOW` of their size (or
+    it is smaller than them), else stored."""
+    import zlib
+
+    info = zipfile.ZipInfo(name + ".npy", date_time=time.localtime(time.time())[:6])
+    raw = np.ascontiguousarray(a).reshape(-1).view(np.uint8) if a.dtype != object else None
+    deflate = True
+    if raw is not None and raw.size > 3 * _NPZ_SAMPLE:
+        mid = raw.size // 2
+        sample = b"".join(bytes(raw[i:i + _NPZ_SAMPLE]) for i in (0, mid, raw.size - _NPZ_SAMPLE))
+        deflate = len(zlib.compress(sample, NPZ_LEVEL)) < NPZ_DEFLATE_BELOW * len(sample)
+    info.compress_type = zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED
+    # what ZipFile.open(name) sets from the file's level (ZipInfo._compresslevel; compress_level since 3.13)
+    setattr(info, "compress_level" if hasattr(zipfile.ZipInfo, "compress_level") else "_compresslevel", NPZ_LEVEL)
+    return info
+
+
+def _write_npz_entry(z: zipfile.ZipFile, name: str, a: np.ndarray) -> None:
+    a = np.asanyarray(a)
+    with z.open(npz_entry(name, a), "w", force_zip64=True) as f:
+        np.lib.format.write_array(f, a, allow_pickle=False)
+
 
 def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """``arrays`` as a compressed ``.npz`` (what :func:`numpy.savez_compressed` writes, read by :func:`numpy.load`) at :data:`NPZ_LEVEL`."""
+    """``arrays`` as an ``.npz`` (what :func:`numpy.savez_compressed` writes, read by :func:`numpy.load`),
+    each entry deflated at :data:`NPZ_LEVEL` or stored (:func:`npz_entry`)."""
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL) as z:
         for name, a in arrays.items():
-            with z.open(name + ".npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+            _write_npz_entry(z, name, a)
 
 
 ANALYSED = ("targets", "error")
@@ -444,8 +509,7 @@ class TrajectoryWriter:
 
     def _write(self, name: str, a: np.ndarray) -> None:
         assert self._zip is not None
-        with self._zip.open(name + ".npy", "w", force_zip64=True) as f:
-            np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+        _write_npz_entry(self._zip, name, a)
         self._written.add(name)
 
     def _run(self, arrays: dict[str, np.ndarray]) -> None:

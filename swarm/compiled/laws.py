@@ -595,7 +595,7 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
             holding, clamped, status)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def agent_step(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, dt, par, saturate, integrator, mode, w_draw, out, flow, scratch,
                guard):  # fmt: skip
     """One agent's tick: :func:`agent_rates`, the Euler step, the weight reset (chapter 4 with flows,

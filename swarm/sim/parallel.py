@@ -11,6 +11,9 @@ a worker inherits the imported modules and the loaded compiled kernel, so it sta
 milliseconds instead of importing numba and loading the kernel again). Forking needs the
 ``fork`` start method (Linux); elsewhere, or with ``workers=1``, the batch runs in this process.
 A worker gets no progress callback (the parent's part reports progress; its parts are as long).
+Work that is per seed after the run (the analysis of :func:`swarm.run.simulate`) can be done in the
+same processes, each on its own part (:func:`run_parts`' ``per_part``), so the parent does not do it
+all alone after the merge.
 """
 
 from __future__ import annotations
@@ -112,9 +115,13 @@ def merge_records(parts: list[SimRecord]) -> SimRecord:
     return SimRecord(**out)
 
 
-def _worker(setup: SimSetup, conn) -> None:
+PerPart = Callable[[SimSetup, SimRecord], object]
+
+
+def _worker(setup: SimSetup, conn, per_part: PerPart | None) -> None:
     try:
-        conn.send(("ok", Simulator(setup).run()))
+        rec = Simulator(setup).run()
+        conn.send(("ok", (rec, per_part(setup, rec) if per_part is not None else None)))
     except BaseException as exc:  # handed to the parent, which raises it
         conn.send(("error", exc))
     finally:
@@ -124,10 +131,29 @@ def _worker(setup: SimSetup, conn) -> None:
 def run_batch(setup: SimSetup, workers: int | str = "auto", progress: Callable[[float], None] | None = None) -> tuple[SimRecord, int]:
     """Run ``setup``'s seeds on ``workers`` processes (:func:`plan_workers`); returns the merged record
     and the number of processes used."""
+    rec, n, _ = run_parts(setup, workers, progress)
+    return rec, n
+
+
+def run_parts(
+    setup: SimSetup,
+    workers: int | str = "auto",
+    progress: Callable[[float], None] | None = None,
+    per_part: PerPart | None = None,
+    on_record: Callable[[SimRecord], None] | None = None,
+) -> tuple[SimRecord, int, list]:
+    """:func:`run_batch`, and ``per_part(part setup, part record)`` run on each part in the process that
+    ran it (the parent's part in the parent; its result must pickle): returns the merged record, the
+    number of processes, and the results of ``per_part`` in part order (seed order; one part, the
+    whole ``setup``, when one process runs; empty without ``per_part``). ``on_record`` is called with
+    the merged record as soon as there is one (in one process: before ``per_part``)."""
     engine = resolve_engine(setup)
     n = plan_workers(setup, workers, engine)
     if n == 1:
-        return Simulator(setup).run(progress), 1
+        rec = Simulator(setup).run(progress)
+        if on_record is not None:
+            on_record(rec)
+        return rec, 1, ([per_part(setup, rec)] if per_part is not None else [])
     S = setup.initial.psi.shape[0]
     parts = [part_setup(setup, idx) for idx in np.array_split(np.arange(S), n)]
     if engine == "compiled":  # load (or compile) the kernel once, here: the workers inherit it
@@ -139,11 +165,12 @@ def run_batch(setup: SimSetup, workers: int | str = "auto", progress: Callable[[
     try:
         for part in parts[1:]:
             recv, send = ctx.Pipe(duplex=False)
-            p = ctx.Process(target=_worker, args=(part, send), daemon=True)
+            p = ctx.Process(target=_worker, args=(part, send, per_part), daemon=True)
             p.start()
             send.close()
             procs.append((p, recv))
         records = [Simulator(parts[0]).run(progress)]
+        results = [per_part(parts[0], records[0])] if per_part is not None else []
         for p, recv in procs:
             try:
                 status, value = recv.recv()
@@ -152,7 +179,9 @@ def run_batch(setup: SimSetup, workers: int | str = "auto", progress: Callable[[
                 raise SwarmError(f"a simulation worker process ended without a result (exit code {p.exitcode})") from None
             if status == "error":
                 raise value
-            records.append(value)
+            records.append(value[0])
+            if per_part is not None:
+                results.append(value[1])
     finally:
         for p, recv in procs:
             recv.close()
@@ -161,4 +190,7 @@ def run_batch(setup: SimSetup, workers: int | str = "auto", progress: Callable[[
             if p.is_alive():
                 p.terminate()
                 p.join()
-    return merge_records(records), n
+    rec = merge_records(records)
+    if on_record is not None:
+        on_record(rec)
+    return rec, n, results
