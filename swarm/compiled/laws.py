@@ -107,7 +107,7 @@ ST_C, ST_Z, ST_V, ST_PSI, ST_G, ST_GD, ST_E, ST_THETA, ST_W, ST_VARPI = 0, 2, 4,
 N_STATE = 19
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _sum_real(buf, m):
     """Σ buf[:m] in the order of numpy's ``add.reduce`` over a contiguous axis of float64: sequential
     below 8 terms, else 8 interleaved partial sums combined pairwise, then the tail (up to 128 terms)."""
@@ -135,7 +135,7 @@ def _sum_real(buf, m):
     return res
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _sum_complex(buf, m):
     """Σ buf[:m] in the order of numpy's ``add.reduce`` over a contiguous complex128 axis: sequential
     below 4 terms, else 4 interleaved partial sums combined pairwise, then the tail (up to 64 terms)."""
@@ -246,7 +246,7 @@ def weight_rate(zeta, Phi, flow_in, mask, delta, zeta_eps, t_s):
     return 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def center_from_phase(theta, varpi, varpi_dot):
     """(4.13) (:func:`swarm.core.order.center_from_phase`): ĉ = u(θ̂), ẑ = iϖ̂ ĉ, ẑ̇ = (iϖ̂̇ − ϖ̂²) ĉ."""
     c = complex(math.cos(theta), math.sin(theta))
@@ -296,7 +296,7 @@ def slot_rotations(rows, idx, O_rel, mask, phi_k, rot_rel, rot_phi):
             rot_phi[m] = complex(math.cos(ph), math.sin(ph))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def neighbour_view(row, rot):
     """Remark 3.5: neighbour j's published ``row`` (in j's frame) seen in k's frame, O_kj = O_k − O_j,
     ``rot`` = e^{−iO_kj} (:func:`slot_rotations`).
@@ -318,7 +318,7 @@ def neighbour_view(row, rot):
     return row[R_D], row[R_PHI], n_c, n_z, n_zd, n_e, n_Ga, n_Gb, n_Gda, n_Gdb, n_Gdda, n_Gddb
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def consensus_terms(rows, idx, O_rel, r_rel, mask, rot_rel, rot_phi, phi_k, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, par, t_v,
                     t_psi, t_c, t_e):  # fmt: skip
     """The per-neighbour terms of (3.27)-(3.31) into ``t_v``, ``t_psi``, ``t_c``, ``t_e`` (0 where masked out).
@@ -375,7 +375,7 @@ def consensus_terms(rows, idx, O_rel, r_rel, mask, rot_rel, rot_phi, phi_k, c_k,
     return count, sum_G_a, sum_G_b
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def estimator_rates(count, sum_G_a, sum_G_b, t_v, t_psi, t_c, M):
     """The means over N̄_k of (3.27)-(3.30): v̂̇_k (3.28), ψ̂̇_k (3.29), Ĝ̈_k (α, β) (3.30) and the ẑ̇_k of
     the center vector (3.27). With no neighbour (``count`` 0) the sums are 0 and so are the rates."""
@@ -388,7 +388,7 @@ def estimator_rates(count, sum_G_a, sum_G_b, t_v, t_psi, t_c, M):
     return v_dot, psi_dot, Gdd_a, Gdd_b, z_dot
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def desired_velocity(d_k, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, z_dot, v_dot, psi_dot, Gdd_a, Gdd_b):
     """Sec. 3.4.3: w_k = v̂_k u(ψ̂_k) + d*_k (Ĝ_k ẑ_k + Ĝ̇_k ĉ_k) and its derivative ẇ_k.
 
@@ -406,7 +406,7 @@ def desired_velocity(d_k, c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, z_dot, v
     return w, w_dot, u, feed_fwd
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def unicycle_form(w, w_dot, eps2):
     """Remark 3.6: v̌ = |w|, ω̌ = (w × ẇ)/|w|² (|w|² floored at ε²), ψ̌ = ∠w."""
     speed2 = w.real * w.real + w.imag * w.imag
@@ -416,7 +416,7 @@ def unicycle_form(w, w_dot, eps2):
     return v_check, omega_check, psi_check
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def observer_rate(t_e, M, count, d_k, Ga_k, Gb_k, c_k, e_k, v_k, u, feed_fwd, b5):
     """(3.31) without its −v_k u(ψ_k) term (the controller's v is not known yet):
     β5 Σ_j (ê_j + r_jk − d*_j Ĝ_j ĉ_j + d*_k Ĝ_k ĉ_k − ê_k) + v̂_k u(ψ̂_k) + d*_k (Ĝ_k ẑ_k + Ĝ̇_k ĉ_k)."""
@@ -425,7 +425,7 @@ def observer_rate(t_e, M, count, d_k, Ga_k, Gb_k, c_k, e_k, v_k, u, feed_fwd, b5
     return b5 * consensus + v_k * u + feed_fwd
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def constrained_control(e_k, psi_own, u_own, v_check, omega_check, psi_check, par, saturate):
     """(3.17) and the constrained controller (3.19), then the final clamp to [v−, v+] × [ω−, ω+].
 
@@ -481,7 +481,7 @@ def integrator_control(w, w_dot, e_k, e_dot_free, psi_own, u_own, par, eps2):
     return v, omega
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def publish_row(out, d_k, phi_k, theta_k, w_k, c, z, z_dot, v, v_dot, p, psi_dot, e, Ga, Gb, Gda, Gdb, Gdd_a, Gdd_b):
     """What k publishes for tick n+1 into ``out`` (WIDTH,), as :func:`swarm.core.laws.pack_published`
     packs it: the new state with ẑ̇ as used and the other rates as applied (θ̂, w unchanged in tracking)."""

@@ -65,7 +65,7 @@ from swarm.core.safety import N_MEMORY
 __all__ = ["WIDTH", "compiled_functions", "law_vector", "pure_python", "run_block", "run_exact_block", "unicycle_step"]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def unicycle_step(r, psi, v, omega, dt, e0):
     """(3.1) integrated exactly over a tick with (v, ω) held: the position moves along the arc
     r + v dt (e^{iψ1} − e^{iψ0})/(iΔ), Δ = ω dt (its series below |Δ| 1e-6). ``e0``: e^{iψ0} as
@@ -88,7 +88,7 @@ def unicycle_step(r, psi, v, omega, dt, e0):
     return r + (v * dt) * arc, p1, e1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def closest_pair(r, s, n, pair_min, pair_at):
     """Fold tick ``n``'s closest pair of seed ``s`` (world positions ``r`` (S, N) ℂ, centre to centre) into
     ``pair_min`` (S,) and ``pair_at`` (S, 3) (tick, agent a, agent b; 1-based, a < b; the first pair in
@@ -163,7 +163,7 @@ def record_state(i, r, psi, theta, w, O, mask, rec_r, rec_psi, rec_theta, rec_w,
             rec_nn[i, s, k] = count
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def record_command(cmd, flags, extremes, rec_cmd, rec_flags, s, k, i, v, omega, holding, clamped):
     """Record agent k's command of this tick in seed ``s`` (both kernels): (v, ω) into ``cmd`` (2, S, N)
     and its (holding, clamped) flags into ``flags`` (2, S, N) (the plant applies them; the last tick's
