@@ -90,7 +90,9 @@ def simulate(
     return RunResult(sc, setup, bounds, rec, seeds, wall, err, targets, summaries)
 
 
-def analyse_part(sc: Scenario, part: SimSetup, bounds: DerivedBounds, rec: SimRecord, engine: str | None) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+def analyse_part(
+    sc: Scenario, part: SimSetup, bounds: DerivedBounds, rec: SimRecord, engine: str | None
+) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """:func:`analyse` of one part of a sweep (``part.seeds``, the part's record): its error, targets and
     summaries, what a worker process hands back (:func:`swarm.sim.parallel.run_parts`). Seeds are analysed
     one by one, so a seed's numbers do not depend on the part it ran in; the timing fields are filled in

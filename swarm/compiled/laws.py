@@ -352,7 +352,7 @@ def consensus_terms(rows, idx, O_rel, r_rel, mask, rot_rel, rot_phi, phi_k, c_k,
         count += wgt
         row = rows[idx[m]]
         O_kj = O_rel[m]
-        n_d, n_phi, n_c, n_z, n_zd, n_e, n_Ga, n_Gb, n_Gda, n_Gdb, n_Gdda, n_Gddb = neighbour_view(row, rot_rel[m])
+        n_d, _, n_c, n_z, n_zd, n_e, n_Ga, n_Gb, n_Gda, n_Gdb, n_Gdda, n_Gddb = neighbour_view(row, rot_rel[m])  # φ*_j: in rot_phi
         # (3.28), (3.29): v̂̇_j + β1 (v̂_j − v̂_k), ψ̂̇_j + β2 (ψ̂_j − ψ̂_k), ψ̂_j already shifted by −O_kj
         t_v[m] = row[R_VD] + b1 * (row[R_V] - v_k)
         t_psi[m] = row[R_PSID] + b2 * ((row[R_PSI] - O_kj) - p_k)
@@ -678,7 +678,8 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
            complex(x[ST_E], x[ST_E + 1]), x[ST_THETA], x[ST_VARPI], x[ST_W])  # fmt: skip
     x_new, v, omega, holding, clamped, status = agent_step(
         rows, idx, O_rel, r_rel, mask, d_star, phi_star, psi, own, dt, par, saturate, integrator, mode, w_draw, row,
-        (flow_in, split, flows_out), (t_v, t_psi, t_c, t_e, t_rot, rot_rel, rot_phi), (guard_on, g_par, g_x, g_y, g_psi, K, g_pd, g_pd, g_vel, g_mem, dt),
+        (flow_in, split, flows_out), (t_v, t_psi, t_c, t_e, t_rot, rot_rel, rot_phi),
+        (guard_on, g_par, g_x, g_y, g_psi, K, g_pd, g_pd, g_vel, g_mem, dt),
     )  # fmt: skip
     c, z, vh, ph, Ga, Gb, Gda, Gdb, e, th, vp, wt = x_new
     new = np.empty(N_STATE)
