@@ -278,8 +278,12 @@ class SequenceTracker:
       max_rate_hz·Δt`` (Δt: time since the stream last accepted, on ``clock``). Equal is a replay,
       lower is out of order, beyond the bound is too far ahead: none of them is used. A message at
       most ``reorder_window`` + the stream's messages of ``reorder_window_s`` behind is ``reordered`` (MessageError("reordered"), a network drop:
-      :data:`NETWORK_DROPS`); a replay, farther behind or too far ahead is MessageError("seq"), a
-      reject. So one forged ``seq = 2⁶³ − 1`` is refused and changes nothing.
+      :data:`NETWORK_DROPS`), and so is one beyond the bound but at most that window *ahead* (the
+      stream has just accepted a burst a stalled TCP link released late, so the time since its last
+      accepted message says nothing of how far the sender is: measured, 84 ahead at 20 Hz after a
+      ~4 s stall, issue 16's acceptance in CI, 18 Dec); it is still not used, and it starts a
+      candidate run as any refused message does. A replay, farther behind or farther ahead is
+      MessageError("seq"), a reject. So one forged ``seq = 2⁶³ − 1`` is refused and changes nothing.
     - **Recovery.** A rejected message starts or extends a *candidate* run (the one whose last seq
       precedes it within the same bound). A candidate that collects ``confirm`` consecutive
       messages while the stream accepts nothing else (and, for a run behind the stream, once the
@@ -359,8 +363,11 @@ class SequenceTracker:
         if self._follow(stream, seq, now):
             self.recoveries += 1
             return
-        if last - self._reorder_window(stream) <= seq < last:
+        window = self._reorder_window(stream)
+        if last - window <= seq < last:
             raise MessageError("reordered", f"overtaken: seq {seq} from {sender!r} (boot {boot}) after {last}")
+        if last < seq <= last + window:  # the stream just took a stalled path's late burst: the fast path is this far ahead
+            raise MessageError("reordered", f"ahead of a late burst: seq {seq} from {sender!r} (boot {boot}) after {last}")
         what = "replayed" if seq == last else "out of order" if seq < last else "too far ahead"
         raise MessageError("seq", f"{what}: seq {seq} from {sender!r} (boot {boot}) after {last}")
 

@@ -272,3 +272,32 @@ def test_a_sender_whose_fast_path_dies_is_taken_back_by_its_slow_one() -> None:
     assert accepted[:2] == [False, False] and all(accepted[2:])  # the third one, 0.15 s after the last accepted
     assert rx.validator.counter == {"reordered": 2} and rx.validator.counter.rejects() == {}
     assert rx.validator.trackers[rx.validator.keys.parse(rx.key).kind].recoveries == 1
+
+
+def test_the_fast_path_ahead_of_a_late_burst_is_the_networks_doing_and_takes_the_stream_back() -> None:
+    """Issue 16's acceptance in CI (18 Dec): a sender's TCP link stalls ~4 s while its UDP link carries
+    the stream; the stalled link releases its messages in a burst, which the stream accepts (each is
+    newer than the last), and the next UDP message is then far beyond the jump bound of "a few ms
+    since the last accepted". It is dropped as ``reordered`` (a network drop), not a ``seq`` reject,
+    and the live run takes the stream back; a message farther ahead than the window stays a reject."""
+    tracker = SequenceTracker(clock=(clock := FakeClock()))
+    seq = 0
+    for _ in range(200):  # 10 s at 20 Hz
+        tracker.check(3, seq, GENUINE_BOOT)
+        seq += 1
+        clock.now += 0.05
+    last_udp = seq - 1
+    live = seq + 80  # the UDP path's next message, 4 s of stream ahead of what TCP holds
+    for old in range(last_udp + 1, last_udp + 5):  # the stalled TCP link's burst, 1 ms apart
+        clock.now += 0.001
+        tracker.check(3, old, GENUINE_BOOT)
+    counts = {}
+    for i in range(4):  # the live stream through UDP: the first right behind the burst, then 50 ms apart
+        clock.now += 0.002 if i == 0 else 0.05
+        try:
+            tracker.check(3, live + i, GENUINE_BOOT)
+        except MessageError as exc:
+            counts[exc.reason] = counts.get(exc.reason, 0) + 1
+    assert counts.get("seq", 0) == 0 and tracker.last(3) == live + 3, counts
+    with pytest.raises(MessageError, match="too far ahead"):  # beyond the window: a reject
+        tracker.check(3, live + 3 + 64 + 100 + 1000, GENUINE_BOOT)
