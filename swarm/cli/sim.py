@@ -74,7 +74,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
         pid = aot.build_in_background("sim")
         if pid is not None:
-            print(f"note: compiling the kernel ahead of time in the background (pid {pid}, ~1 min of CPU at low priority); "
+            print(f"note: compiling the kernel ahead of time in the background (pid {pid}, 1-2 min of CPU at low priority); "
                   f"later runs start faster ({aot.cache_dir()})", file=sys.stderr)
     return run_exit_code(summary)
 

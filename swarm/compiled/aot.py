@@ -10,7 +10,7 @@ The module is a cache, like numba's: it is built once per machine and source ver
 for the sources it was built from. Its name carries a digest of every source the kernel may inline
 (:func:`source_digest`: all of ``swarm/compiled`` and ``swarm/core``, ``swarm/sim/kernel.py``), of
 the numba installation and of the interpreter, so a change of any of them makes it a miss (the
-JIT runs, as without it) until it is rebuilt. Building takes ~40-60 s of CPU and a C compiler
+JIT runs, as without it) until it is rebuilt. Building takes 1-2 min of CPU (113 s on 18 Dec, cold) and a C compiler
 (``pycc`` compiles its small C wrapper); ``swarm sim`` starts a build in the background, at low
 priority, after a run that had to use the JIT (:func:`build_in_background`), and
 ``python -m swarm.compiled.aot build`` builds in the foreground. ``SWARM_AOT=0`` disables both
