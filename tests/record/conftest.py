@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-
 import pytest
 from record_helpers import sim_run
 
@@ -21,17 +19,3 @@ def sim6(tmp_path_factory):
     result, summary = sim_run(out, "sim6_ordered_rotating.toml", 12.0)
     return out, result, summary
 
-
-@pytest.fixture
-def reap():
-    """Processes a test starts; whatever is still running at the end is stopped (by pid)."""
-    procs: list[subprocess.Popen] = []
-    yield procs
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
