@@ -197,6 +197,8 @@ class Safety(Base):
     yield_error_m: Pos = 0.3
     yield_turn_rad: Annotated[float, msgspec.Meta(ge=0.0, le=math.pi / 2)] = 0.0
     yield_window_s: NonNeg = 0.0
+    stuck_rate_m_s: NonNeg = 0.0
+    stuck_window_s: Pos = 2.0
 
 
 class Scenario(Base):
@@ -680,7 +682,7 @@ def safety_params(sc: Scenario, bounds: DerivedBounds, tick_s: float | None = No
                        commit_min_speed_m_s=t.commit_min_speed_m_s, commit_until_clear=t.commit_until_clear,
                        commit_side_rad=t.commit_side_rad, yield_speed_m_s=t.yield_speed_m_s, yield_reach_m=t.yield_reach_m,
                        yield_error_m=t.yield_error_m, yield_turn_rad=t.yield_turn_rad,
-                       yield_window_s=t.yield_window_s)
+                       yield_window_s=t.yield_window_s, stuck_rate_m_s=t.stuck_rate_m_s, stuck_window_s=t.stuck_window_s)
     if not t.enabled:
         return out
     if t.gamma * h > 1.0:
@@ -794,6 +796,9 @@ def build_setup(
     if guard.enabled and guard.yield_speed_m_s > 0.0 and guard.yield_window_s > 0.0 and (discretisation or sc.discretisation) == "exact":
         raise ConfigError("safety.yield_window_s > 0 (the pressed mean of S10, in the filter's memory) is held per tick; the exact "
                           "discretisation's RK4 stages have none: set it to 0 for --exact", "$.safety.yield_window_s")
+    if guard.enabled and guard.stuck_rate_m_s > 0.0 and (discretisation or sc.discretisation) == "exact":
+        raise ConfigError("safety.stuck_rate_m_s > 0 (the stuck gate of S11, in the filter's memory) is held per tick; the exact "
+                          "discretisation's RK4 stages have none: set it to 0 for --exact", "$.safety.stuck_rate_m_s")
     # with the filter on, every pair starts outside its inflated disc whatever the headings: centres ≥ D + 2l
     separation = guard.distance_m + 2.0 * guard.lookahead_m if guard.enabled else 0.0
     initial = initial_conditions(sc, seeds, separation)

@@ -714,6 +714,9 @@ def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name:
         (["safety.enabled=true", "safety.yield_speed_m_s=0.3", "safety.yield_window_s=2.0", "discretisation='exact'"],
          "$.safety.yield_window_s"),  # the pressed mean is per-tick memory
         (["safety.enabled=true", "safety.commit_s=4.0", "discretisation='exact'"], "$.safety.commit_s"),  # no per-tick memory there
+        (["safety.stuck_rate_m_s=-0.1"], "$.safety.stuck_rate_m_s"),
+        (["safety.stuck_window_s=0.0"], "$.safety.stuck_window_s"),
+        (["safety.enabled=true", "safety.stuck_rate_m_s=0.05", "discretisation='exact'"], "$.safety.stuck_rate_m_s"),  # per-tick memory
     ],
 )
 def test_bad_safety_values_name_the_field(overrides: list[str], field: str) -> None:

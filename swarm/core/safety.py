@@ -13,6 +13,7 @@ that no pair of bodies (discs of radius R) overlaps, and the result stays in [v�
 | deadlock tie-break (right-hand rule)             | (S7)              | :func:`filter_one`              |
 | memory: a committed detour after blocked progress | (S9)             | :func:`filter_step`, :func:`safety_filter` (``memory=``) |
 | a settled agent makes room                       | (S10)             | :func:`make_room`, :func:`filter_step`, :func:`safety_filter` (``err_m=``) |
+| stuck gate: cone and commitment only without progress | (S11)        | :func:`filter_step`, :func:`safety_filter` (``memory=``, ``err_m=``) |
 | margin for one sampled, delayed tick             | (S8)              | :func:`required_margin`         |
 
 **Construction.** The unicycle (3.1) cannot move sideways, so the barrier is put on the look-ahead
@@ -108,6 +109,12 @@ cannot pass on its own: the gap must open. An agent within ``yield_error_m`` of 
 turned counter-clockwise by ``yield_turn_rad`` (it steps to the presser's left, the side (S9)'s detour
 passes on); the gate closes as its own error grows. Only the nominal changes, never the rows.   (S10)
 
+**Stuck gate** (off unless ``stuck_rate_m_s`` > 0): the cone of (S7) and the blocked ticks of (S9)
+fire on ordinary passing encounters too, where they only perturb agents that are closing on their
+slots anyway. With the gate they act only while s ≥ 1/2, s the running mean (time constant
+``stuck_window_s``) of "my own |ê_k| of (3.31) fell by less than ``stuck_rate_m_s`` · dt since the last
+tick": evidence, from k's own estimator and nothing else, that it has stopped making progress.   (S11)
+
 **Discrete time** (:func:`required_margin`, docs/safety.md): with data τ old and the command held
 for dt, a tick whose sample has h ≥ 0 keeps |p_k − p_j| ≥ D − m_req over its whole application when
 γ dt ≤ 1, with
@@ -147,15 +154,18 @@ STATUS_NAMES = ("nominal", "modified", "infeasible", "deadlock_break")
 # indices of the float vector the scalar functions read (:meth:`SafetyParams.vector`)
 (P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN, P_FRAME, P_DEAD_CONE,
  P_COMMIT_S, P_COMMIT_WINDOW, P_COMMIT_SPEED, P_COMMIT_REACH, P_COMMIT_MIN, P_COMMIT_CLEAR, P_COMMIT_SIDE,
- P_YIELD_SPEED, P_YIELD_REACH, P_YIELD_ERROR, P_YIELD_COS, P_YIELD_SIN, P_YIELD_WINDOW) = range(23)
-N_PARAMS = 23
+ P_YIELD_SPEED, P_YIELD_REACH, P_YIELD_ERROR, P_YIELD_COS, P_YIELD_SIN, P_YIELD_WINDOW,
+ P_STUCK_RATE, P_STUCK_WINDOW) = range(25)
+N_PARAMS = 25
 
 # the filter's per-agent memory of (S9) (:func:`filter_step`): float vector, carried from tick to tick
 MEM_BLOCKED = 0  # running mean (time constant commit_window_s) of "blocked by a neighbour in contact ahead"
 MEM_COMMIT = 1  # seconds of the committed detour left (0: none)
 MEM_SENSE = 2  # the detour's sense about the neighbour: +1 counter-clockwise (or 0, not yet set), −1 clockwise
 MEM_PRESSED = 3  # running mean (time constant yield_window_s) of "a neighbour within D + yield_reach_m" (S10)
-N_MEMORY = 4
+MEM_ERR_PREV = 4  # |ê_k| of the previous tick, m (0: none yet), for the stuck gate (S11)
+MEM_STUCK = 5  # running mean (time constant stuck_window_s) of "|ê_k| fell by less than stuck_rate_m_s · dt" (S11)
+N_MEMORY = 6
 COMMIT_TRIGGER = 0.5  # the running mean at which the agent commits
 
 _REL_TOL = 1e-9  # feasibility tolerance, relative to the magnitude of a constraint's terms
@@ -188,6 +198,8 @@ class SafetyParams:
     ``commit_until_clear``: the commitment also ends once no neighbour in contact lies ahead of ρ0;
     ``commit_side_rad``: > 0: the detour goes round on the side of ρ0 unless ρ0 is aimed within this of
     the neighbour (then counter-clockwise); 0: always counter-clockwise.
+    ``stuck_rate_m_s``: > 0: the stuck gate (S11): the cone of (S7) and the commitment (S9) act only once
+    the agent's own |ê_k| has fallen by less than this rate for about ``stuck_window_s`` (0: off).
     """
 
     enabled: bool = False
@@ -215,6 +227,8 @@ class SafetyParams:
     yield_error_m: float = 0.3
     yield_turn_rad: float = 0.0
     yield_window_s: float = 0.0
+    stuck_rate_m_s: float = 0.0
+    stuck_window_s: float = 2.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -238,6 +252,8 @@ class SafetyParams:
             ("yield_error_m", self.yield_error_m > 0.0, "must be > 0"),
             ("yield_turn_rad", 0.0 <= self.yield_turn_rad <= math.pi / 2, "must be in [0, π/2]"),
             ("yield_window_s", self.yield_window_s >= 0.0, "must be ≥ 0"),
+            ("stuck_rate_m_s", self.stuck_rate_m_s >= 0.0, "must be ≥ 0"),
+            ("stuck_window_s", self.stuck_window_s > 0.0, "must be > 0"),
             ("range_m", self.range_m > 0.0, "must be > 0"),
             ("max_neighbours", self.max_neighbours >= 1, "must be ≥ 1"),
         )
@@ -283,6 +299,8 @@ class SafetyParams:
         out[P_YIELD_COS] = math.cos(self.yield_turn_rad)
         out[P_YIELD_SIN] = math.sin(self.yield_turn_rad)
         out[P_YIELD_WINDOW] = self.yield_window_s
+        out[P_STUCK_RATE] = self.stuck_rate_m_s
+        out[P_STUCK_WINDOW] = self.stuck_window_s
         return out
 
 
@@ -560,7 +578,7 @@ def filter_one(
     (0, 0 for a fixed goal: then the tie-break acts on the nominal itself).
     """
     return filter_solve(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                        v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
+                        v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, True)
 
 
 def filter_solve(
@@ -568,9 +586,10 @@ def filter_solve(
     rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray,
     pdot_x: np.ndarray, pdot_y: np.ndarray, vel_known: np.ndarray, count: int,
     par: np.ndarray, v_lo: float, v_hi: float, omega_lo: float, omega_hi: float,
-    ref_x: float, ref_y: float, tie_break: bool,
+    ref_x: float, ref_y: float, tie_break: bool, cone_on: bool,
 ) -> tuple[float, float, int]:
-    """:func:`filter_one`'s (S4)-(S6), then with ``tie_break`` the right-hand rule (S7); arguments as there."""
+    """:func:`filter_one`'s (S4)-(S6), then with ``tie_break`` the right-hand rule (S7); arguments as there.
+    ``cone_on``: the cone test of (S7) (``deadlock_cone_rad``) may fire (False: the stuck gate (S11) is closed)."""
     dist = par[P_DIST]
     look = par[P_LOOK]
     gamma = par[P_GAMMA]
@@ -657,7 +676,7 @@ def filter_solve(
             along = -(dxs[j] * q0wx + dys[j] * q0wy)  # (p_j − p_k)·ρ0: j has a component along ρ0
             # ρ0 cut to (almost) nothing by a row it violates, or aimed within the cone at a neighbour in contact
             dn = math.sqrt(dxs[j] * dxs[j] + dys[j] * dys[j])
-            aimed = along > cone * q0abs * dn and dn < dist + look
+            aimed = cone_on and along > cone * q0abs * dn and dn < dist + look
             if along > 0.0 and (aimed or (slow and not satisfies(nx[j:], ny[j:], nb[j:], 1, x0, y0))):
                 blocked = True
                 break
@@ -739,9 +758,9 @@ def filter_step(
     ``mem`` (:data:`N_MEMORY`,): the agent's own memory, updated in place (zeros at the start of a
     run); ``dt``: the tick it is held for, s; ``err_m``: |ê_k|, the agent's estimated distance from its
     slot (3.31), m, for (S10) :func:`make_room` (applied first, to the nominal; the memory's ρ0 is
-    the law's). Other arguments as :func:`filter_one`. With ``commit_s`` = 0 and ``yield_speed_m_s``
-    = 0 this is :func:`filter_one` exactly and ``mem`` is left alone. A tick where (S10) moved the
-    nominal and (S5) returned it reads :data:`MODIFIED`.
+    the law's). Other arguments as :func:`filter_one`. With ``commit_s``, ``yield_speed_m_s`` and
+    ``stuck_rate_m_s`` all 0 this is :func:`filter_one` exactly and ``mem`` is left alone. A tick where
+    (S10) moved the nominal and (S5) returned it reads :data:`MODIFIED`.
 
     A tick is *blocked* when the filter changed the nominal, |ρ0| ≥ ``commit_min_speed_m_s`` and a
     neighbour in contact (look-ahead points closer than D + ``commit_reach_m``) lies ahead of
@@ -758,6 +777,13 @@ def filter_step(
     order, and both agents of a pair that commit turn the same way about their midpoint: they cannot
     lock on each other. The commitment ends after T, or on the first tick with no neighbour in
     contact (with ``commit_until_clear``, also on the first with none ahead of ρ0); b restarts from 0.
+
+    With ``stuck_rate_m_s`` = u_s > 0 (the stuck gate, S11) the agent also keeps its previous |ê_k|
+    (``mem[MEM_ERR_PREV]``) and s, the running mean (time constant ``stuck_window_s``) of "|ê_k| fell by
+    less than u_s dt since the last tick" (a first tick, with no previous |ê_k|, counts as progress).
+    While s < 1/2 the cone of (S7) does not fire and no tick counts as blocked, so an agent that is
+    closing on its slot, however a neighbour cuts its command, neither turns aside on the cone nor
+    commits; the right-hand rule on a violated row (S7) and (S10) are not gated.
     """
     if par[P_YIELD_SPEED] > 0.0 and par[P_YIELD_WINDOW] > 0.0:  # (S10)'s pressed mean, before it is used
         reach_y = par[P_DIST] + par[P_YIELD_REACH]
@@ -771,10 +797,16 @@ def filter_step(
                 near = 1.0
         mem[MEM_PRESSED] += min(dt / par[P_YIELD_WINDOW], 1.0) * (near - mem[MEM_PRESSED])
     v_y, w_y, yielded = make_room(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, count, par, err_m, mem[MEM_PRESSED])
+    stuck = True  # (S11): the cone and the commitment act only on an agent that has stopped closing on its slot
+    if par[P_STUCK_RATE] > 0.0:
+        slow = 1.0 if (mem[MEM_ERR_PREV] > 0.0 and mem[MEM_ERR_PREV] - err_m < par[P_STUCK_RATE] * dt) else 0.0
+        mem[MEM_STUCK] += min(dt / par[P_STUCK_WINDOW], 1.0) * (slow - mem[MEM_STUCK])
+        mem[MEM_ERR_PREV] = err_m
+        stuck = mem[MEM_STUCK] >= COMMIT_TRIGGER
     commit = par[P_COMMIT_S]
     if commit <= 0.0:
         v, w, status = filter_solve(v_y, w_y, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
+                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, stuck)
         if yielded and status == NOMINAL:
             status = MODIFIED
         return v, w, status
@@ -812,15 +844,15 @@ def filter_step(
         v_c = qx * c + qy * s  # back to (v, ω) through (S2)
         w_c = (qy * c - qx * s) / look
         v, w, status = filter_solve(v_c, w_c, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, False)
+                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, False, False)
         mem[MEM_COMMIT] = max(mem[MEM_COMMIT] - dt, 0.0)
         if status != INFEASIBLE:
             status = DEADLOCK_BREAK
         return v, w, status
     mem[MEM_COMMIT] = 0.0
     v, w, status = filter_solve(v_y, w_y, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                                v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True)
-    blocked = 1.0 if (status != NOMINAL and ahead) else 0.0
+                                v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, stuck)
+    blocked = 1.0 if (status != NOMINAL and ahead and stuck) else 0.0
     if yielded and status == NOMINAL:
         status = MODIFIED
     mem[MEM_BLOCKED] += min(dt / par[P_COMMIT_WINDOW], 1.0) * (blocked - mem[MEM_BLOCKED])
@@ -977,7 +1009,8 @@ def safety_filter(
     ``q_ref`` (…) complex, own frame: the formation's look-ahead velocity of (S7) (None: 0).
     ``memory`` (…, :data:`N_MEMORY`), ``dt`` (s, or (…)): the filter's memory and the tick, as :func:`filter_step`
     (S9); the new memory is returned (not changed in place). None: no memory (:func:`filter_one`).
-    ``err_m`` (…): |ê_k| of (3.31), m, for (S10) :func:`make_room` (None: no room made), as :func:`filter_step`.
+    ``err_m`` (…): |ê_k| of (3.31), m, for (S10) :func:`make_room` (None: no room made) and the stuck gate
+    (S11; None reads 0: never stuck), as :func:`filter_step`.
     """
     v_lo, v_hi, w_lo, w_hi = (float(x) for x in limits)
     v_nom = np.asarray(v_nom, dtype=float)
@@ -1026,6 +1059,18 @@ def safety_filter(
             cy, sy = np.cos(c_psi), np.sin(c_psi)
             v0 = np.where(yielded, v0 + (qx * cy + qy * sy), v0)
             w0 = np.where(yielded, w0 + (qy * cy - qx * sy) / p.lookahead_m, w0)
+    # (S11): the stuck gate, from |ê_k| and the memory (filter_step); open everywhere without memory
+    stuck = np.ones(K, bool)
+    stuck_new = err_new = None
+    if p.stuck_rate_m_s > 0.0 and memory is not None:
+        mem_s = np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY)
+        err_s = np.zeros(K) if err_m is None else np.broadcast_to(np.asarray(err_m, dtype=float), lead).reshape(K)
+        dt_s = np.broadcast_to(np.asarray(dt, dtype=float), lead).reshape(K)
+        prev = mem_s[:, MEM_ERR_PREV]
+        slow_s = np.where((prev > 0.0) & (prev - err_s < p.stuck_rate_m_s * dt_s), 1.0, 0.0)
+        stuck_new = mem_s[:, MEM_STUCK] + np.minimum(dt_s / p.stuck_window_s, 1.0) * (slow_s - mem_s[:, MEM_STUCK])
+        err_new = err_s
+        stuck = stuck_new >= COMMIT_TRIGGER
     # (S9): the committed detour replaces the nominal where the memory says so (filter_step)
     commit_on = p.commit_s > 0.0 and memory is not None
     committed = np.zeros(K, bool)
@@ -1100,7 +1145,7 @@ def safety_filter(
         along = -(flat.d_x[q] * q0wx[:, None] + flat.d_y[q] * q0wy[:, None])
         cone = math.cos(p.deadlock_cone_rad) if p.deadlock_cone_rad > 0.0 else 2.0
         dn = np.sqrt(flat.d_x[q] ** 2 + flat.d_y[q] ** 2)
-        aimed = (along > cone * np.sqrt(q0n)[:, None] * dn) & (dn < p.distance_m + look)
+        aimed = (along > cone * np.sqrt(q0n)[:, None] * dn) & (dn < p.distance_m + look) & stuck[q, None]
         tx, ty, b = nx[q, :n_slots] * x0[q, None], ny[q, :n_slots] * y0[q, None], nb[q, :n_slots]
         violated = tx + ty < b - (_REL_TOL * (np.abs(tx) + np.abs(ty) + np.abs(b)) + _ABS_TOL)
         dead = test & (fmask[q] & (along > 0.0) & (aimed | (slow[:, None] & violated))).any(-1)
@@ -1129,9 +1174,12 @@ def safety_filter(
         new_mem = np.array(np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY))
         if pressed_new is not None:
             new_mem[:, MEM_PRESSED] = pressed_new
+        if stuck_new is not None:
+            new_mem[:, MEM_STUCK] = stuck_new
+            new_mem[:, MEM_ERR_PREV] = err_new
         if commit_on:
             status = np.where(committed & solved, DEADLOCK_BREAK, status)
-            blocked = np.where((status_law != NOMINAL) & ahead, 1.0, 0.0)
+            blocked = np.where((status_law != NOMINAL) & ahead & stuck, 1.0, 0.0)
             dt = np.broadcast_to(np.asarray(dt, dtype=float), lead).reshape(K)
             b = new_mem[:, MEM_BLOCKED] + np.minimum(dt / p.commit_window_s, 1.0) * (blocked - new_mem[:, MEM_BLOCKED])
             trig = b >= COMMIT_TRIGGER

@@ -319,20 +319,25 @@ def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, f
 
 def random_memories(seed: int, n: int) -> np.ndarray:
     """(n, N_MEMORY): the blocked mean anywhere in [0, 1), half of them committed for up to 2 s, either sense;
-    the pressed mean of (S10) anywhere in [0, 1)."""
+    the pressed mean of (S10) anywhere in [0, 1); the previous |ê| of (S11) in [0, 0.8] (a tenth 0: none
+    yet) and its stuck mean anywhere in [0, 1)."""
     rng = np.random.default_rng(seed)
     return np.stack((rng.uniform(0.0, 1.0, n), np.where(rng.random(n) < 0.5, rng.uniform(0.0, 2.0, n), 0.0),
-                     rng.choice([0.0, 1.0, -1.0], n), rng.uniform(0.0, 1.0, n)), -1)
+                     rng.choice([0.0, 1.0, -1.0], n), rng.uniform(0.0, 1.0, n),
+                     np.where(rng.random(n) < 0.1, 0.0, rng.uniform(0.0, 0.8, n)), rng.uniform(0.0, 1.0, n)), -1)
 
 
 YIELD = dataclasses.replace(COMMIT, commit_side_rad=0.5, yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5, yield_turn_rad=1.2)
 YIELD_W = dataclasses.replace(YIELD, yield_window_s=0.2)  # with the persistence gate of the pressed mean
+STUCK = dataclasses.replace(YIELD, stuck_rate_m_s=0.05, stuck_window_s=0.2)  # with the stuck gate (S11)
 
 
 @pytest.mark.parametrize("params", [COMMIT, dataclasses.replace(COMMIT, formation_frame=False, deadlock_cone_rad=0.0),
                                     dataclasses.replace(COMMIT, deadlock_ratio=0.0),
-                                    dataclasses.replace(COMMIT, commit_side_rad=0.3, commit_until_clear=True), YIELD, YIELD_W],
-                         ids=["cone", "plain", "no-tie-break", "side-clear", "make-room", "make-room-pressed"])
+                                    dataclasses.replace(COMMIT, commit_side_rad=0.3, commit_until_clear=True), YIELD, YIELD_W,
+                                    STUCK, dataclasses.replace(STUCK, commit_s=0.0, yield_speed_m_s=0.0)],
+                         ids=["cone", "plain", "no-tie-break", "side-clear", "make-room", "make-room-pressed", "stuck-gate",
+                              "stuck-gate-cone-only"])
 def test_batched_equals_scalar_with_the_memory(params):
     """(S9), (S10): filter_step (scalar, memory in place) against safety_filter (batched, memory returned):
     the same commands, statuses and new memories, with committed agents and agents that commit among
@@ -357,9 +362,22 @@ def test_batched_equals_scalar_with_the_memory(params):
     # committed with a neighbour in contact: the detour ran and the time left went down by dt
     detoured = (mem[:, sf.MEM_COMMIT] > DT_MEM) & (new[:, sf.MEM_COMMIT] == mem[:, sf.MEM_COMMIT] - DT_MEM)
     committed = (mem[:, sf.MEM_COMMIT] == 0.0) & (new[:, sf.MEM_COMMIT] == params.commit_s)
-    assert detoured.sum() > 50 and committed.sum() > 50  # both branches of (S9) ran, many times
+    if params.commit_s > 0.0:
+        assert detoured.sum() > 50 and committed.sum() > 50  # both branches of (S9) ran, many times
     changed = (np.abs(one[:, 0] - plain[:, 0]) + np.abs(one[:, 1] - plain[:, 1]) > 1e-6) & detoured
-    assert changed.sum() > 100  # the detour is not the memoryless command (random cases: often the same box corner)
+    if params.commit_s > 0.0:
+        assert changed.sum() > 100  # the detour is not the memoryless command (random cases: often the same box corner)
+    if params.stuck_rate_m_s > 0.0:  # (S11): the gate kept |ê| and closed on some agents, open on others
+        assert np.array_equal(new[:, sf.MEM_ERR_PREV], errs)
+        gate = new[:, sf.MEM_STUCK] >= sf.COMMIT_TRIGGER
+        assert 100 < gate.sum() < len(cases) - 100
+        ungated = mem.copy()
+        free = np.array([step_one(dataclasses.replace(params, stuck_rate_m_s=0.0), c, ungated[i], err=errs[i])
+                         for i, c in enumerate(cases)])
+        differs = (free[:, 2] != one[:, 2]) | (np.abs(free[:, 0] - one[:, 0]) + np.abs(free[:, 1] - one[:, 1]) > 1e-9)
+        differs |= np.any(ungated[:, :sf.MEM_ERR_PREV] != new[:, :sf.MEM_ERR_PREV], -1)  # the blocked mean, a commitment
+        assert differs.sum() > 5  # the closed gate changed commands (the cone) or the memory of (S9)
+        assert not np.any(differs & gate)  # where it is open, the filter is the ungated one
     assert np.all(one[detoured & (one[:, 2] != sf.INFEASIBLE), 2] == sf.DEADLOCK_BREAK)
     for lo, hi, x in ((BOX[0], BOX[1], one[:, 0]), (BOX[2], BOX[3], one[:, 1])):
         assert np.all((x >= lo) & (x <= hi))  # the box holds on the detour too
@@ -568,12 +586,13 @@ def formation_pass(p: sf.SafetyParams, slots, starts, rho_max: float = 0.5, dura
     for n in range(round(duration / dt)):
         goal = slots + c * n * dt
         rho = 0.5 * (goal - (r + l * np.exp(1j * psi)))
+        err = np.abs(2.0 * rho)  # each agent's distance from its slot: |ê| of (S10), (S11)
         rho = np.where(np.abs(rho) > rho_max, rho_max * rho / np.maximum(np.abs(rho), 1e-12), rho)
         q = (c + rho) * np.exp(-1j * psi)
         v, w = np.clip(q.real, -V_MAX, V_MAX), np.clip(q.imag / l, -W_MAX, W_MAX)
         rel = (r[::-1] - r)[:, None]
         res = sf.safety_filter(p, v, w, psi, rel, psi[::-1, None], np.ones((2, 1), bool), (-V_MAX, V_MAX, -W_MAX, W_MAX),
-                               q_ref=np.full(2, c), memory=memory, dt=dt)
+                               q_ref=np.full(2, c), memory=memory, dt=dt, err_m=err)
         memory = res.memory
         r = r + res.v * np.exp(1j * psi) * dt
         psi = psi + res.omega * dt
@@ -640,12 +659,40 @@ def test_a_committed_detour_clears_the_stand_off_the_cone_leaves(slot):
 
 
 def test_the_commitment_alone_clears_the_plain_stand_off():
-    """Without the cone and (S4'), the stand-off holds agent 1 1.3 m from its slot; the memory alone frees it."""
+    """Without the cone and (S4'), the stand-off holds agent 1 1.3 m from its slot; the memory alone frees it,
+    and so it does behind the stuck gate (S11): a stand-off is no progress."""
     scene = dict(slots=[0j, 3.0 + 0.3j], starts=[0j, -1.45 + 0j], rho_max=0.05, duration=120.0)
     stuck = formation_pass(LOOP, **scene)
     freed = formation_pass(dataclasses.replace(LOOP, commit_s=4.0), **scene)
+    gated = formation_pass(dataclasses.replace(LOOP, commit_s=4.0, stuck_rate_m_s=0.05), **scene)
     assert stuck["final"][1] > 1.3
     assert freed["final"].max() < 0.05 and freed["d_min"] >= 2 * LOOP.radius_m
+    assert gated["final"].max() < 0.05 and gated["d_min"] >= 2 * LOOP.radius_m
+
+
+def test_the_stuck_gate_keeps_the_cone_and_the_commitment_off_while_closing_in():
+    """(S11): agent k heads at a neighbour 1.4 m away (look-ahead points: inside the cone's contact D + l,
+    outside D); the QP cuts its 0.5 m/s to 0.39 m/s, so only the cone of (S7) fires, on the first tick,
+    and the blocked mean of (S9) commits it after W ln 2. With the gate, while its own |ê| falls at
+    0.2 m/s neither happens in 4 s; with |ê| standing still, the cone fires once the stuck mean reaches
+    1/2 (7 ticks of 0.05 s with a window of 0.5 s), and the commitment follows."""
+    base = dataclasses.replace(CONE, commit_s=2.0, commit_window_s=0.5)
+    gated = dataclasses.replace(base, stuck_rate_m_s=0.05, stuck_window_s=0.5)
+    case = dict(v_nom=0.5, omega_nom=0.0, psi=0.0, rel_x=np.array([1.8]), rel_y=np.zeros(1), psi_nbr=np.array([np.pi]),
+                pdot_x=np.zeros(1), pdot_y=np.zeros(1), vel_known=np.zeros(1, bool), count=1, q_ref=0j)
+    v, _, status = call_one(dataclasses.replace(CONE, deadlock_cone_rad=0.0), case)
+    assert status == sf.MODIFIED and 0.3 < v < 0.45  # cut, but not to a deadlock's ratio: the plain rule is silent
+
+    def run(p, rate):
+        mem, out = np.zeros(sf.N_MEMORY), []
+        for n in range(80):
+            out.append((step_one(p, case, mem, dt=DT_MEM, err=2.0 - rate * n * DT_MEM)[2], mem[sf.MEM_COMMIT] > 0.0))
+        return np.array(out)
+
+    free, closing, standing = run(base, 0.2), run(gated, 0.2), run(gated, 0.0)
+    assert free[0, 0] == sf.DEADLOCK_BREAK and free[:, 1].any()  # ungated: the cone at once, then a commitment
+    assert not np.any(closing[:, 0] == sf.DEADLOCK_BREAK) and not closing[:, 1].any()
+    assert np.all(standing[:7, 0] == sf.MODIFIED) and np.all(standing[7:, 0] == sf.DEADLOCK_BREAK) and standing[:, 1].any()
 
 
 @pytest.mark.parametrize(("slots", "starts"), [([2.0 + 0j, -2.0 + 0j], [-1.0 + 0j, 1.0 + 0j]), ([3j, -1.5j], [0j, 1.5j])],

@@ -212,6 +212,18 @@ def test_compiled_matches_numpy_making_room() -> None:
     assert np.all(reference.pair_min_m >= 0.8)
 
 
+def test_compiled_matches_numpy_with_the_stuck_gate() -> None:
+    """(S11) in the kernel (filter_step with |ê_k| of the state, the previous |ê_k| and the stuck mean in
+    ``g_mem``) and in the numpy loop: the same runs with the cone and the commitment behind the gate, and
+    the gate changed them (it kept both off on the crossing's agents while they closed on their slots)."""
+    memory = ("safety.formation_frame=true", "safety.deadlock_cone_rad=0.5", "safety.commit_s=3", "safety.commit_window_s=0.5")
+    compiled, reference = compare(load("crossing.toml", (*memory, "safety.stuck_rate_m_s=0.05", "safety.stuck_window_s=1")),
+                                  25.0, seeds=[1, 2])
+    ungated = run(load("crossing.toml", memory), "compiled", 25.0, [1, 2])
+    assert np.abs(ungated.r - compiled.r).max() > 0.01
+    assert np.all(reference.pair_min_m >= 0.8)
+
+
 def test_range_graph_crowd_with_the_safety_filter_matches_numpy() -> None:
     """Eleven agents on a 4 m ring (the crowd): up to 10 others within range, the K = 3 nearest taken."""
     sc = msgspec.structs.replace(crowd(), safety=msgspec.convert({"enabled": True, "max_neighbours": 3, "range_m": 6.0},
