@@ -111,9 +111,9 @@ passes on); the gate closes as its own error grows. Only the nominal changes, ne
 
 **Stuck gate** (off unless ``stuck_rate_m_s`` > 0): the cone of (S7) and the blocked ticks of (S9)
 fire on ordinary passing encounters too, where they only perturb agents that are closing on their
-slots anyway. With the gate they act only while s ≥ 1/2, s the running mean (time constant
-``stuck_window_s``) of "my own |ê_k| of (3.31) fell by less than ``stuck_rate_m_s`` · dt since the last
-tick": evidence, from k's own estimator and nothing else, that it has stopped making progress.   (S11)
+slots anyway. With the gate they act only while ē − |ê_k| < u_s W_s, ē the agent's own |ê_k| of (3.31)
+low-passed with time constant W_s = ``stuck_window_s``, u_s = ``stuck_rate_m_s``: evidence, from k's own
+estimator and nothing else, that its error has stopped falling at u_s (:func:`filter_step`).       (S11)
 
 **Discrete time** (:func:`required_margin`, docs/safety.md): with data τ old and the command held
 for dt, a tick whose sample has h ≥ 0 keeps |p_k − p_j| ≥ D − m_req over its whole application when
@@ -163,8 +163,8 @@ MEM_BLOCKED = 0  # running mean (time constant commit_window_s) of "blocked by a
 MEM_COMMIT = 1  # seconds of the committed detour left (0: none)
 MEM_SENSE = 2  # the detour's sense about the neighbour: +1 counter-clockwise (or 0, not yet set), −1 clockwise
 MEM_PRESSED = 3  # running mean (time constant yield_window_s) of "a neighbour within D + yield_reach_m" (S10)
-MEM_ERR_PREV = 4  # |ê_k| of the previous tick, m (0: none yet), for the stuck gate (S11)
-MEM_STUCK = 5  # running mean (time constant stuck_window_s) of "|ê_k| fell by less than stuck_rate_m_s · dt" (S11)
+MEM_ERR_LP = 4  # |ê_k| low-passed (time constant stuck_window_s), m, for the stuck gate (S11)
+MEM_SEEN = 5  # 1 once the stuck gate has seen a tick (MEM_ERR_LP set), 0 before
 N_MEMORY = 6
 COMMIT_TRIGGER = 0.5  # the running mean at which the agent commits
 
@@ -198,8 +198,8 @@ class SafetyParams:
     ``commit_until_clear``: the commitment also ends once no neighbour in contact lies ahead of ρ0;
     ``commit_side_rad``: > 0: the detour goes round on the side of ρ0 unless ρ0 is aimed within this of
     the neighbour (then counter-clockwise); 0: always counter-clockwise.
-    ``stuck_rate_m_s``: > 0: the stuck gate (S11): the cone of (S7) and the commitment (S9) act only once
-    the agent's own |ê_k| has fallen by less than this rate for about ``stuck_window_s`` (0: off).
+    ``stuck_rate_m_s``: > 0: the stuck gate (S11): the cone of (S7) and the commitment (S9) act only while
+    the agent's own |ê_k|, low-passed over ``stuck_window_s``, falls slower than this, m/s (0: off).
     """
 
     enabled: bool = False
@@ -778,12 +778,13 @@ def filter_step(
     lock on each other. The commitment ends after T, or on the first tick with no neighbour in
     contact (with ``commit_until_clear``, also on the first with none ahead of ρ0); b restarts from 0.
 
-    With ``stuck_rate_m_s`` = u_s > 0 (the stuck gate, S11) the agent also keeps its previous |ê_k|
-    (``mem[MEM_ERR_PREV]``) and s, the running mean (time constant ``stuck_window_s``) of "|ê_k| fell by
-    less than u_s dt since the last tick" (a first tick, with no previous |ê_k|, counts as progress).
-    While s < 1/2 the cone of (S7) does not fire and no tick counts as blocked, so an agent that is
-    closing on its slot, however a neighbour cuts its command, neither turns aside on the cone nor
-    commits; the right-hand rule on a violated row (S7) and (S10) are not gated.
+    With ``stuck_rate_m_s`` = u_s > 0 (the stuck gate, S11) the agent also keeps ē, its |ê_k| low-passed
+    with time constant W_s = ``stuck_window_s`` (``mem[MEM_ERR_LP]``; on the first tick ē = |ê_k| + 2 u_s W_s,
+    the prior "closing at 2 u_s", and ``mem[MEM_SEEN]`` = 1). ē lags a ramp falling at rate u by about u W_s,
+    so ē − |ê_k| < u_s W_s reads "over the last few W_s, |ê_k| fell slower than u_s": stuck. While it is
+    not, the cone of (S7) does not fire and no tick counts as blocked, so an agent that is closing on its
+    slot, however a neighbour cuts its command, neither turns aside on the cone nor commits; the
+    right-hand rule on a violated row (S7) and (S10) are not gated.
     """
     if par[P_YIELD_SPEED] > 0.0 and par[P_YIELD_WINDOW] > 0.0:  # (S10)'s pressed mean, before it is used
         reach_y = par[P_DIST] + par[P_YIELD_REACH]
@@ -799,10 +800,13 @@ def filter_step(
     v_y, w_y, yielded = make_room(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, count, par, err_m, mem[MEM_PRESSED])
     stuck = True  # (S11): the cone and the commitment act only on an agent that has stopped closing on its slot
     if par[P_STUCK_RATE] > 0.0:
-        slow = 1.0 if (mem[MEM_ERR_PREV] > 0.0 and mem[MEM_ERR_PREV] - err_m < par[P_STUCK_RATE] * dt) else 0.0
-        mem[MEM_STUCK] += min(dt / par[P_STUCK_WINDOW], 1.0) * (slow - mem[MEM_STUCK])
-        mem[MEM_ERR_PREV] = err_m
-        stuck = mem[MEM_STUCK] >= COMMIT_TRIGGER
+        lag = par[P_STUCK_RATE] * par[P_STUCK_WINDOW]  # u_s W_s: the low-pass's lag behind a ramp falling at u_s
+        if mem[MEM_SEEN] > 0.0:
+            mem[MEM_ERR_LP] += min(dt / par[P_STUCK_WINDOW], 1.0) * (err_m - mem[MEM_ERR_LP])
+        else:  # the first tick: the prior "closing at 2 u_s"
+            mem[MEM_ERR_LP] = err_m + 2.0 * lag
+            mem[MEM_SEEN] = 1.0
+        stuck = mem[MEM_ERR_LP] - err_m < lag
     commit = par[P_COMMIT_S]
     if commit <= 0.0:
         v, w, status = filter_solve(v_y, w_y, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
@@ -1061,16 +1065,16 @@ def safety_filter(
             w0 = np.where(yielded, w0 + (qy * cy - qx * sy) / p.lookahead_m, w0)
     # (S11): the stuck gate, from |ê_k| and the memory (filter_step); open everywhere without memory
     stuck = np.ones(K, bool)
-    stuck_new = err_new = None
+    stuck_new = None
     if p.stuck_rate_m_s > 0.0 and memory is not None:
         mem_s = np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY)
         err_s = np.zeros(K) if err_m is None else np.broadcast_to(np.asarray(err_m, dtype=float), lead).reshape(K)
         dt_s = np.broadcast_to(np.asarray(dt, dtype=float), lead).reshape(K)
-        prev = mem_s[:, MEM_ERR_PREV]
-        slow_s = np.where((prev > 0.0) & (prev - err_s < p.stuck_rate_m_s * dt_s), 1.0, 0.0)
-        stuck_new = mem_s[:, MEM_STUCK] + np.minimum(dt_s / p.stuck_window_s, 1.0) * (slow_s - mem_s[:, MEM_STUCK])
-        err_new = err_s
-        stuck = stuck_new >= COMMIT_TRIGGER
+        lag = p.stuck_rate_m_s * p.stuck_window_s
+        seen = mem_s[:, MEM_SEEN] > 0.0
+        stuck_new = np.where(seen, mem_s[:, MEM_ERR_LP] + np.minimum(dt_s / p.stuck_window_s, 1.0) * (err_s - mem_s[:, MEM_ERR_LP]),
+                             err_s + 2.0 * lag)
+        stuck = stuck_new - err_s < lag
     # (S9): the committed detour replaces the nominal where the memory says so (filter_step)
     commit_on = p.commit_s > 0.0 and memory is not None
     committed = np.zeros(K, bool)
@@ -1175,8 +1179,8 @@ def safety_filter(
         if pressed_new is not None:
             new_mem[:, MEM_PRESSED] = pressed_new
         if stuck_new is not None:
-            new_mem[:, MEM_STUCK] = stuck_new
-            new_mem[:, MEM_ERR_PREV] = err_new
+            new_mem[:, MEM_ERR_LP] = stuck_new
+            new_mem[:, MEM_SEEN] = 1.0
         if commit_on:
             status = np.where(committed & solved, DEADLOCK_BREAK, status)
             blocked = np.where((status_law != NOMINAL) & ahead & stuck, 1.0, 0.0)

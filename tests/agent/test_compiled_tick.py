@@ -160,15 +160,17 @@ def test_agent_tick_with_the_filter_memory_matches_numpy_chain(params) -> None:
     command, status and new memory."""
     guard = SafetyParams(enabled=True, radius_m=0.4, margin_m=0.05, range_m=6.0, commit_s=2.0, commit_window_s=0.2,
                          formation_frame=True, deadlock_cone_rad=0.5, commit_side_rad=0.3)
+    gated = dataclasses.replace(guard, stuck_rate_m_s=0.05, stuck_window_s=0.2)  # and behind the stuck gate (S11)
     committed = triggered = 0
     for seed in range(8):
         rng = np.random.default_rng([seed, 9])
         for K in (1, 3, 6):
             for M, reference in ((3, True), (5, False)):
                 memory = np.array([rng.uniform(0.0, 1.0), rng.uniform(0.0, 2.0) if rng.random() < 0.5 else 0.0,
-                                   rng.choice([0.0, 1.0, -1.0]), rng.uniform(0.0, 1.0)])
+                                   rng.choice([0.0, 1.0, -1.0]), rng.uniform(0.0, 1.0), rng.uniform(0.0, 3.0), rng.choice([0.0, 1.0])])
                 bodies = random_bodies(rng, K)
                 case = random_case(rng, M, reference, False)
+                check_case(params, case, 0.05, kernel.agent_tick, gated, bodies, memory)
                 _, _, status = check_case(params, case, 0.05, kernel.agent_tick, guard, bodies, memory)
                 u = numpy_tick(params, *case, 0.05, guard=guard, bodies=bodies, memory=memory)[2]
                 committed += memory[MEM_COMMIT] > 0.0 and status == DEADLOCK_BREAK

@@ -319,12 +319,12 @@ def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, f
 
 def random_memories(seed: int, n: int) -> np.ndarray:
     """(n, N_MEMORY): the blocked mean anywhere in [0, 1), half of them committed for up to 2 s, either sense;
-    the pressed mean of (S10) anywhere in [0, 1); the previous |ê| of (S11) in [0, 0.8] (a tenth 0: none
-    yet) and its stuck mean anywhere in [0, 1)."""
+    the pressed mean of (S10) anywhere in [0, 1); the low-passed |ê| of (S11) in [0, 0.8], seen on nine
+    in ten (the rest: a first tick)."""
     rng = np.random.default_rng(seed)
     return np.stack((rng.uniform(0.0, 1.0, n), np.where(rng.random(n) < 0.5, rng.uniform(0.0, 2.0, n), 0.0),
                      rng.choice([0.0, 1.0, -1.0], n), rng.uniform(0.0, 1.0, n),
-                     np.where(rng.random(n) < 0.1, 0.0, rng.uniform(0.0, 0.8, n)), rng.uniform(0.0, 1.0, n)), -1)
+                     rng.uniform(0.0, 0.8, n), np.where(rng.random(n) < 0.1, 0.0, 1.0)), -1)
 
 
 YIELD = dataclasses.replace(COMMIT, commit_side_rad=0.5, yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5, yield_turn_rad=1.2)
@@ -368,14 +368,17 @@ def test_batched_equals_scalar_with_the_memory(params):
     if params.commit_s > 0.0:
         assert changed.sum() > 100  # the detour is not the memoryless command (random cases: often the same box corner)
     if params.stuck_rate_m_s > 0.0:  # (S11): the gate kept |ê| and closed on some agents, open on others
-        assert np.array_equal(new[:, sf.MEM_ERR_PREV], errs)
-        gate = new[:, sf.MEM_STUCK] >= sf.COMMIT_TRIGGER
+        first = mem[:, sf.MEM_SEEN] == 0.0
+        lag = params.stuck_rate_m_s * params.stuck_window_s
+        assert np.all(new[:, sf.MEM_SEEN] == 1.0) and np.allclose(new[first, sf.MEM_ERR_LP], errs[first] + 2.0 * lag)
+        gate = new[:, sf.MEM_ERR_LP] - errs < lag
+        assert not np.any(gate & first)  # the prior: a first tick is never stuck
         assert 100 < gate.sum() < len(cases) - 100
         ungated = mem.copy()
         free = np.array([step_one(dataclasses.replace(params, stuck_rate_m_s=0.0), c, ungated[i], err=errs[i])
                          for i, c in enumerate(cases)])
         differs = (free[:, 2] != one[:, 2]) | (np.abs(free[:, 0] - one[:, 0]) + np.abs(free[:, 1] - one[:, 1]) > 1e-9)
-        differs |= np.any(ungated[:, :sf.MEM_ERR_PREV] != new[:, :sf.MEM_ERR_PREV], -1)  # the blocked mean, a commitment
+        differs |= np.any(ungated[:, :sf.MEM_ERR_LP] != new[:, :sf.MEM_ERR_LP], -1)  # the blocked mean, a commitment
         assert differs.sum() > 5  # the closed gate changed commands (the cone) or the memory of (S9)
         assert not np.any(differs & gate)  # where it is open, the filter is the ungated one
     assert np.all(one[detoured & (one[:, 2] != sf.INFEASIBLE), 2] == sf.DEADLOCK_BREAK)
@@ -424,7 +427,7 @@ def test_numba_compiles_the_scalar_filter_unchanged():
     errs = np.random.default_rng(4).uniform(0.0, 0.8, len(cases))
     for i, c in enumerate(cases):
         m_py, m_nb = mem[i].copy(), mem[i].copy()
-        par = (COMMIT, YIELD, YIELD_W)[i % 3]  # with (S10) on two of three cases
+        par = (COMMIT, YIELD, YIELD_W, STUCK)[i % 4]  # with (S10) on three of four cases, the stuck gate (S11) on one
         a = step_one(par, c, m_py, err=errs[i])
         b = step_one(par, c, m_nb, fn=stepped, err=errs[i])
         assert a[2] == b[2]
@@ -673,9 +676,10 @@ def test_the_commitment_alone_clears_the_plain_stand_off():
 def test_the_stuck_gate_keeps_the_cone_and_the_commitment_off_while_closing_in():
     """(S11): agent k heads at a neighbour 1.4 m away (look-ahead points: inside the cone's contact D + l,
     outside D); the QP cuts its 0.5 m/s to 0.39 m/s, so only the cone of (S7) fires, on the first tick,
-    and the blocked mean of (S9) commits it after W ln 2. With the gate, while its own |ê| falls at
-    0.2 m/s neither happens in 4 s; with |ê| standing still, the cone fires once the stuck mean reaches
-    1/2 (7 ticks of 0.05 s with a window of 0.5 s), and the commitment follows."""
+    and the blocked mean of (S9) commits it after W ln 2. With the gate (u_s = 0.05 m/s, W_s = 0.5 s),
+    while its own |ê| falls at 0.2 m/s neither happens in 4 s; with |ê| standing still, the cone fires once
+    the low-passed |ê| has come within u_s W_s of it (from 2 u_s W_s: 7 ticks of 0.05 s), and the
+    commitment follows."""
     base = dataclasses.replace(CONE, commit_s=2.0, commit_window_s=0.5)
     gated = dataclasses.replace(base, stuck_rate_m_s=0.05, stuck_window_s=0.5)
     case = dict(v_nom=0.5, omega_nom=0.0, psi=0.0, rel_x=np.array([1.8]), rel_y=np.zeros(1), psi_nbr=np.array([np.pi]),
