@@ -5,8 +5,13 @@ and publications as ``swarm agent``); only the inputs are shared. The host holds
 and ONE wildcard subscriber per message kind (sensing, agent states, reference, liveliness), as
 ARCHITECTURE measured (one subscriber per agent in one session costs 13x more):
 
-- sensing ``agent/*/sensing``: validated by the addressed agent, which then "watches" the
-  neighbours it senses;
+- sensing: validated by the addressed agent, which then "watches" the neighbours it senses. Real
+  time: one polled subscription per hosted agent, ``agent/<k>/sensing`` (so the router forwards a
+  host only its own agents' sensing: with ``agent/*/sensing``, each of K hosts received, and the
+  router sent it, all N Sensing of every step to use N/K of them; docs/performance.md, "400 agents
+  in 4 hosts"). Polled subscriptions run no Python on Zenoh's threads, so the cost that made one
+  subscriber per agent 13x costlier for states (a GIL hand-over per sample) does not arise.
+  Lockstep keeps the one wildcard ``agent/*/sensing``;
 - states ``agent/*/state``: decoded and validated ONCE, packed into a row once, and handed only to
   the hosted agents that currently sense the sender (the range filter applied before the table,
   so an agent's table sees what a per-agent subscription to its sensed neighbours would see).
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import time
 from collections import deque
 
@@ -42,6 +48,10 @@ from swarm.transport.session import Bus, Subscription
 
 CHUNK = 16
 """Real time: agents ticked (or Statuses published) between two yields to the event loop."""
+
+SENSING_RING = 8
+"""Real time: the ring of each hosted agent's sensing subscription (one Sensing per step arrives; the
+rounds drain them at the same rate, so 8 leaves room for rounds 7 periods late)."""
 
 HOST_SAMPLES = 2000
 """Samples kept per hosted agent for its age/dt percentiles (a single agent process keeps 20000)."""
@@ -104,6 +114,7 @@ class AgentHost:
         self.remote_subs: dict[int, Subscription] = {}  # kept once made: a host's agents together sense most of their swarm
         self.round_s = Samples()
         self.subs = []
+        self.sensing_subs: list[Subscription] = []  # real time: one per hosted agent (agent/<k>/sensing)
         self.status_seq = 0
 
     # ---- inputs ------------------------------------------------------------------------------------------
@@ -116,7 +127,12 @@ class AgentHost:
             return
         a = self.agents.get(k)
         if a is None:
-            return  # another host's agent
+            return  # another host's agent (lockstep's wildcard subscription)
+        self.sensed_by(a, key, payload, arrived_s)
+
+    def sensed_by(self, a: AgentProcess, key: str, payload: bytes, arrived_s: float | None = None) -> None:
+        """The sample of ``key`` (``agent/<a.k>/sensing``), validated by agent ``a``; the watchers updated."""
+        k = a.k
         before = a.sensing
         a.on_sensing(key, payload, arrived_s)
         s = a.sensing
@@ -216,7 +232,7 @@ class AgentHost:
 
     def drain_inputs(self) -> None:
         """Real time: what arrived since the last round, remote states first, sensing last."""
-        for sub in [*self.remote_subs.values(), *self.subs[::-1]]:
+        for sub in [*self.remote_subs.values(), *self.subs[::-1], *self.sensing_subs]:
             sub.drain()
 
     def round(self, agents: list[AgentProcess], due: float, period: float, last: dict[int, float], counts: dict[int, int]) -> None:
@@ -306,13 +322,15 @@ class AgentHost:
         published = laws.pack_published(first.p, own, new, u)
         sane = limits.sane_rows(published, new.varpi_hat)  # every state field is in the row, but ϖ̂_k
         few = TickResult(u.v, u.omega, u.holding, u.clamped, u.flows_out, u.safety_status)
-        share = int(1e6 * (time.thread_time() - cpu0) / n)
         for i, (a, t, _, _) in enumerate(todo):
-            c0 = time.thread_time()
             if guard is not None:
                 a.safety_memory = np.array(u.safety_memory[i])
             a.complete(t, _take(few, i), _take(new, i), -1, bool(sane[i]), published[i].copy())
-            a.counters["tick_cpu_us"] = a.counters.get("tick_cpu_us", 0) + share + int(1e6 * (time.thread_time() - c0))
+        # the batch's thread CPU shared evenly (two clock reads a batch: a thread-CPU clock read is a
+        # system call, 2.3 us here under load: two more per agent were ~5 us of its ~300 us tick)
+        share = int(1e6 * (time.thread_time() - cpu0) / n)
+        for a, _, _, _ in todo:
+            a.counters["tick_cpu_us"] = a.counters.get("tick_cpu_us", 0) + share
         self.counters["batched_ticks"] = self.counters.get("batched_ticks", 0) + n
 
     @staticmethod
@@ -348,7 +366,7 @@ class AgentHost:
         c = dict(self.counters)
         c.update({k: int(v) for k, v in self.validator.counter.as_status_counters().items()})
         c["agents"] = len(self.agents)
-        subs = [*self.subs, *self.remote_subs.values()]
+        subs = [*self.subs, *self.sensing_subs, *self.remote_subs.values()]
         c["inbox_dropped"] = sum(s.dropped for s in subs)
         c["inbox_overflows"] = sum(s.overflows for s in subs)
         c["received"] = sum(s.delivered for s in subs)
@@ -384,10 +402,14 @@ class AgentHost:
         # remote states keep stamped arrivals (ages at use are measured from them)
         poll = self.realtime_inputs
         self.subs = [
-            bus.subscribe(keys.all_of_kind(Kind.SENSING), self.on_sensing, poll=poll, capacity=max(1024, 8 * len(self.agents))),
             bus.subscribe(keys.reference_state(), self.on_reference, poll=poll),
             bus.subscribe_liveliness(keys.all_alive(), self.on_alive),
         ]
+        if self.realtime_inputs:  # each hosted agent's own sensing key: the router sends this host no other
+            self.sensing_subs = [bus.subscribe(keys.sensing(k), functools.partial(self.sensed_by, a), poll=True, capacity=SENSING_RING)
+                                 for k, a in self.agents.items()]
+        else:
+            self.subs.insert(0, bus.subscribe(keys.all_of_kind(Kind.SENSING), self.on_sensing, capacity=max(1024, 8 * len(self.agents))))
         if self.realtime_inputs:
             for j in {j for j in self.watchers if j not in self.agents}:  # switching graphs: the possible remote neighbours
                 self.remote_subs[j] = bus.subscribe(keys.state(j), self.on_state, wake=False)
