@@ -106,7 +106,7 @@ class AgentHost:
             if a.possible_neighbours is not None:  # switching graphs: the scenario says who may be a neighbour
                 for j in a.possible_neighbours:
                     self.watchers.setdefault(j, set()).add(k)
-        self.counters = {"sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
+        self.counters = {"sensing": 0, "other_hosts_sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
                          "missed_rounds": 0}
         # real time: inputs drained at each round; hosted agents' states delivered in-process; remote
         # senders followed one key each once a hosted agent senses them (range-filtered on the wire)
@@ -119,7 +119,7 @@ class AgentHost:
 
     # ---- inputs ------------------------------------------------------------------------------------------
     def on_sensing(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
-        self.counters["sensing"] += 1
+        """Lockstep's ``agent/*/sensing``: the sample handed to the agent it addresses, if hosted here."""
         try:
             k = self.keys.parse(key).agent
         except MessageError:
@@ -127,11 +127,14 @@ class AgentHost:
             return
         a = self.agents.get(k)
         if a is None:
-            return  # another host's agent (lockstep's wildcard subscription)
+            self.counters["sensing"] += 1
+            self.counters["other_hosts_sensing"] += 1  # another host's agent (lockstep's wildcard subscription)
+            return
         self.sensed_by(a, key, payload, arrived_s)
 
     def sensed_by(self, a: AgentProcess, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         """The sample of ``key`` (``agent/<a.k>/sensing``), validated by agent ``a``; the watchers updated."""
+        self.counters["sensing"] += 1
         k = a.k
         before = a.sensing
         a.on_sensing(key, payload, arrived_s)

@@ -85,7 +85,7 @@ class WorldProcess:
         # 20 Hz (400 hosted agents: every sensing rejected as "seq", docs/performance.md)
         self.sensing_seq = [0] * (self.N + 1)
         self.counters = {"steps": 0, "missed_commands": 0, "held_vehicles": 0, "ref_missed": 0, "cmd_wait_us": 0, "ref_wait_us": 0,
-                         "cmd_clamped": 0}
+                         "cmd_clamped": 0, "sensing_published": 0}
         iv = loaded.setup.params.intervals
         self.v_box, self.om_box = (iv.v_lo, iv.v_hi), (iv.omega_lo, iv.omega_hi)  # the vehicles' actuator limits
         self.excluded: set[int] = set()
@@ -251,6 +251,7 @@ class WorldProcess:
         snap = self._snapshot()
         for k in only:
             self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt, snap, near[k - 1]))
+        self.counters["sensing_published"] += len(only)
 
     def publish_poses(self, t: float, step: int) -> None:
         for k in range(1, self.N + 1):
