@@ -47,6 +47,10 @@ from swarm.transport.session import Bus
 
 _TRACE = bool(os.environ.get("SWARM_TRACE"))
 
+TREE_N = 128
+"""More agents than this: neighbour and safety sets and the closest pair from a k-d tree of the positions
+(:meth:`WorldProcess.pairs_within`) instead of the N × N distance matrix (same pairs, same floats)."""
+
 
 class WorldProcess:
     def __init__(self, loaded: Loaded, bus: Bus, life: Lifecycle, *, clock: str = "lockstep", rate_hz: float = 20.0,
@@ -98,6 +102,8 @@ class WorldProcess:
         self.guard = st.safety
         self.pair_min = (np.inf, 0, 0, 0.0)  # the closest approach so far: (distance m, agent a, agent b, t s)
         self._distances: tuple[np.ndarray, np.ndarray] | None = None  # (positions, their distances): distances()
+        self._tree = None  # (positions, their k-d tree): tree(), more than TREE_N agents
+        self._next_sensing = 0.0  # real time: the physics step (fractional) of the next sensing, sensing_due()
 
     # ---- inputs -------------------------------------------------------------------------------------------
     def on_cmd(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
@@ -165,11 +171,15 @@ class WorldProcess:
             sets = [[int(j) for j, m in zip(nbr[0, k, 1:], mask[0, k, 1:], strict=True) if m] for k in range(self.N)]
             return sets, [bool(mask[0, k, 0]) for k in range(self.N)]
         assert isinstance(g, RangeGraph)
-        d = self.distances()
         # nearest first, only those within the sensing range, ties by id: all rows in one stable sort by
         # (row, distance) of the in-range pairs (a loop over rows cost 11 ms a step at N = 400)
-        rows, cols = np.nonzero(d < g.r_out)
-        order = np.lexsort((d[rows, cols], rows))
+        if self.N > TREE_N:
+            rows, cols, dist = self.pairs_within(g.r_out, strict=True)
+        else:
+            d = self.distances()
+            rows, cols = np.nonzero(d < g.r_out)
+            dist = d[rows, cols]
+        order = np.lexsort((dist, rows))
         ids = (cols[order] + 1).tolist()
         ends = np.cumsum(np.bincount(rows, minlength=self.N)).tolist()
         sets = [ids[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
@@ -180,7 +190,10 @@ class WorldProcess:
         (empty lists when the filter is off): who goes into ``Sensing.safety``."""
         if not self.guard.enabled:
             return [[] for _ in range(self.N)]
-        rows, cols = np.nonzero(self.distances() <= self.guard.range_m)  # row-major: ascending ids in each row
+        if self.N > TREE_N:
+            rows, cols, _ = self.pairs_within(self.guard.range_m)
+        else:
+            rows, cols = np.nonzero(self.distances() <= self.guard.range_m)  # row-major: ascending ids in each row
         ids = (cols + 1).tolist()
         ends = np.cumsum(np.bincount(rows, minlength=self.N)).tolist()
         return [ids[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
@@ -198,20 +211,63 @@ class WorldProcess:
         self._distances = (self.r, d)  # keyed by the positions array itself: every step replaces it
         return d
 
+    def tree(self):
+        """A k-d tree of the current positions (one per set of positions, as :meth:`distances`)."""
+        cached = self._tree
+        if cached is not None and cached[0] is self.r:
+            return cached[1]
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(np.column_stack((self.r.real, self.r.imag)))
+        self._tree = (self.r, tree)
+        return tree
+
+    def pairs_within(self, radius: float, *, strict: bool = False, tree=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every ordered pair (row, col) of agents (indices) within ``radius`` of each other (``strict``: <,
+        else ≤), in row-major order, with its distance: what ``np.nonzero(distances() <= radius)`` and
+        ``distances()[rows, cols]`` give, without the N × N matrix. The tree (its own √(dx² + dy²)) only
+        proposes candidates, with a margin of 1e-9 relative that covers its rounding; each distance is then
+        |r_col − r_row| as :meth:`distances` computes it, and the bound is applied to that, so the pairs and
+        their distances are the matrix's, float for float (tested)."""
+        tree = self.tree() if tree is None else tree
+        found = tree.query_pairs(radius * (1 + 1e-9), output_type="ndarray")
+        i, j = found[:, 0], found[:, 1]
+        rows, cols = np.concatenate((i, j)), np.concatenate((j, i))
+        dist = np.abs(self.r[cols] - self.r[rows])
+        keep = dist < radius if strict else dist <= radius
+        rows, cols, dist = rows[keep], cols[keep], dist[keep]
+        order = np.lexsort((cols, rows))
+        return rows[order], cols[order], dist[order]
+
     def note_closest_pair(self, t: float) -> None:
-        """Fold the current closest pair (centre to centre) into :attr:`pair_min` (reported in the Status)."""
+        """Fold the current closest pair (centre to centre) into :attr:`pair_min` (reported in the Status).
+        Ties: the first pair in row-major order of :meth:`distances`, i.e. the smallest (a, b), a < b.
+        More than :data:`TREE_N` agents: a k-d tree's nearest neighbours propose the distance and
+        :meth:`pairs_within` gives the exact pairs at it (the N × N matrix at every physics step was
+        a sixth of the world's time at N = 400, py-spy)."""
         if self.N < 2:
             return
-        d = self.distances()
-        i = int(np.argmin(d))
-        a, b = divmod(i, self.N)
-        if d[a, b] < self.pair_min[0]:
-            self.pair_min = (float(d[a, b]), min(a, b) + 1, max(a, b) + 1, t)
+        if self.N > TREE_N:
+            tree = self.tree()
+            near = tree.query(tree.data, k=2)[0][:, 1]
+            rows, cols, dist = self.pairs_within(float(near.min()), tree=tree)
+            if not rows.size:
+                return
+            i = int(np.argmin(dist))  # the first of the smallest, in row-major order
+            a, b, d_ab = int(rows[i]), int(cols[i]), float(dist[i])
+        else:
+            d = self.distances()
+            a, b = divmod(int(np.argmin(d)), self.N)
+            d_ab = float(d[a, b])
+        if d_ab < self.pair_min[0]:
+            self.pair_min = (d_ab, min(a, b) + 1, max(a, b) + 1, t)
 
     def sensing_for(self, k: int, nbrs: list[int], pinned: bool, r0: complex | None, t: float, step: int, dt: float,
-                    snap: tuple[list, list, list, list, list] | None = None, near: list[int] | None = None) -> Sensing:
+                    snap: tuple[list, list, list, list, list] | None = None, near: list[int] | None = None,
+                    others: tuple[Relative, ...] | None = None) -> Sensing:
         """Agent k's Sensing; ``snap``: this step's (r, O, ψ, v, ω) as Python lists (one conversion for all agents);
-        ``near``: the agents of ``Sensing.safety`` (:meth:`safety_sets`), none if not given."""
+        ``near``: the agents of ``Sensing.safety`` (:meth:`safety_sets`), none if not given; ``others``: its
+        neighbours' Relatives made already (:meth:`exact_relatives`), else made here from ``nbrs``."""
         r, O, psi, v, om = snap if snap is not None else self._snapshot()
         i = k - 1
         r_k, O_k = r[i], O[i]
@@ -234,7 +290,8 @@ class WorldProcess:
             x = rot * w
             return Relative(id=j, r_rel=(x.real, x.imag), O_rel=O_k - O[j - 1], range_m=abs(w), psi_rel_rad=psi[j - 1] - O_k)
 
-        others = tuple(rel(j, r[j - 1], O[j - 1]) for j in nbrs)
+        if others is None:
+            others = tuple(rel(j, r[j - 1], O[j - 1]) for j in nbrs)
         reference = rel(0, complex(r0), 0.0) if pinned and r0 is not None else None
         safety = tuple(body(j) for j in near) if near else ()
         msg = Sensing(agent=k, seq=self.sensing_seq[k], t_s=max(0.0, t), step=step, psi=psi[i] - O_k,
@@ -245,12 +302,41 @@ class WorldProcess:
     def _snapshot(self) -> tuple[list, list, list, list, list]:
         return self.r.tolist(), self.O.tolist(), self.psi.tolist(), self.v.tolist(), self.om.tolist()
 
+    def exact_relatives(self, sets: list[list[int]], only: list[int]) -> list[tuple[Relative, ...]]:
+        """Without sensing noise: the neighbours' Relatives of every agent of ``only`` (``sets``: their
+        ids, :meth:`neighbour_sets`), the arithmetic of :meth:`sensing_for`'s ``rel`` done on arrays of
+        all pairs at once, operation for operation (w = r_j − r_k, x = e^{−iO_k}·w as (c·w.real − s·w.imag,
+        c·w.imag + s·w.real), |w| by hypot, O_k − O_j), so every float is the one it makes (tested);
+        the per-agent loop cost ~10 µs an agent, 400 agents 4 ms a step."""
+        ks = np.repeat(np.array(only, np.intp) - 1, [len(sets[k - 1]) for k in only])
+        js = np.array([j for k in only for j in sets[k - 1]], np.intp)
+        ids = js.tolist()
+        js -= 1
+        rot = np.array([cmath.exp(-1j * o) for o in self.O.tolist()])  # as sensing_for: cmath, per agent
+        w = self.r[js] - self.r[ks]
+        wr, wi = w.real, w.imag
+        c, sn = rot.real[ks], rot.imag[ks]
+        xr = (c * wr - sn * wi).tolist()
+        xi = (c * wi + sn * wr).tolist()
+        rng = np.hypot(wr, wi).tolist()
+        O_rel = (self.O[ks] - self.O[js]).tolist()
+        made = [Relative(id=j, r_rel=(a, b), O_rel=o, range_m=d) for j, a, b, o, d in zip(ids, xr, xi, O_rel, rng, strict=True)]
+        out, at = [], 0
+        for k in only:
+            m = len(sets[k - 1])
+            out.append(tuple(made[at:at + m]))
+            at += m
+        return out
+
     def publish_sensing(self, t: float, step: int, dt: float, r0: complex | None, only: list[int]) -> None:
         sets, pinned = self.neighbour_sets(t, step)
         near = self.safety_sets()
         snap = self._snapshot()
-        for k in only:
-            self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt, snap, near[k - 1]))
+        noisy = self.st.sensing_noise_pos_m > 0 or self.st.sensing_noise_angle_rad > 0  # draws in sensing_for's order
+        made = [None] * len(only) if noisy else self.exact_relatives(sets, only)
+        for k, others in zip(only, made, strict=True):
+            self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt, snap, near[k - 1],
+                                                                    others))
         self.counters["sensing_published"] += len(only)
 
     def publish_poses(self, t: float, step: int) -> None:
@@ -369,12 +455,26 @@ class WorldProcess:
         """Real time: publish the poses at physics step ``i`` (swarm time ``t``)? Every record period."""
         return i % max(1, round(self.physics_hz * self.st.record_dt)) == 0
 
+    def sensing_due(self, i: int) -> bool:
+        """Real time: publish sensing at physics step ``i``? At ``rate_hz`` on average over the physics
+        steps (``physics_hz / rate_hz`` steps apart, rounded step by step: 2, 3, 2, 3 ... at 50 / 20 Hz).
+        The rate rounded once (``i % round(physics_hz / rate_hz)``, until 18 Dec) published 25 Sensing a
+        second at 20 Hz: a quarter more than an agent ticks on, for the world to build and the router
+        and every host to carry and decode. Call it once per step, ``i`` = 0, 1, 2, ..."""
+        every = self.physics_hz / self.rate_hz
+        if i == 0:
+            self._next_sensing = 0.0
+        if i + 0.5 < self._next_sensing:
+            return False
+        while self._next_sensing <= i + 0.5:
+            self._next_sensing += every
+        return True
+
     async def realtime(self) -> None:
         await self.wait_for_everyone()
         while not self.life.stop.is_set() and time.time() < self.epoch:  # t = 0 not yet (swarm run --lead)
             await self.life.stop.sleep(min(0.05, self.epoch - time.time()))
         period = 1.0 / self.physics_hz
-        sense_every = max(1, round(self.physics_hz / self.rate_hz))
         self.t_start = time.time() - self.epoch
         next_t = time.monotonic()
         last = time.monotonic()
@@ -391,7 +491,7 @@ class WorldProcess:
                 self.counters["steps"] += 1
             t = time.time() - self.epoch
             self.after_physics_step(t)
-            if i % sense_every == 0:
+            if self.sensing_due(i):
                 ref = self.ref_latest
                 r0 = None
                 if ref is not None:
