@@ -11,8 +11,9 @@ gets nothing at all). Keys are those of :class:`~swarm.transport.keys.SwarmKeys`
   ``agent/K/status``; subscribes ``agent/*/state``, ``cell/*/*/agent/*/state``,
   ``agent/K/sensing``, ``reference/state``; holds the token ``alive/agent/K``; watches
   ``alive/agent/*``.
-- **agents LO-HI** (a host): the same for each K in LO..HI, subscribes ``agent/*/sensing`` (its one
-  wildcard subscriber) and also puts ``proc/host-LO-HI/status``.
+- **agents LO-HI** (a host): the same for each K in LO..HI, subscribes ``agent/*/sensing`` (lockstep's
+  one wildcard subscriber; real time subscribes each hosted ``agent/K/sensing``, inside that right)
+  and also puts ``proc/host-LO-HI/status``.
 - **gateway K** puts ``agent/K/pose``, ``agent/K/sensing``, ``proc/gateway-K/status``; subscribes
   ``agent/K/cmd``, ``agent/*/pose`` (the others' positions for K's sensing), ``reference/state``;
   watches ``alive/agent/*``.
