@@ -226,18 +226,30 @@ def pick_engine(p, engine: str) -> str:
     return choose_engine(engine, why, "--engine", "agent")
 
 
+MASK_DTYPES = (bool, float)
+"""The dtypes of the mask a tick hands :func:`swarm.compiled.laws.agent_tick`: :meth:`TickInputs.law_mask`
+is bool (lockstep, or real time without age weights) or the float weights of the used slots."""
+
+
 def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: core_safety.SafetyParams | None = None) -> None:
     """Load :func:`swarm.compiled.laws.agent_tick` from numba's cache, compiling it first if the cache has
-    none (~8 s). ``swarm run`` calls this once before it starts the agents, so a fresh checkout does not
-    compile in every agent process at once."""
+    none (~8 s a signature). ``swarm run`` calls this once before it starts the agents, so a fresh checkout
+    does not compile in every agent process at once, and each agent calls it before it declares itself
+    alive, so no tick compiles.
+
+    Every signature a tick can call is loaded (:data:`MASK_DTYPES`): a signature left out is compiled
+    in each agent's first tick, on its event loop, all agents at once. That is how a 40-agent
+    real-time swarm once never started (18 Dec: the weighted real-time mask was missing, 40 processes
+    compiled it at once on 2 cores, none ticked within 180 s; ``tests/agent/test_compiled_tick.py``)."""
     from swarm.compiled import laws as compiled_laws
 
     g = guard if guard is not None else core_safety.SafetyParams()
     x = np.zeros(compiled_laws.N_STATE) if state is None else state
-    compiled_laws.agent_tick(np.zeros((1, laws.WIDTH)), np.zeros(1), np.zeros(1, complex), np.zeros(1, bool), 1.0, 0.0, 0.0, x, dt,
-                             compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", law_mode(p), np.zeros(1),
-                             np.ones(1), 0.0, bool(g.enabled), g.vector(), np.full(1, 10.0 + 0j), np.zeros(1),
-                             np.zeros(core_safety.N_MEMORY))
+    for mask_dtype in MASK_DTYPES:
+        compiled_laws.agent_tick(np.zeros((1, laws.WIDTH)), np.zeros(1), np.zeros(1, complex), np.zeros(1, mask_dtype), 1.0, 0.0, 0.0,
+                                 x.copy(), dt, compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", law_mode(p),
+                                 np.zeros(1), np.ones(1), 0.0, bool(g.enabled), g.vector(), np.full(1, 10.0 + 0j), np.zeros(1),
+                                 np.zeros(core_safety.N_MEMORY))
 
 
 class AgentProcess:

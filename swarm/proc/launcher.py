@@ -76,6 +76,10 @@ as outside the run: a forged t_s could otherwise make the recorder integrate to 
 
 STOP_GRACE_S = 5.0
 
+STATUS_SILENCE_S = 5.0
+"""An agent whose last Status arrived longer than this before the end of the run is reported silent
+(:meth:`Recorder.silent_agents`): it sends one a second."""
+
 POSE_GAP_S = 1.0
 """:attr:`Recorder.pose_grid_s`: poses further apart than this are not interpolated across."""
 
@@ -122,6 +126,7 @@ class Recorder:
         self.reshapes_seen: list[dict] = []  # every operator reshape, in order of arrival
         self.reshape_acks: dict[tuple[int, int], tuple[int, int]] = {}  # (boot, seq) → (index, start step), from the reference
         self.statuses: dict[str, object] = {}
+        self.status_at: dict[str, float] = {}  # monotonic arrival of each process's last Status
         self.counts: Counter[tuple[str, int]] = Counter()
         self.v_ext = np.zeros((self.N, 2))
         self.om_ext = np.zeros((self.N, 2))
@@ -341,6 +346,7 @@ class Recorder:
             return
         parsed, m = got
         self.statuses[m.who] = m
+        self.status_at[m.who] = self.clock_s()
         if parsed.kind is Kind.PROC_STATUS and m.who == "reference":
             self._note_reshape_acks(m)
         if parsed.kind is Kind.PROC_STATUS and m.who in self.world_names and m.state == "done":
@@ -506,7 +512,21 @@ class Recorder:
         d = np.sqrt(((r[:, None] - r[None]) ** 2).sum(-1))
         return [int(min(g.m, ((d[k] < g.r_out).sum() - 1)) + bool(g.pinned[k])) for k in range(self.N)]
 
+    def silent_agents(self, now: float | None = None) -> list[tuple[int, float | None]]:
+        """The agents whose last Status is older than :data:`STATUS_SILENCE_S` (or that sent none), with
+        its age in seconds (None: none). An agent sends one every second (``AgentOptions.status_period_s``)
+        from its event loop: a silent agent's loop is stuck (e.g. compiling, swarm.agent.runtime.warm_compiled_tick)
+        or its process starved, and its last counters say nothing about the rest of the run."""
+        now = self.clock_s() if now is None else now
+        out = []
+        for k in range(1, self.N + 1):
+            at = self.status_at.get(f"agent/{k}")
+            if at is None or now - at > STATUS_SILENCE_S:
+                out.append((k, None if at is None else now - at))
+        return out
+
     def message_stats(self, wall_s: float, dropped: dict[str, int]) -> dict:
+        now = self.clock_s()
         per_agent = {}
         total_rejects: Counter[str] = Counter()
         total_drops: Counter[str] = Counter()  # the network's (codec.NETWORK_DROPS: reordered), not rejects
@@ -518,6 +538,8 @@ class Recorder:
             total_drops.update(drops)
             per_agent[str(k)] = {
                 "last_status": m.state if m is not None else None,
+                # seconds between its last Status and the end of the run: more than a few, and the counters are stale
+                "last_status_age_s": round(now - self.status_at[f"agent/{k}"], 3) if f"agent/{k}" in self.status_at else None,
                 "ticks": c.get("ticks"),
                 "missed_ticks": c.get("missed_ticks"),
                 "holding_ticks": c.get("holding_ticks"),
@@ -863,6 +885,12 @@ class Launcher:
         world_status = rec.statuses.get("world")
         events = [e for e in (world_status.detail.split("; ") if world_status is not None and world_status.detail else []) if e]
         events += self.events
+        silent = rec.silent_agents()
+        if silent:  # said, not hidden behind its last counters (the 18 Dec 40-agent start-up that never ticked)
+            events.append(f"{len(silent)} of {rec.N} agents sent no Status in the last {STATUS_SILENCE_S:g} s of the run: "
+                          + ", ".join(f"{k} ({'none at all' if age is None else f'last {age:.0f} s before the end'})"
+                                      for k, age in silent[:12]) + (" ..." if len(silent) > 12 else "")
+                          + "; their counters are from before they went silent")
         reshapes = [entry for _, entry in rec.operator_reshapes()]
         extra = {
             "failure": self.failure,

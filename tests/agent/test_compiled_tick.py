@@ -319,3 +319,47 @@ def test_runtime_imports_and_falls_back_without_numba() -> None:
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     assert "numba is not installed" in proc.stdout
+
+
+@pytest.mark.parametrize("config", ["rovers5.toml", "sim6_ordered_rotating.toml"])
+def test_an_agents_ticks_call_only_signatures_it_loaded_before_going_alive(frozen_clock, monkeypatch, config: str) -> None:
+    """Each argument-type signature a tick hands the compiled kernel was loaded by the warm-up of the
+    agent's construction (runtime.warm_compiled_tick), in real time (the age-weighted float mask) and in
+    lockstep (the bool mask). A signature the warm-up misses is compiled in the first tick, on the
+    event loop, by every agent at once: a 40-agent swarm on 2 cores then never started (18 Dec)."""
+    real = kernel.agent_tick
+    calls: list[tuple] = []
+
+    def recording(*args):
+        calls.append(tuple(real.typeof_pyval(a) for a in args))
+        return real(*args)
+
+    monkeypatch.setattr(kernel, "agent_tick", recording)
+    positions = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])
+    realtime = agents("auto", config)
+    warmed = set(calls)
+    assert warmed and {a.engine for a in realtime.values()} == {"compiled"}
+    n_warm = len(calls)
+    frozen_clock.t += 0.05
+    feed_and_tick(realtime, positions, frozen_clock.t)
+    ticked = calls[n_warm:]
+    assert len(ticked) >= len(realtime)
+    assert any(sig[3] == real.typeof_pyval(np.zeros(1)) for sig in ticked)  # real time weighs its slots by age: the float mask
+    assert set(ticked) <= warmed, f"signatures compiled in a real-time tick: {set(ticked) - warmed}"
+    loaded = load(str(CONFIGS / config))
+    n_ticked = len(calls)
+    lockstep = {k: AgentProcess(loaded, AgentOptions(k=k, clock="lockstep", engine="auto"), NullBus(), Lifecycle()) for k in range(1, 6)}
+    warmed = set(calls[n_ticked:])
+    n_warm = len(calls)
+    for a in lockstep.values():
+        a.publish_state(0, 0.0)
+    for k, a in lockstep.items():
+        rels = tuple(Relative(id=j, r_rel=tuple(map(float, positions[j - 1] - positions[k - 1])), O_rel=0.1 * j,
+                              range_m=float(np.linalg.norm(positions[j - 1] - positions[k - 1]))) for j in lockstep if j != k)
+        for j, b in lockstep.items():
+            if j != k:
+                a.accept_state(b.bus.out[b.keys.state(j)], now_s=frozen_clock.t)
+        a.tick(Sensing(agent=k, seq=0, t_s=0.0, step=0, psi=0.4 * k, v_meas=0.0, omega_meas=0.0, neighbours=rels), None, 0, 0, a.dt)
+    ticked = calls[n_warm:]
+    assert len(ticked) == len(lockstep) and any(sig[3] == real.typeof_pyval(np.zeros(1, bool)) for sig in ticked)
+    assert set(ticked) <= warmed, f"signatures compiled in a lockstep tick: {set(ticked) - warmed}"

@@ -9,7 +9,7 @@ from swarm.proc.common import CMD_TIMEOUT_S, load
 from swarm.proc.launcher import Recorder
 from swarm.transport.codec import encode
 from swarm.transport.keys import SwarmKeys
-from swarm.transport.messages import Command, Pose
+from swarm.transport.messages import Command, Pose, Status
 
 SIM1 = str(Path(__file__).resolve().parents[2] / "configs" / "sim1_natural_tracking.toml")
 
@@ -54,3 +54,30 @@ def test_a_vehicle_whose_commands_stop_is_recorded_holding_not_moving_on() -> No
                 assert inputs[k] == (0.4, 0.1, False), (i, k, inputs[k])
         for k in (3, 4, 5):
             assert inputs[k] == (0.4, 0.1, False), (i, k, inputs[k])
+
+
+def test_an_agent_whose_status_stops_is_reported_silent_not_running() -> None:
+    """The 18 Dec start-up: 40 agents alive (liveliness) but stuck compiling; their last Status said
+    "running" with a second's counters. The run must say which agents went silent, and for how long."""
+    keys = SwarmKeys("rec")
+    rec = Recorder(load(SIM1), keys, "realtime")
+    rec.clock_s = clock = Clock()
+
+    def status(k: int, seq: int) -> None:
+        rec.on_status(keys.status(k), encode(Status(who=f"agent/{k}", seq=seq, t_s=float(seq), state="running",
+                                                    counters={"ticks": 20 * seq})))
+
+    for i in range(12):  # 12 s: agents 1-3 report every second, agent 4 stops after 2 s, agent 5 never reports
+        clock.now += 1.0
+        for k in (1, 2, 3, 4):
+            if k < 4 or i < 2:
+                status(k, i)
+    assert rec.silent_agents() == [(4, 10.0), (5, None)]
+    stats = rec.message_stats(12.0, {})["per_agent"]
+    assert stats["4"]["last_status"] == "running" and stats["4"]["last_status_age_s"] == 10.0
+    assert stats["1"]["last_status_age_s"] == 0.0 and stats["5"]["last_status_age_s"] is None
+    for i in range(12, 14):  # agent 4 back, agent 5 first heard: none silent
+        clock.now += 1.0
+        for k in range(1, 6):
+            status(k, i)
+    assert rec.silent_agents() == []
