@@ -299,8 +299,14 @@ async def swarm_realtime(cfg: Path, name: str, n: int, seconds: float, hosts: in
             tls = KeyDir(out / "keys").tls_files(f"recorder.{name}")
         probe = Probe((out / "router.txt").read_text().strip(), name, tls)
         t0 = time.monotonic()
-        await wait_for(lambda: len(probe.agents()) == n and all(c.get("ticks", 0) > 0 for c in probe.agents().values()),
-                       180, "every agent ticking")
+        try:
+            await wait_for(lambda: len(probe.agents()) == n and all(c.get("ticks", 0) > 0 for c in probe.agents().values()),
+                           180, "every agent ticking")
+        except TimeoutError:
+            seen = probe.agents()
+            idle = sorted(int(w.split("/")[1]) for w, c in seen.items() if not c.get("ticks", 0))
+            raise TimeoutError(f"every agent ticking: after 180 s {len(seen)} of {n} agents had reported a Status, "
+                               f"{len(idle)} of them with 0 ticks {idle[:20]}; run directory {out}") from None
         startup = time.monotonic() - t0
         await asyncio.sleep(warm)
         is_agent = [k for k in pids if k.startswith(("agent", "host"))]
