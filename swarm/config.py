@@ -199,6 +199,7 @@ class Safety(Base):
     yield_window_s: NonNeg = 0.0
     stuck_rate_m_s: NonNeg = 0.0
     stuck_window_s: Pos = 2.0
+    settled_error_m: NonNeg = 0.0  # e_set of the settled gate (S12), m (0: off)
 
 
 class Scenario(Base):
@@ -682,7 +683,8 @@ def safety_params(sc: Scenario, bounds: DerivedBounds, tick_s: float | None = No
                        commit_min_speed_m_s=t.commit_min_speed_m_s, commit_until_clear=t.commit_until_clear,
                        commit_side_rad=t.commit_side_rad, yield_speed_m_s=t.yield_speed_m_s, yield_reach_m=t.yield_reach_m,
                        yield_error_m=t.yield_error_m, yield_turn_rad=t.yield_turn_rad,
-                       yield_window_s=t.yield_window_s, stuck_rate_m_s=t.stuck_rate_m_s, stuck_window_s=t.stuck_window_s)
+                       yield_window_s=t.yield_window_s, stuck_rate_m_s=t.stuck_rate_m_s, stuck_window_s=t.stuck_window_s,
+                       settled_error_m=t.settled_error_m)
     if not t.enabled:
         return out
     if t.gamma * h > 1.0:
@@ -799,6 +801,12 @@ def build_setup(
     if guard.enabled and guard.stuck_rate_m_s > 0.0 and (discretisation or sc.discretisation) == "exact":
         raise ConfigError("safety.stuck_rate_m_s > 0 (the stuck gate of S11, in the filter's memory) is held per tick; the exact "
                           "discretisation's RK4 stages have none: set it to 0 for --exact", "$.safety.stuck_rate_m_s")
+    if guard.enabled and guard.settled_error_m > 0.0 and (discretisation or sc.discretisation) == "exact":
+        raise ConfigError("safety.settled_error_m > 0 (the settled gate of S12) reads the neighbours' rows once per tick; the "
+                          "exact discretisation's RK4 stages have none: set it to 0 for --exact", "$.safety.settled_error_m")
+    if guard.enabled and guard.settled_error_m > 0.0 and sc.sim.comm.enabled:
+        raise ConfigError("safety.settled_error_m > 0 (the settled gate of S12) is not supported with [sim.comm] (it reads "
+                          "the undelayed rows): set it to 0", "$.safety.settled_error_m")
     # with the filter on, every pair starts outside its inflated disc whatever the headings: centres ≥ D + 2l
     separation = guard.distance_m + 2.0 * guard.lookahead_m if guard.enabled else 0.0
     initial = initial_conditions(sc, seeds, separation)

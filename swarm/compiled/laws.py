@@ -513,12 +513,12 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
     (4.13); ``scratch``: ``t_v``, ``t_psi`` (M), ``t_c``, ``t_e`` (M) ℂ, ``t_rot`` (3, M), then the slots'
     turns ``rot_rel``, ``rot_phi`` (M) ℂ, filled by the caller (:func:`slot_rotations`). A holding
     agent (no neighbours) has every rate 0 and a nominal v = ω = 0. ``guard``: (``guard_on``,
-    ``g_par``, ``g_x``, ``g_y``, ``g_psi``, ``g_count``, ``g_pdx``, ``g_pdy``, ``g_vel``, ``g_mem``, ``g_dt``): with
+    ``g_par``, ``g_x``, ``g_y``, ``g_psi``, ``g_count``, ``g_pdx``, ``g_pdy``, ``g_vel``, ``g_mem``, ``g_dt``, ``g_err``): with
     ``guard_on`` the collision filter :func:`swarm.core.safety.filter_step` with ``g_par``
     (:meth:`swarm.core.safety.SafetyParams.vector`) on the first ``g_count`` sensed agents: r_jk^k
     (``g_x``, ``g_y``, m), their headings in own frame ``g_psi``, look-ahead velocities ``g_pdx``,
     ``g_pdy`` where ``g_vel``, the agent's filter memory ``g_mem`` (updated in place, (S9)) and the tick
-    ``g_dt`` it is held for; the observer (3.31) then uses the filtered v, as
+    ``g_dt`` it is held for, each sensed agent's |ê_j| ``g_err`` (S12, +inf: no row); the observer (3.31) then uses the filtered v, as
     :func:`swarm.core.laws.agent_update` does. Returns the rates of v̂, ψ̂, Ĝ (α, β), Ĝ̇ (α, β), ĉ, ẑ,
     ê, θ̂, ϖ̂, w, then ẑ̇_k as the laws used it (published), v, ω, holding, clamp active, the filter's
     status (0 when off).
@@ -530,7 +530,7 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
     c_k, z_k, v_k, p_k, Ga_k, Gb_k, Gda_k, Gdb_k, e_k, theta_k, varpi_k, w_k = x
     flow_in, split, flows_out = flow
     t_v, t_psi, t_c, t_e, t_rot, rot_rel, rot_phi = scratch
-    guard_on, g_par, g_x, g_y, g_psi, g_count, g_pdx, g_pdy, g_vel, g_mem, g_dt = guard
+    guard_on, g_par, g_x, g_y, g_psi, g_count, g_pdx, g_pdy, g_vel, g_mem, g_dt, g_err = guard
     M = mask.shape[0]
     eps = par[P_EPS]
     eps2 = eps * eps
@@ -569,7 +569,7 @@ def agent_rates(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, par, satu
             q_ref = complex(sv, g_par[core_safety.P_LOOK] * sw) * complex(math.cos(psi_check), math.sin(psi_check))
         v, omega, status = filter_step(v, omega, psi_own, g_x, g_y, g_psi, g_pdx, g_pdy, g_vel, g_count, g_par,
                                        par[P_V_LO], par[P_V_HI], par[P_OM_LO], par[P_OM_HI], q_ref.real, q_ref.imag, g_mem, g_dt,
-                                       abs(e_k))
+                                       abs(e_k), g_err)
     e_dot = e_dot_free - v * u_own  # (3.31): its −v_k u(ψ_k) term
 
     # -- holding: no neighbours ⇒ frozen estimates --
@@ -636,8 +636,24 @@ def agent_step(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, dt, par, s
 
 
 @njit(cache=True)
+def guard_errors(rows, idx, mask, g_ids, count, g_err):
+    """The settled gate's |ê_j| (S12) of the first ``count`` sensed bodies, into ``g_err``: for body
+    ``g_ids[i]`` (the slot value of :data:`idx`: agent id, 0 the reference) the |ê_j| = sqrt(x² + y²) of the
+    row of the first slot m with ``mask[m]`` and ``idx[m] == g_ids[i]`` (:func:`swarm.core.laws.row_error`),
+    +inf when no slot holds it (a sensed body that is not a neighbour this tick)."""
+    for i in range(count):
+        g_err[i] = math.inf
+        for m in range(mask.shape[0]):
+            if mask[m] and idx[m] == g_ids[i]:
+                x = rows[m, R_E]
+                y = rows[m, R_E + 1]
+                g_err[i] = math.sqrt(x * x + y * y)
+                break
+
+
+@njit(cache=True)
 def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator, mode, flow_in, split, w_draw,
-               guard_on, g_par, g_rel, g_psi, g_mem):  # fmt: skip
+               guard_on, g_par, g_rel, g_psi, g_mem, g_err):  # fmt: skip
     """One agent process's tick, as :meth:`swarm.agent.runtime.AgentProcess.tick` runs it on numpy.
 
     ``rows`` (M, WIDTH): the packed rows of the slots, each in its sender's frame; ``O_rel`` (M) O_kj;
@@ -648,7 +664,8 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     ``split`` (M) the partition fractions, ``w_draw`` the reset draw (:func:`swarm.core.order.reset_draw`).
     ``guard_on``: the collision filter with ``g_par`` on the sensed agents ``g_rel`` (K) ℂ r_jk^k and
     ``g_psi`` (K) their headings in own frame, ``g_mem`` (:data:`swarm.core.safety.N_MEMORY`,) the
-    filter's memory, updated in place (S9). Returns (new state (N_STATE,), published row (WIDTH,)
+    filter's memory, updated in place (S9), ``g_err`` (K) each sensed body's |ê_j| from its row this tick
+    (+inf: none), for the settled gate (S12). Returns (new state (N_STATE,), published row (WIDTH,)
     as :func:`swarm.core.laws.pack_published` packs it, v, ω, holding, clamp active, new state
     finite, the flows f_kj handed out (M), the filter's status).
     """
@@ -680,7 +697,7 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     x_new, v, omega, holding, clamped, status = agent_step(
         rows, idx, O_rel, r_rel, mask, d_star, phi_star, psi, own, dt, par, saturate, integrator, mode, w_draw, row,
         (flow_in, split, flows_out), (t_v, t_psi, t_c, t_e, t_rot, rot_rel, rot_phi),
-        (guard_on, g_par, g_x, g_y, g_psi, K, g_pd, g_pd, g_vel, g_mem, dt),
+        (guard_on, g_par, g_x, g_y, g_psi, K, g_pd, g_pd, g_vel, g_mem, dt, g_err),
     )  # fmt: skip
     c, z, vh, ph, Ga, Gb, Gda, Gdb, e, th, vp, wt = x_new
     new = np.empty(N_STATE)

@@ -169,7 +169,7 @@ def agent_update(
         q_ref = np.where(holding, 0j, q_ref)
         res = safety.safety_filter(guard.params, v, omega, own.psi, guard.r_rel, guard.psi_nbr, guard.mask,
                                    (iv.v_lo, iv.v_hi, iv.omega_lo, iv.omega_hi), q_ref=q_ref, memory=guard.memory, dt=guard.dt,
-                                   err_m=np.abs(s.e_hat))
+                                   err_m=np.abs(s.e_hat), nbr_err_m=guard.nbr_err)
         v, omega, status, memory = res.v, res.omega, res.status, res.memory
     e_dot = e_dot_free - v * np.exp(1j * own.psi)
 
@@ -237,6 +237,16 @@ def pack_rows(
     for i, G in enumerate((s.G_hat, s.G_hat_dot, G_hat_ddot)):
         mats[..., 2 * i : 2 * i + 2] = G
     return out
+
+
+_E = _NS + 2 * VECTORS.index("e_hat")  # ê's (re, im) columns
+
+
+def row_error(rows: np.ndarray) -> np.ndarray:
+    """|ê_j| = sqrt(x² + y²) of packed rows (..., WIDTH), m: frame invariant (the settled gate (S12) of
+    :mod:`swarm.core.safety` reads it from each sensed neighbour's row; the compiled runtimes do the same sums)."""
+    x, y = rows[..., _E], rows[..., _E + 1]
+    return np.sqrt(x * x + y * y)
 
 
 # advance_rows: each estimate and the derivative it is moved along (columns of the packed row)

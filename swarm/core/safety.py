@@ -14,6 +14,7 @@ that no pair of bodies (discs of radius R) overlaps, and the result stays in [v�
 | memory: a committed detour after blocked progress | (S9)             | :func:`filter_step`, :func:`safety_filter` (``memory=``) |
 | a settled agent makes room                       | (S10)             | :func:`make_room`, :func:`filter_step`, :func:`safety_filter` (``err_m=``) |
 | stuck gate: cone and commitment only without progress | (S11)        | :func:`filter_step`, :func:`safety_filter` (``memory=``, ``err_m=``) |
+| settled gate: cone and commitment on a settled neighbour | (S12)     | :func:`filter_step` (``nbr_err``), :func:`safety_filter` (``nbr_err_m=``) |
 | margin for one sampled, delayed tick             | (S8)              | :func:`required_margin`         |
 
 **Construction.** The unicycle (3.1) cannot move sideways, so the barrier is put on the look-ahead
@@ -115,6 +116,16 @@ slots anyway. With the gate they act only while ē − |ê_k| < u_s W_s, ē the 
 low-passed with time constant W_s = ``stuck_window_s``, u_s = ``stuck_rate_m_s``: evidence, from k's own
 estimator and nothing else, that its error has stopped falling at u_s (:func:`filter_step`).       (S11)
 
+**Settled gate** (off unless ``settled_error_m`` > 0): the other side of the pair. Each neighbour's
+published row carries its own ê_j of (3.31) (|ê_j| is frame invariant), so the cone of (S7) and the
+blocked ticks of (S9) also act on a neighbour j with |ê_j| < e_set = ``settled_error_m``: for the pair
+(k, j) they act when
+
+    stuck_k (S11)  or  |ê_j| < e_set;   a sensed body with no row this tick: |ê_j| = +inf (not settled)   (S12)
+
+(without (S11), ``stuck_rate_m_s`` = 0, only the second clause). An agent pressed against a settled ring
+gets them at once; two agents that meet while both converge do not. Only the nominal changes, never the rows.
+
 **Discrete time** (:func:`required_margin`, docs/safety.md): with data τ old and the command held
 for dt, a tick whose sample has h ≥ 0 keeps |p_k − p_j| ≥ D − m_req over its whole application when
 γ dt ≤ 1, with
@@ -155,8 +166,8 @@ STATUS_NAMES = ("nominal", "modified", "infeasible", "deadlock_break")
 (P_DIST, P_LOOK, P_GAMMA, P_SQRT_WV, P_SQRT_WW, P_DEAD_RATIO, P_DEAD_COS, P_DEAD_SIN, P_FRAME, P_DEAD_CONE,
  P_COMMIT_S, P_COMMIT_WINDOW, P_COMMIT_SPEED, P_COMMIT_REACH, P_COMMIT_MIN, P_COMMIT_CLEAR, P_COMMIT_SIDE,
  P_YIELD_SPEED, P_YIELD_REACH, P_YIELD_ERROR, P_YIELD_COS, P_YIELD_SIN, P_YIELD_WINDOW,
- P_STUCK_RATE, P_STUCK_WINDOW) = range(25)
-N_PARAMS = 25
+ P_STUCK_RATE, P_STUCK_WINDOW, P_SETTLED) = range(26)
+N_PARAMS = 26
 
 # the filter's per-agent memory of (S9) (:func:`filter_step`): float vector, carried from tick to tick
 MEM_BLOCKED = 0  # running mean (time constant commit_window_s) of "blocked by a neighbour in contact ahead"
@@ -200,6 +211,8 @@ class SafetyParams:
     the neighbour (then counter-clockwise); 0: always counter-clockwise.
     ``stuck_rate_m_s``: > 0: the stuck gate (S11): the cone of (S7) and the commitment (S9) act only while
     the agent's own |ê_k|, low-passed over ``stuck_window_s``, falls slower than this, m/s (0: off).
+    ``settled_error_m``: e_set > 0: the settled gate (S12): the cone and the commitment also act on a
+    neighbour whose published |ê_j| is below this, m (0: off); with ``stuck_rate_m_s`` = 0 they act only then.
     """
 
     enabled: bool = False
@@ -229,6 +242,7 @@ class SafetyParams:
     yield_window_s: float = 0.0
     stuck_rate_m_s: float = 0.0
     stuck_window_s: float = 2.0
+    settled_error_m: float = 0.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -254,6 +268,7 @@ class SafetyParams:
             ("yield_window_s", self.yield_window_s >= 0.0, "must be ≥ 0"),
             ("stuck_rate_m_s", self.stuck_rate_m_s >= 0.0, "must be ≥ 0"),
             ("stuck_window_s", self.stuck_window_s > 0.0, "must be > 0"),
+            ("settled_error_m", self.settled_error_m >= 0.0, "must be ≥ 0"),
             ("range_m", self.range_m > 0.0, "must be > 0"),
             ("max_neighbours", self.max_neighbours >= 1, "must be ≥ 1"),
         )
@@ -301,6 +316,7 @@ class SafetyParams:
         out[P_YIELD_WINDOW] = self.yield_window_s
         out[P_STUCK_RATE] = self.stuck_rate_m_s
         out[P_STUCK_WINDOW] = self.stuck_window_s
+        out[P_SETTLED] = self.settled_error_m
         return out
 
 
@@ -346,7 +362,8 @@ class SafetyInput(NamedTuple):
     ``psi_nbr`` the neighbours' headings in k's frame (ψ_j − O_k), rad; ``mask`` bool, which slots
     are sensed agents. :func:`swarm.core.laws.agent_update` runs the filter with ``params`` on it.
     ``memory`` (…, :data:`N_MEMORY`): the agents' filter memory before this tick (S9), and ``dt`` the
-    tick, s; None: no memory (the filter as :func:`filter_one`)."""
+    tick, s; None: no memory (the filter as :func:`filter_one`). ``nbr_err`` (…, K): each slot's |ê_j|, m,
+    from j's row this tick (+inf: a sensed body with no row), for the settled gate (S12); None: none known."""
 
     params: SafetyParams
     r_rel: np.ndarray
@@ -354,6 +371,7 @@ class SafetyInput(NamedTuple):
     mask: np.ndarray
     memory: np.ndarray | None = None
     dt: float | np.ndarray = 0.0
+    nbr_err: np.ndarray | None = None
 
 
 def lookahead_velocity(v: np.ndarray, omega: np.ndarray, psi: np.ndarray, lookahead_m: float) -> np.ndarray:
@@ -578,7 +596,7 @@ def filter_one(
     (0, 0 for a fixed goal: then the tie-break acts on the nominal itself).
     """
     return filter_solve(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                        v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, True)
+                        v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, True, rel_x, 0.0)
 
 
 def filter_solve(
@@ -586,10 +604,12 @@ def filter_solve(
     rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray,
     pdot_x: np.ndarray, pdot_y: np.ndarray, vel_known: np.ndarray, count: int,
     par: np.ndarray, v_lo: float, v_hi: float, omega_lo: float, omega_hi: float,
-    ref_x: float, ref_y: float, tie_break: bool, cone_on: bool,
+    ref_x: float, ref_y: float, tie_break: bool, cone_on: bool, nbr_err: np.ndarray, settled: float,
 ) -> tuple[float, float, int]:
     """:func:`filter_one`'s (S4)-(S6), then with ``tie_break`` the right-hand rule (S7); arguments as there.
-    ``cone_on``: the cone test of (S7) (``deadlock_cone_rad``) may fire (False: the stuck gate (S11) is closed)."""
+    ``cone_on``: the cone test of (S7) (``deadlock_cone_rad``) may fire on every neighbour (False: the stuck
+    gate (S11) is closed); with ``settled`` = e_set > 0 it also fires on a neighbour j with ``nbr_err[j]`` < e_set
+    (the settled gate, S12; ``nbr_err`` is read only then)."""
     dist = par[P_DIST]
     look = par[P_LOOK]
     gamma = par[P_GAMMA]
@@ -676,7 +696,8 @@ def filter_solve(
             along = -(dxs[j] * q0wx + dys[j] * q0wy)  # (p_j − p_k)·ρ0: j has a component along ρ0
             # ρ0 cut to (almost) nothing by a row it violates, or aimed within the cone at a neighbour in contact
             dn = math.sqrt(dxs[j] * dxs[j] + dys[j] * dys[j])
-            aimed = cone_on and along > cone * q0abs * dn and dn < dist + look
+            gate = cone_on or (settled > 0.0 and nbr_err[j] < settled)  # (S11) or (S12)
+            aimed = gate and along > cone * q0abs * dn and dn < dist + look
             if along > 0.0 and (aimed or (slow and not satisfies(nx[j:], ny[j:], nb[j:], 1, x0, y0))):
                 blocked = True
                 break
@@ -751,7 +772,7 @@ def filter_step(
     rel_x: np.ndarray, rel_y: np.ndarray, psi_nbr: np.ndarray,
     pdot_x: np.ndarray, pdot_y: np.ndarray, vel_known: np.ndarray, count: int,
     par: np.ndarray, v_lo: float, v_hi: float, omega_lo: float, omega_hi: float,
-    ref_x: float, ref_y: float, mem: np.ndarray, dt: float, err_m: float,
+    ref_x: float, ref_y: float, mem: np.ndarray, dt: float, err_m: float, nbr_err: np.ndarray,
 ) -> tuple[float, float, int]:
     """One tick of the filter with its memory: :func:`filter_one`, then the committed detour (S9).
 
@@ -785,6 +806,12 @@ def filter_step(
     not, the cone of (S7) does not fire and no tick counts as blocked, so an agent that is closing on its
     slot, however a neighbour cuts its command, neither turns aside on the cone nor commits; the
     right-hand rule on a violated row (S7) and (S10) are not gated.
+
+    With ``settled_error_m`` = e_set > 0 (the settled gate, S12) the cone and the blocked test also act on
+    each neighbour j whose |ê_j| (``nbr_err[j]``, m, from j's published row; +inf for a sensed body with no
+    row this tick) is below e_set, whatever (S11) says: an agent pressed against a settled one gets (S7)'s
+    cone and (S9) at once, an encounter of two converging agents does not. Without (S11)
+    (``stuck_rate_m_s`` = 0) they then act only on settled neighbours. ``nbr_err`` is read only when e_set > 0.
     """
     if par[P_YIELD_SPEED] > 0.0 and par[P_YIELD_WINDOW] > 0.0:  # (S10)'s pressed mean, before it is used
         reach_y = par[P_DIST] + par[P_YIELD_REACH]
@@ -798,7 +825,8 @@ def filter_step(
                 near = 1.0
         mem[MEM_PRESSED] += min(dt / par[P_YIELD_WINDOW], 1.0) * (near - mem[MEM_PRESSED])
     v_y, w_y, yielded = make_room(v_nom, omega_nom, psi, rel_x, rel_y, psi_nbr, count, par, err_m, mem[MEM_PRESSED])
-    stuck = True  # (S11): the cone and the commitment act only on an agent that has stopped closing on its slot
+    settled = par[P_SETTLED]  # (S12): and on a neighbour that is itself settled (e_set > 0)
+    stuck = not (settled > 0.0)  # (S11): the cone and the commitment act only on an agent that has stopped closing on its slot
     if par[P_STUCK_RATE] > 0.0:
         lag = par[P_STUCK_RATE] * par[P_STUCK_WINDOW]  # u_s W_s: the low-pass's lag behind a ramp falling at u_s
         if mem[MEM_SEEN] > 0.0:
@@ -810,7 +838,7 @@ def filter_step(
     commit = par[P_COMMIT_S]
     if commit <= 0.0:
         v, w, status = filter_solve(v_y, w_y, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, stuck)
+                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, stuck, nbr_err, settled)
         if yielded and status == NOMINAL:
             status = MODIFIED
         return v, w, status
@@ -827,6 +855,7 @@ def filter_step(
     near_x = 0.0
     near_y = 0.0
     ahead = False
+    ahead_gated = False  # a neighbour in contact ahead that (S11) or (S12) lets count
     for j in range(count):
         dx = look * c - (rel_x[j] + look * math.cos(psi_nbr[j]))
         dy = look * s - (rel_y[j] + look * math.sin(psi_nbr[j]))
@@ -838,6 +867,8 @@ def filter_step(
                 near_y = dy
             if moving and dx * r0x + dy * r0y < 0.0:  # (p_j − p_k)·ρ0 > 0
                 ahead = True
+                if stuck or (settled > 0.0 and nbr_err[j] < settled):
+                    ahead_gated = True
     clear = par[P_COMMIT_CLEAR] > 0.0 and not ahead
     if mem[MEM_COMMIT] > 0.0 and near_d < math.inf and near_d > 0.0 and not clear:
         sc = par[P_COMMIT_SPEED] / near_d
@@ -848,15 +879,15 @@ def filter_step(
         v_c = qx * c + qy * s  # back to (v, ω) through (S2)
         w_c = (qy * c - qx * s) / look
         v, w, status = filter_solve(v_c, w_c, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, False, False)
+                                    v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, False, False, nbr_err, 0.0)
         mem[MEM_COMMIT] = max(mem[MEM_COMMIT] - dt, 0.0)
         if status != INFEASIBLE:
             status = DEADLOCK_BREAK
         return v, w, status
     mem[MEM_COMMIT] = 0.0
     v, w, status = filter_solve(v_y, w_y, psi, rel_x, rel_y, psi_nbr, pdot_x, pdot_y, vel_known, count, par,
-                                v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, stuck)
-    blocked = 1.0 if (status != NOMINAL and ahead and stuck) else 0.0
+                                v_lo, v_hi, omega_lo, omega_hi, ref_x, ref_y, True, stuck, nbr_err, settled)
+    blocked = 1.0 if (status != NOMINAL and ahead_gated) else 0.0
     if yielded and status == NOMINAL:
         status = MODIFIED
     mem[MEM_BLOCKED] += min(dt / par[P_COMMIT_WINDOW], 1.0) * (blocked - mem[MEM_BLOCKED])
@@ -1004,6 +1035,7 @@ def safety_filter(
     memory: np.ndarray | None = None,
     dt: float | np.ndarray = 0.0,
     err_m: np.ndarray | None = None,
+    nbr_err_m: np.ndarray | None = None,
 ) -> SafetyResult:
     """The filter (S4)-(S7) for every agent of a leading shape (…): :func:`filter_one`, vectorised.
 
@@ -1014,7 +1046,8 @@ def safety_filter(
     ``memory`` (…, :data:`N_MEMORY`), ``dt`` (s, or (…)): the filter's memory and the tick, as :func:`filter_step`
     (S9); the new memory is returned (not changed in place). None: no memory (:func:`filter_one`).
     ``err_m`` (…): |ê_k| of (3.31), m, for (S10) :func:`make_room` (None: no room made) and the stuck gate
-    (S11; None reads 0: never stuck), as :func:`filter_step`.
+    (S11; None reads 0: never stuck), as :func:`filter_step`. ``nbr_err_m`` (…, M): each slot's |ê_j|, m, for
+    the settled gate (S12; +inf: no row; None: no neighbour is known settled), read only with ``memory``.
     """
     v_lo, v_hi, w_lo, w_hi = (float(x) for x in limits)
     v_nom = np.asarray(v_nom, dtype=float)
@@ -1064,7 +1097,12 @@ def safety_filter(
             v0 = np.where(yielded, v0 + (qx * cy + qy * sy), v0)
             w0 = np.where(yielded, w0 + (qy * cy - qx * sy) / p.lookahead_m, w0)
     # (S11): the stuck gate, from |ê_k| and the memory (filter_step); open everywhere without memory
-    stuck = np.ones(K, bool)
+    settled_on = p.settled_error_m > 0.0 and memory is not None  # (S12), as filter_step (which always has a memory)
+    stuck = np.full(K, not settled_on)
+    settled_j = np.zeros((K, n_slots), bool)
+    if settled_on and nbr_err_m is not None:
+        settled_j = fmask & (np.broadcast_to(np.asarray(nbr_err_m, dtype=float), (*lead, n_slots)).reshape(K, n_slots)
+                             < p.settled_error_m)
     stuck_new = None
     if p.stuck_rate_m_s > 0.0 and memory is not None:
         mem_s = np.broadcast_to(np.asarray(memory, dtype=float), (*lead, N_MEMORY)).reshape(K, N_MEMORY)
@@ -1089,7 +1127,9 @@ def safety_filter(
         moving = r0x * r0x + r0y * r0y > least * least
         dn = np.sqrt(flat.d_x * flat.d_x + flat.d_y * flat.d_y)
         contact = fmask & (dn < p.distance_m + p.commit_reach_m)
-        ahead = (contact & moving[:, None] & (flat.d_x * r0x[:, None] + flat.d_y * r0y[:, None] < 0.0)).any(-1)
+        ahead_j = contact & moving[:, None] & (flat.d_x * r0x[:, None] + flat.d_y * r0y[:, None] < 0.0)
+        ahead = ahead_j.any(-1)
+        ahead_gated = (ahead_j & (stuck[:, None] | settled_j)).any(-1)  # (S11) or (S12)
         near = np.argmin(np.where(contact, dn, np.inf), -1)[:, None]
         near_d = np.take_along_axis(np.where(contact, dn, np.inf), near, -1)[:, 0]
         committed = (mem[:, MEM_COMMIT] > 0.0) & np.isfinite(near_d) & (near_d > 0.0) & (ahead | (not p.commit_until_clear))
@@ -1149,7 +1189,7 @@ def safety_filter(
         along = -(flat.d_x[q] * q0wx[:, None] + flat.d_y[q] * q0wy[:, None])
         cone = math.cos(p.deadlock_cone_rad) if p.deadlock_cone_rad > 0.0 else 2.0
         dn = np.sqrt(flat.d_x[q] ** 2 + flat.d_y[q] ** 2)
-        aimed = (along > cone * np.sqrt(q0n)[:, None] * dn) & (dn < p.distance_m + look) & stuck[q, None]
+        aimed = (along > cone * np.sqrt(q0n)[:, None] * dn) & (dn < p.distance_m + look) & (stuck[q, None] | settled_j[q])
         tx, ty, b = nx[q, :n_slots] * x0[q, None], ny[q, :n_slots] * y0[q, None], nb[q, :n_slots]
         violated = tx + ty < b - (_REL_TOL * (np.abs(tx) + np.abs(ty) + np.abs(b)) + _ABS_TOL)
         dead = test & (fmask[q] & (along > 0.0) & (aimed | (slow[:, None] & violated))).any(-1)
@@ -1183,7 +1223,7 @@ def safety_filter(
             new_mem[:, MEM_SEEN] = 1.0
         if commit_on:
             status = np.where(committed & solved, DEADLOCK_BREAK, status)
-            blocked = np.where((status_law != NOMINAL) & ahead & stuck, 1.0, 0.0)
+            blocked = np.where((status_law != NOMINAL) & ahead_gated, 1.0, 0.0)
             dt = np.broadcast_to(np.asarray(dt, dtype=float), lead).reshape(K)
             b = new_mem[:, MEM_BLOCKED] + np.minimum(dt / p.commit_window_s, 1.0) * (blocked - new_mem[:, MEM_BLOCKED])
             trig = b >= COMMIT_TRIGGER

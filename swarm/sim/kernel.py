@@ -43,6 +43,7 @@ from numba import njit
 from swarm import compiled
 from swarm.compiled import laws, layout
 from swarm.compiled.laws import (
+    R_E,
     R_PHI,
     R_THETA,
     R_W,
@@ -288,6 +289,8 @@ def run_block(
     g_psi = np.empty(max(K, 1))
     g_pd = np.zeros(max(K, 1))  # no neighbour velocities: every agent takes its half (S4)
     g_vel = np.zeros(max(K, 1), dtype=np.bool_)
+    g_err = np.full(max(K, 1), np.inf)  # the sensed agents' |ê_j| from their rows (S12; +inf: no row)
+    settled_on = guard_on and g_par[core_safety.P_SETTLED] > 0.0
     new_rows = np.empty((S, N, WIDTH))
     t_v = np.zeros(M)  # per-slot terms of the masked means, summed in numpy's order
     t_psi = np.zeros(M)
@@ -384,10 +387,19 @@ def run_block(
                 x = (c_hat[s, k], z_hat[s, k], v_hat[s, k], psi_hat[s, k], G_hat[s, k, 0], G_hat[s, k, 1], G_hat_dot[s, k, 0],
                      G_hat_dot[s, k, 1], e_hat[s, k], old[R_THETA], varpi_hat[s, k], old[R_W])  # θ̂_k, w_k travel in the rows
                 count = guard_neighbours(r, psi, s, k, O_k, K, g_range, g_d, g_j, g_x, g_y, g_psi) if guard_on else 0
+                if settled_on:  # (S12): |ê_j| of each sensed agent that is a neighbour this tick, from its row
+                    for i in range(count):
+                        g_err[i] = math.inf
+                        for m in range(M):
+                            if mask[s, k, m] and nbr[s, k, m] == g_j[i] + 1:
+                                ex = rows[g_j[i] + 1, R_E]
+                                ey = rows[g_j[i] + 1, R_E + 1]
+                                g_err[i] = math.sqrt(ex * ex + ey * ey)
+                                break
                 x_new, v, omega, holding, clamped, status = agent_step(
                     rows, nbr[s, k], O_buf, r_buf, mask[s, k], d_star[s, k], phi_law[s, k], psi[s, k] - O_k, x,
                     dt, par, saturate, integrator, rot_mode, w_draw, new_rows[s, k], flow, scratch,
-                    (guard_on, g_par, g_x, g_y, g_psi, count, g_pd, g_pd, g_vel, g_mem[s, k], dt),
+                    (guard_on, g_par, g_x, g_y, g_psi, count, g_pd, g_pd, g_vel, g_mem[s, k], dt, g_err),
                 )  # fmt: skip
                 if guard_on:
                     safety_counts[s, status] += 1
@@ -535,6 +547,7 @@ def _exact_stage(
     g_pd = np.zeros(max(K, 1))
     g_vel = np.zeros(max(K, 1), dtype=np.bool_)
     g_nomem = np.zeros(N_MEMORY)  # no filter memory in the exact mode (S9 is refused there: commit_s = 0)
+    g_noerr = np.full(max(K, 1), np.inf)  # nor the settled gate (S12 is refused there)
     for s in range(S):
         seed = seeds[s]
         pos0 = complex(ref_r0[i, 0], ref_r0[i, 1])
@@ -572,7 +585,7 @@ def _exact_stage(
             slot_rotations(table, nbr[s, k], O_rel[k], mask[s, k], phi_law[s, k], rot_rel, rot_phi)
             rates = agent_rates(table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own,
                                 par, saturate, integrator, rot_mode, (no_flow, split[k], flows0[k]), scratch,
-                                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel, g_nomem, dt))
+                                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel, g_nomem, dt, g_noerr))
             g_real[k, 0] = rates[0]
             g_real[k, 1] = rates[1]
             g_real[k, 2] = rates[4].real
@@ -629,7 +642,7 @@ def _exact_stage(
              holding, clamped, status) = agent_rates(
                 table, nbr[s, k], O_rel[k], r_rel[k], mask[s, k], d_star[s, k], phi_law[s, k], pp[s, k] - O_k, own, par, saturate,
                 integrator, rot_mode, (flow_in, split[k], flows_unused), scratch,
-                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel, g_nomem, dt),
+                (guard_on, g_par, g_x[k], g_y[k], g_psi[k], g_cnt[k], g_pd, g_pd, g_vel, g_nomem, dt, g_noerr),
             )  # fmt: skip
             kx, ky = KX[s, k], KY[s, k]
             kx[0], kx[1], kx[2], kx[3], kx[4], kx[5], kx[6] = c_dot, z_dot_state, e_dot, Gd_a, Gd_b, Gdd_a, Gdd_b

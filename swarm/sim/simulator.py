@@ -177,6 +177,16 @@ def nearest_within(r: np.ndarray, range_m: float, k_max: int) -> tuple[np.ndarra
     return idx, mask, d
 
 
+def guard_row_errors(idx: np.ndarray, gmask: np.ndarray, nbr: np.ndarray, mask: np.ndarray, err: np.ndarray) -> np.ndarray:
+    """The settled gate's |ê_j| (S12) per safety slot: ``idx``, ``gmask`` (S, N, K) the safety neighbours
+    (0-based agents, :func:`nearest_within`); ``nbr``, ``mask`` (S, N, M) the graph slots this tick (slot
+    value j + 1 for agent j, 0 the reference); ``err`` (S, N) each agent's |ê| from its published row.
+    Returns (S, N, K): err[j] where j is one of k's used graph slots, +inf otherwise (no row: not settled)."""
+    S = idx.shape[0]
+    has = ((nbr[:, :, None, :] == idx[:, :, :, None] + 1) & (mask[:, :, None, :] != 0)).any(-1) & gmask
+    return np.where(has, err[np.arange(S)[:, None, None], idx], np.inf)
+
+
 def closest_pairs(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The closest pair per seed of distances ``d`` (S, N, N) (inf on the diagonal): (distance (S,),
     a (S,), b (S,)) with 0-based a < b, the first such pair in (a, b) order on a tie."""
@@ -302,20 +312,26 @@ class Simulator:
     def _own(self, psi):
         return OwnData(d_star=self.d_star, phi_star=self.phi_law, psi=psi - self.O)
 
-    def _guard_view(self, r, psi) -> tuple[SafetyInput | None, np.ndarray]:
+    def _guard_view(self, r, psi, published=None, nbr=None, mask=None) -> tuple[SafetyInput | None, np.ndarray]:
         """The collision filter's input from world positions ``r`` (S, N) ℂ and headings ``psi``: the
         nearest agents within ``safety.range_m`` (:func:`nearest_within`) as r_jk^k = R(−O_k)(r_j − r_k)
-        and ψ_j − O_k, each agent's own frame (None when the filter is off); and the distances (S, N, N)."""
+        and ψ_j − O_k, each agent's own frame (None when the filter is off); and the distances (S, N, N).
+        With ``safety.settled_error_m`` > 0 and the rows ``published`` (S, N + 1, WIDTH) of this tick, the
+        graph slots ``nbr``, ``mask`` (S, N, M): each sensed agent's |ê_j| (S12) from its row when it is one
+        of k's neighbours this tick, +inf when not (:func:`guard_row_errors`)."""
         g = self.setup.safety
         if not g.enabled:
             d = np.abs(r[:, None, :] - r[:, :, None])
             d[:, np.arange(self.N), np.arange(self.N)] = np.inf
             return None, d
-        idx, mask, d = nearest_within(r, g.range_m, g.max_neighbours)
+        idx, gmask, d = nearest_within(r, g.range_m, g.max_neighbours)
         s_ix = self.s_ix
         O_k = self.O[:, :, None]
         r_rel = np.exp(-1j * O_k) * (r[s_ix, idx] - r[:, :, None])
-        return SafetyInput(g, r_rel, psi[s_ix, idx] - O_k, mask), d
+        nbr_err = None
+        if g.settled_error_m > 0.0 and published is not None:
+            nbr_err = guard_row_errors(idx, gmask, nbr, mask, laws.row_error(published[:, 1:]))
+        return SafetyInput(g, r_rel, psi[s_ix, idx] - O_k, gmask, nbr_err=nbr_err), d
 
     def _count_pairs(self, d, n, pair_min, pair_at) -> None:
         """Fold tick ``n``'s closest pair per seed into the running minimum (``pair_min`` (S,), ``pair_at`` (S, 3))."""
@@ -436,7 +452,7 @@ class Simulator:
                 else:
                     view, own, hops = self._comm_view(comm, n, ref_rows[n], r, ref.r0[n], psi, nbr, mask, phase, flow_table,
                                                       published[:, 1:], H if on_tree else None)
-                guard, dist = self._guard_view(r, psi)
+                guard, dist = self._guard_view(r, psi, published, nbr, mask)
                 if guard is not None:  # the filter's memory (S9), carried from tick to tick
                     guard = guard._replace(memory=g_mem, dt=st.dt)
                 self._count_pairs(dist, n, pair_min, pair_at)

@@ -269,7 +269,7 @@ def _mixed_cases(seed: int, n: int) -> list[dict]:
 
 
 def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | None = None, memory: np.ndarray | None = None,
-             dt: float = 0.0, err: np.ndarray | None = None) -> sf.SafetyResult:
+             dt: float = 0.0, err: np.ndarray | None = None, nbr_err: np.ndarray | None = None) -> sf.SafetyResult:
     """:func:`safety_filter` on the cases stacked along a leading axis (reshaped to ``shape``), with the
     filter's ``memory`` (cases, N_MEMORY) if given."""
     st = {k: np.array([c[k] for c in cases]) for k in cases[0]}
@@ -281,7 +281,8 @@ def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | Non
     a = {k: x.reshape(shape + x.shape[1:]) for k, x in st.items()}
     mem = None if memory is None else memory.reshape(shape + memory.shape[1:])
     return sf.safety_filter(p, a["v_nom"], a["omega_nom"], a["psi"], a["r_rel"], a["psi_nbr"], a["mask"], BOX, a["p_dot"], a["vel_mask"],
-                            a["q_ref"], memory=mem, dt=dt, err_m=None if err is None else err.reshape(shape))
+                            a["q_ref"], memory=mem, dt=dt, err_m=None if err is None else err.reshape(shape),
+                            nbr_err_m=None if nbr_err is None else nbr_err.reshape(shape + (M,)))
 
 
 CONE = sf.SafetyParams(enabled=True, deadlock_cone_rad=0.5, formation_frame=True)
@@ -310,10 +311,12 @@ COMMIT = dataclasses.replace(CONE, commit_s=2.0, commit_window_s=0.2)
 DT_MEM = 0.05
 
 
-def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, fn=sf.filter_step, err: float = 1e9) -> tuple[float, float, int]:
+def step_one(p: sf.SafetyParams, c: dict, mem: np.ndarray, dt: float = DT_MEM, fn=sf.filter_step, err: float = 1e9,
+             nbr_err: np.ndarray | None = None) -> tuple[float, float, int]:
+    nbr_err = np.full(M, np.inf) if nbr_err is None else nbr_err  # (S12): no neighbour's row known
     return fn(
         c["v_nom"], c["omega_nom"], c["psi"], c["rel_x"], c["rel_y"], c["psi_nbr"], c["pdot_x"], c["pdot_y"],
-        c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag, mem, dt, err,
+        c["vel_known"], c["count"], p.vector(), *BOX, c["q_ref"].real, c["q_ref"].imag, mem, dt, err, nbr_err,
     )  # fmt: skip
 
 
@@ -330,14 +333,25 @@ def random_memories(seed: int, n: int) -> np.ndarray:
 YIELD = dataclasses.replace(COMMIT, commit_side_rad=0.5, yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5, yield_turn_rad=1.2)
 YIELD_W = dataclasses.replace(YIELD, yield_window_s=0.2)  # with the persistence gate of the pressed mean
 STUCK = dataclasses.replace(YIELD, stuck_rate_m_s=0.05, stuck_window_s=0.2)  # with the stuck gate (S11)
+SETTLED = dataclasses.replace(STUCK, settled_error_m=0.3)  # (S11) or the settled gate (S12)
+SETTLED_ONLY = dataclasses.replace(YIELD, settled_error_m=0.3)  # (S12) alone: only settled neighbours
+
+
+def random_nbr_errors(seed: int, n: int) -> np.ndarray:
+    """(n, M): each slot's |ê_j| of (S12) in [0, 0.8] (about 40% below 0.3), one in five with no row (+inf),
+    and one case in four with every slot settled (0.1)."""
+    rng = np.random.default_rng(seed)
+    out = np.where(rng.random((n, M)) < 0.2, np.inf, rng.uniform(0.0, 0.8, (n, M)))
+    return np.where((rng.random(n) < 0.25)[:, None], 0.1, out)
 
 
 @pytest.mark.parametrize("params", [COMMIT, dataclasses.replace(COMMIT, formation_frame=False, deadlock_cone_rad=0.0),
                                     dataclasses.replace(COMMIT, deadlock_ratio=0.0),
                                     dataclasses.replace(COMMIT, commit_side_rad=0.3, commit_until_clear=True), YIELD, YIELD_W,
-                                    STUCK, dataclasses.replace(STUCK, commit_s=0.0, yield_speed_m_s=0.0)],
+                                    STUCK, dataclasses.replace(STUCK, commit_s=0.0, yield_speed_m_s=0.0), SETTLED, SETTLED_ONLY,
+                                    dataclasses.replace(SETTLED_ONLY, commit_s=0.0)],
                          ids=["cone", "plain", "no-tie-break", "side-clear", "make-room", "make-room-pressed", "stuck-gate",
-                              "stuck-gate-cone-only"])
+                              "stuck-gate-cone-only", "settled-gate", "settled-only", "settled-only-cone"])
 def test_batched_equals_scalar_with_the_memory(params):
     """(S9), (S10): filter_step (scalar, memory in place) against safety_filter (batched, memory returned):
     the same commands, statuses and new memories, with committed agents and agents that commit among
@@ -352,9 +366,10 @@ def test_batched_equals_scalar_with_the_memory(params):
     assert tie.sum() <= 2
     cases, plain, errs = [c for c, t in zip(cases, tie, strict=True) if not t], plain[~tie], errs[~tie]
     mem = random_memories(5, len(cases))
-    res = _batched(params, cases, memory=mem, dt=DT_MEM, err=errs)
+    nbr_errs = random_nbr_errors(6, len(cases))
+    res = _batched(params, cases, memory=mem, dt=DT_MEM, err=errs, nbr_err=nbr_errs)
     new = mem.copy()
-    one = np.array([step_one(params, c, new[i], err=errs[i]) for i, c in enumerate(cases)])
+    one = np.array([step_one(params, c, new[i], err=errs[i], nbr_err=nbr_errs[i]) for i, c in enumerate(cases)])
     assert np.array_equal(res.status, one[:, 2].astype(int))
     assert np.allclose(res.v, one[:, 0], rtol=1e-9, atol=1e-9)
     assert np.allclose(res.omega, one[:, 1], rtol=1e-9, atol=1e-9)
@@ -367,7 +382,25 @@ def test_batched_equals_scalar_with_the_memory(params):
     changed = (np.abs(one[:, 0] - plain[:, 0]) + np.abs(one[:, 1] - plain[:, 1]) > 1e-6) & detoured
     if params.commit_s > 0.0:
         assert changed.sum() > 100  # the detour is not the memoryless command (random cases: often the same box corner)
-    if params.stuck_rate_m_s > 0.0:  # (S11): the gate kept |ê| and closed on some agents, open on others
+    if params.settled_error_m > 0.0:  # (S12): the gate changed commands or memories, and nothing where it is wide open
+        count = np.array([c["count"] for c in cases])
+        known = np.arange(M)[None, :] < count[:, None]
+        all_settled = np.all(~known | (nbr_errs < params.settled_error_m), -1) & (count > 0)
+        off, off_mem = dataclasses.replace(params, settled_error_m=0.0), mem.copy()
+        base = np.array([step_one(off, c, off_mem[i], err=errs[i]) for i, c in enumerate(cases)])
+        differs = (base[:, 2] != one[:, 2]) | (np.abs(base[:, 0] - one[:, 0]) + np.abs(base[:, 1] - one[:, 1]) > 1e-9)
+        differs |= np.any(off_mem != new, -1)
+        if params.stuck_rate_m_s > 0.0:  # (S11) or (S12): opens more than (S11) alone
+            gate = new[:, sf.MEM_ERR_LP] - errs < params.stuck_rate_m_s * params.stuck_window_s
+            assert not np.any(differs & gate)  # stuck: (S12) adds nothing
+        else:  # (S12) alone: every neighbour settled is the ungated filter; far fewer firings elsewhere
+            assert not np.any(differs & all_settled)
+        assert differs.sum() > 5
+        hidden = mem.copy()  # the same neighbours with no rows (+inf) are not settled: as if nothing were known
+        blind = np.array([step_one(params, c, hidden[i], err=errs[i]) for i, c in enumerate(cases)])
+        blind_b = _batched(params, cases, memory=mem, dt=DT_MEM, err=errs)
+        assert np.array_equal(blind_b.status, blind[:, 2].astype(int)) and np.allclose(blind_b.memory, hidden, rtol=1e-12, atol=1e-12)
+    if params.stuck_rate_m_s > 0.0 and params.settled_error_m == 0.0:  # (S11): the gate kept |ê| and closed on some agents, open on others
         first = mem[:, sf.MEM_SEEN] == 0.0
         lag = params.stuck_rate_m_s * params.stuck_window_s
         assert np.all(new[:, sf.MEM_SEEN] == 1.0) and np.allclose(new[first, sf.MEM_ERR_LP], errs[first] + 2.0 * lag)
@@ -384,11 +417,12 @@ def test_batched_equals_scalar_with_the_memory(params):
     assert np.all(one[detoured & (one[:, 2] != sf.INFEASIBLE), 2] == sf.DEADLOCK_BREAK)
     for lo, hi, x in ((BOX[0], BOX[1], one[:, 0]), (BOX[2], BOX[3], one[:, 1])):
         assert np.all((x >= lo) & (x <= hi))  # the box holds on the detour too
-    shaped = _batched(params, cases[:12], (3, 4), mem[:12], DT_MEM, errs[:12])
-    assert np.array_equal(shaped.memory.reshape(12, -1), _batched(params, cases[:12], memory=mem[:12], dt=DT_MEM, err=errs[:12]).memory)
+    shaped = _batched(params, cases[:12], (3, 4), mem[:12], DT_MEM, errs[:12], nbr_errs[:12])
+    assert np.array_equal(shaped.memory.reshape(12, -1),
+                          _batched(params, cases[:12], memory=mem[:12], dt=DT_MEM, err=errs[:12], nbr_err=nbr_errs[:12]).memory)
     if params.yield_speed_m_s > 0.0:  # (S10) moved many nominals, and only agents within yield_error_m of their slot
         again = mem.copy()
-        far = np.array([step_one(params, c, again[i], err=1e9) for i, c in enumerate(cases)])
+        far = np.array([step_one(params, c, again[i], err=1e9, nbr_err=nbr_errs[i]) for i, c in enumerate(cases)])
         moved = np.abs(one[:, 0] - far[:, 0]) + np.abs(one[:, 1] - far[:, 1]) > 1e-9
         assert moved.sum() > 50 and np.all(errs[moved] < params.yield_error_m)
 
@@ -425,11 +459,12 @@ def test_numba_compiles_the_scalar_filter_unchanged():
     cases = _mixed_cases(31, 400)
     mem = random_memories(3, len(cases))
     errs = np.random.default_rng(4).uniform(0.0, 0.8, len(cases))
+    nbr_errs = random_nbr_errors(2, len(cases))
     for i, c in enumerate(cases):
         m_py, m_nb = mem[i].copy(), mem[i].copy()
-        par = (COMMIT, YIELD, YIELD_W, STUCK)[i % 4]  # with (S10) on three of four cases, the stuck gate (S11) on one
-        a = step_one(par, c, m_py, err=errs[i])
-        b = step_one(par, c, m_nb, fn=stepped, err=errs[i])
+        par = (COMMIT, YIELD, YIELD_W, STUCK, SETTLED, SETTLED_ONLY)[i % 6]  # (S10) on five of six, (S11), (S12) on some
+        a = step_one(par, c, m_py, err=errs[i], nbr_err=nbr_errs[i])
+        b = step_one(par, c, m_nb, fn=stepped, err=errs[i], nbr_err=nbr_errs[i])
         assert a[2] == b[2]
         assert a[:2] == pytest.approx(b[:2], abs=1e-12)
         assert np.allclose(m_py, m_nb, rtol=0.0, atol=1e-12)

@@ -224,6 +224,19 @@ def test_compiled_matches_numpy_with_the_stuck_gate() -> None:
     assert np.all(reference.pair_min_m >= 0.8)
 
 
+@pytest.mark.parametrize("stuck", [True, False], ids=["or-stuck", "settled-only"])
+def test_compiled_matches_numpy_with_the_settled_gate(stuck: bool) -> None:
+    """(S12) in the kernel (each sensed agent's |ê_j| from its row in ``pub`` when it is a graph neighbour
+    this tick, +inf otherwise) and in the numpy loop (swarm.sim.simulator.guard_row_errors): the same runs,
+    and the gate changed them against the same filter without it."""
+    memory = ("safety.formation_frame=true", "safety.deadlock_cone_rad=0.5", "safety.commit_s=3", "safety.commit_window_s=0.5",
+              *(("safety.stuck_rate_m_s=0.05", "safety.stuck_window_s=1") if stuck else ()))
+    compiled, reference = compare(load("crossing.toml", (*memory, "safety.settled_error_m=1.5")), 25.0, seeds=[1, 2])
+    ungated = run(load("crossing.toml", memory), "compiled", 25.0, [1, 2])
+    assert np.abs(ungated.r - compiled.r).max() > 0.01
+    assert np.all(reference.pair_min_m >= 0.8)
+
+
 def test_range_graph_crowd_with_the_safety_filter_matches_numpy() -> None:
     """Eleven agents on a 4 m ring (the crowd): up to 10 others within range, the K = 3 nearest taken."""
     sc = msgspec.structs.replace(crowd(), safety=msgspec.convert({"enabled": True, "max_neighbours": 3, "range_m": 6.0},
