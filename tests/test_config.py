@@ -717,6 +717,9 @@ def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name:
         (["safety.stuck_rate_m_s=-0.1"], "$.safety.stuck_rate_m_s"),
         (["safety.stuck_window_s=0.0"], "$.safety.stuck_window_s"),
         (["safety.enabled=true", "safety.stuck_rate_m_s=0.05", "discretisation='exact'"], "$.safety.stuck_rate_m_s"),  # per-tick memory
+        (["safety.settled_error_m=-0.1"], "$.safety.settled_error_m"),
+        (["safety.enabled=true", "safety.settled_error_m=0.3", "discretisation='exact'"], "$.safety.settled_error_m"),  # rows per tick
+        (["safety.enabled=true", "safety.settled_error_m=0.3", "sim.comm.on=true"], "$.safety.settled_error_m"),  # delayed rows
     ],
 )
 def test_bad_safety_values_name_the_field(overrides: list[str], field: str) -> None:

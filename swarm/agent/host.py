@@ -345,12 +345,15 @@ class AgentHost:
         rel = np.zeros((n, width), complex)
         psi = np.zeros((n, width))
         mask = np.zeros((n, width), bool)
+        err = np.full((n, width), np.inf) if first.guard.settled_error_m > 0.0 else None  # (S12): +inf pads (no row)
         for i, t in enumerate(tins):
             m = len(t.guard_rel)
             rel[i, :m] = t.guard_rel
             psi[i, :m] = t.guard_psi
             mask[i, :m] = True
-        return SafetyInput(first.guard, rel, psi, mask)
+            if err is not None and t.guard_err is not None:
+                err[i, :m] = t.guard_err
+        return SafetyInput(first.guard, rel, psi, mask, nbr_err=err)
 
     @staticmethod
     def _with_memory(guard: SafetyInput | None, agents: list, h: np.ndarray) -> SafetyInput | None:

@@ -159,6 +159,9 @@ class TickInputs(NamedTuple):
     """The collision filter on: the sensed r_jk^k of the K nearest agents of ``Sensing.safety``, nearest first; else None."""
     guard_psi: list[float] | None = None
     """Their headings in own frame, ψ_j − O_k (with :attr:`guard_rel`)."""
+    guard_err: list[float] | None = None
+    """With ``safety.settled_error_m`` > 0: each sensed body's |ê_j| (:func:`laws.row_error`) from its row
+    in a used slot of this tick, +inf for a body with no such row (the settled gate, S12); else None."""
 
     def law_mask(self) -> np.ndarray:
         """What the laws take as the mask: ``mask`` (bool), or the weights of the used slots (float)."""
@@ -169,8 +172,9 @@ class TickInputs(NamedTuple):
         if self.guard_rel is None:
             return None
         K = len(self.guard_rel)
+        nbr_err = None if self.guard_err is None else np.array([self.guard_err], float).reshape(1, K)
         return SafetyInput(params, np.array([self.guard_rel], complex).reshape(1, K), np.array([self.guard_psi], float).reshape(1, K),
-                           np.ones((1, K), bool))
+                           np.ones((1, K), bool), nbr_err=nbr_err)
 
     def law_rows(self) -> np.ndarray:
         """The rows (M, WIDTH) the laws read: as published, or moved by :attr:`shift`."""
@@ -249,7 +253,7 @@ def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: cor
         compiled_laws.agent_tick(np.zeros((1, laws.WIDTH)), np.zeros(1), np.zeros(1, complex), np.zeros(1, mask_dtype), 1.0, 0.0, 0.0,
                                  x.copy(), dt, compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", law_mode(p),
                                  np.zeros(1), np.ones(1), 0.0, bool(g.enabled), g.vector(), np.full(1, 10.0 + 0j), np.zeros(1),
-                                 np.zeros(core_safety.N_MEMORY))
+                                 np.zeros(core_safety.N_MEMORY), np.full(1, np.inf))
 
 
 class AgentProcess:
@@ -571,13 +575,14 @@ class AgentProcess:
         on = tin.guard_rel is not None
         g_rel = np.array(tin.guard_rel if on else (), complex)
         g_psi = np.array(tin.guard_psi if on else (), float)
+        g_err = np.array(tin.guard_err, float) if tin.guard_err is not None else np.full(g_psi.shape[0], np.inf)
         rows, O_rel, r_rel, mask = tin.law_rows(), np.array(tin.O_rel), np.array(tin.r_rel), tin.law_mask()
         all_finite = True
         for _ in range(n_sub):
             new, row, v, om, holding, clamped, finite, flows_out, status = self._laws.agent_tick(
                 rows, O_rel, r_rel, mask, self._d_star0, self._phi0, tin.sensing.psi,
                 flat, float(dt), self._law_vector, self._saturate, self._integrator, self._mode, flow_in, split, w_draw,
-                on, self._guard_vector, g_rel, g_psi, self.safety_memory)  # fmt: skip
+                on, self._guard_vector, g_rel, g_psi, self.safety_memory, g_err)  # fmt: skip
             all_finite = all_finite and finite
             flat = new
         finite = all_finite
@@ -695,14 +700,21 @@ class AgentProcess:
         if self.flow_random:  # one random partition per split period of swarm time (order.split_index)
             t = step * self.dt if step >= 0 else time.time() - self.epoch
             split = order.split_fractions(self.seed, np.array([k]), order.split_index(t, self.split_period_s), np.array([ids]))[0]
-        guard_rel = guard_psi = None
+        guard_rel = guard_psi = guard_err = None
         if self.guard.enabled:  # the K nearest sensed bodies, nearest first, ties by id (as swarm sim picks them)
             g = self.guard
             near = sorted((b for b in s.safety if b.id != k and b.id != 0 and b.range_m <= g.range_m), key=lambda b: (b.range_m, b.id))
             near = near[:g.max_neighbours]
             guard_rel = [complex(*b.r_rel) for b in near]
             guard_psi = [b.psi_rel_rad for b in near]
-        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift, weight, guard_rel, guard_psi)
+            if g.settled_error_m > 0.0:  # (S12): |ê_j| from the row of a used slot (ids[0] is the reference's)
+                slot = {}
+                for m in range(len(ids) - 1, 0, -1):  # the first used slot of each id wins
+                    if mask[m]:
+                        slot[ids[m]] = m
+                guard_err = [float(laws.row_error(np.asarray(rows[slot[b.id]]))) if b.id in slot else math.inf for b in near]
+        return TickInputs(s, bool(rels), rows, O_rel, r_rel, mask, ids, flows, own, split, shift, weight, guard_rel, guard_psi,
+                          guard_err)
 
     def complete(self, tin: TickInputs, u: laws.Update, new_state, step: int, sane: bool | None = None,
                  row: np.ndarray | None = None) -> None:

@@ -58,7 +58,7 @@ NO_BODIES = (np.zeros(0, complex), np.zeros(0))
 
 
 def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt, flow_in=None, split=None, draw=0.0, guard=OFF, bodies=NO_BODIES,
-               memory=None):
+               memory=None, nbr_err=None):
     M = mask.size
     flow_in = np.zeros(M) if flow_in is None else flow_in
     split = np.ones(M) if split is None else split
@@ -69,22 +69,24 @@ def numpy_tick(p, rows, O_rel, r_rel, mask, own_vals, state, dt, flow_in=None, s
     K = bodies[0].size
     u = laws.agent_update(p, own, state, view, split[None],
                           SafetyInput(guard, bodies[0][None], bodies[1][None], np.ones((1, K), bool),
-                                      None if memory is None else memory[None], dt))
+                                      None if memory is None else memory[None], dt, None if nbr_err is None else nbr_err[None]))
     new = laws.finish_step(p, euler_advance(state, u.deriv, dt), np.array([draw]))
     return new, laws.pack_published(p, own, new, u)[0], u
 
 
-def check_case(p, case, dt, fn, guard=OFF, bodies=NO_BODIES, memory=None) -> tuple[bool, bool, int]:
-    """One tick on both paths; with ``memory`` (the filter's, S9) both start from it and must end equal."""
+def check_case(p, case, dt, fn, guard=OFF, bodies=NO_BODIES, memory=None, nbr_err=None) -> tuple[bool, bool, int]:
+    """One tick on both paths; with ``memory`` (the filter's, S9) both start from it and must end equal;
+    ``nbr_err`` (K): the bodies' |ê_j| of (S12) (None: no rows, +inf on the compiled path)."""
     rows, O_rel, r_rel, mask, own, state = case
     rng = np.random.default_rng(int(1e6 * abs(O_rel[0])))
     M = mask.size
     flow_in, split, draw = rng.uniform(0.0, 2.0, M), rng.uniform(0.0, 1.0, M), float(rng.uniform())
-    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt, flow_in, split, draw, guard, bodies, memory)
+    ref_state, ref_row, u = numpy_tick(p, rows, O_rel, r_rel, mask, own, state, dt, flow_in, split, draw, guard, bodies, memory, nbr_err)
+    g_err = np.full(bodies[0].size, np.inf) if nbr_err is None else nbr_err
     mem = np.zeros(N_MEMORY) if memory is None else memory.copy()
     new, row, v, om, holding, clamped, finite, flows, status = fn(
         rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(p), bool(p.saturate), p.controller == "integrator",
-        law_mode(p), flow_in, split, draw, guard.enabled, guard.vector(), *bodies, mem,
+        law_mode(p), flow_in, split, draw, guard.enabled, guard.vector(), *bodies, mem, g_err,
     )
     if memory is not None and guard.enabled:
         np.testing.assert_allclose(mem, u.safety_memory[0], rtol=TOL, atol=TOL)
@@ -178,6 +180,31 @@ def test_agent_tick_with_the_filter_memory_matches_numpy_chain(params) -> None:
     assert committed > 0 and triggered > 0  # both branches of (S9) ran
 
 
+def test_agent_tick_with_the_settled_gate_matches_numpy_chain(params) -> None:
+    """(S12) inside the compiled tick (filter_step gets each body's |ê_j|) against agent_update's batched
+    filter (SafetyInput.nbr_err): the same command, status and memory, with the stuck gate (S11) or alone,
+    and the gate changed commands or memories against the same filter without it."""
+    base = SafetyParams(enabled=True, radius_m=0.4, margin_m=0.05, range_m=6.0, commit_s=2.0, commit_window_s=0.2,
+                        formation_frame=True, deadlock_cone_rad=0.5, commit_side_rad=0.3, stuck_rate_m_s=0.05, stuck_window_s=0.2)
+    changed = 0
+    for guard in (dataclasses.replace(base, settled_error_m=0.3), dataclasses.replace(base, stuck_rate_m_s=0.0, settled_error_m=0.3)):
+        off = dataclasses.replace(guard, settled_error_m=0.0)
+        for seed in range(20):
+            rng = np.random.default_rng([seed, 21])
+            for K in (1, 3, 6):
+                for M, reference in ((3, True), (5, False)):
+                    memory = np.array([rng.uniform(0.0, 1.0), 0.0, 0.0, 0.0, rng.uniform(0.0, 3.0), rng.choice([0.0, 1.0])])
+                    bodies = random_bodies(rng, K)
+                    nbr_err = np.where(rng.random(K) < 0.2, np.inf, rng.uniform(0.0, 0.6, K))
+                    case = random_case(rng, M, reference, False)
+                    check_case(params, case, 0.05, kernel.agent_tick, guard, bodies, memory, nbr_err)
+                    on = numpy_tick(params, *case, 0.05, guard=guard, bodies=bodies, memory=memory, nbr_err=nbr_err)[2]
+                    without = numpy_tick(params, *case, 0.05, guard=off, bodies=bodies, memory=memory)[2]
+                    changed += (abs(on.v[0] - without.v[0]) + abs(on.omega[0] - without.omega[0]) > 1e-9
+                                or not np.array_equal(on.safety_memory, without.safety_memory))
+    assert changed > 10  # measured: 18 of 480 ticks (few random bodies are in contact)
+
+
 def test_agent_tick_making_room_matches_numpy_chain(params) -> None:
     """(S10) inside the compiled tick (filter_step gets |ê| from the state) against agent_update's batched
     filter (|ê| from EstimatorState.e_hat): the same command, status and memory, and the room made moved
@@ -218,7 +245,8 @@ def test_the_observer_integrates_the_applied_command(params) -> None:
         for name in ("c_hat", "z_hat", "v_hat", "psi_hat", "G_hat", "G_hat_dot"):  # the estimators do not see the filter
             assert np.array_equal(getattr(on, name), getattr(free, name)), name
         c_on = kernel.agent_tick(rows, O_rel, r_rel, mask, *own, _flat_state(state), dt, kernel.law_vector(params), True, False,
-                                 law_mode(params), np.zeros(3), np.ones(3), 0.0, True, guard.vector(), *bodies, np.zeros(N_MEMORY))
+                                 law_mode(params), np.zeros(3), np.ones(3), 0.0, True, guard.vector(), *bodies, np.zeros(N_MEMORY),
+                                 np.full(4, np.inf))
         np.testing.assert_allclose(_state_of_flat(c_on[0], state).e_hat, on.e_hat, rtol=TOL, atol=TOL)
         return
     pytest.fail("no random case was cut by the filter")

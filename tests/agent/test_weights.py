@@ -43,7 +43,7 @@ def compiled_tick(p, case, weight):
     M = mask.shape[0]
     return kernel.agent_tick(rows, O_rel, r_rel, m, *own, _flat_state(state), 0.01, kernel.law_vector(p), bool(p.saturate),
                              p.controller == "integrator", law_mode(p), np.zeros(M), np.ones(M), 0.0, False, OFF.vector(), *NO_BODIES,
-                             np.zeros(N_MEMORY))
+                             np.zeros(N_MEMORY), np.zeros(0))
 
 
 def same(a, b) -> None:

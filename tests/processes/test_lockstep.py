@@ -153,6 +153,32 @@ ROOM = ("--set", "safety.yield_speed_m_s=0.3", "--set", "safety.yield_reach_m=1.
         "--set", "safety.yield_turn_rad=1.2", "--set", "safety.yield_window_s=0.5")  # wide, so that it acts within 20 s (from 14.3 s)
 
 
+SETTLED = ("--set", "safety.formation_frame=true", "--set", "safety.deadlock_cone_rad=0.5", "--set", "safety.settled_error_m=1.5")
+
+
+@pytest.mark.parametrize("hosts", [0, 1], ids=["one-process-per-agent", "one-host"])
+def test_lockstep_run_with_the_settled_gate_matches_the_simulator(tmp_path, hosts):
+    """(S12) in the agents: each sensed body's |ê_j| from its AgentState row in a used slot (+inf when it
+    sent none), in the compiled tick and the host's batched filter. The crossing with the cone and the
+    commitment behind the settled gate gives the same paths and filter counts as `swarm sim` (which takes
+    |ê_j| from the published rows of the graph neighbours), and differs from the run without the gate."""
+    cfg = str(CONFIGS / "crossing.toml")
+    duration = "20"
+    sim_out, run_out, plain_out = tmp_path / "sim", tmp_path / "run", tmp_path / "plain"
+    run_ok(swarm("sim", cfg, "--duration", duration, "--out", str(sim_out), "--no-plots", *COMMIT, *SETTLED), 300)
+    run_ok(swarm("sim", cfg, "--duration", duration, "--out", str(plain_out), "--no-plots", *COMMIT, *SETTLED[:4]), 300)
+    run_ok(swarm("run", cfg, "--clock", "lockstep", "--duration", duration, "--hosts", str(hosts), "--out", str(run_out), "--json",
+                 *COMMIT, *SETTLED), 900)  # fmt: skip
+    a, b = trajectories(run_out), trajectories(sim_out)
+    assert a["r"].shape == b["r"].shape
+    assert np.abs(a["r"] - b["r"]).max() < 1e-6
+    assert np.abs(b["r"] - trajectories(plain_out)["r"]).max() > 0.05  # the gate did something
+    s_run, s_sim = summary(run_out)["safety"], summary(sim_out)["safety"]
+    for key in ("filtered_steps", "changed_steps", "modified_steps", "deadlock_break_steps", "infeasible_steps"):
+        assert s_run[key] == s_sim[key], key
+    assert s_sim["min_pair_distance_m"] >= s_sim["safety_distance_m"]
+
+
 @pytest.mark.parametrize("hosts", [0, 1], ids=["one-process-per-agent", "one-host"])
 def test_lockstep_run_making_room_matches_the_simulator(tmp_path, hosts):
     """(S10) in the agents: |ê_k| from each agent's own estimator state, the pressed mean in

@@ -237,6 +237,19 @@ def test_compiled_matches_numpy_with_the_settled_gate(stuck: bool) -> None:
     assert np.all(reference.pair_min_m >= 0.8)
 
 
+@pytest.mark.parametrize("engine", ["compiled", "numpy"])
+def test_a_settled_gate_that_never_opens_changes_nothing(engine: str) -> None:
+    """(S11) or (S12) with an e_set that no |ê_j| is below (1e-12 m) is (S11) alone, bit for bit: the rows'
+    |ê_j| reach the filter without touching anything else."""
+    memory = ("safety.formation_frame=true", "safety.deadlock_cone_rad=0.5", "safety.commit_s=3", "safety.commit_window_s=0.5",
+              "safety.stuck_rate_m_s=0.05", "safety.stuck_window_s=1")
+    a = run(load("crossing.toml", memory), engine, 25.0, [1, 2])
+    b = run(load("crossing.toml", (*memory, "safety.settled_error_m=1e-12")), engine, 25.0, [1, 2])
+    for name in (*FLOAT_FIELDS, *EXACT_FIELDS):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.safety_counts[:, 3].sum() > 0  # the cone or the commitment fired, behind (S11)
+
+
 def test_range_graph_crowd_with_the_safety_filter_matches_numpy() -> None:
     """Eleven agents on a 4 m ring (the crowd): up to 10 others within range, the K = 3 nearest taken."""
     sc = msgspec.structs.replace(crowd(), safety=msgspec.convert({"enabled": True, "max_neighbours": 3, "range_m": 6.0},
