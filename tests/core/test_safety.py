@@ -282,7 +282,7 @@ def _batched(p: sf.SafetyParams, cases: list[dict], shape: tuple[int, ...] | Non
     mem = None if memory is None else memory.reshape(shape + memory.shape[1:])
     return sf.safety_filter(p, a["v_nom"], a["omega_nom"], a["psi"], a["r_rel"], a["psi_nbr"], a["mask"], BOX, a["p_dot"], a["vel_mask"],
                             a["q_ref"], memory=mem, dt=dt, err_m=None if err is None else err.reshape(shape),
-                            nbr_err_m=None if nbr_err is None else nbr_err.reshape(shape + (M,)))
+                            nbr_err_m=None if nbr_err is None else nbr_err.reshape((*shape, M)))
 
 
 CONE = sf.SafetyParams(enabled=True, deadlock_cone_rad=0.5, formation_frame=True)
