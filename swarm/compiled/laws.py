@@ -636,22 +636,6 @@ def agent_step(rows, idx, O_rel, r_rel, mask, d_k, phi_k, psi_own, x, dt, par, s
 
 
 @njit(cache=True)
-def guard_errors(rows, idx, mask, g_ids, count, g_err):
-    """The settled gate's |ê_j| (S12) of the first ``count`` sensed bodies, into ``g_err``: for body
-    ``g_ids[i]`` (the slot value of :data:`idx`: agent id, 0 the reference) the |ê_j| = sqrt(x² + y²) of the
-    row of the first slot m with ``mask[m]`` and ``idx[m] == g_ids[i]`` (:func:`swarm.core.laws.row_error`),
-    +inf when no slot holds it (a sensed body that is not a neighbour this tick)."""
-    for i in range(count):
-        g_err[i] = math.inf
-        for m in range(mask.shape[0]):
-            if mask[m] and idx[m] == g_ids[i]:
-                x = rows[m, R_E]
-                y = rows[m, R_E + 1]
-                g_err[i] = math.sqrt(x * x + y * y)
-                break
-
-
-@njit(cache=True)
 def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator, mode, flow_in, split, w_draw,
                guard_on, g_par, g_rel, g_psi, g_mem, g_err):  # fmt: skip
     """One agent process's tick, as :meth:`swarm.agent.runtime.AgentProcess.tick` runs it on numpy.
