@@ -19,9 +19,18 @@ ARCHITECTURE measured (one subscriber per agent in one session costs 13x more):
   recent data at once (in lockstep it would otherwise wait for a step it can no longer receive);
 - reference: decoded once, handed to every hosted agent.
 
+The host link (a world told the partition, ``swarm world --hosted``, as ``swarm run --hosts K`` does):
+the world's Sensing of the hosted agents arrive as ONE :class:`SensingBatch` per sensing step on
+``host/<lo>-<hi>/sensing``, each item validated as the per-agent Sensing is (the host's Validator:
+sequence per agent, an agent not hosted here is a ``sender`` reject); the hosted agents' Commands of
+one round (real time) or step (lockstep) go out as ONE :class:`CommandBatch` on ``host/<lo>-<hi>/cmd``.
+``agent/<k>/sensing`` is still subscribed (a world not told the partition sends that); AgentStates
+stay per agent (neighbours on other hosts and the recorder subscribe per agent), hosted agents'
+states also handed to each other in-process.
+
 Real time: one loop ticks all hosted agents each period, yielding to the event loop between
-chunks so deliveries are not held back. Lockstep: each agent runs its own
-:meth:`~swarm.agent.runtime.AgentProcess.lockstep` task.
+chunks so deliveries are not held back. Lockstep: one loop ticks every hosted agent of a step as soon
+as its step's inputs are complete (:meth:`AgentHost.lockstep`), then puts the step's CommandBatch.
 """
 
 from __future__ import annotations
@@ -42,8 +51,8 @@ from swarm.core.state import OwnData
 from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_state, swarm_name
 from swarm.transport.codec import Validator, log_first_reject
-from swarm.transport.keys import Kind, SwarmKeys
-from swarm.transport.messages import AgentState, Status, boot_id
+from swarm.transport.keys import Kind, SwarmKeys, host_name
+from swarm.transport.messages import AgentState, Command, CommandBatch, Sensing, Status, boot_id
 from swarm.transport.session import Bus, Subscription
 
 CHUNK = 16
@@ -98,6 +107,17 @@ class AgentHost:
         self.keys = SwarmKeys(opts.name or swarm_name(loaded.scenario))
         self.loaded_runtime = loaded.scenario.runtime
         self.name = f"host-{ids[0]}-{ids[-1]}"
+        self.lo, self.hi = ids[0], ids[-1]
+        self.host = host_name(self.lo, self.hi)
+        self.batch_key = self.keys.host_sensing(self.lo, self.hi)
+        self.cmd_batch_key = self.keys.host_cmd(self.lo, self.hi)
+        self.n_agents = loaded.setup.d_star.shape[0]
+        self.pending_cmds: list[Command] = []  # this round's (step's) Commands, put as one CommandBatch (flush_commands)
+        self.cmd_batch_seq = 0
+        self.arrived = asyncio.Event()  # lockstep: an input arrived (the host's loop waits on it)
+        self.epoch = next(iter(self.agents.values())).epoch
+        for a in self.agents.values():
+            a.on_command = self.pending_cmds.append
         self.validator = Validator(self.keys, silence_s=2.0, on_first_reject=log_first_reject)
         self.watchers: dict[int, set[int]] = {}  # sender j → hosted agents that sense j
         self.sensed: dict[int, frozenset[int]] = {k: frozenset() for k in ids}
@@ -107,7 +127,7 @@ class AgentHost:
                 for j in a.possible_neighbours:
                     self.watchers.setdefault(j, set()).add(k)
         self.counters = {"sensing": 0, "other_hosts_sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
-                         "missed_rounds": 0}
+                         "missed_rounds": 0, "sensing_batches": 0, "cmd_batches": 0}
         # real time: inputs drained at each round; hosted agents' states delivered in-process; remote
         # senders followed one key each once a hosted agent senses them (range-filtered on the wire)
         self.realtime_inputs = opts.clock == "realtime"
@@ -118,28 +138,45 @@ class AgentHost:
         self.status_seq = 0
 
     # ---- inputs ------------------------------------------------------------------------------------------
-    def on_sensing(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
-        """Lockstep's ``agent/*/sensing``: the sample handed to the agent it addresses, if hosted here."""
+    def on_sensing_batch(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
+        """The world's SensingBatch of this host: the batch checked (host, seq per host), then each item as
+        the Sensing on ``agent/<k>/sensing`` would be (codec.Validator.item: bounds, seq per agent) and only
+        for an agent hosted here; each good one handed to its agent as :meth:`sensed_by` does."""
         try:
-            k = self.keys.parse(key).agent
+            _, batch = self.validator(key, payload)
         except MessageError:
-            self.validator.counter["key"] += 1
             return
-        a = self.agents.get(k)
-        if a is None:
+        self.counters["sensing_batches"] += 1
+        agents = self.agents
+        for i, raw in enumerate(batch.items):
+            try:
+                msg = self.validator.item(key, raw, i, Sensing, agents)
+            except MessageError:
+                continue
             self.counters["sensing"] += 1
-            self.counters["other_hosts_sensing"] += 1  # another host's agent (lockstep's wildcard subscription)
-            return
-        self.sensed_by(a, key, payload, arrived_s)
+            self.sensed_msg(agents[msg.agent], msg, arrived_s)
+        self.arrived.set()
 
     def sensed_by(self, a: AgentProcess, key: str, payload: bytes, arrived_s: float | None = None) -> None:
         """The sample of ``key`` (``agent/<a.k>/sensing``), validated by agent ``a``; the watchers updated."""
         self.counters["sensing"] += 1
-        k = a.k
         before = a.sensing
         a.on_sensing(key, payload, arrived_s)
-        s = a.sensing
-        if s is None or s is before or a.possible_neighbours is not None:
+        self.arrived.set()
+        if a.sensing is not before:
+            self.watch_sensed(a)
+
+    def sensed_msg(self, a: AgentProcess, msg: Sensing, arrived_s: float | None = None) -> None:
+        """A validated Sensing of agent ``a`` (from a batch): accepted by ``a``; the watchers updated."""
+        before = a.sensing
+        a.accept_sensing(msg, arrived_s)
+        if a.sensing is not before:
+            self.watch_sensed(a)
+
+    def watch_sensed(self, a: AgentProcess) -> None:
+        """``a``'s new sensing: the hosted agents that sense each sender (:attr:`watchers`) updated."""
+        k, s = a.k, a.sensing
+        if s is None or a.possible_neighbours is not None:
             return
         now_set = frozenset(r.id for r in s.neighbours)
         old = self.sensed[k]
@@ -163,6 +200,9 @@ class AgentHost:
             msg = self.validator(key, payload)[1]
         except MessageError:
             return
+        if msg.sender in self.agents:  # lockstep's wildcard: a hosted agent's own, handed over in-process already
+            return
+        self.arrived.set()
         row = row_from_state(msg)
         row.setflags(write=False)
         self.fan_out(msg, row, time.monotonic() if arrived_s is None else arrived_s)
@@ -196,6 +236,7 @@ class AgentHost:
             return
         for a in self.agents.values():
             a.accept_reference(msg, arrived_s)
+        self.arrived.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -208,6 +249,7 @@ class AgentHost:
             self.recent[parsed.agent].clear()  # a restarted agent: its old data is another life's
         for a in self.agents.values():
             a.on_alive(key, alive)
+        self.arrived.set()
 
     # ---- loops -------------------------------------------------------------------------------------------
     async def realtime(self) -> None:
@@ -230,6 +272,7 @@ class AgentHost:
                 if lo:
                     await asyncio.sleep(0)  # let the inboxes drain between batches
                 self.round(agents[lo:lo + self.batch], pacer.deadline, period, last, counts)
+            self.flush_commands(-1, time.time() - self.epoch)
             self.counters["ticks"] += 1
             self.round_s.add(time.monotonic() - t0)
 
@@ -359,10 +402,72 @@ class AgentHost:
             return None
         return guard._replace(memory=np.stack([a.safety_memory for a in agents]), dt=h)
 
+    def flush_commands(self, step: int, t_s: float) -> None:
+        """Put this round's (step's) Commands as ONE CommandBatch on ``host/<lo>-<hi>/cmd`` (none: nothing put)."""
+        if not self.pending_cmds:
+            return
+        items = tuple(self.pending_cmds)
+        self.pending_cmds.clear()
+        self.bus.publish(self.cmd_batch_key, CommandBatch(host=self.host, seq=self.cmd_batch_seq, t_s=max(0.0, t_s), step=step,
+                                                          items=items, boot=boot_id()))
+        self.cmd_batch_seq += 1
+        self.counters["cmd_batches"] += 1
+
+    async def _wait(self, timeout: float) -> None:
+        """Until an input arrives (:attr:`arrived`, not cleared here), the stop, or ``timeout``."""
+        got = asyncio.ensure_future(self.arrived.wait())
+        stop = asyncio.ensure_future(self.life.stop.wait())
+        try:
+            await asyncio.wait({got, stop}, timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            got.cancel()
+            stop.cancel()
+
     async def lockstep(self) -> None:
-        async with asyncio.TaskGroup() as tg:
-            for a in self.agents.values():
-                tg.create_task(a.lockstep(), name=f"agent{a.k}-ticks")
+        """Every hosted agent ticks each step once its step's inputs are complete (the neighbours' states
+        and the reference of that step, :meth:`AgentProcess.lockstep_missing`) or its deadline passed,
+        exactly the tick :meth:`AgentProcess.lockstep` makes; the commands of each step go out as one
+        CommandBatch once every agent addressed at that step has ticked (a missing one: at its deadline)."""
+        done = dict.fromkeys(self.agents, -1)  # each agent's last ticked step
+        since: dict[int, float] = {}  # agents waiting for inputs → when they began to (monotonic s)
+        dt = next(iter(self.agents.values())).dt
+        while not self.life.stop.is_set():
+            self.arrived.clear()  # before looking: what arrives from now on wakes the wait below
+            now = time.monotonic()
+            wait_s = 1.0
+            steps: set[int] = set()
+            for k, a in self.agents.items():
+                s = a.sensing
+                if s is None or s.step <= done[k]:
+                    continue
+                n = s.step
+                if a.published_step < n:  # first step it takes part in (start, or a restart)
+                    a.publish_state(n, n * a.dt)
+                t0 = since.setdefault(k, now)
+                if a.lockstep_missing(s, n):
+                    remaining = t0 + a.opts.deadline_s - now
+                    if remaining > 0.0:
+                        wait_s = min(wait_s, remaining)
+                        continue
+                    a.counters["missed_ticks"] += 1
+                t_tick0 = time.monotonic()
+                a.lockstep_tick(s, n)
+                a.counters["tick_us"] = a.counters.get("tick_us", 0) + int(1e6 * (time.monotonic() - t_tick0))
+                a.counters["data_wait_us"] = a.counters.get("data_wait_us", 0) + int(1e6 * (t_tick0 - t0))
+                done[k] = n
+                del since[k]
+                steps.add(n)
+            if self.pending_cmds:
+                for n in sorted(steps):  # one batch per step (a step's agents together; two steps only after a deadline)
+                    mine = [c for c in self.pending_cmds if c.step == n]
+                    rest = [c for c in self.pending_cmds if c.step != n]
+                    self.pending_cmds[:] = mine
+                    self.flush_commands(n, n * dt)
+                    self.pending_cmds[:] = rest
+                self.flush_commands(-1, 0.0)
+                self.counters["ticks"] += 1
+                continue  # ticking delivered states in-process: look again before waiting
+            await self._wait(wait_s)
 
     def status(self, state: str = "running") -> None:
         """The host's own Status (``proc/host-<first>-<last>/status``); agents' Statuses: :meth:`status_loop`."""
@@ -408,24 +513,25 @@ class AgentHost:
             bus.subscribe(keys.reference_state(), self.on_reference, poll=poll),
             bus.subscribe_liveliness(keys.all_alive(), self.on_alive),
         ]
-        if self.realtime_inputs:  # each hosted agent's own sensing key: the router sends this host no other
-            self.sensing_subs = [bus.subscribe(keys.sensing(k), functools.partial(self.sensed_by, a), poll=True, capacity=SENSING_RING)
-                                 for k, a in self.agents.items()]
-        else:
-            self.subs.insert(0, bus.subscribe(keys.all_of_kind(Kind.SENSING), self.on_sensing, capacity=max(1024, 8 * len(self.agents))))
+        # the host link: this host's SensingBatch; and each hosted agent's own sensing key (a world not told
+        # the partition publishes there): the router sends this host no other agent's sensing
+        self.sensing_subs = [bus.subscribe(self.batch_key, self.on_sensing_batch, poll=poll, capacity=SENSING_RING if poll else None)]
+        self.sensing_subs += [bus.subscribe(keys.sensing(k), functools.partial(self.sensed_by, a), poll=poll,
+                                            capacity=SENSING_RING if poll else None) for k, a in self.agents.items()]
+        for a in self.agents.values():  # hosted agents' states handed to each other in-process (and put for everyone else)
+            a.on_published = self.on_local_state
         if self.realtime_inputs:
             for j in {j for j in self.watchers if j not in self.agents}:  # switching graphs: the possible remote neighbours
                 self.remote_subs[j] = bus.subscribe(keys.state(j), self.on_state, wake=False)
-            for a in self.agents.values():
-                a.on_published = self.on_local_state
-        else:  # lockstep: every state (a step published before a new subscription took effect would be waited for)
-            self.subs.insert(2, bus.subscribe(keys.all_states(), self.on_state))
+        elif len(self.agents) < self.n_agents:  # lockstep: every other host's state (a step published before a new
+            # subscription took effect would be waited for); a host of all agents needs none
+            self.subs.insert(1, bus.subscribe(keys.all_states(), self.on_state))
         from swarm.proc.sessions import state_reliability
 
         reliability = state_reliability(self.loaded_runtime, self.opts.clock)
+        bus.publisher(self.cmd_batch_key, reliability=reliability)
         for k in self.agents:
             bus.publisher(keys.state(k), reliability=reliability)
-            bus.publisher(keys.cmd(k), reliability=reliability)
             bus.declare_token(keys.alive(k))
         loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()
         async with asyncio.TaskGroup() as tg:

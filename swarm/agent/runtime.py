@@ -354,6 +354,7 @@ class AgentProcess:
         self.ref_sub: Subscription | None = None
         self.follow_sensed = False
         self.on_published: Callable[[AgentState], None] | None = None  # a host's in-process delivery
+        self.on_command: Callable[[Command], None] | None = None  # a host's CommandBatch (instead of agent/<k>/cmd)
         self._percentiles: dict[str, int] = {}
         iv = self.p.intervals
         self.v_lim = (iv.v_lo, iv.v_hi)
@@ -767,9 +768,15 @@ class AgentProcess:
             t_cmd = t_next = time.time() - self.epoch
             next_step = -1
         self.publish_state(next_step, t_next)
-        self.bus.publish(self.cmd_key, Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t_cmd), step=step,
-                                                        v_m_s=v, omega_rad_s=om, holding=holding, reason=reason[:64],
-                                                        boot=boot_id()))
+        self.send_command(Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t_cmd), step=step, v_m_s=v, omega_rad_s=om,
+                                  holding=holding, reason=reason[:64], boot=boot_id()))
+
+    def send_command(self, cmd: Command) -> None:
+        """Put ``cmd`` on ``agent/<k>/cmd``, or hand it to a host's :attr:`on_command` (its CommandBatch)."""
+        if self.on_command is not None:
+            self.on_command(cmd)
+        else:
+            self.bus.publish(self.cmd_key, cmd)
 
     def publish_state(self, step: int, t_s: float) -> None:
         msg = state_message(self.k, self._seq("state"), max(0.0, t_s), step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
@@ -785,9 +792,8 @@ class AgentProcess:
         self.last_reason = reason
         self.counters["holding_ticks"] += 1
         t = step * self.dt if step >= 0 else time.time() - self.epoch
-        self.bus.publish(self.cmd_key, Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t), step=step,
-                                                        v_m_s=0.0, omega_rad_s=0.0, holding=True, reason=reason[:64],
-                                                        boot=boot_id()))
+        self.send_command(Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t), step=step, v_m_s=0.0, omega_rad_s=0.0,
+                                  holding=True, reason=reason[:64], boot=boot_id()))
 
     def _seq(self, stream: str) -> int:
         self.seq[stream] += 1
@@ -804,6 +810,19 @@ class AgentProcess:
             stop.cancel()
             got.cancel()
 
+    def lockstep_missing(self, s: Sensing, n: int) -> bool:
+        """Lockstep: is data of step ``n`` still missing for ``s`` (a live sensed neighbour's state, the reference's)?"""
+        if s.reference is not None and n not in self.ref_by_step:
+            return True
+        return any(r.id not in (0, self.k) and self.table.alive(r.id) and not self.table.has_step(r.id, n) for r in s.neighbours)
+
+    def lockstep_tick(self, s: Sensing, n: int) -> None:
+        """Lockstep: the tick of step ``n`` on ``s`` with the step's reference (or the latest, while not stale)."""
+        ref = self.ref_by_step.get(n)
+        if ref is None and self.ref_latest is not None and (n - self.ref_latest.step) * self.dt <= self.opts.stale_s:
+            ref = self.ref_latest
+        self.tick(s, ref, n, n, s.dt_s if s.dt_s > 0 else self.dt)
+
     async def lockstep(self) -> None:
         last = -1
         while not self.life.stop.is_set():
@@ -819,10 +838,7 @@ class AgentProcess:
             deadline = t_wait0 + self.opts.deadline_s
             while not self.life.stop.is_set():
                 s = self.sensing if self.sensing.step == n else s
-                missing = [r.id for r in s.neighbours if r.id not in (0, self.k) and self.table.alive(r.id)
-                           and not self.table.has_step(r.id, n)]
-                ref_missing = s.reference is not None and n not in self.ref_by_step
-                if not missing and not ref_missing:
+                if not self.lockstep_missing(s, n):
                     break
                 remaining = deadline - time.monotonic()
                 if remaining <= 0.0:
@@ -832,11 +848,8 @@ class AgentProcess:
             if self.life.stop.is_set():
                 return
             self.counters["data_wait_us"] = self.counters.get("data_wait_us", 0) + int(1e6 * (time.monotonic() - t_wait0))
-            ref = self.ref_by_step.get(n)
-            if ref is None and self.ref_latest is not None and (n - self.ref_latest.step) * self.dt <= self.opts.stale_s:
-                ref = self.ref_latest
             t_tick0 = time.monotonic()
-            self.tick(s, ref, n, n, s.dt_s if s.dt_s > 0 else self.dt)
+            self.lockstep_tick(s, n)
             self.counters["tick_us"] = self.counters.get("tick_us", 0) + int(1e6 * (time.monotonic() - t_tick0))
             if _TRACE and n % 50 == 0:
                 t_done = time.monotonic()

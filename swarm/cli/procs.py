@@ -73,6 +73,10 @@ def _serve(args: argparse.Namespace, make, role: str, ident: str | int | None = 
     n_agents = loaded.setup.d_star.shape[0]
     if getattr(args, "id", None) is not None and not 1 <= args.id <= n_agents:
         raise ConfigError(f"agent id {args.id} is not in 1..{n_agents} of this scenario", "--id")
+    if getattr(args, "hosted", None):  # `swarm world --hosted`: the partition within this scenario's agents, before connecting
+        from swarm.proc.world import parse_hosted
+
+        parse_hosted(args.hosted, n_agents)
     if getattr(args, "engine", None) is not None:  # `swarm agent --engine`: refuse before connecting
         from swarm.agent.runtime import pick_engine
 
@@ -159,14 +163,22 @@ def cmd_world(args: argparse.Namespace) -> int:
 
     if args.rate_hz is None:
         args.rate_hz = 1.0 / _scenario_of(args).dt_s
-    make, which = WorldProcess, ()
+    make, which, extra = WorldProcess, (), {}
+    if args.hosted:
+        from swarm.proc.world import parse_hosted
+
+        if args.share is not None:
+            raise ConfigError("--hosted is the whole world's partition; a share (--share) has no hosts", "--hosted")
+        from swarm.transport.keys import MAX_AGENT_ID
+
+        extra["hosted"] = parse_hosted(args.hosted, MAX_AGENT_ID)  # the syntax now; within 1..N: WorldProcess
     if args.share is not None:  # one vehicle's share of the world, on its rover's host (swarm.proc.share)
         from swarm.proc.share import WorldShare
 
         make, which = WorldShare, (args.share,)
     return _serve(args, lambda loaded, bus, life: make(loaded, bus, life, *which, clock=args.clock, rate_hz=args.rate_hz,
                                                       physics_hz=args.physics_hz, epoch=args.epoch, name=args.name,
-                                                      deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout), "world")
+                                                      deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout, **extra), "world")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -342,6 +354,9 @@ def add_subcommands(sub) -> None:
                     help="a vehicle holds once its latest command is older than this (s)")
     wd.add_argument("--share", type=int, default=None, metavar="K",
                     help="real time: only vehicle K, sensing the others from their poses (one share per rover's host; docs/network.md)")
+    wd.add_argument("--hosted", default=None, metavar="LO-HI,...",
+                    help="the agents' hosts (swarm agents --ids LO-HI), e.g. 1-100,101-200: each host's agents get one "
+                         "SensingBatch per step on host/LO-HI/sensing and answer with one CommandBatch (docs/protocol.md)")
     wd.set_defaults(func=cmd_world)
 
     rs = sub.add_parser("reshape", help="publish a Reshape (G0 multiplier blend) to a running swarm")

@@ -842,6 +842,8 @@ class Launcher:
             if self.faults is not None:
                 await self._start_faults(port, udp_port)
             world = ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)]
+            if self.hosts > 0:  # the partition: each host's agents get one SensingBatch a step, answer with one CommandBatch
+                world += ["--hosted", ",".join(f"{lo}-{hi}" for lo, hi in self.host_ranges(N))]
             if self.world_shares:  # one share per vehicle, beside its agent: its namespace, its link
                 rec.world_names = {f"world-{k}" for k in range(1, N + 1)}
                 for k in range(1, N + 1):

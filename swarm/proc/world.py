@@ -12,6 +12,13 @@ Integrates every unicycle exactly over each step with the (v, ω) its agent comm
 - a world-frame :class:`Pose` per agent (recording only);
 - in lockstep, the step tick: a Sensing addressed to agent 0 (the reference) carrying step n.
 
+Hosted agents (``hosted``: the launcher's partition of ``swarm run --hosts K``, ``swarm world --hosted
+1-100,101-200``): the Sensing of a host's agents go out as ONE :class:`SensingBatch` per host per
+sensing step on ``host/<lo>-<hi>/sensing``, and each host's :class:`CommandBatch` on
+``host/<lo>-<hi>/cmd`` is applied item by item as the per-agent Commands are (clamping, timeouts,
+steps), an item counted only if it passes the per-agent checks and its agent is in that host's range
+(:meth:`WorldProcess.on_host_cmd`). Every other agent keeps ``agent/<k>/sensing`` and ``agent/<k>/cmd``.
+
 Lockstep: step n = tick → (ReferenceState n) → Pose n, Sensing n → wait for every live agent's
 Command n (deadline) → integrate. An agent whose liveliness token is gone is excluded (its vehicle
 holds) and reported. Real time: physics at ``physics_hz`` with wall-clock dt, sensing at
@@ -29,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import cmath
+import itertools
 import math
 import os
 import sys
@@ -36,13 +44,13 @@ import time
 
 import numpy as np
 
-from swarm.errors import MessageError
+from swarm.errors import ConfigError, MessageError
 from swarm.proc.common import CMD_TIMEOUT_S, Lifecycle, Loaded, swarm_name
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 from swarm.sim.plant import step_unicycle_complex
 from swarm.transport.codec import Validator, log_first_reject
-from swarm.transport.keys import Kind, SwarmKeys
-from swarm.transport.messages import Command, Pose, ReferenceState, Relative, Sensing, Status, boot_id
+from swarm.transport.keys import Kind, SwarmKeys, host_name, host_range
+from swarm.transport.messages import Command, Pose, ReferenceState, Relative, Sensing, SensingBatch, Status, boot_id
 from swarm.transport.session import Bus
 
 _TRACE = bool(os.environ.get("SWARM_TRACE"))
@@ -52,10 +60,36 @@ TREE_N = 128
 (:meth:`WorldProcess.pairs_within`) instead of the N × N distance matrix (same pairs, same floats)."""
 
 
+def parse_hosted(text: str | None, n: int) -> list[tuple[int, int]]:
+    """``"1-100,101-200"`` → [(1, 100), (101, 200)]: the agent ranges of the hosts of a run of ``n`` agents,
+    each within 1..n and none overlapping another; anything else is a ConfigError naming ``--hosted``."""
+    if not text:
+        return []
+    out: list[tuple[int, int]] = []
+    for part in text.split(","):
+        got = host_range(part.strip())
+        if got is None:
+            raise ConfigError(f"host range {part.strip()!r} must be LO-HI with 1 <= LO <= HI (canonical decimals)", "--hosted")
+        out.append(got)
+    return check_hosted(out, n)
+
+
+def check_hosted(ranges, n: int) -> list[tuple[int, int]]:
+    """``ranges`` sorted, each (lo, hi) with 1 ≤ lo ≤ hi ≤ ``n``, none overlapping (else ConfigError ``--hosted``)."""
+    out = sorted((int(lo), int(hi)) for lo, hi in ranges)
+    for lo, hi in out:
+        if not 1 <= lo <= hi <= n:
+            raise ConfigError(f"host range {lo}-{hi} is not within the scenario's agents 1..{n}", "--hosted")
+    for (lo_a, hi_a), (lo_b, hi_b) in itertools.pairwise(out):
+        if lo_b <= hi_a:
+            raise ConfigError(f"host ranges {lo_a}-{hi_a} and {lo_b}-{hi_b} overlap (an agent has one host)", "--hosted")
+    return out
+
+
 class WorldProcess:
     def __init__(self, loaded: Loaded, bus: Bus, life: Lifecycle, *, clock: str = "lockstep", rate_hz: float = 20.0,
                  physics_hz: float = 50.0, epoch: float | None = None, name: str | None = None, deadline_s: float = 2.0,
-                 startup_timeout_s: float = 60.0, cmd_timeout_s: float = CMD_TIMEOUT_S) -> None:
+                 startup_timeout_s: float = 60.0, cmd_timeout_s: float = CMD_TIMEOUT_S, hosted=()) -> None:
         st = loaded.setup
         self.st = st
         self.bus, self.life, self.clock = bus, life, clock
@@ -88,8 +122,13 @@ class WorldProcess:
         # by all N streams made each jump by N per step, beyond the tracker's bound once N > ~110 at
         # 20 Hz (400 hosted agents: every sensing rejected as "seq", docs/performance.md)
         self.sensing_seq = [0] * (self.N + 1)
+        # the hosts' partition: host (lo, hi) → its batch keys; each hosted agent → its host
+        self.hosted = check_hosted(hosted, self.N)
+        self.host_of: dict[int, tuple[int, int]] = {k: (lo, hi) for lo, hi in self.hosted for k in range(lo, hi + 1)}
+        self.host_by_name = {host_name(lo, hi): (lo, hi) for lo, hi in self.hosted}
+        self.batch_seq = {h: 0 for h in self.hosted}
         self.counters = {"steps": 0, "missed_commands": 0, "held_vehicles": 0, "ref_missed": 0, "cmd_wait_us": 0, "ref_wait_us": 0,
-                         "cmd_clamped": 0, "sensing_published": 0}
+                         "cmd_clamped": 0, "sensing_published": 0, "sensing_batches": 0, "cmd_batches": 0, "cmd_batch_items": 0}
         iv = loaded.setup.params.intervals
         self.v_box, self.om_box = (iv.v_lo, iv.v_hi), (iv.omega_lo, iv.omega_hi)  # the vehicles' actuator limits
         self.excluded: set[int] = set()
@@ -111,6 +150,32 @@ class WorldProcess:
             _, msg = self.validator(key, payload)
         except MessageError:
             return
+        self.take_cmd(msg, arrived_s)
+
+    def on_host_cmd(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
+        """A host's CommandBatch: each item checked as a Command on its own key would be (codec.Validator.item)
+        and from an agent of THAT host's range only; what passes is taken as that Command (:meth:`take_cmd`),
+        a bad item is dropped and counted, the others are used."""
+        try:
+            parsed, batch = self.validator(key, payload)
+        except MessageError:
+            return
+        h = self.host_by_name.get(parsed.name)
+        if h is None:  # not a host of this run's partition: nothing it says moves a vehicle
+            self.validator.reject(key, MessageError("sender", f"a command batch of host {parsed.name!r}, not one of {self.hosted}"))
+            return
+        allowed = range(h[0], h[1] + 1)
+        self.counters["cmd_batches"] += 1
+        for i, raw in enumerate(batch.items):
+            try:
+                msg = self.validator.item(key, raw, i, Command, allowed)
+            except MessageError:
+                continue
+            self.counters["cmd_batch_items"] += 1
+            self.take_cmd(msg, arrived_s)
+
+    def take_cmd(self, msg: Command, arrived_s: float | None = None) -> None:
+        """A validated Command: the vehicle's latest, clamped to its box."""
         if 1 <= msg.agent <= self.N:
             if _TRACE and msg.step % 50 == 0:
                 print(f"cmd {msg.agent} step {msg.step} +{1e3 * (time.monotonic() - self._t_pub):.2f} ms", file=sys.stderr)
@@ -334,9 +399,20 @@ class WorldProcess:
         snap = self._snapshot()
         noisy = self.st.sensing_noise_pos_m > 0 or self.st.sensing_noise_angle_rad > 0  # draws in sensing_for's order
         made = [None] * len(only) if noisy else self.exact_relatives(sets, only)
+        batches: dict[tuple[int, int], list[Sensing]] = {}
+        host_of = self.host_of
         for k, others in zip(only, made, strict=True):
-            self.bus.publish(self.keys.sensing(k), self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt, snap, near[k - 1],
-                                                                    others))
+            msg = self.sensing_for(k, sets[k - 1], pinned[k - 1], r0, t, step, dt, snap, near[k - 1], others)
+            h = host_of.get(k)
+            if h is None:
+                self.bus.publish(self.keys.sensing(k), msg)
+            else:
+                batches.setdefault(h, []).append(msg)
+        for (lo, hi), items in batches.items():  # one message per host: its live agents' Sensing
+            self.bus.publish(self.keys.host_sensing(lo, hi), SensingBatch(host=host_name(lo, hi), seq=self.batch_seq[lo, hi], t_s=max(0.0, t),
+                                                                          step=step, items=tuple(items), boot=boot_id()))
+            self.batch_seq[lo, hi] += 1
+        self.counters["sensing_batches"] += len(batches)
         self.counters["sensing_published"] += len(only)
 
     def publish_poses(self, t: float, step: int) -> None:
@@ -521,12 +597,17 @@ class WorldProcess:
         poll = self.clock == "realtime"
         self.subs = [self.bus.subscribe(self.keys.all_of_kind(Kind.CMD), self.on_cmd, poll=poll),
                      self.bus.subscribe(self.keys.reference_state(), self.on_reference, poll=poll)]
+        if self.hosted:  # the hosts' command batches, polled with the rest in real time
+            self.subs.insert(1, self.bus.subscribe(self.keys.all_host_cmds(), self.on_host_cmd, poll=poll))
         self.bus.subscribe_liveliness(self.keys.all_alive(), self.on_alive)
         from swarm.proc.sessions import state_reliability
 
         reliability = state_reliability(self.loaded_runtime, self.clock)  # real time: best-effort by default
         for k in range(0, self.N + 1):  # no batching delay on the lockstep critical path
-            self.bus.publisher(self.keys.sensing(k), reliability=reliability)
+            if k not in self.host_of:
+                self.bus.publisher(self.keys.sensing(k), reliability=reliability)
+        for lo, hi in self.hosted:
+            self.bus.publisher(self.keys.host_sensing(lo, hi), reliability=reliability)
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self.lockstep() if self.clock == "lockstep" else self.realtime(), name="world-clock")
             tg.create_task(self.status_loop(), name="world-status")

@@ -12,6 +12,13 @@
 | sequence       | ``reordered`` | a network drop, not a reject: overtaken, at most ~5 s of the stream behind |
 | key            | ``key``       | the key itself is malformed (:meth:`SwarmKeys.parse`)                |
 
+Batches (SensingBatch, CommandBatch on ``host/<lo>-<hi>/...``): the batch itself passes the checks above
+(its ``host`` must be the key's; its ``seq`` is tracked per host), with its items kept undecoded
+(:data:`MAX_BATCH_PAYLOAD_BYTES`); then each item is checked by :meth:`Validator.item` exactly as the
+per-agent message is (decode, bounds, type, sequence per agent), its agent id must be one of the host's
+(``sender``), and a reject names the item: ``$.items[3].v_m_s``. A bad item is dropped and counted;
+the others are used.
+
 Checks run in that order and the first failure wins; the tracker only advances on a message that
 passed everything else. The happy path is two msgspec calls and a few comparisons: every
 range check is a msgspec constraint evaluated while decoding; only a rejected payload pays for
@@ -30,8 +37,9 @@ import math
 import re
 import time
 from collections import Counter
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Container, Hashable
 from operator import attrgetter
+from typing import Annotated
 
 import msgspec
 
@@ -39,21 +47,33 @@ from swarm.errors import MessageError
 from swarm.transport.keys import Kind, ParsedKey, SwarmKeys
 from swarm.transport.messages import (
     ARRAY_MESSAGES,
+    MAX_BATCH,
     AgentState,
     ArrayMessage,
+    BootId,
     Command,
+    CommandBatch,
+    HostName,
     MapMessage,
     Message,
     Pose,
     ReferenceState,
     Reshape,
     Sensing,
+    SensingBatch,
+    Seq,
     Status,
+    Step,
+    TimeS,
+    Version,
     agent_who,
 )
 
 MAX_PAYLOAD_BYTES = 128 * 1024
 """Largest payload decoded at all (a Sensing with 1024 neighbours is about 40 KiB)."""
+
+MAX_BATCH_PAYLOAD_BYTES = 8 * 1024 * 1024
+"""Largest batch payload decoded at all (each of its items is held to :data:`MAX_PAYLOAD_BYTES` too)."""
 
 REASONS = ("decode", "non_finite", "magnitude", "type", "sender", "stale", "seq", "key")
 """Every reject reason, in the order the checks run (``key`` comes from key parsing)."""
@@ -83,8 +103,48 @@ KIND_TO_TYPE: dict[Kind, type] = {
     Kind.PROC_STATUS: Status,
     Kind.REFERENCE: ReferenceState,
     Kind.RESHAPE: Reshape,
+    Kind.HOST_SENSING: SensingBatch,
+    Kind.HOST_CMD: CommandBatch,
 }
 """The one message type each key kind carries (liveliness keys carry none)."""
+
+ITEM_KIND: dict[type, Kind] = {Sensing: Kind.SENSING, Command: Kind.CMD}
+"""A batch item's type → the key kind whose sequence tracker it shares (an item is the per-agent message)."""
+
+
+_RawItems = Annotated[tuple[msgspec.Raw, ...], msgspec.Meta(max_length=MAX_BATCH)]
+
+
+class _RawSensingBatch(msgspec.Struct, tag="sensing_batch", array_like=True, frozen=True, kw_only=True, tag_field="type"):
+    """:class:`SensingBatch` with its items left as msgpack (each validated on its own: Validator.item)."""
+
+    v: Version
+    host: HostName
+    seq: Seq
+    t_s: TimeS
+    step: Step
+    items: _RawItems = ()
+    boot: BootId = 0
+
+
+class _RawCommandBatch(msgspec.Struct, tag="command_batch", array_like=True, frozen=True, kw_only=True, tag_field="type"):
+    """:class:`CommandBatch` with its items left as msgpack."""
+
+    v: Version
+    host: HostName
+    seq: Seq
+    t_s: TimeS
+    step: Step
+    items: _RawItems = ()
+    boot: BootId = 0
+
+
+for _typed, _raw in ((SensingBatch, _RawSensingBatch), (CommandBatch, _RawCommandBatch)):
+    assert _typed.__struct_fields__ == _raw.__struct_fields__, _raw  # one layout on the wire
+RAW_BATCH_DECODERS: dict[type, msgspec.msgpack.Decoder] = {
+    SensingBatch: msgspec.msgpack.Decoder(_RawSensingBatch), CommandBatch: msgspec.msgpack.Decoder(_RawCommandBatch)}
+"""Batch type → a decoder of its header (bounds checked) with its items undecoded."""
+
 
 _ARRAY_HEADS = frozenset([*range(0x90, 0xA0), 0xDC, 0xDD])
 _MAP_HEADS = frozenset([*range(0x80, 0x90), 0xDE, 0xDF])
@@ -143,6 +203,37 @@ def _name_path(tree: object, text: str) -> str:
     return f"{text} (field {fields[i - 1]} of {tree[0]})"
 
 
+_ITEM_PATH = re.compile(r"`\$\[(\d+)\]([^`]*)`")
+
+
+def decode_item(raw: bytes | memoryview | msgspec.Raw, index: int) -> Message:
+    """Decode and range-check item ``index`` of a batch as :func:`decode_any` does a message; a failure's
+    text names the item's field: ``… - at `$.items[3].v_m_s```."""
+    raw = memoryview(raw)  # a msgspec.Raw, bytes: no copy
+    n = len(raw)
+    if n == 0 or n > MAX_PAYLOAD_BYTES or raw[0] not in _ARRAY_HEADS:
+        raise MessageError("decode", f"$.items[{index}]: {n} bytes, not a message (limit {MAX_PAYLOAD_BYTES})")
+    try:
+        return ARRAY_DECODER.decode(raw)
+    except msgspec.ValidationError as exc:
+        reason, _ = _classify(bytes(raw), exc)
+        text = str(exc)
+        try:
+            tree = msgspec.msgpack.decode(raw)
+        except msgspec.DecodeError:
+            tree = None
+        match = _ITEM_PATH.search(text)
+        fields = _TAG_FIELDS.get(tree[0]) if isinstance(tree, list) and tree and isinstance(tree[0], str) else None
+        if match and fields and 1 <= int(match.group(1)) <= len(fields):
+            where = f"`$.items[{index}].{fields[int(match.group(1)) - 1]}{match.group(2)}`"
+            text = text[:match.start()] + where + text[match.end():]
+        else:
+            text = f"$.items[{index}]: {text}"
+        raise MessageError(reason, text) from None
+    except msgspec.DecodeError as exc:
+        raise MessageError("decode", f"$.items[{index}]: {exc}") from None
+
+
 def decode_any(payload: bytes) -> Message:
     """Decode and range-check a payload of any message type (no key checks).
 
@@ -174,6 +265,8 @@ _SENDER_FIELD: dict[type, Callable[[Message], Hashable]] = {
     ReferenceState: lambda _message: 0,
     Reshape: attrgetter("issued_by"),
     Status: attrgetter("who"),
+    SensingBatch: attrgetter("host"),
+    CommandBatch: attrgetter("host"),
 }
 
 
@@ -568,8 +661,11 @@ class Validator:
         else:
             parsed, expected = known
         try:  # decode(), with one tracker per key kind
-            message = decode_any(payload)
-            sender = _check(message, expected, parsed.agent, now_s, self.max_age_s)
+            raw = RAW_BATCH_DECODERS.get(expected)
+            message = decode_any(payload) if raw is None else self._batch(raw, payload)
+            if raw is not None and message.host != parsed.name:
+                raise MessageError("sender", f"{expected.__name__} of host {message.host!r} on the key of {parsed.name!r}")
+            sender = _check(message, expected, parsed.agent, now_s, self.max_age_s) if raw is None else message.host
             if parsed.kind is Kind.PROC_STATUS and message.who != parsed.name:
                 raise MessageError("sender", f"Status from {message.who!r} on the key of {parsed.name!r}")
             if parsed.kind is Kind.RESHAPE and message.issued_by != parsed.name:
@@ -579,6 +675,43 @@ class Validator:
             self._reject(key, error)
             raise
         return parsed, message
+
+    @staticmethod
+    def _batch(decoder: msgspec.msgpack.Decoder, payload: bytes):
+        """A batch's header, bounds checked, with its items undecoded (:meth:`item` checks each)."""
+        n = len(payload)
+        if n == 0 or n > MAX_BATCH_PAYLOAD_BYTES:
+            raise MessageError("decode", f"batch payload of {n} bytes (limit 1..{MAX_BATCH_PAYLOAD_BYTES})")
+        try:
+            return decoder.decode(payload)
+        except msgspec.ValidationError as exc:
+            raise MessageError(*_classify(payload, exc)) from None
+        except msgspec.DecodeError as exc:
+            raise MessageError("decode", str(exc)) from None
+
+    def item(self, key: str, raw: bytes | memoryview | msgspec.Raw, index: int, expected: type, allowed: Container[int],
+             now_s: float | None = None) -> Message:
+        """Item ``index`` of a batch received on ``key`` (validated by :meth:`__call__`), checked exactly as
+        the per-agent message of type ``expected`` (Sensing, Command) would be on its own key: decoded and
+        bounded, of that type, its agent one of ``allowed`` (the host's: else ``sender``), its ``seq``
+        in that agent's stream of the per-agent key kind (:data:`ITEM_KIND`). Raise MessageError (counted)."""
+        try:
+            message = decode_item(raw, index)
+            if type(message) is not expected:
+                raise MessageError("type", f"$.items[{index}]: {type(message).__name__} where {expected.__name__} belongs")
+            sender = _check(message, expected, None, now_s, self.max_age_s)
+            if sender not in allowed:
+                raise MessageError("sender", f"$.items[{index}]: {expected.__name__} of agent {sender} in a batch of {key!r} "
+                                             "(not one of that host's agents)")
+            self.trackers[ITEM_KIND[expected]].check(sender, message.seq, message.boot)
+        except MessageError as error:
+            self._reject(key, error)
+            raise
+        return message
+
+    def reject(self, key: str, error: MessageError) -> None:
+        """Count a reject found by the caller (e.g. a batch of a host not in the run): as :meth:`__call__`'s own."""
+        self._reject(key, error)
 
     def _reject(self, key: str, error: MessageError) -> None:
         """Count a reject; remember (and report to ``on_first_reject``) the first of each reason."""

@@ -14,6 +14,8 @@ Every key lives under ``swarm/<name>/``:
 | ``reference/state``                | reference   | agent 0 → pinned agents               | ReferenceState |
 | ``reference/reshape/<operator>``   | reshape     | operator → agent 0, recorder          | Reshape        |
 | ``alive/agent/<k>``                | alive       | liveliness token of agent k           | (none)         |
+| ``host/<lo>-<hi>/sensing``         | host_sensing | world → the host of agents lo..hi    | SensingBatch   |
+| ``host/<lo>-<hi>/cmd``             | host_cmd    | the host of agents lo..hi → world, recorder | CommandBatch |
 
 Agent ids are canonical decimals (``0`` … ``100000``, no sign, no leading zeros), so one agent has
 exactly one key. An operator's reshapes go on its own key (``<operator>``: :data:`OPERATOR_NAME`,
@@ -22,6 +24,10 @@ which lets operator NAME put only there, makes the key name the authenticated is
 (docs/security.md); the message's ``issued_by`` must equal it. Cell coordinates are signed
 canonical decimals. An incoming key that does not match this table exactly raises
 :class:`~swarm.errors.MessageError` with reason ``"key"``.
+
+A host (``swarm agents --ids LO-HI``) is named by its range ``<lo>-<hi>`` (canonical decimals,
+1 ≤ lo ≤ hi), the ``LO-HI`` of its certificate ``agents-LO-HI``: its batches carry one Sensing or
+Command per hosted agent (docs/protocol.md, "The host link").
 
 Cells (:func:`cell_of`, :func:`cells_within`) tile the shared world plane (the simulator's world
 frame; on rovers a local ENU frame around a common origin, from GNSS) into squares of side
@@ -63,6 +69,8 @@ class Kind(StrEnum):
     REFERENCE = "reference"
     RESHAPE = "reshape"
     ALIVE = "alive"
+    HOST_SENSING = "host_sensing"
+    HOST_CMD = "host_cmd"
 
 
 _AGENT_KINDS = {
@@ -83,6 +91,27 @@ class ParsedKey(NamedTuple):
     agent: int | None
     cell: tuple[int, int] | None = None
     name: str | None = None
+
+
+def host_name(lo: int, hi: int) -> str:
+    """The name ``<lo>-<hi>`` of the host of agents lo..hi (1 ≤ lo ≤ hi ≤ :data:`MAX_AGENT_ID`)."""
+    for k in (lo, hi):
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_AGENT_ID:
+            raise ConfigError(f"host range {lo!r}-{hi!r}: ids must be ints in 1..{MAX_AGENT_ID}", field="host")
+    if hi < lo:
+        raise ConfigError(f"host range {lo}-{hi} ends before it starts", field="host")
+    return f"{lo}-{hi}"
+
+
+def host_range(name: str) -> tuple[int, int] | None:
+    """``"<lo>-<hi>"`` (canonical decimals, 1 ≤ lo ≤ hi ≤ :data:`MAX_AGENT_ID`) → (lo, hi), else None."""
+    lo_s, sep, hi_s = name.partition("-")
+    if not sep:
+        return None
+    lo, hi = _parse_id(lo_s), _parse_id(hi_s)
+    if lo is None or hi is None or not 1 <= lo <= hi <= MAX_AGENT_ID:
+        return None
+    return lo, hi
 
 
 def validate_swarm_name(name: str) -> str:
@@ -230,6 +259,19 @@ class SwarmKeys:
         """``swarm/<name>/alive/agent/<k>``: liveliness token of agent k's process."""
         return f"{self.prefix}alive/agent/{_check_agent(k)}"
 
+    # ---- keys of one host (swarm agents --ids LO-HI) ---------------------------------------------------
+    def host_sensing(self, lo: int, hi: int) -> str:
+        """``swarm/<name>/host/<lo>-<hi>/sensing``: one SensingBatch per world sensing step for the host of lo..hi."""
+        return f"{self.prefix}host/{host_name(lo, hi)}/sensing"
+
+    def host_cmd(self, lo: int, hi: int) -> str:
+        """``swarm/<name>/host/<lo>-<hi>/cmd``: one CommandBatch per round (step) of the host of lo..hi."""
+        return f"{self.prefix}host/{host_name(lo, hi)}/cmd"
+
+    def all_host_cmds(self) -> str:
+        """``swarm/<name>/host/*/cmd``: every host's command batches (world, recorder)."""
+        return f"{self.prefix}host/*/cmd"
+
     # ---- singletons ----------------------------------------------------------------------------------
     def reference_state(self) -> str:
         """``swarm/<name>/reference/state``: ReferenceState of agent 0."""
@@ -302,6 +344,8 @@ class SwarmKeys:
             k = _parse_id(parts[2])
             if k is not None and k <= MAX_AGENT_ID:
                 return ParsedKey(Kind.ALIVE, k)
+        elif head == "host" and n == 3 and parts[2] in ("sensing", "cmd") and host_range(parts[1]) is not None:
+            return ParsedKey(Kind.HOST_SENSING if parts[2] == "sensing" else Kind.HOST_CMD, None, name=parts[1])
         elif head == "proc" and n == 3 and parts[2] == "status" and _PROC_NAME.fullmatch(parts[1]):
             return ParsedKey(Kind.PROC_STATUS, None, name=parts[1])
         raise MessageError("key", f"malformed key {key!r}")

@@ -9,6 +9,8 @@
 | pose      | :class:`Pose`        | array    | ``agent/<k>/pose``                     | tick rate |
 | reshape   | :class:`Reshape`     | map      | ``reference/reshape/<operator>``       | rare      |
 | status    | :class:`Status`      | map      | ``agent/<k>/status``, ``proc/<p>/status`` | ~1 Hz  |
+| sensing_batch | :class:`SensingBatch` | array | ``host/<lo>-<hi>/sensing``             | tick rate |
+| command_batch | :class:`CommandBatch` | array | ``host/<lo>-<hi>/cmd``                 | tick rate |
 
 Every struct starts with ``v``, the schema revision of that message type (2 today, Sensing 3, AgentState 4:
 revision 2 appended ``boot`` to every message; Sensing's revision 3 appended ``safety``, AgentState's ``ff`` (and
@@ -62,6 +64,8 @@ MAX_LIST = 1024
 MAX_HOP = MAX_AGENT_ID + 1
 """The largest hop count an AgentState carries (swarm.core.tree: N + 1 means no path known)."""
 MAX_COUNTERS = 256
+MAX_BATCH = 4096
+"""Most items a SensingBatch or CommandBatch carries (one per hosted agent)."""
 
 
 def _bounded(limit: float, description: str) -> Meta:
@@ -283,12 +287,48 @@ class Status(Struct, tag="status", kw_only=True, frozen=True, tag_field="type"):
     boot: BootId = 0
 
 
-ArrayMessage = AgentState | ReferenceState | Sensing | Command | Pose
+HostName = Annotated[str, Meta(max_length=24, pattern=r"^[1-9][0-9]{0,5}-[1-9][0-9]{0,5}$")]
+"""A host's ``<lo>-<hi>`` (swarm.transport.keys.host_name; the key's, checked equal on receipt)."""
+
+
+class SensingBatch(Struct, tag="sensing_batch", **_FAST):
+    """The world's Sensing of every live agent of one host at one sensing step (``host/<lo>-<hi>/sensing``):
+    one message per host per step instead of one per agent. ``host``: ``<lo>-<hi>``, the key's.
+    ``seq``: per host. ``t_s``, ``step``: the step's (each item carries its own as well). ``items``:
+    one :class:`Sensing` per agent, each exactly what ``agent/<k>/sensing`` would carry (its own
+    per-agent ``seq``), validated one by one by the receiver (a bad item is dropped and counted,
+    its error naming ``$.items[i].<field>``; an item of an agent outside lo..hi is a ``sender`` reject)."""
+
+    v: Version = 1
+    host: HostName
+    seq: Seq
+    t_s: TimeS
+    step: Step
+    items: Annotated[tuple[Sensing, ...], Meta(max_length=MAX_BATCH)] = ()
+    boot: BootId = 0
+
+
+class CommandBatch(Struct, tag="command_batch", **_FAST):
+    """One host's Commands of one round (real time) or step (lockstep), ``host/<lo>-<hi>/cmd``: each
+    item exactly the :class:`Command` its agent would put on ``agent/<k>/cmd`` (own ``seq``), applied
+    by the world and recorded by the recorder item by item as such; items of agents outside lo..hi
+    are rejected (``sender``), the vehicle untouched."""
+
+    v: Version = 1
+    host: HostName
+    seq: Seq
+    t_s: TimeS
+    step: Step
+    items: Annotated[tuple[Command, ...], Meta(max_length=MAX_BATCH)] = ()
+    boot: BootId = 0
+
+
+ArrayMessage = AgentState | ReferenceState | Sensing | Command | Pose | SensingBatch | CommandBatch
 MapMessage = Reshape | Status
 Message = ArrayMessage | MapMessage
 """Every wire message (one tag namespace across both encodings)."""
 
-ARRAY_MESSAGES: tuple[type, ...] = (AgentState, ReferenceState, Sensing, Command, Pose)
+ARRAY_MESSAGES: tuple[type, ...] = (AgentState, ReferenceState, Sensing, Command, Pose, SensingBatch, CommandBatch)
 MAP_MESSAGES: tuple[type, ...] = (Reshape, Status)
 ALL_MESSAGES: tuple[type, ...] = ARRAY_MESSAGES + MAP_MESSAGES
 
