@@ -116,8 +116,9 @@ class AgentHost:
         self.cmd_batch_seq = 0
         self.arrived = asyncio.Event()  # lockstep: an input arrived (the host's loop waits on it)
         self.epoch = next(iter(self.agents.values())).epoch
+        self.single: set[int] = set()  # hosted agents whose latest sensing came on agent/<k>/sensing: they answer on agent/<k>/cmd
         for a in self.agents.values():
-            a.on_command = self.pending_cmds.append
+            a.on_command = functools.partial(self.command_of, a)
         self.validator = Validator(self.keys, silence_s=2.0, on_first_reject=log_first_reject)
         self.watchers: dict[int, set[int]] = {}  # sender j → hosted agents that sense j
         self.sensed: dict[int, frozenset[int]] = {k: frozenset() for k in ids}
@@ -164,10 +165,21 @@ class AgentHost:
         a.on_sensing(key, payload, arrived_s)
         self.arrived.set()
         if a.sensing is not before:
+            self.single.add(a.k)
+        if a.sensing is not before:
             self.watch_sensed(a)
+
+    def command_of(self, a: AgentProcess, cmd: Command) -> None:
+        """Agent ``a``'s Command: on ``agent/<k>/cmd`` as a single agent's if its latest sensing came there (a
+        world not told the partition), else (in a batch, or none yet) into this round's CommandBatch."""
+        if a.k in self.single:
+            self.bus.publish(a.cmd_key, cmd)
+        else:
+            self.pending_cmds.append(cmd)
 
     def sensed_msg(self, a: AgentProcess, msg: Sensing, arrived_s: float | None = None) -> None:
         """A validated Sensing of agent ``a`` (from a batch): accepted by ``a``; the watchers updated."""
+        self.single.discard(a.k)
         before = a.sensing
         a.accept_sensing(msg, arrived_s)
         if a.sensing is not before:
@@ -532,6 +544,7 @@ class AgentHost:
         bus.publisher(self.cmd_batch_key, reliability=reliability)
         for k in self.agents:
             bus.publisher(keys.state(k), reliability=reliability)
+            bus.publisher(keys.cmd(k), reliability=reliability)
             bus.declare_token(keys.alive(k))
         loop = self.lockstep() if self.opts.clock == "lockstep" else self.realtime()
         async with asyncio.TaskGroup() as tg:

@@ -56,7 +56,8 @@ from swarm.proc.common import CMD_TIMEOUT_S, Lifecycle, Loaded, die_with_parent,
 from swarm.run import analyse, write_run_dir
 from swarm.sim.simulator import SimRecord
 from swarm.transport.codec import Validator, split_status_counters
-from swarm.transport.keys import Kind, SwarmKeys
+from swarm.transport.keys import Kind, SwarmKeys, host_range
+from swarm.transport.messages import Command
 from swarm.transport.session import Bus, Subscription
 
 WATCH_PERIOD_S = 0.1
@@ -229,7 +230,24 @@ class Recorder:
         got = self._ok(key, payload)
         if got is None:
             return
-        m = got[1]
+        self.take_cmd(got[1])
+
+    def on_host_cmd(self, key: str, payload: bytes) -> None:
+        """A host's CommandBatch: each item recorded as the Command on its own key would be, after the
+        same checks the world makes (codec.Validator.item; an item of an agent outside the host's range
+        is rejected, as the world rejects it)."""
+        got = self._ok(key, payload)
+        if got is None:
+            return
+        lo, hi = host_range(got[0].name)
+        for i, raw in enumerate(got[1].items):
+            try:
+                m = self.validator.item(key, raw, i, Command, range(lo, hi + 1))
+            except MessageError:
+                continue
+            self.take_cmd(m)
+
+    def take_cmd(self, m: Command) -> None:
         if not 1 <= m.agent <= self.N:
             return
         self.counts[("cmd", m.agent)] += 1
@@ -368,7 +386,7 @@ class Recorder:
         wake-up per batch of samples); statuses and liveliness are handled as they come."""
         k = self.keys
         streams = [(k.all_of_kind(Kind.POSE), self.on_pose), (k.all_of_kind(Kind.CMD), self.on_cmd),
-                   (k.reference_state(), self.on_reference)]
+                   (k.all_host_cmds(), self.on_host_cmd), (k.reference_state(), self.on_reference)]
         if self.loaded.scenario.mode == "rotating":  # θ̂, w are recorded for rotating runs only
             streams.append((k.all_of_kind(Kind.STATE), self.on_state))
         for key_expr, handler in streams:

@@ -11,14 +11,16 @@ gets nothing at all). Keys are those of :class:`~swarm.transport.keys.SwarmKeys`
   ``agent/K/status``; subscribes ``agent/*/state``, ``cell/*/*/agent/*/state``,
   ``agent/K/sensing``, ``reference/state``; holds the token ``alive/agent/K``; watches
   ``alive/agent/*``.
-- **agents LO-HI** (a host): the same for each K in LO..HI, subscribes ``agent/*/sensing`` (lockstep's
-  one wildcard subscriber; real time subscribes each hosted ``agent/K/sensing``, inside that right)
-  and also puts ``proc/host-LO-HI/status``.
+- **agents LO-HI** (a host): the same for each K in LO..HI (``agent/K/sensing`` each), and the host
+  link: puts ``host/LO-HI/cmd`` (its CommandBatch) and subscribes ``host/LO-HI/sensing`` (its
+  SensingBatch), no other host's; also puts ``proc/host-LO-HI/status``.
 - **gateway K** puts ``agent/K/pose``, ``agent/K/sensing``, ``proc/gateway-K/status``; subscribes
   ``agent/K/cmd``, ``agent/*/pose`` (the others' positions for K's sensing), ``reference/state``;
   watches ``alive/agent/*``.
-- **world** puts ``agent/*/pose``, ``agent/*/sensing`` (with agent 0's lockstep tick),
-  ``proc/world/status``; subscribes ``agent/*/cmd``, ``reference/state``; watches ``alive/agent/*``.
+- **world** puts ``agent/*/pose``, ``agent/*/sensing`` (with agent 0's lockstep tick), ``host/*/sensing``,
+  ``proc/world/status``; subscribes ``agent/*/cmd``, ``host/*/cmd``, ``reference/state``; watches
+  ``alive/agent/*``. (Which host's batch may command which vehicle is the world's check, not the
+  router's: it applies an item of host/LO-HI/cmd only for an agent in LO..HI.)
 - **reference** puts ``reference/state``, ``proc/reference/status``; subscribes ``agent/0/sensing``
   and ``reference/reshape/*``; holds the token ``alive/agent/0``.
 - **operator NAME** puts ``reference/reshape/NAME`` only (so the key names the authenticated issuer:
@@ -68,10 +70,12 @@ def rights(identity: Identity, keys: SwarmKeys | None = None) -> Rights:
     if role in (Role.AGENT, Role.HOST):
         ids = identity.agent_ids()
         put = [key for k in ids for key in (keys.state(k), f"{p}cell/*/*/agent/{k}/state", keys.cmd(k), keys.status(k))]
-        sensing = [keys.sensing(identity.agent)] if role is Role.AGENT else [keys.all_of_kind(Kind.SENSING)]
+        sensing = [keys.sensing(k) for k in ids]
         if role is Role.HOST:
             assert identity.agents is not None
-            put.append(keys.proc_status(f"host-{identity.agents[0]}-{identity.agents[1]}"))
+            lo, hi = identity.agents
+            put += [keys.host_cmd(lo, hi), keys.proc_status(f"host-{lo}-{hi}")]
+            sensing.append(keys.host_sensing(lo, hi))
         return Rights(put=tuple(put), subscribe=(keys.all_states(), keys.all_cell_states(), *sensing, keys.reference_state()),
                       tokens=tuple(keys.alive(k) for k in ids), watch=(keys.all_alive(),))
     if role is Role.GATEWAY:
@@ -80,8 +84,8 @@ def rights(identity: Identity, keys: SwarmKeys | None = None) -> Rights:
         return Rights(put=(keys.pose(k), keys.sensing(k), keys.proc_status(f"gateway-{k}")),
                       subscribe=(keys.cmd(k), keys.all_of_kind(Kind.POSE), keys.reference_state()), watch=(keys.all_alive(),))
     if role is Role.WORLD:
-        return Rights(put=(keys.all_of_kind(Kind.POSE), keys.all_of_kind(Kind.SENSING), keys.proc_status("world")),
-                      subscribe=(keys.all_of_kind(Kind.CMD), keys.reference_state()), watch=(keys.all_alive(),))
+        return Rights(put=(keys.all_of_kind(Kind.POSE), keys.all_of_kind(Kind.SENSING), f"{p}host/*/sensing", keys.proc_status("world")),
+                      subscribe=(keys.all_of_kind(Kind.CMD), keys.all_host_cmds(), keys.reference_state()), watch=(keys.all_alive(),))
     if role is Role.REFERENCE:
         return Rights(put=(keys.reference_state(), keys.proc_status("reference")),
                       subscribe=(keys.sensing(0), keys.all_reshapes()), tokens=(keys.alive(0),))

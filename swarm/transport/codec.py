@@ -662,7 +662,7 @@ class Validator:
             parsed, expected = known
         try:  # decode(), with one tracker per key kind
             raw = RAW_BATCH_DECODERS.get(expected)
-            message = decode_any(payload) if raw is None else self._batch(raw, payload)
+            message = decode_any(payload) if raw is None else self._batch(raw, payload, expected)
             if raw is not None and message.host != parsed.name:
                 raise MessageError("sender", f"{expected.__name__} of host {message.host!r} on the key of {parsed.name!r}")
             sender = _check(message, expected, parsed.agent, now_s, self.max_age_s) if raw is None else message.host
@@ -677,7 +677,7 @@ class Validator:
         return parsed, message
 
     @staticmethod
-    def _batch(decoder: msgspec.msgpack.Decoder, payload: bytes):
+    def _batch(decoder: msgspec.msgpack.Decoder, payload: bytes, expected: type):
         """A batch's header, bounds checked, with its items undecoded (:meth:`item` checks each)."""
         n = len(payload)
         if n == 0 or n > MAX_BATCH_PAYLOAD_BYTES:
@@ -685,7 +685,15 @@ class Validator:
         try:
             return decoder.decode(payload)
         except msgspec.ValidationError as exc:
-            raise MessageError(*_classify(payload, exc)) from None
+            reason, text = _classify(payload, exc)
+            try:
+                tree = msgspec.msgpack.decode(payload)
+            except msgspec.DecodeError:
+                tree = None
+            tag = tree[0] if isinstance(tree, list) and tree and isinstance(tree[0], str) else None
+            if tag in _TAG_FIELDS and tag != expected.__struct_config__.tag:
+                raise MessageError("type", f"{tag} where {expected.__name__} belongs") from None
+            raise MessageError(reason, text) from None
         except msgspec.DecodeError as exc:
             raise MessageError("decode", str(exc)) from None
 

@@ -67,7 +67,7 @@ def test_a_diverging_pair_is_held_and_reported_by_the_agents_as_by_the_simulator
     json.loads((run_out / "summary.json").read_text())
 
 
-@pytest.mark.parametrize("hosts", [0, 1], ids=["one-process-per-agent", "one-host"])
+@pytest.mark.parametrize("hosts", [0, 1, 2], ids=["one-process-per-agent", "one-host", "two-hosts"])
 def test_lockstep_run_with_the_safety_filter_matches_the_simulator(tmp_path, hosts):
     """The collision filter in the agents (compiled tick, fed Sensing.safety by the world: every agent
     within range, whatever the graph) reproduces `swarm sim`'s filter in the kernel: eight rovers
