@@ -26,6 +26,7 @@ PROBE_KEYS = [
     *(KEYS.pose(k) for k in range(1, N_AGENTS + 1)), *(KEYS.status(k) for k in range(1, N_AGENTS + 1)),
     KEYS.proc_status("world"), KEYS.proc_status("reference"), KEYS.proc_status("gateway-2"), KEYS.proc_status("host-1-3"),
     KEYS.reference_state(), KEYS.reshape("alice"), KEYS.reshape("bob"), "swarm/other/agent/2/state",
+    KEYS.host_sensing(1, 3), KEYS.host_cmd(1, 3), KEYS.host_sensing(4, 5), KEYS.host_cmd(4, 5),  # the host link (issue 18)
 ]
 MEMBERS = ["agent-1", "agent-2", "agent-3", "agents-1-3", "gateway-2", "world", "reference", "operator-alice", "recorder"]
 
@@ -140,6 +141,27 @@ def test_each_member_receives_exactly_what_its_rights_allow(pki, secured_router,
     with seen.lock:
         received = {k for _, k, _ in seen.items}
     assert received == {k for k in published if includes(r.subscribe, k)}, principal
+
+
+def test_a_host_puts_and_receives_only_its_own_batches(pki, secured_router) -> None:
+    """The host link: host 1-3's certificate puts its CommandBatch key host/1-3/cmd, not host 4-5's (nor
+    agent 4's command), and receives its own SensingBatch from the world, not host 4-5's."""
+    seen, got = Seen(), Seen()
+    with session(pki, secured_router, "recorder") as rec, session(pki, secured_router, "agents-1-3") as host, \
+         session(pki, secured_router, "world") as world:
+        rec.declare_subscriber(KEYS.everything(), seen.callback("all"))
+        for key in (KEYS.host_sensing(4, 5), f"{P}host/*/sensing", KEYS.host_sensing(1, 3)):  # the first two refused
+            host.declare_subscriber(key, got.callback("sensing"))
+        repeat_until(lambda: host.put(KEYS.host_cmd(1, 3), b"ready"), lambda: b"ready" in seen.payloads(), "host 1-3 ready")
+        for key in (KEYS.host_cmd(4, 5), KEYS.cmd(4), KEYS.host_sensing(1, 3)):
+            host.put(key, b"forged")
+        repeat_until(lambda: host.put(KEYS.host_cmd(1, 3), b"marker"), lambda: b"marker" in seen.payloads(), "host 1-3's marker")
+        world.put(KEYS.host_sensing(4, 5), b"not yours")
+        repeat_until(lambda: world.put(KEYS.host_sensing(1, 3), b"yours"), lambda: b"yours" in got.payloads(), "host 1-3's sensing")
+        repeat_until(lambda: None, lambda: b"not yours" in seen.payloads(), "the world's other batch routed")
+        repeat_until(lambda: world.put(KEYS.host_sensing(1, 3), b"after"), lambda: b"after" in got.payloads(), "a later batch")
+    assert b"forged" not in seen.payloads()
+    assert got.keys_of("sensing") == {KEYS.host_sensing(1, 3)} and b"not yours" not in got.payloads()
 
 
 def test_liveliness_tokens_only_on_ones_own_key(pki, secured_router) -> None:
