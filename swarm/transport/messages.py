@@ -287,8 +287,9 @@ class Status(Struct, tag="status", kw_only=True, frozen=True, tag_field="type"):
     boot: BootId = 0
 
 
-HostName = Annotated[str, Meta(max_length=24, pattern=r"^[1-9][0-9]{0,5}-[1-9][0-9]{0,5}$")]
-"""A host's ``<lo>-<hi>`` (swarm.transport.keys.host_name; the key's, checked equal on receipt)."""
+HostName = Annotated[str, Meta(max_length=24)]
+"""A host's ``<lo>-<hi>`` (swarm.transport.keys.host_name): a receiver checks it equal to its key's, which
+:meth:`SwarmKeys.parse` holds to canonical decimals 1 ≤ lo ≤ hi."""
 
 
 class SensingBatch(Struct, tag="sensing_batch", **_FAST):

@@ -29,9 +29,12 @@ def _feed(agents: dict[int, AgentProcess], positions: np.ndarray, states: dict[i
 
 
 def _same_publications(singles: dict[int, AgentProcess], single_bus: RecordingBus, host: AgentHost, host_bus: RecordingBus) -> None:
+    batch = host_bus.out[host.cmd_batch_key]  # the host's commands: one CommandBatch a round (issue 18's host link)
+    assert batch.host == "1-5" and sorted(c.agent for c in batch.items) == sorted(singles)
+    host_cmds = {c.agent: c for c in batch.items}
     for k in singles:
         for key in (singles[k].keys.state(k), singles[k].keys.cmd(k)):
-            a, b = single_bus.out[key], host_bus.out[key]
+            a, b = single_bus.out[key], host_cmds[k] if key == singles[k].keys.cmd(k) else host_bus.out[key]
             assert type(a) is type(b) and isinstance(a, AgentState | Command)
             for f in (f for f in a.__struct_fields__ if f not in ("t_s", "seq", "mode", "reason", "flows")):
                 np.testing.assert_allclose(np.asarray(getattr(a, f), dtype=float), np.asarray(getattr(b, f), dtype=float),
@@ -71,6 +74,7 @@ def test_batched_round_matches_single_ticks(config: str, predict: bool, frozen_c
         for a in singles.values():
             assert a.realtime_step(now, 0.05, n) == 1
         host.round(list(host.agents.values()), now, 0.05, {}, counts)
+        host.flush_commands(-1, 0.0)
         assert host.counters["batched_ticks"] == 5 * (n + 1)
         _same_publications(singles, single_bus, host, host_bus)
     if singles[1].hands_out_flows:

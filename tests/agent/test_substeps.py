@@ -66,11 +66,13 @@ def run_late(frozen_clock, dt: float, ticks: int, engine: str = "numpy", hosted:
             if n == 0:
                 last = {k: frozen_clock.t - dt for k in ids}
             host.round(list(group.values()), frozen_clock.t, PERIOD, last, counts)
+            host.flush_commands(-1, 0.0)  # the round's CommandBatch (issue 18's host link)
+            got = {c.agent: c for c in bus.out[host.cmd_batch_key].items}
         else:
             for a in group.values():
                 assert a.realtime_step(frozen_clock.t, dt, n) == 1
         for k, a in group.items():
-            c = bus.out[a.keys.cmd(k)]
+            c = got[k] if hosted else bus.out[a.keys.cmd(k)]
             pos[k - 1] += dt * c.v_m_s * np.array([np.cos(psi[k - 1]), np.sin(psi[k - 1])])
             psi[k - 1] += dt * c.omega_rad_s
     return list(group.values())

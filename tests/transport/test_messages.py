@@ -19,9 +19,11 @@ from swarm.transport.messages import (
     MAP_MESSAGES,
     AgentState,
     Command,
+    CommandBatch,
     Relative,
     Reshape,
     Sensing,
+    SensingBatch,
     Status,
 )
 
@@ -114,8 +116,9 @@ def test_every_float_is_bounded_on_both_sides(cls: type) -> None:
         assert math.isfinite(low) and math.isfinite(high), path
 
 
-REVISIONS = {Sensing: 3, AgentState: 4}  # revision 2 appended `boot` to every message; Sensing's 3 `safety` (and
-# Relative.psi_rel_rad), AgentState's 3 `ff` and 4 `hop`
+REVISIONS = {Sensing: 3, AgentState: 4, SensingBatch: 1, CommandBatch: 1}  # revision 2 appended `boot` to every message;
+# Sensing's 3 `safety` (and Relative.psi_rel_rad), AgentState's 3 `ff` and 4 `hop`; the host link's batches (issue 18)
+# began at revision 1 with `boot` last
 
 
 @pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
