@@ -594,12 +594,17 @@ def lockstep(hosts: int) -> dict:
     cmd = [PY, "-m", "swarm", "run", "configs/sim1_natural_tracking.toml", "--clock", "lockstep", "--duration", "30",
            "--out", str(out), "--json"] + (["--hosts", str(hosts)] if hosts else [])
     load0 = load_avg()
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    with SpeedProbe(8.0) as speed:  # the machine's speed over the run's first seconds (its start-up included)
+        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     s = json.loads(p.stdout)
     pr = s["process_run"]
+    world = s["messages"].get("world") or {}
     return {"hosts": hosts, "load_before": load0, "load_after": load_avg(), "wall_s": pr["wall_time_s"],
             "sim_seconds_per_wall_second": pr["sim_seconds_per_wall_second"],
-            "missed_ticks": s["messages"]["total"]["missed_ticks"], "final_error_m": s.get("final_error_m", s.get("errors"))}
+            "world_cmd_wait_us_per_step": world.get("cmd_wait_us", 0) / max(1, world.get("steps", 0)),
+            "sensing_batches": world.get("sensing_batches", 0), "cmd_batches": world.get("cmd_batches", 0),
+            "missed_ticks": s["messages"]["total"]["missed_ticks"], "final_error_m": s.get("final_error_m", s.get("errors")),
+            "at_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()), **speed.result()}
 
 
 def laws_cost(cfg: Path, ns: tuple[int, ...] = (1, 200), m: int = 7, repeat: int = 200) -> dict:
@@ -654,6 +659,7 @@ def main() -> None:
     ap.add_argument("--only", default="swarm,bare,host,cells,lockstep,laws")
     ap.add_argument("--host-k", default="1,2", help="host part: the agents in K processes, for each K of this list (e.g. --host-n 400 --host-k 4)")
     ap.add_argument("--host-n", type=int, default=200)
+    ap.add_argument("--lockstep-hosts", default="0,1", help="lockstep part: one run per K of this list (0: one process per agent)")
     ap.add_argument("--secure-hosts", type=int, default=0, help="secure part: host the agents in K processes (0: one per agent)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results_processes.json"))
     # bare child
@@ -695,6 +701,14 @@ def main() -> None:
 
     def save() -> None:
         out.write_text(json.dumps(results, indent=2) + "\n")
+
+    def keep(key: str, r: dict, where: dict | None = None) -> None:
+        """``where[key] = r``; an earlier entry there is kept, appended to ``results["earlier"][key]``."""
+        label = key if where is None else f"lockstep/{key}"
+        where = results if where is None else where
+        if key in where:
+            results.setdefault("earlier", {}).setdefault(label, []).append(where[key])
+        where[key] = r
 
     for n in ns:
         if "swarm" in only:
@@ -757,7 +771,10 @@ def main() -> None:
         for k in (int(x) for x in a.host_k.split(",")):
             r = asyncio.run(swarm_realtime(circle_config(n, tmp / f"c{n}.toml", 600), f"bench{n}", n, seconds, hosts=k))
             print(f"host{k} n={n}", json.dumps(r), flush=True)
-            results["host" if k == 1 else f"host{k}"] = r
+            print(f"host{k} n={n}: {r['ticks_per_agent_per_s']:.2f} ticks/s per agent, {r['missed_ticks_total']} missed, "
+                  f"{r['process_cpu_us_per_agent_tick']:.0f} us CPU per agent tick, world {r['world_cpu_percent']:.0f}%, "
+                  f"speed probe {r['probe_cpu_ms_median']:.2f} ms (idle {SpeedProbe.idle_ms:.2f} ms)", flush=True)
+            keep("host" if k == 1 else f"host{k}", r)
             save()
             if k == 1:
                 r = bare_run(n, [list(range(1, n + 1))], seconds)
@@ -778,10 +795,12 @@ def main() -> None:
         results["laws_batched_vs_single"] = r
         save()
     if "lockstep" in only:
-        for hosts in (0, 1):
+        for hosts in (int(x) for x in a.lockstep_hosts.split(",")):
             r = lockstep(hosts)
             print("lockstep", json.dumps(r), flush=True)
-            results.setdefault("lockstep", {})[f"hosts{hosts}"] = r
+            print(f"lockstep hosts={hosts}: {r['sim_seconds_per_wall_second']:.2f} sim s per wall s, speed probe "
+                  f"{r['probe_cpu_ms_median']:.2f} ms (idle {SpeedProbe.idle_ms:.2f} ms)", flush=True)
+            keep(f"hosts{hosts}", r, results.setdefault("lockstep", {}))
             save()
 
 
