@@ -123,7 +123,8 @@ def _secured_lockstep(config, keys, out, log):
 def test_every_forgery_of_the_issue_leaves_a_secured_lockstep_run_as_an_undisturbed_one(tmp_path, reap):
     """Issue 14's acceptance: with mutual TLS and the generated ACL, the forged states (one with
     seq = 2⁶³ − 1 on agent/3/state, then plausible ones for agent 3), commands (a burst of v = 999 m/s
-    on agent/2/cmd), reference (r0 shifted 20 m) and reshapes (signed "operator", and "cli", the real
+    on agent/2/cmd, and in a CommandBatch on the host's key host/1-5/cmd),
+    reference (r0 shifted 20 m) and reshapes (signed "operator", and "cli", the real
     operator's name) put by members without the right (a stolen rover 2's key, and rover 3's for the
     commands) have no effect: the same config and seed in lockstep end exactly where an undisturbed
     run ends, the recorder measures against the scenario's reference, and the published reference
@@ -134,7 +135,7 @@ def test_every_forgery_of_the_issue_leaves_a_secured_lockstep_run_as_an_undistur
     from swarm.core.reference import reference_at
     from swarm.security.keys import KeyDir
     from swarm.transport.codec import decode_any, encode
-    from swarm.transport.messages import MAX_SEQ, AgentState, Command, Pose, ReferenceState, Reshape, Status, boot_id
+    from swarm.transport.messages import MAX_SEQ, AgentState, CommandBatch, Pose, ReferenceState, Reshape, Status, boot_id
     from swarm.transport.session import Bus, client_config
 
     config = CONFIGS / "rovers5.toml"
@@ -168,7 +169,8 @@ def test_every_forgery_of_the_issue_leaves_a_secured_lockstep_run_as_an_undistur
     forged: set[bytes] = set()
     with Probe(port, tls=kd.tls_files(f"recorder.{name}")) as probe:
         probe.subscribe(prefix + "**", on_any)
-        wait_until(lambda: step[0] >= FLOOD_FROM_STEP and all(k in latest for k in ("agent/3/state", "agent/2/cmd", "reference/state")),
+        # --hosts 1: the agents' commands go out in the host's CommandBatch (host/1-5/cmd, issue 18's host link)
+        wait_until(lambda: step[0] >= FLOOD_FROM_STEP and all(k in latest for k in ("agent/3/state", "host/1-5/cmd", "reference/state")),
                    600, f"the run at step {FLOOD_FROM_STEP}")
         with Bus(client_config(port, connect_timeout_ms=5000, tls=kd.tls_files(f"agent-2.{name}"))) as thief2, \
                 Bus(client_config(port, connect_timeout_ms=5000, tls=kd.tls_files(f"agent-3.{name}"))) as thief3:
@@ -177,7 +179,7 @@ def test_every_forgery_of_the_issue_leaves_a_secured_lockstep_run_as_an_undistur
             while step[0] < FLOOD_UNTIL_STEP:
                 assert launcher.poll() is None, "the run ended before the flood did"
                 state = msgspec.msgpack.decode(latest["agent/3/state"], type=AgentState)
-                cmd = msgspec.msgpack.decode(latest["agent/2/cmd"], type=Command)
+                cmd = next(c for c in msgspec.msgpack.decode(latest["host/1-5/cmd"], type=CommandBatch).items if c.agent == 2)
                 ref = msgspec.msgpack.decode(latest["reference/state"], type=ReferenceState)
                 if rounds == 0:  # the exact attack: the genuine message (same sender, same boot) with seq = 2⁶³ − 1
                     fake_state = msgspec.structs.replace(state, seq=MAX_SEQ)
@@ -190,6 +192,8 @@ def test_every_forgery_of_the_issue_leaves_a_secured_lockstep_run_as_an_undistur
                 puts = [
                     (thief2, "agent/3/state", encode(fake_state)),
                     (thief3, "agent/2/cmd", encode(fake_cmd)),
+                    (thief3, "host/1-5/cmd", encode(CommandBatch(host="1-5", seq=rounds, t_s=cmd.t_s, step=cmd.step, items=(fake_cmd,),
+                                                                 boot=forger_boot))),  # the host's batch key: not agent 3's
                     (thief2, "reference/state", encode(fake_ref)),
                     (thief2, "reference/reshape/operator", encode(Reshape(seq=rounds, t_s=1.0, G_target=G, over_s=1.0,
                                                                           issued_by="operator", boot=forger_boot))),
