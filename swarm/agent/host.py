@@ -127,7 +127,7 @@ class AgentHost:
             if a.possible_neighbours is not None:  # switching graphs: the scenario says who may be a neighbour
                 for j in a.possible_neighbours:
                     self.watchers.setdefault(j, set()).add(k)
-        self.counters = {"sensing": 0, "other_hosts_sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
+        self.counters = {"sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
                          "missed_rounds": 0, "sensing_batches": 0, "cmd_batches": 0}
         # real time: inputs drained at each round; hosted agents' states delivered in-process; remote
         # senders followed one key each once a hosted agent senses them (range-filtered on the wire)

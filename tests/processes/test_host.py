@@ -47,10 +47,10 @@ def test_host_of_20_agents_ticks_and_publishes(tmp_path, reap):
 
 
 def test_each_host_receives_only_its_own_agents_sensing(tmp_path, reap):
-    """``swarm run --hosts 2`` of 20 agents: the router sends each host the sensing of its 10 agents
-    only (one subscription per hosted agent), not all 20 (``agent/*/sensing``: each of K hosts
-    received all N Sensing of every step, 400 agents in 4 hosts, docs/performance.md). Counted by the
-    host's Status (``sensing``: every Sensing sample it received) against the world's
+    """``swarm run --hosts 2`` of 20 agents: each host receives the sensing of its 10 agents only (its
+    SensingBatch, ``host/<lo>-<hi>/sensing``), not all 20 (``agent/*/sensing``: each of K hosts received
+    all N Sensing of every step, 400 agents in 4 hosts, docs/performance.md). Counted by the host's
+    Status (``sensing``: every Sensing it received, batch items included) against the world's
     (``sensing_published``: every Sensing it published, the 20 agents' together)."""
     from processes import circle_config
 
@@ -80,7 +80,6 @@ def test_each_host_receives_only_its_own_agents_sensing(tmp_path, reap):
     published = snap["world"]["sensing_published"]
     for h in hosts:
         c = snap[h]
-        assert c["other_hosts_sensing"] == 0, (h, c)
         # its agents' half of what the world published, within the second between the two Statuses
         # (the world publishes 400 a second); every agent's sensing, all 20, with agent/*/sensing
         assert 0.3 * published < c["sensing"] < 0.7 * published, (h, c["sensing"], published)
