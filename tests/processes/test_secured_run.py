@@ -206,7 +206,12 @@ def test_every_forgery_of_the_issue_leaves_a_secured_lockstep_run_as_an_undistur
                     thief.put(prefix + key, payload)
                     forged.add(payload)
                 rounds += 1
-                time.sleep(0.05)  # the flood's pace: 20 Hz of wall time
+                # the flood's pace: a round each step the run takes, at least 20 Hz of wall time. (A fixed 20 Hz
+                # gave 18 rounds over steps 42-300 once the host link made lockstep faster: the flood must
+                # cover the steps, whatever the run's speed.)
+                at, t_next = step[0], time.monotonic() + 0.05
+                while step[0] == at and time.monotonic() < t_next:
+                    time.sleep(0.001)
             last_step = step[0]
             marks = iter(range(MAX_SEQ))  # each marker its own seq: a repeated one would be a replay to reject
 
