@@ -77,7 +77,10 @@ def test_without_added_delay_rows_move_as_before_issue_16(frozen_clock) -> None:
             tin = a.prepare(sensing(1, 2), None, -1, 0)
             age = link + wait
             assert tin.shift[1] == pytest.approx(min(age, a.opts.stale_s) - PERIOD, abs=1e-6), (link, wait)
-    for link, wait in ((0.2, 0.0), (0.2, 0.03), (0.2, 0.3)):  # a radio link: 0.2 s to arrive
+    # a radio link: 0.2 s to arrive. The longest wait keeps the age (0.45 s) clear of max_age_s: at
+    # 0.2 + 0.3 = 0.5 s the row sat on the boundary where it is left out, and the swarm clock's rounding
+    # (time() ~ 1.8e9 s, steps of 2.4e-7 s) put it on either side, failing about 1 run in 75
+    for link, wait in ((0.2, 0.0), (0.2, 0.03), (0.2, 0.25)):
         group = make_agents(frozen_clock, d)
         a, b = group[1], group[2]
         a.accept_state(state_of(b, frozen_clock, link))
