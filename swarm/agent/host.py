@@ -49,7 +49,7 @@ from swarm.core import laws, limits, order
 from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData
 from swarm.errors import ConfigError, MessageError
-from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, row_from_state, swarm_name
+from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, StopEvent, row_from_state, swarm_name, wait_any
 from swarm.transport.codec import Validator, log_first_reject
 from swarm.transport.keys import Kind, SwarmKeys, host_name
 from swarm.transport.messages import AgentState, Command, CommandBatch, Sensing, Status, boot_id
@@ -114,7 +114,7 @@ class AgentHost:
         self.n_agents = loaded.setup.d_star.shape[0]
         self.pending_cmds: list[Command] = []  # this round's (step's) Commands, put as one CommandBatch (flush_commands)
         self.cmd_batch_seq = 0
-        self.arrived = asyncio.Event()  # lockstep: an input arrived (the host's loop waits on it)
+        self.arrived = StopEvent()  # lockstep: an input arrived (the host's loop waits on it)
         self.epoch = next(iter(self.agents.values())).epoch
         self.single: set[int] = set()  # hosted agents whose latest sensing came on agent/<k>/sensing: they answer on agent/<k>/cmd
         for a in self.agents.values():
@@ -430,22 +430,37 @@ class AgentHost:
 
     async def _wait(self, timeout: float) -> None:
         """Until an input arrives (:attr:`arrived`, not cleared here), the stop, or ``timeout``."""
-        got = asyncio.ensure_future(self.arrived.wait())
-        stop = asyncio.ensure_future(self.life.stop.wait())
-        try:
-            await asyncio.wait({got, stop}, timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            got.cancel()
-            stop.cancel()
+        await wait_any(timeout, self.arrived, self.life.stop)
 
     async def lockstep(self) -> None:
         """Every hosted agent ticks each step once its step's inputs are complete (the neighbours' states
         and the reference of that step, :meth:`AgentProcess.lockstep_missing`) or its deadline passed,
         exactly the tick :meth:`AgentProcess.lockstep` makes; the commands of each step go out as one
-        CommandBatch once every agent addressed at that step has ticked (a missing one: at its deadline)."""
+        CommandBatch once every agent addressed at that step has ticked (a missing one: at its deadline).
+        The agents' state puts of a round wait (:attr:`AgentProcess.held_puts`) until the round's
+        CommandBatch is out: the world waits for that batch, the states are for the agents of other hosts
+        (which also wait for the world's next sensing) and the recorder; the hosted agents already have
+        them in-process."""
         done = dict.fromkeys(self.agents, -1)  # each agent's last ticked step
         since: dict[int, float] = {}  # agents waiting for inputs → when they began to (monotonic s)
         dt = next(iter(self.agents.values())).dt
+        held: list = []  # the state puts of this round, after its CommandBatch (the world waits for that, not for them)
+        for a in self.agents.values():
+            a.held_puts = held
+        try:
+            await self._lockstep_rounds(done, since, dt, held)
+        finally:
+            for a in self.agents.values():
+                a.held_puts = None
+            self.put_held(held)
+
+    def put_held(self, held: list) -> None:
+        """Put the held state messages, in the order the agents published them."""
+        for key, msg in held:
+            self.bus.publish(key, msg)
+        held.clear()
+
+    async def _lockstep_rounds(self, done: dict[int, int], since: dict[int, float], dt: float, held: list) -> None:
         while not self.life.stop.is_set():
             self.arrived.clear()  # before looking: what arrives from now on wakes the wait below
             now = time.monotonic()
@@ -480,8 +495,10 @@ class AgentHost:
                     self.flush_commands(n, n * dt)
                     self.pending_cmds[:] = rest
                 self.flush_commands(-1, 0.0)
+                self.put_held(held)
                 self.counters["ticks"] += 1
                 continue  # ticking delivered states in-process: look again before waiting
+            self.put_held(held)
             await self._wait(wait_s)
 
     def status(self, state: str = "running") -> None:

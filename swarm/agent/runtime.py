@@ -51,7 +51,20 @@ from swarm.core import safety as core_safety
 from swarm.core.safety import SafetyInput
 from swarm.core.state import OwnData, euler_advance
 from swarm.errors import ConfigError, MessageError
-from swarm.proc.common import Lifecycle, Loaded, Pacer, Samples, ff_columns, row_from_reference, state_message, swarm_name
+from swarm.proc.common import (
+    Lifecycle,
+    Loaded,
+    Pacer,
+    Samples,
+    StopEvent,
+    ff_columns,
+    keep_by_step,
+    latest_by_step,
+    row_from_reference,
+    state_message,
+    swarm_name,
+    wait_any,
+)
 from swarm.sim.graphs import RangeGraph
 from swarm.sim.simulator import state_to_local
 from swarm.transport.codec import Validator, log_first_reject
@@ -323,7 +336,7 @@ class AgentProcess:
         self.ref_latest: ReferenceState | None = None
         self.ref_at = 0.0
         self.ref_back_since = -math.inf  # monotonic s: when the reference's data came back after a gap (ramp_weight)
-        self.arrived = asyncio.Event()
+        self.arrived = StopEvent()
         # real time, [runtime.delay] observer = "matched": what this agent sensed and its own motion a
         # short while back (swarm.agent.delay.matched_relative)
         self.matched = opts.clock == "realtime" and self.delay.observer == "matched"
@@ -359,6 +372,9 @@ class AgentProcess:
         self.follow_sensed = False
         self.on_published: Callable[[AgentState], None] | None = None  # a host's in-process delivery
         self.on_command: Callable[[Command], None] | None = None  # a host's CommandBatch (instead of agent/<k>/cmd)
+        self.held_puts: list[tuple[str, AgentState]] | None = None
+        """A lockstep host's list: the state puts wait there until the host has put the step's CommandBatch
+        (the world's critical path), then go out in order (:meth:`AgentHost.lockstep`); None: put at once."""
         self._percentiles: dict[str, int] = {}
         iv = self.p.intervals
         self.v_lim = (iv.v_lo, iv.v_hi)
@@ -471,9 +487,7 @@ class AgentProcess:
             self.ref_back_since = now  # back after a gap: ramps in (swarm.agent.delay)
         self.ref_latest, self.ref_at = msg, now
         if msg.step >= 0:
-            self.ref_by_step[msg.step] = msg
-            if len(self.ref_by_step) > 8:
-                del self.ref_by_step[min(self.ref_by_step)]
+            keep_by_step(self.ref_by_step, msg.step, msg)
         self.arrived.set()
 
     def _neighbour_state(self, key: str, payload: bytes) -> AgentState | None:
@@ -793,7 +807,10 @@ class AgentProcess:
     def publish_state(self, step: int, t_s: float) -> None:
         msg = state_message(self.k, self._seq("state"), max(0.0, t_s), step, self.p.mode, self.row, float(self.state.varpi_hat[0]),
                             self.flows, self.holding, self.ff_row if self.sends_ff else None, self.hop if self.on_tree else None)
-        self.bus.publish(self.state_key, msg)
+        if self.held_puts is None:
+            self.bus.publish(self.state_key, msg)
+        else:
+            self.held_puts.append((self.state_key, msg))
         self.published_step = max(self.published_step, step)
         if self.on_published is not None:
             self.on_published(msg)
@@ -814,13 +831,7 @@ class AgentProcess:
     # ---- loops -------------------------------------------------------------------------------------------------
     async def _wait(self, timeout: float) -> None:
         self.arrived.clear()
-        stop = asyncio.ensure_future(self.life.stop.wait())
-        got = asyncio.ensure_future(self.arrived.wait())
-        try:
-            await asyncio.wait({stop, got}, timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            stop.cancel()
-            got.cancel()
+        await wait_any(timeout, self.arrived, self.life.stop)
 
     def lockstep_missing(self, s: Sensing, n: int) -> bool:
         """Lockstep: is data of step ``n`` still missing for ``s`` (a live sensed neighbour's state, the reference's)?"""
@@ -831,8 +842,10 @@ class AgentProcess:
     def lockstep_tick(self, s: Sensing, n: int) -> None:
         """Lockstep: the tick of step ``n`` on ``s`` with the step's reference (or the latest, while not stale)."""
         ref = self.ref_by_step.get(n)
-        if ref is None and self.ref_latest is not None and (n - self.ref_latest.step) * self.dt <= self.opts.stale_s:
-            ref = self.ref_latest
+        if ref is None:  # the latest of an earlier step, while not stale (the reference runs ahead: never a later one)
+            ref = latest_by_step(self.ref_by_step, n)
+            if ref is not None and (n - ref.step) * self.dt > self.opts.stale_s:
+                ref = None
         self.tick(s, ref, n, n, s.dt_s if s.dt_s > 0 else self.dt)
 
     async def lockstep(self) -> None:

@@ -97,8 +97,11 @@ def integrate_reference(
     (default: the spec's initial pose, which must then be at t[0] = 0).
 
     Each step [t_n, t_{n+1}] uses composite Simpson with ω0 at quarter points for ψ0 and with
-    v0 u(ψ0) at the step's ends and midpoint for r0: O(h⁴), vectorised, identical whether the grid
-    is integrated at once (the simulator) or piecewise (the reference process).
+    v0 u(ψ0) at the step's ends and midpoint for r0: O(h⁴), vectorised. The steps' increments are
+    added to the start one after another (a running sum from the start value, not the start plus a
+    sum of increments), so the result is bit for bit the same whether the grid is integrated at once
+    (the simulator) or in pieces of any length (the reference process, whose pieces depend on when the
+    world's ticks arrive).
     """
     t = np.asarray(t, dtype=float)
     r_start = np.asarray(spec.r0_0 if r0_start is None else r0_start, dtype=float)
@@ -114,7 +117,7 @@ def integrate_reference(
     half = h / 12.0 * (om4[:, 0] + 4.0 * om4[:, 1] + om4[:, 2])
     full_first = h / 12.0 * (om4[:, 2] + 4.0 * om4[:, 3] + om_end)
     psi_steps = half + full_first
-    psi = p_start + np.concatenate([[0.0], np.cumsum(psi_steps)])
+    psi = np.cumsum(np.concatenate([[p_start], psi_steps]))  # ψ0 + s_0 + s_1 + ..., summed left to right
     psi_mid = psi[:-1] + half
     tm = t[:-1] + 0.5 * h
     v_nodes = _as_array(spec.v0.value(_env(t)), t)
@@ -123,7 +126,7 @@ def integrate_reference(
     fm = v_mid[:, None] * np.stack((np.cos(psi_mid), np.sin(psi_mid)), -1)
     f1 = v_nodes[1:, None] * np.stack((np.cos(psi[1:]), np.sin(psi[1:])), -1)
     dr = h[:, None] / 6.0 * (f0 + 4.0 * fm + f1)
-    r = r_start + np.concatenate([np.zeros((1, 2)), np.cumsum(dr, axis=0)])
+    r = np.cumsum(np.concatenate([r_start[None, :], dr]), axis=0)
     return r, psi
 
 

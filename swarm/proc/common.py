@@ -142,6 +142,37 @@ def row_from_state(m: AgentState) -> np.ndarray:
     ))  # fmt: skip
 
 
+LOCKSTEP_AHEAD = 32
+"""Lockstep: steps the reference publishes ahead of the world's tick (0.32 s of Sim I). A reshape
+starts at the first step not yet published, so at most this many steps after it arrives."""
+
+REFERENCES_KEPT = 2 * LOCKSTEP_AHEAD + 8
+"""Lockstep: ReferenceStates a consumer keeps by step (the chunk ahead of it and a few behind)."""
+
+
+def tick_due(n: int, published: int) -> bool:
+    """Lockstep, in the world: send the reference its tick at step ``n`` when the reference has
+    published only up to step ``published`` (−1: nothing yet)? At step 0, and whenever fewer than
+    ``LOCKSTEP_AHEAD / 2`` steps from ``n`` on are published: the answer then arrives while the world
+    still has steps in hand, and the reference wakes about once per ``LOCKSTEP_AHEAD / 2`` steps."""
+    return n == 0 or published < n + LOCKSTEP_AHEAD // 2
+
+
+def latest_by_step(by_step: dict, n: int):
+    """The entry of ``by_step`` for the largest step ≤ ``n`` (None if there is none): the reference a
+    lockstep consumer falls back to when step ``n``'s is missing (never one of a later step)."""
+    best = max((m for m in by_step if m <= n), default=None)
+    return None if best is None else by_step[best]
+
+
+def keep_by_step(by_step: dict, step: int, item) -> None:
+    """Store ``item`` under ``step`` and drop the oldest beyond :data:`REFERENCES_KEPT`."""
+    by_step[step] = item
+    while len(by_step) > REFERENCES_KEPT:
+        del by_step[min(by_step)]
+
+
+
 def reference_message(ref, i: int, seq: int, t_s: float, step: int, varpi0: float) -> ReferenceState:
     """Sample ``i`` of :class:`swarm.core.reference.ReferenceSamples` → ReferenceState (world frame)."""
 
@@ -271,6 +302,25 @@ class StopEvent(asyncio.Event):
             timer.cancel()
             self._sleepers.discard(future)
         return self.is_set()
+
+
+async def wait_any(seconds: float, *events: StopEvent) -> None:
+    """Until one of ``events`` is set or ``seconds`` pass (≤ 0: just yield): one future and one timer
+    (the futures, timeout and cancellations of ``asyncio.wait`` cost a lockstep step several
+    event-loop callbacks each time it waited for an input; docs/performance.md)."""
+    if any(e.is_set() for e in events):
+        return
+    loop = asyncio.get_running_loop()
+    future = loop.create_future()
+    timer = loop.call_later(max(0.0, seconds), _wake, future)
+    for e in events:
+        e._sleepers.add(future)
+    try:
+        await future
+    finally:
+        timer.cancel()
+        for e in events:
+            e._sleepers.discard(future)
 
 
 class Lifecycle:

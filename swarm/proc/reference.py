@@ -4,8 +4,11 @@ publishes :class:`ReferenceState`; applies operator :class:`Reshape` messages on
 :class:`ReshapeEvent` blends starting at the current time (C², so Ġ0 and G̈0 stay bounded).
 
 Lockstep: the world's tick for step n (its Sensing on ``agent/0/sensing``) makes the reference
-publish step n (if not yet) and step n + 1, exactly on the grid t = n·dt, so the values are the
-simulator's and the world never waits for step n + 1. Real time: published at ``rate_hz`` with
+publish every step up to n + :data:`LOCKSTEP_AHEAD` not yet published, exactly on the grid t = m·dt
+(one integration over the whole chunk), so the values are the simulator's and neither the world nor
+an agent waits for the reference: the world ticks only when fewer than half of those steps are left
+(:func:`tick_due`), so the reference wakes about once per ``LOCKSTEP_AHEAD / 2`` steps instead of
+every step, and its samples reach the world, the hosts and the recorder in bursts. Real time: published at ``rate_hz`` with
 t = wall-clock time since the run's epoch (t = 0 until the epoch).
 
 Reshapes arrive on every operator's key (``reference/reshape/*``; ``issued_by`` is the key's
@@ -28,7 +31,7 @@ import numpy as np
 
 from swarm.core.reference import ReshapeEvent, integrate_reference, sample_signals
 from swarm.errors import MessageError
-from swarm.proc.common import Lifecycle, Loaded, reference_message, swarm_name
+from swarm.proc.common import LOCKSTEP_AHEAD, Lifecycle, Loaded, reference_message, swarm_name
 from swarm.transport.codec import Validator, log_first_reject
 from swarm.transport.keys import SwarmKeys
 from swarm.transport.messages import Reshape, Status, boot_id
@@ -113,11 +116,22 @@ class ReferenceProcess:
         self.bus.publish(self.keys.reference_state(), msg)
 
     def publish_step(self, n: int) -> None:
-        while self.step < n:
-            m = self.step + 1
-            self.advance_to(m * self.dt)
-            self.publish(m)
-            self.step = m
+        """Publish every step after the last published one up to ``n``: one integration over the grid
+        m·dt of the whole chunk (:func:`integrate_reference`), then one ReferenceState per step."""
+        if n <= self.step:
+            return
+        steps = np.arange(self.step + 1, n + 1)
+        grid = steps * self.dt
+        if grid[0] > self.t:
+            r, p = integrate_reference(self.spec, np.concatenate([[self.t], grid]), self.r0, self.psi0)
+            r, p = r[1:], p[1:]
+        else:  # step 0 at t = 0: the start itself
+            r, p = integrate_reference(self.spec, grid, self.r0, self.psi0)
+        ref = sample_signals(self.spec, grid, r, p)
+        for i, m in enumerate(steps.tolist()):
+            self.bus.publish(self.keys.reference_state(), reference_message(ref, i, self.seq, float(grid[i]), m, self.spec.varpi0))
+            self.seq += 1
+        self.r0, self.psi0, self.t, self.step = r[-1], float(p[-1]), float(grid[-1]), n
 
     def status(self, state: str = "running") -> None:
         c = {"published": self.seq, "reshapes_applied": self.reshapes_applied, "step": max(self.step, 0)}
@@ -131,8 +145,8 @@ class ReferenceProcess:
 
     async def lockstep(self) -> None:
         while not self.life.stop.is_set():
-            if self.tick_step >= 0 and self.tick_step + 1 > self.step:
-                self.publish_step(self.tick_step + 1)
+            if self.tick_step >= 0 and self.tick_step + LOCKSTEP_AHEAD > self.step:
+                self.publish_step(self.tick_step + LOCKSTEP_AHEAD)
             self.ticked.clear()
             await _either(self.ticked, self.life.stop, 1.0)
 

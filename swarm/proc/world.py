@@ -45,7 +45,7 @@ import time
 import numpy as np
 
 from swarm.errors import ConfigError, MessageError
-from swarm.proc.common import CMD_TIMEOUT_S, Lifecycle, Loaded, swarm_name
+from swarm.proc.common import CMD_TIMEOUT_S, Lifecycle, Loaded, StopEvent, keep_by_step, latest_by_step, swarm_name, tick_due, wait_any
 from swarm.sim.graphs import RangeGraph, SwitchingGraphs
 from swarm.sim.plant import step_unicycle_complex
 from swarm.transport.codec import Validator, log_first_reject
@@ -114,7 +114,7 @@ class WorldProcess:
         self.alive: dict[int, bool] = {}
         self.ref_by_step: dict[int, ReferenceState] = {}
         self.ref_latest: ReferenceState | None = None
-        self.arrived = asyncio.Event()
+        self.arrived = StopEvent()
         self.rng = np.random.default_rng([loaded.seed, 17])
         self.seq = {"pose": 0, "status": 0}
         # one sensing stream per addressed agent (key agent/<k>/sensing; 0: the lockstep clock), each
@@ -127,8 +127,8 @@ class WorldProcess:
         self.host_of: dict[int, tuple[int, int]] = {k: (lo, hi) for lo, hi in self.hosted for k in range(lo, hi + 1)}
         self.host_by_name = {host_name(lo, hi): (lo, hi) for lo, hi in self.hosted}
         self.batch_seq = {h: 0 for h in self.hosted}
-        self.counters = {"steps": 0, "missed_commands": 0, "held_vehicles": 0, "ref_missed": 0, "cmd_wait_us": 0, "ref_wait_us": 0,
-                         "cmd_clamped": 0, "sensing_published": 0, "sensing_batches": 0, "cmd_batches": 0, "cmd_batch_items": 0}
+        self.counters = {"steps": 0, "missed_commands": 0, "held_vehicles": 0, "ref_missed": 0, "reference_ticks": 0, "cmd_wait_us": 0,
+                         "ref_wait_us": 0, "cmd_clamped": 0, "sensing_published": 0, "sensing_batches": 0, "cmd_batches": 0, "cmd_batch_items": 0}
         iv = loaded.setup.params.intervals
         self.v_box, self.om_box = (iv.v_lo, iv.v_hi), (iv.omega_lo, iv.omega_hi)  # the vehicles' actuator limits
         self.excluded: set[int] = set()
@@ -197,9 +197,7 @@ class WorldProcess:
             return
         self.ref_latest = msg
         if msg.step >= 0:
-            self.ref_by_step[msg.step] = msg
-            if len(self.ref_by_step) > 8:
-                del self.ref_by_step[min(self.ref_by_step)]
+            keep_by_step(self.ref_by_step, msg.step, msg)
         self.arrived.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
@@ -440,13 +438,7 @@ class WorldProcess:
 
     async def _wait(self, timeout: float) -> None:
         self.arrived.clear()
-        a = asyncio.ensure_future(self.arrived.wait())
-        b = asyncio.ensure_future(self.life.stop.wait())
-        try:
-            await asyncio.wait({a, b}, timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            a.cancel()
-            b.cancel()
+        await wait_any(timeout, self.arrived, self.life.stop)
 
     # ---- clocks -------------------------------------------------------------------------------------------
     async def wait_for_everyone(self) -> None:
@@ -468,9 +460,11 @@ class WorldProcess:
                 return
             self.step = n
             t = n * dt
-            self.bus.publish(self.keys.sensing(0), Sensing(agent=0, seq=self.sensing_seq[0], t_s=t, step=n, psi=0.0,
-                                                           v_meas=0.0, omega_meas=0.0, dt_s=dt, boot=boot_id()))
-            self.sensing_seq[0] += 1
+            if tick_due(n, max(self.ref_by_step, default=-1)):  # the reference runs LOCKSTEP_AHEAD steps ahead
+                self.bus.publish(self.keys.sensing(0), Sensing(agent=0, seq=self.sensing_seq[0], t_s=t, step=n, psi=0.0,
+                                                               v_meas=0.0, omega_meas=0.0, dt_s=dt, boot=boot_id()))
+                self.sensing_seq[0] += 1
+                self.counters["reference_ticks"] += 1
             t_ref0 = time.monotonic()
             deadline = t_ref0 + self.deadline_s
             while n not in self.ref_by_step and not self.life.stop.is_set() and time.monotonic() < deadline:
@@ -479,12 +473,12 @@ class WorldProcess:
             ref = self.ref_by_step.get(n)
             if ref is None:
                 self.counters["ref_missed"] += 1
-                ref = self.ref_latest
+                ref = latest_by_step(self.ref_by_step, n)
             r0 = complex(*ref.r0) if ref is not None else None
+            live = self.live()
+            self.publish_sensing(t, n, dt, r0, live)  # first: the agents tick on it while the world does the rest
             if n % self.record_every == 0 or n == steps:
                 self.publish_poses(t, n)
-            live = self.live()
-            self.publish_sensing(t, n, dt, r0, live)
             if n < steps:  # the closest pair at every step the plant takes (as swarm sim measures its ticks)
                 self.note_closest_pair(t)
             if _TRACE and n % 50 == 0:

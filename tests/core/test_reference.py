@@ -1,5 +1,7 @@
 """Agent 0: integration of r0, ψ0 and the exact derivatives of the reference signals."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -42,6 +44,26 @@ def test_piecewise_integration_matches_the_whole_grid():
         r_now, p_now = r1[-1], p1[-1]
     np.testing.assert_allclose(r_now, r_all[-1], atol=1e-12)
     assert p_now == pytest.approx(p_all[-1], abs=1e-12)
+
+
+def test_integration_in_pieces_of_any_length_is_bit_for_bit_the_whole_grid():
+    # the lockstep reference integrates chunks whose ends depend on when the world's ticks arrive:
+    # the values must not depend on where the chunks end (a run would not repeat itself otherwise)
+    s = spec(v0="0.4 + 0.2*cos(0.2*t)", omega0="0.015 - 0.01*sin(0.2*t) - t/4000")
+    t = np.arange(0, 2001) * 0.01
+    r_all, p_all = ref.integrate_reference(s, t)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        cuts = np.unique(np.concatenate([[0, 2000], rng.integers(1, 2000, 40)]))
+        r_now, p_now = np.array(s.r0_0), s.psi0_0
+        r_parts, p_parts = [r_now[None, :]], [np.array([p_now])]
+        for a, b in itertools.pairwise(cuts.tolist()):
+            r1, p1 = ref.integrate_reference(s, t[a : b + 1], r_now, p_now)
+            r_parts.append(r1[1:])
+            p_parts.append(p1[1:])
+            r_now, p_now = r1[-1], p1[-1]
+        assert np.array_equal(np.concatenate(r_parts), r_all)
+        assert np.array_equal(np.concatenate(p_parts), p_all)
 
 
 def test_exact_derivatives_of_a_psi0_dependent_G0():
