@@ -128,7 +128,8 @@ class AgentHost:
                 for j in a.possible_neighbours:
                     self.watchers.setdefault(j, set()).add(k)
         self.counters = {"sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
-                         "missed_rounds": 0, "sensing_batches": 0, "cmd_batches": 0}
+                         "missed_rounds": 0, "sensing_batches": 0, "cmd_batches": 0,
+                         "single_cmds": 0}  # single_cmds: Commands put per agent on agent/<k>/cmd (the fallback, command_of)
         # real time: inputs drained at each round; hosted agents' states delivered in-process; remote
         # senders followed one key each once a hosted agent senses them (range-filtered on the wire)
         self.realtime_inputs = opts.clock == "realtime"
@@ -174,6 +175,7 @@ class AgentHost:
         world not told the partition), else (in a batch, or none yet) into this round's CommandBatch."""
         if a.k in self.single:
             self.bus.publish(a.cmd_key, cmd)
+            self.counters["single_cmds"] += 1
         else:
             self.pending_cmds.append(cmd)
 

@@ -181,6 +181,16 @@ def cmd_world(args: argparse.Namespace) -> int:
                                                       deadline_s=args.deadline, cmd_timeout_s=args.cmd_timeout, **extra), "world")
 
 
+def _run_hosted(text: str | None) -> list[tuple[int, int]] | None:
+    """``swarm run --hosted LO-HI,...``: the ranges' syntax (within the scenario's agents: the Launcher)."""
+    if text is None:
+        return None
+    from swarm.proc.world import parse_hosted
+    from swarm.transport.keys import MAX_AGENT_ID
+
+    return parse_hosted(text, MAX_AGENT_ID)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     import asyncio
     import json
@@ -196,7 +206,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     launcher = Launcher(loaded, args.config, args.set, out, clock=args.clock, duration=args.duration,
                         console=None if args.json else stderr_console(), rate_hz=args.rate_hz, deadline_s=args.deadline, hosts=args.hosts,
                         tick_phases=args.tick_phases, predict=not args.no_predict, live=args.live, keys_dir=args.keys,
-                        zenoh_config=args.zenoh_config, netns=args.netns, lead_s=args.lead, world_shares=args.world_shares)
+                        zenoh_config=args.zenoh_config, netns=args.netns, lead_s=args.lead, world_shares=args.world_shares,
+                        host_link=not args.no_host_link, hosted=_run_hosted(args.hosted))
     if args.live is not None:
         from swarm.record.live import parse_live
 
@@ -290,6 +301,13 @@ def add_subcommands(sub) -> None:
     run.add_argument("--deadline", type=positive_number("--deadline"), default=2.0, help="lockstep: per-step wait deadline, s")
     run.add_argument("--hosts", type=int, default=0, metavar="K",
                      help="spread the agents over K `swarm agents` host processes (default 0: one process per agent)")
+    run.add_argument("--hosted", default=None, metavar="LO-HI,...",
+                     help="these agent ranges a `swarm agents` host each (e.g. 1-3), every other agent a `swarm agent` process "
+                          "of its own (instead of --hosts K)")
+    run.add_argument("--no-host-link", action="store_true",
+                     help="with --hosts: the world is not told the partition (no `swarm world --hosted`), so it sends every Sensing on "
+                          "agent/K/sensing and each host answers per agent on agent/K/cmd, as with a world started by hand "
+                          "(the hosts' fallback, docs/runtime.md)")
     run.add_argument("--tick-phases", choices=["spread", "none"], default="spread",
                      help="real time, one process per agent: neighbours tick apart in the period (docs/runtime.md)")
     run.add_argument("--no-predict", action="store_true",

@@ -585,6 +585,7 @@ class Recorder:
             if who.startswith("gateway-"):
                 gateways[who[len("gateway-"):]] = {"last_status": m.state, "detail": m.detail, **dict(m.counters)}
         shares = {who[len("world-"):]: dict(m.counters) for who, m in sorted(self.statuses.items()) if who.startswith("world-")}
+        hosts = {who: dict(m.counters) for who, m in sorted(self.statuses.items()) if who.startswith("host-")}
         for who in ("world", "reference", *(f"gateway-{k}" for k in gateways), *(f"world-{k}" for k in shares)):
             m = self.statuses.get(who)
             if m is not None:
@@ -618,6 +619,7 @@ class Recorder:
                           if "reference" in self.statuses else None),  # its reshape acknowledgements: process_run.reshapes
             **({"gateways": gateways} if gateways else {}),
             **({"world_shares": shares} if shares else {}),  # --world-shares: each vehicle's share (swarm.proc.share)
+            **({"hosts": hosts} if hosts else {}),  # --hosts: each `swarm agents` host's own Status counters (AgentHost.status)
         }
 
 
@@ -727,7 +729,8 @@ class Launcher:
     def __init__(self, loaded: Loaded, config_path: str, overrides: list[str], out: Path, *, clock: str, duration: float | None,
                  console=None, rate_hz: float = 20.0, deadline_s: float = 2.0, hosts: int = 0,
                  tick_phases: str = "spread", predict: bool = True, live: str | None = None, keys_dir: str | None = None,
-                 zenoh_config: str | None = None, netns: bool = False, lead_s: float = 0.0, world_shares: bool = False) -> None:
+                 zenoh_config: str | None = None, netns: bool = False, lead_s: float = 0.0, world_shares: bool = False,
+                 host_link: bool = True, hosted: list[tuple[int, int]] | None = None) -> None:
         self.loaded = loaded
         self.config_path = str(Path(config_path).resolve())
         self.overrides = overrides
@@ -738,6 +741,23 @@ class Launcher:
         self.rate_hz = rate_hz
         self.deadline_s = deadline_s
         self.hosts = hosts  # 0: one process per agent; K > 0: the agents spread over K `swarm agents` hosts
+        # False (--no-host-link): the world is not told the partition, so every host answers per agent on
+        # agent/<k>/cmd to the Sensing on agent/<k>/sensing (a world started by hand: the hosts' fallback)
+        self.host_link = host_link
+        # hosted (--hosted LO-HI,...): these ranges a `swarm agents` host each, every other agent a process of its own
+        self.hosted: list[tuple[int, int]] | None = None
+        if hosted is not None:
+            if hosts > 0:
+                raise ConfigError("give --hosts K (K equal ranges) or --hosted LO-HI,... (these ranges), not both", "--hosted")
+            from swarm.proc.world import check_hosted
+
+            self.hosted = check_hosted(hosted, loaded.setup.d_star.shape[0])
+            if not self.hosted:
+                raise ConfigError("--hosted names no host range", "--hosted")
+            self.hosts = len(self.hosted)
+        if not host_link and self.hosts <= 0:
+            raise ConfigError("--no-host-link leaves the world without the hosts' partition: it needs --hosts K or --hosted",
+                              "--no-host-link")
         self.tick_phases = tick_phases
         self.predict = predict  # False: agents run with --no-predict
         self.live = live  # "[HOST:]PORT": serve the live view (swarm.record.live) there; None: no live view
@@ -758,7 +778,7 @@ class Launcher:
         if world_shares:
             if clock != "realtime":
                 raise ConfigError("world shares run in real time only (lockstep needs one world)", "--world-shares")
-            if hosts > 0:
+            if self.hosts > 0:
                 raise ConfigError("world shares go beside one process per agent, not with --hosts", "--world-shares")
             from swarm.security.settings import parse_security
 
@@ -792,7 +812,7 @@ class Launcher:
         if self.net is not None and beside.startswith(("agent", "host")):  # its own "computer" (world, reference: the hub)
             import shutil
 
-            i = int(beside.removeprefix("agent").removeprefix("host")) - (1 if beside.startswith("agent") else 0)
+            i = self._child_names()[2:].index(beside)  # the hosts first, then the agents of no host (--hosted)
             cmd = [shutil.which("ip") or "/usr/sbin/ip", "netns", "exec", self.net.hosts[i].ns, *cmd]
         log = open(self.out / "logs" / f"{what}.log", "wb")  # noqa: SIM115 - owned by the child
         self.children[what] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -860,7 +880,7 @@ class Launcher:
             if self.faults is not None:
                 await self._start_faults(port, udp_port)
             world = ["world", "--deadline", str(self.deadline_s), "--rate-hz", str(self.rate_hz)]
-            if self.hosts > 0:  # the partition: each host's agents get one SensingBatch a step, answer with one CommandBatch
+            if self.hosts > 0 and self.host_link:  # the partition: each host's agents get one SensingBatch a step, answer with one CommandBatch
                 world += ["--hosted", ",".join(f"{lo}-{hi}" for lo, hi in self.host_ranges(N))]
             if self.world_shares:  # one share per vehicle, beside its agent: its namespace, its link
                 rec.world_names = {f"world-{k}" for k in range(1, N + 1)}
@@ -870,14 +890,12 @@ class Launcher:
                 self._spawn("world", world, endpoint)
             self._spawn("reference", ["reference"], endpoint)
             no_predict = [] if self.predict else ["--no-predict"]
-            if self.hosts > 0:
-                for h, (lo, hi) in enumerate(self.host_ranges(N)):
-                    self._spawn(f"host{h}", ["agents", "--ids", f"{lo}-{hi}", "--rate-hz", str(self.rate_hz),
-                                             "--deadline", str(self.deadline_s), *no_predict], endpoint)
-            else:
-                for k in range(1, N + 1):
-                    self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s),
-                                              "--tick-phases", self.tick_phases, *no_predict], endpoint)
+            for h, (lo, hi) in enumerate(self.host_ranges(N)):
+                self._spawn(f"host{h}", ["agents", "--ids", f"{lo}-{hi}", "--rate-hz", str(self.rate_hz),
+                                         "--deadline", str(self.deadline_s), *no_predict], endpoint)
+            for k in self.single_agents(N):
+                self._spawn(f"agent{k}", ["agent", "--id", str(k), "--rate-hz", str(self.rate_hz), "--deadline", str(self.deadline_s),
+                                          "--tick-phases", self.tick_phases, *no_predict], endpoint)
             tmp = self.out / "pids.json.tmp"  # replaced whole: a reader never sees it half written
             tmp.write_text(json.dumps({"launcher": os.getpid(), **{n: p.pid for n, p in self.children.items()}}, indent=2))
             tmp.replace(self.out / "pids.json")
@@ -942,8 +960,8 @@ class Launcher:
 
     def _child_names(self) -> list[str]:
         N = self.loaded.setup.d_star.shape[0]
-        agents = [f"host{h}" for h in range(min(self.hosts, N))] if self.hosts > 0 else [f"agent{k}" for k in range(1, N + 1)]
-        return ["world", "reference", *agents]
+        return ["world", "reference", *(f"host{h}" for h in range(len(self.host_ranges(N)))),
+                *(f"agent{k}" for k in self.single_agents(N))]
 
     async def _start_faults(self, port: int, udp_port: int | None) -> None:
         """One fault proxy link per child (two with ``tcp+udp``; docs/network.md); children are then spawned
@@ -960,9 +978,17 @@ class Launcher:
         self.fault_links = links
 
     def host_ranges(self, N: int) -> list[tuple[int, int]]:
-        """The (lo, hi) agent ids of each ``swarm agents`` host (none: one process per agent)."""
+        """The (lo, hi) agent ids of each ``swarm agents`` host: ``--hosted``'s, or ``--hosts K``'s K equal
+        ranges (none: one process per agent)."""
+        if self.hosted is not None:
+            return list(self.hosted)
         K = min(self.hosts, N)
         return [(h * N // K + 1, (h + 1) * N // K) for h in range(K)] if self.hosts > 0 else []
+
+    def single_agents(self, N: int) -> list[int]:
+        """The agents of no host, one ``swarm agent`` process each (all N without hosts; none with ``--hosts K``)."""
+        covered = {k for lo, hi in self.host_ranges(N) for k in range(lo, hi + 1)}
+        return [k for k in range(1, N + 1) if k not in covered]
 
     def _router_config(self, port: int, N: int, udp_port: int | None = None):
         """The router's config and endpoint; with security on ([runtime.security] or --keys), the

@@ -138,14 +138,14 @@ def access_control(identities: Iterable[Identity], keys: SwarmKeys) -> dict[str,
 def swarm_identities(swarm: str, n_agents: int, *, hosts: Iterable[tuple[int, int]] = (), gateways: bool = False,
                      operators: Iterable[str] = ()) -> list[Identity]:
     """Everyone a process run of ``n_agents`` needs: reference, world, recorder, router, and the
-    agents 1..N one process each, or ``hosts`` (lo, hi) ranges; gateway K for each agent if
+    agents 1..N one process each, or ``hosts`` (lo, hi) ranges (and each agent in none of them, one process
+    each: ``swarm run --hosted``); gateway K for each agent if
     ``gateways``; the named ``operators``."""
     out = [make_identity(role, swarm) for role in (Role.ROUTER, Role.REFERENCE, Role.WORLD, Role.RECORDER)]
     hosts = list(hosts)
-    if hosts:
-        out += [make_identity(Role.HOST, swarm, f"{lo}-{hi}") for lo, hi in hosts]
-    else:
-        out += [make_identity(Role.AGENT, swarm, k) for k in range(1, n_agents + 1)]
+    out += [make_identity(Role.HOST, swarm, f"{lo}-{hi}") for lo, hi in hosts]
+    covered = {k for lo, hi in hosts for k in range(lo, hi + 1)}
+    out += [make_identity(Role.AGENT, swarm, k) for k in range(1, n_agents + 1) if k not in covered]
     if gateways:
         out += [make_identity(Role.GATEWAY, swarm, k) for k in range(1, n_agents + 1)]
     out += [make_identity(Role.OPERATOR, swarm, name) for name in operators]

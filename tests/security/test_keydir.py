@@ -117,3 +117,15 @@ def test_ensure_issues_only_what_is_missing(tmp_path) -> None:
     got = kd.ensure(swarm_identities("s", 3))
     assert sorted(c.identity.principal for c in got) == ["agent-1", "agent-2", "agent-3", "recorder", "reference", "router", "world"]
     assert next(c for c in got if c.identity.principal == "world").serial == world.serial
+
+
+def test_a_run_of_hosts_and_agents_of_no_host_needs_both_kinds_of_certificate() -> None:
+    """``swarm run --hosted 1-3`` of five agents: host 1-3's certificate and agents 4 and 5's, not 1-3's."""
+    from swarm.security.acl import swarm_identities
+
+    def principals(**kw) -> list[str]:
+        return sorted(i.principal for i in swarm_identities("s", 5, **kw) if i.role.value in ("agent", "agents"))
+
+    assert principals(hosts=[(1, 3)]) == ["agent-4", "agent-5", "agents-1-3"]
+    assert principals(hosts=[(1, 2), (3, 5)]) == ["agents-1-2", "agents-3-5"]
+    assert principals() == [f"agent-{k}" for k in range(1, 6)]
