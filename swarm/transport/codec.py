@@ -115,8 +115,10 @@ ITEM_KIND: dict[type, Kind] = {Sensing: Kind.SENSING, Command: Kind.CMD}
 _RawItems = Annotated[tuple[msgspec.Raw, ...], msgspec.Meta(max_length=MAX_BATCH)]
 
 
-class _RawSensingBatch(msgspec.Struct, tag="sensing_batch", array_like=True, frozen=True, kw_only=True, tag_field="type"):
-    """:class:`SensingBatch` with its items left as msgpack (each validated on its own: Validator.item)."""
+class _RawBatch(msgspec.Struct, array_like=True, frozen=True, kw_only=True, tag_field="type"):
+    """A batch's header with its items left as msgpack (each validated on its own: Validator.item): the
+    one layout of :class:`SensingBatch` and :class:`CommandBatch`, each subclass naming its type's tag
+    (msgspec puts a subclass's tag first and then the fields, as for the typed batch: the same bytes)."""
 
     v: Version
     host: HostName
@@ -127,16 +129,12 @@ class _RawSensingBatch(msgspec.Struct, tag="sensing_batch", array_like=True, fro
     boot: BootId = 0
 
 
-class _RawCommandBatch(msgspec.Struct, tag="command_batch", array_like=True, frozen=True, kw_only=True, tag_field="type"):
-    """:class:`CommandBatch` with its items left as msgpack."""
+class _RawSensingBatch(_RawBatch, tag="sensing_batch"):
+    """:class:`SensingBatch`, items undecoded."""
 
-    v: Version
-    host: HostName
-    seq: Seq
-    t_s: TimeS
-    step: Step
-    items: _RawItems = ()
-    boot: BootId = 0
+
+class _RawCommandBatch(_RawBatch, tag="command_batch"):
+    """:class:`CommandBatch`, items undecoded."""
 
 
 for _typed, _raw in ((SensingBatch, _RawSensingBatch), (CommandBatch, _RawCommandBatch)):
