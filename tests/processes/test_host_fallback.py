@@ -71,6 +71,25 @@ def test_a_host_of_agents_1_to_3_beside_two_agent_processes_matches_the_simulato
     assert all(a["rates_hz"]["cmd"] > 0 for a in msgs["per_agent"].values())
 
 
+def test_in_real_time_a_host_of_a_world_not_told_the_partition_answers_per_agent(tmp_path):
+    """Real time (rovers5, 20 Hz, 8 s): the host's rounds put each agent's Command on its own key, none in a
+    batch; every vehicle is driven by them (moves metres). Not compared with ``swarm sim`` (real time is not
+    reproducible); the counts only, which hold however slow the machine is."""
+    out = tmp_path / "run"
+    run_ok(swarm("run", str(CONFIGS / "rovers5.toml"), "--clock", "realtime", "--duration", "8", "--hosts", "1", "--no-host-link",
+                 "--out", str(out), "--json"), 300)
+    s = summary(out)
+    msgs = s["messages"]
+    world, host = msgs["world"], msgs["hosts"]["host-1-5"]
+    assert world["sensing_batches"] == world["cmd_batches"] == host["sensing_batches"] == host["cmd_batches"] == 0
+    assert host["single_cmds"] >= 5 * 20  # 20 rounds of the 160 at least (measured: 110 on a loaded machine)
+    assert world["sensing_published"] >= host["sensing"] > 0
+    assert not msgs["total"]["rejects"], msgs["total"]["rejects"]
+    assert all(a["rates_hz"]["cmd"] > 0 for a in msgs["per_agent"].values())
+    r = trajectories(out)["r"]
+    assert (np.abs(r - r[0]).max(axis=(0, 1, 3)) > 0.5).all()  # every vehicle moved (measured 3.7-5.7 m)
+
+
 def test_the_launcher_refuses_a_host_layout_it_cannot_run(tmp_path):
     loaded = load(str(CFG))
 
