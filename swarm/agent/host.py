@@ -165,9 +165,8 @@ class AgentHost:
         before = a.sensing
         a.on_sensing(key, payload, arrived_s)
         self.arrived.set()
-        if a.sensing is not before:
+        if a.sensing is not before:  # accepted: this agent answers on agent/<k>/cmd (command_of) until a batch's comes
             self.single.add(a.k)
-        if a.sensing is not before:
             self.watch_sensed(a)
 
     def command_of(self, a: AgentProcess, cmd: Command) -> None:
