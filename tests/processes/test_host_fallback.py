@@ -101,5 +101,10 @@ def test_the_launcher_refuses_a_host_layout_it_cannot_run(tmp_path):
         with pytest.raises(ConfigError) as err:
             make(**kw)
         assert err.value.field == field, (kw, str(err.value))
-    assert make(hosted=[(2, 3)]).single_agents(5) == [1, 4, 5]
+    mixed = make(hosted=[(2, 3)])
+    assert mixed.single_agents(5) == [1, 4, 5]
+    # the children, hosts first (each child's --netns namespace and fault link is its place in this list)
+    assert mixed._child_names() == ["world", "reference", "host0", "agent1", "agent4", "agent5"]
     assert make(hosts=2).single_agents(5) == []
+    assert make(hosts=2)._child_names() == ["world", "reference", "host0", "host1"]
+    assert make()._child_names() == ["world", "reference", *(f"agent{k}" for k in range(1, 6))]
