@@ -128,7 +128,8 @@ class AgentHost:
                 for j in a.possible_neighbours:
                     self.watchers.setdefault(j, set()).add(k)
         self.counters = {"sensing": 0, "states": 0, "local_states": 0, "state_deliveries": 0, "reference": 0, "ticks": 0,
-                         "missed_rounds": 0, "sensing_batches": 0, "cmd_batches": 0}
+                         "missed_rounds": 0, "sensing_batches": 0, "cmd_batches": 0,
+                         "single_cmds": 0}  # single_cmds: Commands put per agent on agent/<k>/cmd (the fallback, command_of)
         # real time: inputs drained at each round; hosted agents' states delivered in-process; remote
         # senders followed one key each once a hosted agent senses them (range-filtered on the wire)
         self.realtime_inputs = opts.clock == "realtime"
@@ -164,9 +165,8 @@ class AgentHost:
         before = a.sensing
         a.on_sensing(key, payload, arrived_s)
         self.arrived.set()
-        if a.sensing is not before:
+        if a.sensing is not before:  # accepted: this agent answers on agent/<k>/cmd (command_of) until a batch's comes
             self.single.add(a.k)
-        if a.sensing is not before:
             self.watch_sensed(a)
 
     def command_of(self, a: AgentProcess, cmd: Command) -> None:
@@ -174,6 +174,7 @@ class AgentHost:
         world not told the partition), else (in a batch, or none yet) into this round's CommandBatch."""
         if a.k in self.single:
             self.bus.publish(a.cmd_key, cmd)
+            self.counters["single_cmds"] += 1
         else:
             self.pending_cmds.append(cmd)
 
