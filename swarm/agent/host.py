@@ -488,16 +488,18 @@ class AgentHost:
                 done[k] = n
                 del since[k]
                 steps.add(n)
-            if self.pending_cmds:
-                for n in sorted(steps):  # one batch per step (a step's agents together; two steps only after a deadline)
+            if steps:
+                # one CommandBatch per step, once none of the step's agents still waits for its inputs (an
+                # agent ticked now, another of the same step later: both go out together, then)
+                waiting = {self.agents[k].sensing.step for k in since}
+                for n in sorted({c.step for c in self.pending_cmds} - waiting):
                     mine = [c for c in self.pending_cmds if c.step == n]
                     rest = [c for c in self.pending_cmds if c.step != n]
                     self.pending_cmds[:] = mine
                     self.flush_commands(n, n * dt)
                     self.pending_cmds[:] = rest
-                self.flush_commands(-1, 0.0)
                 self.put_held(held)
-                self.counters["ticks"] += 1
+                self.counters["ticks"] += 1  # rounds in which some agent ticked
                 continue  # ticking delivered states in-process: look again before waiting
             self.put_held(held)
             await self._wait(wait_s)

@@ -55,16 +55,16 @@ def test_a_host_of_agents_1_to_3_beside_two_agent_processes_matches_the_simulato
     s, msgs = _run_and_sim(tmp_path, "--hosted", "1-3")
     world, host = msgs["world"], msgs["hosts"]["host-1-3"]
     assert set(s["process_run"]["exit_codes"]) == {"world", "reference", "host0", "agent4", "agent5"}
-    # host 1-3 on the host link: one SensingBatch a step, its agents' Commands in CommandBatches only (at
-    # least one a step: AgentHost.lockstep puts what ticked each time it looks, so a step whose agents tick
-    # apart goes out in two), none on its agents' own keys
+    # host 1-3 on the host link: one SensingBatch a step, its agents' Commands in CommandBatches only (one a
+    # step: AgentHost.lockstep holds a step's commands until none of its agents still waits for inputs; it
+    # put a step whose agents ticked apart in two batches before, 302 for 301 steps), none on their own keys
     assert host["single_cmds"] == 0
     # (each count from its process's last Status: one step may lie between them at the end, and a Status
     # may be taken while a batch's items are counted)
     assert world["sensing_batches"] >= 300
     assert world["sensing_batches"] - 1 <= host["sensing_batches"] <= world["sensing_batches"]
     assert 3 * (host["sensing_batches"] - 1) <= host["sensing"] <= 3 * host["sensing_batches"]
-    assert host["cmd_batches"] >= host["sensing_batches"] - 1
+    assert host["sensing_batches"] - 1 <= host["cmd_batches"] <= host["sensing_batches"]
     assert world["sensing_batches"] - 1 <= world["cmd_batches"] <= host["cmd_batches"]
     assert host["sensing"] - 3 <= world["cmd_batch_items"] <= host["sensing"]  # agents 1-3's every answer, in a batch
     assert world["sensing_published"] == 5 * world["sensing_batches"]
