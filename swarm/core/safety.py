@@ -1130,8 +1130,12 @@ def safety_filter(
         ahead_j = contact & moving[:, None] & (flat.d_x * r0x[:, None] + flat.d_y * r0y[:, None] < 0.0)
         ahead = ahead_j.any(-1)
         ahead_gated = (ahead_j & (stuck[:, None] | settled_j)).any(-1)  # (S11) or (S12)
-        near = np.argmin(np.where(contact, dn, np.inf), -1)[:, None]
-        near_d = np.take_along_axis(np.where(contact, dn, np.inf), near, -1)[:, 0]
+        if n_slots:
+            near = np.argmin(np.where(contact, dn, np.inf), -1)[:, None]
+            near_d = np.take_along_axis(np.where(contact, dn, np.inf), near, -1)[:, 0]
+        else:  # no body sensed: nobody to commit about (argmin of nothing raised, 18 Dec: a numpy-engine agent alone)
+            near = np.zeros((K, 1), np.intp)
+            near_d = np.full(K, np.inf)
         committed = (mem[:, MEM_COMMIT] > 0.0) & np.isfinite(near_d) & (near_d > 0.0) & (ahead | (not p.commit_until_clear))
         if np.any(committed):
             cm = np.flatnonzero(committed)

@@ -811,3 +811,24 @@ def test_settled_agents_make_room_in_a_gap_too_narrow():
         assert np.all(out["dev"][:2] < 0.5) and np.all(out["dev"][:2] > 0.1)  # they did step aside, bounded by the gate
     for out in (stuck, made, held):
         assert out["d_min"] >= 2 * LOOP.radius_m
+
+
+def test_with_every_mechanism_on_an_agent_sensing_no_body_keeps_its_nominal():
+    """No body within range (zero safety slots) with the memory (S9), room made (S10), the stuck (S11) and
+    settled (S12) gates on: the nominal, status NOMINAL, a memory of the right shape. The batched filter
+    raised here (argmin over no slots), which a numpy-engine agent alone in its range met on its first
+    tick once the [safety] table's defaults turned the memory on (18 Dec)."""
+    p = sf.SafetyParams(enabled=True, formation_frame=True, deadlock_cone_rad=0.5, commit_s=4.0, commit_side_rad=0.5,
+                        yield_speed_m_s=0.3, yield_reach_m=0.4, yield_error_m=0.5, yield_turn_rad=1.2, stuck_rate_m_s=0.05,
+                        settled_error_m=1.0)
+    v, w = np.array([0.7, -0.3]), np.array([0.2, 1.1])
+    res = sf.safety_filter(p, v, w, np.zeros(2), np.zeros((2, 0), complex), np.zeros((2, 0)), np.zeros((2, 0), bool),
+                           (-2.0, 2.0, -2.0, 2.0), q_ref=np.full(2, 0.4 + 0j), memory=np.zeros((2, sf.N_MEMORY)), dt=0.01,
+                           err_m=np.array([3.0, 0.1]), nbr_err_m=np.zeros((2, 0)))
+    assert np.array_equal(res.v, v) and np.array_equal(res.omega, w)
+    assert np.all(res.status == sf.NOMINAL) and res.memory.shape == (2, sf.N_MEMORY)
+    for i in range(2):  # the scalar filter of the compiled kernel agrees
+        got = sf.filter_step(float(v[i]), float(w[i]), 0.0, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0),
+                             np.zeros(0, bool), 0, p.vector(), -2.0, 2.0, -2.0, 2.0, 0.4, 0.0, np.zeros(sf.N_MEMORY), 0.01,
+                             float([3.0, 0.1][i]), np.zeros(0))
+        assert got[0] == v[i] and got[1] == w[i] and got[2] == sf.NOMINAL
