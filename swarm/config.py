@@ -164,18 +164,23 @@ class Sensing(Base):
     noise_angle_rad: NonNeg = 0.0
 
 
-SAFETY_COMMIT_S = 0.0
-"""``[safety] commit_s`` when the table leaves it out (docs/safety.md, (S9))."""
+SAFETY_COMMIT_S = 4.0
+"""``[safety] commit_s`` when the table leaves it out (docs/safety.md, (S9)); 0 in the exact discretisation."""
 
 
 class Safety(Base):
     """The collision safety filter (swarm.core.safety, docs/safety.md). ``margin_m`` and ``range_m``
-    default to values derived from the limits and the tick (:func:`safety_params`)."""
+    default to values derived from the limits and the tick (:func:`safety_params`).
+
+    The other defaults are the setting measured against issue 13's acceptance (docs/safety.md,
+    "Defaults"): look-ahead l = 0.1 m, the formation frame (S4'), the cone (S7), the commitment (S9)
+    and making room (S10) on. :class:`swarm.core.safety.SafetyParams`' own defaults are the plain
+    filter of (S1)-(S8), every optional mechanism off, as its unit tests use it."""
 
     enabled: bool = False
     radius_m: Pos = 0.4
     margin_m: NonNeg | None = None
-    lookahead_m: Pos = 0.2
+    lookahead_m: Pos = 0.1
     gamma: Pos = 8.0
     range_m: Pos | None = None
     max_neighbours: Annotated[int, msgspec.Meta(ge=1, le=1024)] = 8
@@ -183,19 +188,19 @@ class Safety(Base):
     turn_weight_m2: Pos | None = None
     deadlock_ratio: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.1
     deadlock_turn_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi / 2)] = math.pi / 2
-    formation_frame: bool = False
-    deadlock_cone_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.0
+    formation_frame: bool = True
+    deadlock_cone_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.5
     commit_s: NonNeg | None = None  # None: SAFETY_COMMIT_S (0 in the exact discretisation, which has no per-tick memory)
     commit_window_s: Pos = 2.0
-    commit_speed_m_s: Pos = 0.5
+    commit_speed_m_s: Pos = 0.7
     commit_reach_m: NonNeg = 0.6
     commit_min_speed_m_s: NonNeg = 0.03
     commit_until_clear: bool = False
-    commit_side_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.0
-    yield_speed_m_s: NonNeg = 0.0
-    yield_reach_m: Pos = 0.2
-    yield_error_m: Pos = 0.3
-    yield_turn_rad: Annotated[float, msgspec.Meta(ge=0.0, le=math.pi / 2)] = 0.0
+    commit_side_rad: Annotated[float, msgspec.Meta(ge=0.0, lt=math.pi / 2)] = 0.5
+    yield_speed_m_s: NonNeg = 0.3
+    yield_reach_m: Pos = 0.4
+    yield_error_m: Pos = 0.5
+    yield_turn_rad: Annotated[float, msgspec.Meta(ge=0.0, le=math.pi / 2)] = 1.2
     yield_window_s: NonNeg = 0.0
     stuck_rate_m_s: NonNeg = 0.0
     stuck_window_s: Pos = 2.0

@@ -675,10 +675,14 @@ def test_safety_defaults_derive_the_margin_and_the_range_from_the_limits_and_the
     setup, bounds = build_setup(sc)
     g, iv = setup.safety, bounds.intervals
     v_max, w_max = max(-iv.v_lo, iv.v_hi), max(-iv.omega_lo, iv.omega_hi)
-    assert g.enabled and g.radius_m == 0.4 and g.lookahead_m == 0.2 and g.gamma == 8.0 and g.max_neighbours == 8
-    assert g.margin_m == required_margin(sc.dt_s, sc.dt_s, v_max, w_max, 0.2)  # one tick of delay (S8)
-    assert g.distance_m == pytest.approx(0.8 + 0.4 + g.margin_m)
-    assert g.range_m == default_range(g.distance_m, 8.0, v_max, w_max, 0.2)
+    assert g.enabled and g.radius_m == 0.4 and g.lookahead_m == 0.1 and g.gamma == 8.0 and g.max_neighbours == 8
+    assert g.margin_m == required_margin(sc.dt_s, sc.dt_s, v_max, w_max, 0.1)  # one tick of delay (S8)
+    assert g.distance_m == pytest.approx(0.8 + 0.2 + g.margin_m)
+    assert g.range_m == default_range(g.distance_m, 8.0, v_max, w_max, 0.1)
+    # the deadlock mechanisms the acceptance setting turns on (docs/safety.md, "Defaults")
+    assert g.formation_frame and g.deadlock_cone_rad == 0.5 and g.commit_s == 4.0 and g.commit_side_rad == 0.5
+    assert g.commit_speed_m_s == 0.7 and (g.yield_speed_m_s, g.yield_reach_m, g.yield_error_m, g.yield_turn_rad) == (0.3, 0.4, 0.5, 1.2)
+    assert g.stuck_rate_m_s == 0.0 and g.settled_error_m == 0.0 and g.yield_window_s == 0.0
     given = build_setup(parse_scenario(SIM1, overrides=["safety.enabled=true", "safety.margin_m=0.3", "safety.range_m=9.0"]))[0].safety
     assert given.margin_m == 0.3 and given.range_m == 9.0
 
@@ -701,7 +705,7 @@ def test_thesis_configs_keep_the_filter_off_and_vehicle_configs_turn_it_on(name:
         (["safety.deadlock_turn_rad=2.0"], "$.safety.deadlock_turn_rad"),
         (["safety.radius=0.4"], "$.safety"),
         (["safety.enabled=true", "safety.gamma=150.0"], "$.safety.gamma"),  # γ dt = 1.5 > 1
-        (["safety.enabled=true", "safety.range_m=1.5"], "$.safety.range_m"),  # below D + 2l + 2 s̄ (τ + dt)
+        (["safety.enabled=true", "safety.range_m=1.2"], "$.safety.range_m"),  # below D + 2l + 2 s̄ (τ + dt) = 1.32 m
         (["safety.enabled=true", "baseline.saturate=false"], "$.safety.enabled"),  # no box to keep
         (["safety.enabled=true", "baseline.controller='integrator'"], "$.safety.enabled"),
         (["safety.commit_s=-1.0"], "$.safety.commit_s"),

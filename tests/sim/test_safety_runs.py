@@ -94,7 +94,12 @@ def test_the_filter_off_leaves_the_laws_as_they_were():
     assert not recs[0].safety_counts.any()
 
 
-RANGE20_BOTH = ("safety.formation_frame=true", "safety.deadlock_cone_rad=0.5")
+PLAIN = ("safety.lookahead_m=0.2", "safety.formation_frame=false", "safety.deadlock_cone_rad=0", "safety.commit_s=0",
+         "safety.commit_side_rad=0", "safety.commit_speed_m_s=0.5", "safety.yield_speed_m_s=0", "safety.yield_reach_m=0.2",
+         "safety.yield_error_m=0.3", "safety.yield_turn_rad=0")
+"""The [safety] table's defaults before 18 Dec (l = 0.2 m, every deadlock mechanism off): the tests of each
+mechanism below switch it on over these, as they were measured."""
+RANGE20_BOTH = (*PLAIN, "safety.formation_frame=true", "safety.deadlock_cone_rad=0.5")
 
 
 def test_range20_seed_29s_head_on_pair_is_not_locked_with_the_memory():
@@ -137,3 +142,19 @@ def test_range20_seed_40s_intruder_gets_through_when_the_ring_makes_room():
     assert err_s[7] > 10.0
     assert err_r.max() < 0.1 and s_r["settle_time_0p1_s"] is not None
     assert s_r["safety"]["min_pair_distance_m"] >= 0.8 and s_r["bounds_respected"] and not s_r["diverged"]
+
+
+@pytest.mark.slow
+def test_range20_hard_seeds_settle_with_the_tables_defaults():
+    """The [safety] table's defaults (docs/safety.md, "Defaults"), nothing set but the filter on: range20's
+    seeds 29 (the head-on pair above), 40 (the intruder above) and 14 (a head-on pair nose to nose at t ≈ 4 s,
+    dragged off the ring and diverging at 19 s with l = 0.08 m, or with θ_y = 1.0) settle below 0.1 m by 260 s,
+    every pair ≥ 2R apart, in the box. With the defaults before 18 Dec (PLAIN) 40 did not settle (29 did, at 208.7 s)."""
+    res = simulate(load("range20.toml", ()), seeds=[14, 29, 40], duration_s=260.0)
+    for s in res.summaries:
+        assert s["engine"] == "compiled" and s["safety"]["enabled"]
+        assert s["settle_time_0p1_s"] is not None, s["seed"]
+        assert s["bounds_respected"] and not s["diverged"], s["seed"]
+        assert s["safety"]["min_pair_distance_m"] >= 0.8, s["seed"]
+    old = simulate(load("range20.toml", PLAIN), seeds=[40], duration_s=260.0).summaries[0]
+    assert old["settle_time_0p1_s"] is None and not old["diverged"]
