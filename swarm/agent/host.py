@@ -150,11 +150,7 @@ class AgentHost:
             return
         self.counters["sensing_batches"] += 1
         agents = self.agents
-        for i, raw in enumerate(batch.items):
-            try:
-                msg = self.validator.item(key, raw, i, Sensing, agents)
-            except MessageError:
-                continue
+        for msg in self.validator.items(key, batch, Sensing, agents):
             self.counters["sensing"] += 1
             self.sensed_msg(agents[msg.agent], msg, arrived_s)
         self.arrived.set()

@@ -166,11 +166,7 @@ class WorldProcess:
             return
         allowed = range(h[0], h[1] + 1)
         self.counters["cmd_batches"] += 1
-        for i, raw in enumerate(batch.items):
-            try:
-                msg = self.validator.item(key, raw, i, Command, allowed)
-            except MessageError:
-                continue
+        for msg in self.validator.items(key, batch, Command, allowed):
             self.counters["cmd_batch_items"] += 1
             self.take_cmd(msg, arrived_s)
 

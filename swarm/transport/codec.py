@@ -715,6 +715,15 @@ class Validator:
             raise
         return message
 
+    def items(self, key: str, batch, expected: type, allowed: Container[int], now_s: float | None = None):
+        """The good items of ``batch`` (a SensingBatch or CommandBatch received on ``key``), each checked by
+        :meth:`item`, in order; a bad item is counted there and left out, the others are still given."""
+        for i, raw in enumerate(batch.items):
+            try:
+                yield self.item(key, raw, i, expected, allowed, now_s)
+            except MessageError:
+                continue
+
     def reject(self, key: str, error: MessageError) -> None:
         """Count a reject found by the caller (e.g. a batch of a host not in the run): as :meth:`__call__`'s own."""
         self._reject(key, error)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import RecordingBus
+from agent_helpers import RecordingBus
 
 from swarm.agent.host import AgentHost, parse_ids
 from swarm.agent.runtime import AgentOptions, AgentProcess

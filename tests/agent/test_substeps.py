@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import RecordingBus
+from agent_helpers import RecordingBus
 
 from swarm.agent.host import AgentHost
 from swarm.agent.runtime import DT_MAX_FACTOR, AgentOptions, AgentProcess, substeps

@@ -23,7 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import REPO_ROOT, Observer, Standin, free_port, wait_until
+from gateway_helpers import REPO_ROOT, Observer, Standin, free_port, wait_until
 
 from gateways.mavlink import convert
 from gateways.mavlink.bridge import dead_reckon, home_of, parse_gateway_table, relative, resolve

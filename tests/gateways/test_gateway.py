@@ -19,7 +19,7 @@ import tty
 
 import msgspec
 import pytest
-from conftest import HOME, free_port
+from gateway_helpers import HOME, free_port
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from conftest import HOME
+from gateway_helpers import HOME
 
 from gateways.mavlink.gateway import GatewayConfig, LimitPolicy, RoverGateway, SaturationBounds
 from swarm.cli.sitl import load_launcher

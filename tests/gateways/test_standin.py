@@ -12,7 +12,7 @@ import sys
 import time
 
 import pytest
-from conftest import REPO_ROOT, Client, free_port
+from gateway_helpers import REPO_ROOT, Client, free_port
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gateways.mavlink import convert
