@@ -27,8 +27,10 @@ Writes ``benchmarks/results_processes.json``. Parts (run one after another, neve
   contiguous arcs: subscribe ``agent/*/state`` and filter by range afterwards, vs publish on
   ``cell/<cx>/<cy>/agent/<k>/state`` and subscribe the cells within range (cell = 15 m). Received
   and decoded per process and per agent per second, CPU, p99 latency. Bare messaging, static positions.
-- ``lockstep``: ``swarm run configs/sim1_natural_tracking.toml --clock lockstep --duration 30``
-  (one process per agent, and ``--hosts 1``): simulated s per wall s.
+- ``lockstep``: ``swarm run configs/sim1_natural_tracking.toml --clock lockstep`` (one process per agent, and
+  ``--hosts 1``): simulated s per wall s of the whole Sim I (200 s; ``--lockstep-duration``), start-up
+  included (a 30 s run, the default until 18 Dec, reads about a fifth lower: the processes' start-up is
+  1-2 s of it).
 - ``secure`` (not in the default set): for each N, the ``swarm`` part plain and secured (``[runtime.security]``:
   mutual TLS and the generated access control on every session, keys made in the run directory),
   alternating, twice each; the ratio of their process CPU per agent tick per pair and its median
@@ -595,9 +597,9 @@ def together(n: int, seconds: float, tmp: Path) -> dict:
                 p.wait()
 
 
-def lockstep(hosts: int) -> dict:
+def lockstep(hosts: int, duration: float = 200.0) -> dict:
     out = Path(tempfile.mkdtemp(prefix="bench-lockstep-"))
-    cmd = [PY, "-m", "swarm", "run", "configs/sim1_natural_tracking.toml", "--clock", "lockstep", "--duration", "30",
+    cmd = [PY, "-m", "swarm", "run", "configs/sim1_natural_tracking.toml", "--clock", "lockstep", "--duration", f"{duration:g}",
            "--out", str(out), "--json"] + (["--hosts", str(hosts)] if hosts else [])
     load0 = load_avg()
     with SpeedProbe(8.0) as speed:  # the machine's speed over the run's first seconds (its start-up included)
@@ -605,7 +607,7 @@ def lockstep(hosts: int) -> dict:
     s = json.loads(p.stdout)
     pr = s["process_run"]
     world = s["messages"].get("world") or {}
-    return {"hosts": hosts, "load_before": load0, "load_after": load_avg(), "wall_s": pr["wall_time_s"],
+    return {"hosts": hosts, "duration_s": duration, "load_before": load0, "load_after": load_avg(), "wall_s": pr["wall_time_s"],
             "sim_seconds_per_wall_second": pr["sim_seconds_per_wall_second"],
             "world_cmd_wait_us_per_step": world.get("cmd_wait_us", 0) / max(1, world.get("steps", 0)),
             "sensing_batches": world.get("sensing_batches", 0), "cmd_batches": world.get("cmd_batches", 0),
@@ -666,6 +668,7 @@ def main() -> None:
     ap.add_argument("--host-k", default="1,2", help="host part: the agents in K processes, for each K of this list (e.g. --host-n 400 --host-k 4)")
     ap.add_argument("--host-n", type=int, default=200)
     ap.add_argument("--lockstep-hosts", default="0,1", help="lockstep part: one run per K of this list (0: one process per agent)")
+    ap.add_argument("--lockstep-duration", type=float, default=200.0, help="lockstep part: simulated s (Sim I's own 200 s)")
     ap.add_argument("--secure-hosts", type=int, default=0, help="secure part: host the agents in K processes (0: one per agent)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results_processes.json"))
     # bare child
@@ -802,7 +805,7 @@ def main() -> None:
         save()
     if "lockstep" in only:
         for hosts in (int(x) for x in a.lockstep_hosts.split(",")):
-            r = lockstep(hosts)
+            r = lockstep(hosts, a.lockstep_duration)
             print("lockstep", json.dumps(r), flush=True)
             print(f"lockstep hosts={hosts}: {r['sim_seconds_per_wall_second']:.2f} sim s per wall s, speed probe "
                   f"{r['probe_cpu_ms_median']:.2f} ms (idle {SpeedProbe.idle_ms:.2f} ms)", flush=True)
