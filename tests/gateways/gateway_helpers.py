@@ -35,6 +35,18 @@ HOME = (47.397742, 8.545594, 488.0)  # lat, lon, alt
 START_TIMEOUT_S = 10.0
 
 
+def stop_process(process: subprocess.Popen, timeout_s: float) -> int | None:
+    """SIGTERM to a process this test started, if it still runs; SIGKILL if it has not ended ``timeout_s`` later."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout_s)
+    return process.returncode
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     """A port that was free a moment ago (bind to port 0 on 127.0.0.1, read it, close)."""
     with socket.socket(socket.AF_INET, kind) as s:
@@ -60,13 +72,7 @@ class Standin:
         return self.log_path.read_text() if self.log_path.exists() else ""
 
     def stop(self, timeout_s: float = 5.0) -> int | None:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout_s)
+        stop_process(self.process, timeout_s)
         if self.process.stdout is not None:
             self.process.stdout.close()
         return self.process.returncode
@@ -86,8 +92,11 @@ def start_standin(
     home: tuple[float, float, float, float] = (*HOME, 0.0),
     extra: list[str] | None = None,
     name: str = "standin",
+    start_timeout_s: float = START_TIMEOUT_S,
 ) -> Standin:
-    """Start ``python -m gateways.mavlink.standin`` and wait (with a deadline) for its listening line."""
+    """Start ``python -m gateways.mavlink.standin`` and wait (with a deadline) for its listening line.
+    ``--home=…`` in one argument: argparse reads ``--home -35.36,…`` (a southern latitude, like SITL's
+    default home) as an unknown option."""
     args = [
         sys.executable,
         "-m",
@@ -96,8 +105,7 @@ def start_standin(
         f"127.0.0.1:{port}",
         "--sysid",
         str(sysid),
-        "--home",
-        ",".join(str(x) for x in home),
+        "--home=" + ",".join(str(x) for x in home),
         "--debug-telemetry",
         *(extra or []),
     ]
@@ -105,7 +113,7 @@ def start_standin(
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with log_path.open("w") as log_file:
         process = subprocess.Popen(args, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=log_file)
-    deadline = time.monotonic() + START_TIMEOUT_S
+    deadline = time.monotonic() + start_timeout_s
     assert process.stdout is not None
     while True:
         remaining = deadline - time.monotonic()

@@ -13,8 +13,6 @@ import contextlib
 import json
 import math
 import os
-import select
-import signal
 import subprocess
 import sys
 import threading
@@ -22,8 +20,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import gateway_helpers
 import pytest
-from gateway_helpers import REPO_ROOT, Observer, Standin, free_port, wait_until
+from gateway_helpers import REPO_ROOT, Observer, Standin, free_port, stop_process, wait_until
 
 from gateways.mavlink import convert
 from gateways.mavlink.bridge import dead_reckon, home_of, parse_gateway_table, relative, resolve
@@ -42,26 +41,8 @@ TEST_TIMEOUT_S = 45.0
 
 # --- processes -------------------------------------------------------------------------------------------
 def start_standin(tmp_path: Path, *, sysid: int, home: tuple[float, float, float, float], name: str) -> Standin:
-    """conftest.start_standin, but with ``--home=…``: argparse reads ``--home -35.36,…`` (a southern
-    latitude, like SITL's default home) as an unknown option."""
-    args = [sys.executable, "-m", "gateways.mavlink.standin", "--tcp", "127.0.0.1:0", "--sysid", str(sysid),
-            "--home=" + ",".join(f"{x:.8f}" for x in home), "--debug-telemetry"]
-    log_path = tmp_path / f"{name}-{time.monotonic_ns()}.log"
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    with log_path.open("w") as log_file:
-        process = subprocess.Popen(args, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=log_file)
-    assert process.stdout is not None
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while True:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0 or process.poll() is not None:
-            process.kill()
-            process.wait()
-            raise AssertionError(f"stand-in did not start: {log_path.read_text()}")
-        ready, _, _ = select.select([process.stdout], [], [], remaining)
-        if ready and (line := process.stdout.readline()):
-            announced = json.loads(line)
-            return Standin(process, int(announced["port"]), log_path, args, announced)
+    """gateway_helpers.start_standin with this module's start-up deadline."""
+    return gateway_helpers.start_standin(tmp_path, sysid=sysid, home=home, name=name, start_timeout_s=START_TIMEOUT_S)
 
 
 class GatewayProc:
@@ -103,13 +84,7 @@ class GatewayProc:
         return item
 
     def stop(self, timeout_s: float = 10.0) -> int | None:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout_s)
+        stop_process(self.process, timeout_s)
         self._thread.join(2.0)
         return self.process.returncode
 
