@@ -43,7 +43,7 @@ from collections import deque
 
 import numpy as np
 
-from swarm.agent.runtime import DT_MAX_FACTOR, NO_ROW, PERCENTILES_EVERY, AgentOptions, AgentProcess, TickResult, substeps
+from swarm.agent.runtime import DT_MAX_FACTOR, NO_ROW, PERCENTILES_EVERY, AgentOptions, AgentProcess, TickResult, substeps, warm_compiled_tick
 from swarm.agent.table import KEEP_STEPS
 from swarm.core import laws, limits, order
 from swarm.core.safety import SafetyInput
@@ -138,6 +138,9 @@ class AgentHost:
         self.subs = []
         self.sensing_subs: list[Subscription] = []  # real time: one per hosted agent (agent/<k>/sensing)
         self.status_seq = 0
+        first = next(iter(self.agents.values()))
+        if opts.clock == "lockstep" and self.batch > 1 and first.engine == "compiled":  # tick_batch's kernel, loaded before going alive
+            warm_compiled_tick(first.p, first.dt, first.flat_state(), first.guard, batch=True)
 
     # ---- inputs ------------------------------------------------------------------------------------------
     def on_sensing_batch(self, key: str, payload: bytes, arrived_s: float | None = None) -> None:
@@ -462,7 +465,7 @@ class AgentHost:
             self.arrived.clear()  # before looking: what arrives from now on wakes the wait below
             now = time.monotonic()
             wait_s = 1.0
-            steps: set[int] = set()
+            ready: dict[int, list[tuple[AgentProcess, Sensing, float]]] = {}  # step → its agents whose inputs are complete
             for k, a in self.agents.items():
                 s = a.sensing
                 if s is None or s.step <= done[k]:
@@ -477,14 +480,13 @@ class AgentHost:
                         wait_s = min(wait_s, remaining)
                         continue
                     a.counters["missed_ticks"] += 1
-                t_tick0 = time.monotonic()
-                a.lockstep_tick(s, n)
-                a.counters["tick_us"] = a.counters.get("tick_us", 0) + int(1e6 * (time.monotonic() - t_tick0))
-                a.counters["data_wait_us"] = a.counters.get("data_wait_us", 0) + int(1e6 * (t_tick0 - t0))
-                done[k] = n
-                del since[k]
-                steps.add(n)
-            if steps:
+                ready.setdefault(n, []).append((a, s, t0))
+            if ready:
+                for n in sorted(ready):
+                    self.lockstep_step(n, ready[n])
+                    for a, _, _ in ready[n]:
+                        done[a.k] = n
+                        del since[a.k]
                 # one CommandBatch per step, once none of the step's agents still waits for its inputs (an
                 # agent ticked now, another of the same step later: both go out together, then)
                 waiting = {self.agents[k].sensing.step for k in since}
@@ -499,6 +501,86 @@ class AgentHost:
                 continue  # ticking delivered states in-process: look again before waiting
             self.put_held(held)
             await self._wait(wait_s)
+
+    def lockstep_step(self, n: int, group: list[tuple[AgentProcess, Sensing, float]]) -> None:
+        """The ticks of step ``n`` of the agents of ``group`` (agent, its sensing, since when it waited):
+        the compiled ones in calls of up to :attr:`batch` agents (:meth:`tick_batch`), the others one by
+        one (:meth:`AgentProcess.lockstep_tick`); each the tick its own process would make."""
+        t_tick0 = time.monotonic()
+        compiled = [(a, s) for a, s, _ in group if a.engine == "compiled"] if self.batch > 1 else []
+        for lo in range(0, len(compiled), self.batch):
+            self.tick_batch(n, compiled[lo:lo + self.batch])
+        for a, s, _ in group:
+            if self.batch <= 1 or a.engine != "compiled":
+                a.lockstep_tick(s, n)
+        share = int(1e6 * (time.monotonic() - t_tick0) / len(group))
+        for a, _, t0 in group:
+            a.counters["tick_us"] = a.counters.get("tick_us", 0) + share
+            a.counters["data_wait_us"] = a.counters.get("data_wait_us", 0) + int(1e6 * (t_tick0 - t0))
+
+    def tick_batch(self, n: int, batch: list[tuple[AgentProcess, Sensing]]) -> None:
+        """Lockstep step ``n`` of compiled agents in ONE kernel call (:func:`swarm.compiled.laws.agents_tick`):
+        each agent's inputs (:meth:`AgentProcess.prepare`) padded to the most slots and sensed bodies of
+        the batch, each result accepted as its own compiled tick accepts it
+        (:meth:`AgentProcess.finish_compiled`): the same floats, states, counters and messages, in the
+        agents' order (tests/agent/test_host_lockstep.py). Per agent, the Python around a kernel call
+        (argument arrays, its result's checks) cost several times the laws (docs/performance.md)."""
+        cpu0 = time.thread_time()
+        first = batch[0][0]
+        todo = [(a, a.prepare(s, a.lockstep_ref(n), n, n)) for a, s in batch]
+        m = len(todo)
+        width = max(len(t.ids) for _, t in todo)
+        on = first.guard.enabled
+        n_body = max((len(t.guard_rel) for _, t in todo), default=0) if on else 0
+        rows_l: list[np.ndarray] = []
+        O_l: list[float] = []
+        r_l: list[complex] = []
+        mask_l: list[bool] = []
+        flow_l: list[float] = []
+        split_l: list[float] = []
+        g_rel = np.zeros((m, n_body), complex)
+        g_psi = np.zeros((m, n_body))
+        g_err = np.full((m, n_body), np.inf)
+        g_counts = np.zeros(m, np.intp)
+        for i, (_, t) in enumerate(todo):  # every agent's slots padded to the widest (the kernel reads its own only)
+            M = len(t.ids)
+            pad = width - M
+            rows_l += t.rows
+            rows_l += [NO_ROW] * pad
+            O_l += t.O_rel
+            O_l += [0.0] * pad
+            r_l += t.r_rel
+            r_l += [0j] * pad
+            mask_l += t.mask
+            mask_l += [False] * pad
+            flow_l += [0.0] * width if t.flow_in is None else t.flow_in + [0.0] * pad
+            split_l += [1.0] * width if t.split is None else list(t.split) + [1.0] * pad
+            if on:
+                K = g_counts[i] = len(t.guard_rel)
+                g_rel[i, :K] = t.guard_rel
+                g_psi[i, :K] = t.guard_psi
+                if t.guard_err is not None:
+                    g_err[i, :K] = t.guard_err
+        counts = np.array([len(t.ids) for _, t in todo], np.intp)
+        state = np.array([a.flat_state() for a, _ in todo])
+        memory = np.array([a.safety_memory for a, _ in todo])
+        new, row, v, om, holding, clamped, finite, flows_out, status = first._laws.agents_tick(
+            np.array(rows_l).reshape(m, width, laws.WIDTH), counts, np.array(O_l).reshape(m, width),
+            np.array(r_l, complex).reshape(m, width), np.array(mask_l, bool).reshape(m, width),
+            np.array([a._d_star0 for a, _ in todo]), np.array([a._phi0 for a, _ in todo]), np.array([t.sensing.psi for _, t in todo]),
+            state, np.array([a.lockstep_dt(s) for a, s in batch]), first._law_vector, first._saturate, first._integrator, first._mode,
+            np.array(flow_l).reshape(m, width), np.array(split_l).reshape(m, width), np.array([a.reset_draw(n) for a, _ in todo]),
+            on, first._guard_vector, g_rel, g_counts, g_psi, memory, g_err)  # fmt: skip
+        sane = finite & limits.sane_rows(row, np.array([float(a.state.varpi_hat[0]) for a, _ in todo]))
+        vs, oms, holds, clamps, sts, sanes = v.tolist(), om.tolist(), holding.tolist(), clamped.tolist(), status.tolist(), sane.tolist()
+        for i, (a, t) in enumerate(todo):
+            a.safety_memory[:] = memory[i]  # the filter's memory (S9), as a single tick updates it in place
+            a.finish_compiled(t, n, new[i], row[i], vs[i], oms[i], holds[i], clamps[i], flows_out[i, :counts[i]], sts[i], bool(finite[i]),
+                              sanes[i])
+        share = int(1e6 * (time.thread_time() - cpu0) / m)
+        for a, _ in todo:
+            a.counters["tick_cpu_us"] = a.counters.get("tick_cpu_us", 0) + share
+        self.counters["batched_ticks"] = self.counters.get("batched_ticks", 0) + m
 
     def status(self, state: str = "running") -> None:
         """The host's own Status (``proc/host-<first>-<last>/status``); agents' Statuses: :meth:`status_loop`."""

@@ -248,7 +248,8 @@ MASK_DTYPES = (bool, float)
 is bool (lockstep, or real time without age weights) or the float weights of the used slots."""
 
 
-def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: core_safety.SafetyParams | None = None) -> None:
+def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: core_safety.SafetyParams | None = None, *,
+                       batch: bool = False) -> None:
     """Load :func:`swarm.compiled.laws.agent_tick` from numba's cache, compiling it first if the cache has
     none (~8 s a signature). ``swarm run`` calls this once before it starts the agents, so a fresh checkout
     does not compile in every agent process at once, and each agent calls it before it declares itself
@@ -257,7 +258,8 @@ def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: cor
     Every signature a tick can call is loaded (:data:`MASK_DTYPES`): a signature left out is compiled
     in each agent's first tick, on its event loop, all agents at once. That is how a 40-agent
     real-time swarm once never started (18 Dec: the weighted real-time mask was missing, 40 processes
-    compiled it at once on 2 cores, none ticked within 180 s; ``tests/agent/test_compiled_tick.py``)."""
+    compiled it at once on 2 cores, none ticked within 180 s; ``tests/agent/test_compiled_tick.py``).
+    ``batch``: also :func:`~swarm.compiled.laws.agents_tick`, a lockstep host's call over its agents."""
     from swarm.compiled import laws as compiled_laws
 
     g = guard if guard is not None else core_safety.SafetyParams()
@@ -267,6 +269,12 @@ def warm_compiled_tick(p, dt: float, state: np.ndarray | None = None, guard: cor
                                  x.copy(), dt, compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", law_mode(p),
                                  np.zeros(1), np.ones(1), 0.0, bool(g.enabled), g.vector(), np.full(1, 10.0 + 0j), np.zeros(1),
                                  np.zeros(core_safety.N_MEMORY), np.full(1, np.inf))
+    if batch:  # a lockstep host's step (swarm.agent.host.AgentHost.tick_batch: the bool mask, these dtypes)
+        compiled_laws.agents_tick(np.zeros((1, 1, laws.WIDTH)), np.ones(1, np.intp), np.zeros((1, 1)), np.zeros((1, 1), complex),
+                                  np.zeros((1, 1), bool), np.ones(1), np.zeros(1), np.zeros(1), x.copy()[None], np.full(1, dt),
+                                  compiled_laws.law_vector(p), bool(p.saturate), p.controller == "integrator", law_mode(p), np.zeros((1, 1)),
+                                  np.ones((1, 1)), np.zeros(1), bool(g.enabled), g.vector(), np.full((1, 1), 10.0 + 0j),
+                                  np.ones(1, np.intp), np.zeros((1, 1)), np.zeros((1, core_safety.N_MEMORY)), np.full((1, 1), np.inf))
 
 
 class AgentProcess:
@@ -582,11 +590,11 @@ class AgentProcess:
     def _tick_compiled(self, tin: TickInputs, step: int, draw_step: int, dt: float, n_sub: int = 1) -> None:
         """The laws, Euler step, weight reset (:func:`laws.finish_step`) and published row of :meth:`tick` in
         :func:`swarm.compiled.laws.agent_tick` (``n_sub`` times, each of ``dt``: :func:`substeps`)."""
-        flat = self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
+        flat = self.flat_state()
         M = len(tin.ids)
         flow_in = np.zeros(M) if tin.flow_in is None else np.array(tin.flow_in)
         split = np.ones(M) if tin.split is None else tin.split
-        w_draw = float(order.reset_draw(self.seed, self.k, draw_step)) if self.hands_out_flows else 0.0
+        w_draw = self.reset_draw(draw_step)
         on = tin.guard_rel is not None
         g_rel = np.array(tin.guard_rel if on else (), complex)
         g_psi = np.array(tin.guard_psi if on else (), float)
@@ -600,9 +608,24 @@ class AgentProcess:
                 on, self._guard_vector, g_rel, g_psi, self.safety_memory, g_err)  # fmt: skip
             all_finite = all_finite and finite
             flat = new
-        finite = all_finite
-        few = TickResult((v,), (om,), (holding,), (clamped,), flows_out[None], (status,) if on else None)
-        sane = finite and bool(limits.sane_rows(row, self.state.varpi_hat[0]))
+        self.finish_compiled(tin, step, new, row, v, om, holding, clamped, flows_out, status, all_finite)
+
+    def flat_state(self) -> np.ndarray:
+        """The state as the compiled kernel's flat vector (the last compiled tick's, while it is the state)."""
+        return self._flat[1] if self._flat is not None and self._flat[0] is self.state else _flat_state(self.state)
+
+    def reset_draw(self, draw_step: int) -> float:
+        """The weight reset's draw of a tick (:func:`swarm.core.order.reset_draw`; 0 where no flows are handed out)."""
+        return float(order.reset_draw(self.seed, self.k, draw_step)) if self.hands_out_flows else 0.0
+
+    def finish_compiled(self, tin: TickInputs, step: int, new: np.ndarray, row: np.ndarray, v: float, om: float, holding: bool,
+                        clamped: bool, flows_out: np.ndarray, status: int, finite: bool, sane: bool | None = None) -> None:
+        """Accept a compiled tick's result (:func:`swarm.compiled.laws.agent_tick`'s, or this agent's part of
+        :func:`~swarm.compiled.laws.agents_tick`'s): :meth:`complete` with the published ``row``, sane when
+        ``finite`` and the row passes :func:`swarm.core.limits.sane_rows` (``sane``: that check made already)."""
+        few = TickResult((v,), (om,), (holding,), (clamped,), flows_out[None], (status,) if tin.guard_rel is not None else None)
+        if sane is None:
+            sane = finite and bool(limits.sane_rows(row, self.state.varpi_hat[0]))
         new_state = _state_of_flat(new, self.state)
         self.complete(tin, few, new_state, step, sane, row)
         if self.state is new_state:  # accepted: its fields are views of ``new``, the next tick's input as it is
@@ -839,14 +862,23 @@ class AgentProcess:
             return True
         return any(r.id not in (0, self.k) and self.table.alive(r.id) and not self.table.has_step(r.id, n) for r in s.neighbours)
 
-    def lockstep_tick(self, s: Sensing, n: int) -> None:
-        """Lockstep: the tick of step ``n`` on ``s`` with the step's reference (or the latest, while not stale)."""
+    def lockstep_ref(self, n: int) -> ReferenceState | None:
+        """Lockstep: the reference of step ``n``, or the latest of an earlier step while not stale (the
+        reference runs ahead: never a later one)."""
         ref = self.ref_by_step.get(n)
-        if ref is None:  # the latest of an earlier step, while not stale (the reference runs ahead: never a later one)
+        if ref is None:
             ref = latest_by_step(self.ref_by_step, n)
             if ref is not None and (n - ref.step) * self.dt > self.opts.stale_s:
                 ref = None
-        self.tick(s, ref, n, n, s.dt_s if s.dt_s > 0 else self.dt)
+        return ref
+
+    def lockstep_dt(self, s: Sensing) -> float:
+        """Lockstep: the step a tick on ``s`` integrates over (the world's, else the scenario's)."""
+        return s.dt_s if s.dt_s > 0 else self.dt
+
+    def lockstep_tick(self, s: Sensing, n: int) -> None:
+        """Lockstep: the tick of step ``n`` on ``s`` with the step's reference (:meth:`lockstep_ref`)."""
+        self.tick(s, self.lockstep_ref(n), n, n, self.lockstep_dt(s))
 
     async def lockstep(self) -> None:
         last = -1

@@ -698,6 +698,42 @@ def agent_tick(rows, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, 
     return new, row, v, omega, holding, clamped, finite, flows_out, status
 
 
+@njit(cache=True)
+def agents_tick(rows, counts, O_rel, r_rel, mask, d_star, phi_star, psi, state, dt, par, saturate, integrator, mode, flow_in, split,
+                w_draw, guard_on, g_par, g_rel, g_counts, g_psi, g_mem, g_err):  # fmt: skip
+    """:func:`agent_tick` of n agents in ONE call (a host's lockstep step, :meth:`swarm.agent.host.AgentHost.lockstep`):
+    agent i's inputs are row i of each argument, its first ``counts[i]`` slots (``rows`` (n, W, WIDTH),
+    ``O_rel``, ``r_rel``, ``mask``, ``flow_in``, ``split`` (n, W)) and its first ``g_counts[i]`` sensed
+    bodies (``g_rel``, ``g_psi``, ``g_err`` (n, K)); ``d_star``, ``phi_star``, ``psi``, ``dt``, ``w_draw``
+    (n,), ``state`` (n, N_STATE), ``g_mem`` (n, N_MEMORY) updated in place. Each agent's arithmetic is
+    :func:`agent_tick`'s on its slices, so every float is the one n separate calls give (tested); the
+    padding is never read. Returns (new states (n, N_STATE), published rows (n, WIDTH), v, ω, holding,
+    clamp active, finite (n,), the flows handed out (n, W), the filter's status (n,))."""
+    n = counts.shape[0]
+    W = rows.shape[1]
+    new = np.empty((n, N_STATE))
+    row = np.empty((n, WIDTH))
+    v = np.empty(n)
+    omega = np.empty(n)
+    holding = np.empty(n, dtype=np.bool_)
+    clamped = np.empty(n, dtype=np.bool_)
+    finite = np.empty(n, dtype=np.bool_)
+    flows_out = np.zeros((n, W))
+    status = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        m = counts[i]
+        kk = g_counts[i]
+        x_i, row_i, v_i, om_i, hold_i, clamp_i, fin_i, flows_i, st_i = agent_tick(
+            rows[i, :m], O_rel[i, :m], r_rel[i, :m], mask[i, :m], d_star[i], phi_star[i], psi[i], state[i], dt[i], par, saturate,
+            integrator, mode, flow_in[i, :m], split[i, :m], w_draw[i], guard_on, g_par, g_rel[i, :kk], g_psi[i, :kk], g_mem[i],
+            g_err[i, :kk])  # fmt: skip
+        new[i] = x_i
+        row[i] = row_i
+        v[i], omega[i], holding[i], clamped[i], finite[i], status[i] = v_i, om_i, hold_i, clamp_i, fin_i, st_i
+        flows_out[i, :m] = flows_i
+    return new, row, v, omega, holding, clamped, finite, flows_out, status
+
+
 def compiled_functions() -> dict[str, object]:
     """The compiled functions of this module by name (what :func:`pure_python` swaps)."""
     return compiled.compiled_functions(globals())

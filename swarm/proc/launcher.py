@@ -863,7 +863,8 @@ class Launcher:
         from swarm.agent.runtime import pick_engine, warm_compiled_tick
 
         if pick_engine(self.loaded.setup.params, "auto") == "compiled":
-            warm_compiled_tick(self.loaded.setup.params, self.loaded.setup.dt)  # the agents then load it from the cache
+            # the agents then load it from the cache (a lockstep host also the call over its agents)
+            warm_compiled_tick(self.loaded.setup.params, self.loaded.setup.dt, batch=self.clock == "lockstep" and bool(self.host_ranges(N)))
         udp_port = (free_ports(1, self.bind_host, protocol="udp")[0]
                     if self.faults is not None and self.faults.transport in ("udp", "tcp+udp") else None)
         router_conf, endpoint = self._router_config(port, N, udp_port)
