@@ -138,6 +138,7 @@ class AgentHost:
         self.subs = []
         self.sensing_subs: list[Subscription] = []  # real time: one per hosted agent (agent/<k>/sensing)
         self.status_seq = 0
+        self.held_states: list = []  # lockstep: the round's state publications, after its CommandBatch (publish_held)
         first = next(iter(self.agents.values()))
         if opts.clock == "lockstep" and self.batch > 1 and first.engine == "compiled":  # tick_batch's kernel, loaded before going alive
             warm_compiled_tick(first.p, first.dt, first.flat_state(), first.guard, batch=True)
@@ -437,22 +438,33 @@ class AgentHost:
         and the reference of that step, :meth:`AgentProcess.lockstep_missing`) or its deadline passed,
         exactly the tick :meth:`AgentProcess.lockstep` makes; the commands of each step go out as one
         CommandBatch once every agent addressed at that step has ticked (a missing one: at its deadline).
-        The agents' state puts of a round wait (:attr:`AgentProcess.held_puts`) until the round's
-        CommandBatch is out: the world waits for that batch, the states are for the agents of other hosts
-        (which also wait for the world's next sensing) and the recorder; the hosted agents already have
-        them in-process."""
+        The agents' state publications of a round wait (:attr:`AgentProcess.held_states`, then
+        :attr:`AgentProcess.held_puts`) until the round's CommandBatch is out: the world waits for that
+        batch only; the states are for the hosted agents' next step (which also waits for the world's next
+        sensing), the agents of other hosts and the recorder, and are built, handed over and put while the
+        world steps its plant."""
         done = dict.fromkeys(self.agents, -1)  # each agent's last ticked step
         since: dict[int, float] = {}  # agents waiting for inputs → when they began to (monotonic s)
         dt = next(iter(self.agents.values())).dt
         held: list = []  # the state puts of this round, after its CommandBatch (the world waits for that, not for them)
+        self.held_states = []
         for a in self.agents.values():
             a.held_puts = held
+            a.held_states = self.held_states
         try:
             await self._lockstep_rounds(done, since, dt, held)
         finally:
             for a in self.agents.values():
-                a.held_puts = None
+                a.held_puts = a.held_states = None
+            self.publish_held()
             self.put_held(held)
+
+    def publish_held(self) -> None:
+        """Make the held state publications (:attr:`AgentProcess.held_states`), in the order the agents ticked."""
+        held = self.held_states
+        for a, step, t_s in held:
+            a.publish_state(step, t_s)
+        held.clear()
 
     def put_held(self, held: list) -> None:
         """Put the held state messages, in the order the agents published them."""
@@ -496,9 +508,11 @@ class AgentHost:
                     self.pending_cmds[:] = mine
                     self.flush_commands(n, n * dt)
                     self.pending_cmds[:] = rest
+                self.publish_held()
                 self.put_held(held)
                 self.counters["ticks"] += 1  # rounds in which some agent ticked
                 continue  # ticking delivered states in-process: look again before waiting
+            self.publish_held()
             self.put_held(held)
             await self._wait(wait_s)
 

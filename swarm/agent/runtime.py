@@ -383,6 +383,10 @@ class AgentProcess:
         self.held_puts: list[tuple[str, AgentState]] | None = None
         """A lockstep host's list: the state puts wait there until the host has put the step's CommandBatch
         (the world's critical path), then go out in order (:meth:`AgentHost.lockstep`); None: put at once."""
+        self.held_states: list[tuple[AgentProcess, int, float]] | None = None
+        """A lockstep host's list: a tick's :meth:`publish_state` (the message built, handed to the hosted
+        agents in-process, put) waits there until the host has put the step's CommandBatch, then is made
+        in order (:meth:`AgentHost.publish_held`); None: at once, before the tick's Command."""
         self._percentiles: dict[str, int] = {}
         iv = self.p.intervals
         self.v_lim = (iv.v_lo, iv.v_hi)
@@ -816,7 +820,10 @@ class AgentProcess:
         else:
             t_cmd = t_next = time.time() - self.epoch
             next_step = -1
-        self.publish_state(next_step, t_next)
+        if self.held_states is None:
+            self.publish_state(next_step, t_next)
+        else:
+            self.held_states.append((self, next_step, t_next))
         self.send_command(Command(agent=self.k, seq=self._seq("cmd"), t_s=max(0.0, t_cmd), step=step, v_m_s=v, omega_rad_s=om,
                                   holding=holding, reason=reason[:64], boot=boot_id()))
 

@@ -100,10 +100,14 @@ class NeighbourTable:
         if message.step < 0:  # real time: only the latest is ever used, and validated seqs only move forward
             n.entries = [entry]
             return
-        n.entries = [e for e in n.entries if e.message.step != message.step]
-        n.entries.append(entry)
-        n.entries.sort(key=lambda e: (e.message.step, e.message.seq))
-        del n.entries[:-KEEP_STEPS]
+        entries = n.entries
+        if entries and entries[-1].message.step >= message.step:  # out of order, or a step again: keep them sorted
+            entries = n.entries = [e for e in entries if e.message.step != message.step]
+            entries.append(entry)
+            entries.sort(key=lambda e: (e.message.step, e.message.seq))
+        else:  # the usual case, a later step than any held: the same list as the sort makes
+            entries.append(entry)
+        del entries[:-KEEP_STEPS]
 
     def set_alive(self, j: int, alive: bool) -> None:
         n = self._get(j)

@@ -98,6 +98,8 @@ def test_a_hosts_batched_step_is_each_agents_own_tick(config: str, overrides: li
     safety = loaded.setup.safety.enabled
     for a in [*alone.values(), *host.agents.values()]:
         a.publish_state(0, 0.0)
+    for a in host.agents.values():  # as AgentHost.lockstep: the states after the step's CommandBatch
+        a.held_states = host.held_states
     for step in range(5):
         for group in (alone, host.agents):  # each other's states of this step, as the router or the host hands them over
             for k, a in group.items():
@@ -110,6 +112,8 @@ def test_a_hosts_batched_step_is_each_agents_own_tick(config: str, overrides: li
         host.lockstep_step(step, [(host.agents[k], sensings[k], 0.0) for k in host.agents])
         cmds = {c.agent: c for c in host.pending_cmds if c.step == step}  # what the step's CommandBatch carries
         host.pending_cmds.clear()
+        assert {a.bus.out[a.keys.state(k)].step for k, a in host.agents.items()} == {step}  # not yet the states of step + 1
+        host.publish_held()
         for k, theirs in alone.items():
             mine = host.agents[k]
             assert mine.bus.out[mine.keys.state(k)] == theirs.bus.out[theirs.keys.state(k)], f"state message of {k}, step {step}"

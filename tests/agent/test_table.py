@@ -105,6 +105,23 @@ def test_lockstep_use_prefers_the_step_and_drops_stale_data():
     assert t.use(2, 5, 0.01, 0.0) is None  # a restarted process: its old data is dropped
 
 
+def test_lockstep_entries_stay_sorted_by_step_and_one_per_step_whatever_the_arrival_order():
+    """In order (the usual case, appended), out of order, a step again (its later seq replaces it), and
+    more than KEEP_STEPS: the entries are the last KEEP_STEPS steps, sorted, one each."""
+    from swarm.agent.table import KEEP_STEPS
+
+    t = NeighbourTable(1, stale_s=10.0)
+    for step, seq in [(1, 1), (2, 2), (4, 4), (3, 3), (2, 9), (6, 6), (6, 7), (5, 5)]:
+        t.update(state(2, step, seq), now_s=0.0)
+    entries = t.nbrs[2].entries
+    assert [(e.message.step, e.message.seq) for e in entries] == [(1, 1), (2, 9), (3, 3), (4, 4), (5, 5), (6, 7)][-KEEP_STEPS:]
+    for step, seq in [(s, s) for s in range(7, 7 + KEEP_STEPS)] + [(8, 99)]:
+        t.update(state(2, step, seq), now_s=0.0)
+    entries = t.nbrs[2].entries
+    assert [e.message.step for e in entries] == list(range(7, 7 + KEEP_STEPS))
+    assert [e.message.seq for e in entries if e.message.step == 8] == [99]
+
+
 def test_realtime_use_drops_data_by_arrival_age():
     t = NeighbourTable(1, stale_s=0.5)
     t.update(state(2, -1, 0), now_s=10.0)
