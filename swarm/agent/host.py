@@ -98,7 +98,7 @@ class AgentHost:
 
     def __init__(self, loaded: Loaded, ids: list[int], opts: AgentOptions, bus: Bus, life: Lifecycle, *, batch: int = 64) -> None:
         self.opts = opts
-        self.batch = max(1, batch)  # real time: agents whose laws run in one call (1: each agent's own tick())
+        self.batch = max(1, batch)  # agents whose laws run in one call (real time: round(), lockstep: tick_batch; 1: each agent's own tick())
         self.bus = bus
         self.life = life
         self.agents = {k: AgentProcess(loaded, dataclasses.replace(opts, k=k), bus, life) for k in ids}

@@ -355,7 +355,8 @@ def add_subcommands(sub) -> None:
     ags.add_argument("--no-predict", action="store_true",
                      help=_NO_PREDICT_HELP)
     ags.add_argument("--batch", type=int, default=64,
-                     help="real time: agents whose laws run in one vectorised call (1: each agent's own tick)")
+                     help="agents whose laws run in one call: real time, vectorised; lockstep, the compiled kernel over "
+                          "them (1: each agent's own tick)")
     ags.set_defaults(func=cmd_agents)
 
     rf = sub.add_parser("reference", help="agent 0: the reference signals")
