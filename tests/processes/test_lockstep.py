@@ -38,6 +38,25 @@ def test_lockstep_run_matches_simulator(tmp_path, config, duration):
         assert s_run["order"] == s_sim["order"]
 
 
+def test_a_rotating_formation_in_one_host_matches_the_simulator(tmp_path):
+    """Sim VI (ordered rotating, the flow exchange through the states) with its five agents in one host:
+    each step's compiled agents in one kernel call and their states after the CommandBatch
+    (AgentHost.tick_batch, publish_held) give the simulator's paths and order."""
+    cfg, duration = str(CONFIGS / "sim6_ordered_rotating.toml"), "45"
+    sim_out, run_out = tmp_path / "sim", tmp_path / "run"
+    run_ok(swarm("sim", cfg, "--duration", duration, "--out", str(sim_out), "--no-plots"), 120)
+    run_ok(swarm("run", cfg, "--clock", "lockstep", "--duration", duration, "--hosts", "1", "--out", str(run_out), "--json"), 900)
+    a, b = trajectories(run_out), trajectories(sim_out)
+    assert a["r"].shape == b["r"].shape
+    assert np.abs(a["r"] - b["r"]).max() < 1e-6  # the same paths, every recorded instant
+    s_run, s_sim = summary(run_out), summary(sim_out)
+    assert s_run["order"] == s_sim["order"] and s_run["order_correct"]
+    host = s_run["messages"]["hosts"]["host-1-5"]
+    assert host["batched_ticks"] == 5 * (round(float(duration) / s_run["dt_s"]) + 1)  # every tick (steps 0..the last) in the one call
+    msgs = s_run["messages"]["total"]
+    assert msgs["missed_ticks"] == 0 and not msgs["rejects"]
+
+
 def test_a_diverging_pair_is_held_and_reported_by_the_agents_as_by_the_simulator(tmp_path):
     """The divergence guard in the agent processes (swarm.core.limits): the cut-off pair of
     tests/sim/test_divergence.py diverges at the same tick in lockstep processes as in `swarm sim`,
