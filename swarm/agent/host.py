@@ -93,6 +93,34 @@ def parse_ids(text: str) -> list[int]:
     return sorted(ids)
 
 
+def padded_slots(tins: list, width: int) -> tuple[np.ndarray, ...]:
+    """The neighbour slots of several agents' :class:`~swarm.agent.runtime.TickInputs`, each padded to
+    ``width``: rows (n, width, WIDTH), O_kj, r_kj (ℂ), mask (bool), the flows f_jk received and the
+    partition fractions (n, width). Padding: :data:`NO_ROW`, 0, 0, False, 0, 1 (masked out: the laws
+    read only each agent's own slots)."""
+    n = len(tins)
+    rows_l: list[np.ndarray] = []
+    O_l: list[float] = []
+    r_l: list[complex] = []
+    mask_l: list[bool] = []
+    flow_l: list[float] = []
+    split_l: list[float] = []
+    for t in tins:
+        pad = width - len(t.ids)
+        rows_l += t.rows
+        rows_l += [NO_ROW] * pad
+        O_l += t.O_rel
+        O_l += [0.0] * pad
+        r_l += t.r_rel
+        r_l += [0j] * pad
+        mask_l += t.mask
+        mask_l += [False] * pad
+        flow_l += [0.0] * width if t.flow_in is None else t.flow_in + [0.0] * pad
+        split_l += [1.0] * width if t.split is None else list(t.split) + [1.0] * pad
+    return (np.array(rows_l).reshape(n, width, laws.WIDTH), np.array(O_l).reshape(n, width), np.array(r_l, complex).reshape(n, width),
+            np.array(mask_l, bool).reshape(n, width), np.array(flow_l).reshape(n, width), np.array(split_l).reshape(n, width))
+
+
 class AgentHost:
     """The agents ``ids`` of one scenario on one shared :class:`Bus`; :meth:`run` until stopped."""
 
@@ -320,47 +348,16 @@ class AgentHost:
             return
         n = len(todo)
         width = max(len(t.ids) for _, t, _, _ in todo)
-        rows_l: list[np.ndarray] = []
-        O_l: list[float] = []
-        r_l: list[complex] = []
-        mask_l: list[bool] = []
-        flow_l: list[float] = []
-        shift_l: list[float] | None = [] if todo[0][1].shift is not None else None
-        weight_l: list[float] | None = [] if todo[0][1].weight is not None else None
-        for _, t, _, _ in todo:  # every agent's slots, padded to the widest: one array per input below
-            pad = width - len(t.ids)
-            if shift_l is not None:
-                shift_l += t.shift
-                shift_l += [0.0] * pad
-            rows_l += t.rows
-            rows_l += [NO_ROW] * pad
-            O_l += t.O_rel
-            O_l += [0.0] * pad
-            r_l += t.r_rel
-            r_l += [0j] * pad
-            mask_l += t.mask
-            mask_l += [False] * pad
-            if weight_l is not None:
-                weight_l += t.weight
-                weight_l += [0.0] * pad
-            flow_l += [0.0] * width if t.flow_in is None else t.flow_in + [0.0] * pad
-        rows = np.array(rows_l).reshape(n, width, laws.WIDTH)
-        if shift_l is not None:
-            rows = laws.advance_rows(rows, np.array(shift_l).reshape(n, width))
-        O_rel = np.array(O_l).reshape(n, width)
-        r_rel = np.array(r_l, complex).reshape(n, width)
-        mask = np.array(mask_l, bool).reshape(n, width)
+        tins = [t for _, t, _, _ in todo]
+        rows, O_rel, r_rel, mask, flow_in, split = padded_slots(tins, width)
+        if tins[0].shift is not None:  # every agent's rows moved to the time of use (laws.advance_rows)
+            rows = laws.advance_rows(rows, np.array([t.shift + [0.0] * (width - len(t.ids)) for t in tins]))
         phase = mask.copy()
         phase[:, 0] = False  # slot 0, the reference, is not in the phase sums
-        flow_in = np.array(flow_l).reshape(n, width)
-        split = np.ones((n, width))
-        for i, (_, t, _, _) in enumerate(todo):
-            if t.split is not None:
-                split[i, :len(t.ids)] = t.split
         first = todo[0][0]
         state = type(first.state)(*(np.concatenate(f) for f in zip(*(a.state for a, _, _, _ in todo), strict=True)))
         own = OwnData(*(np.concatenate(f) for f in zip(*(t.own for _, t, _, _ in todo), strict=True)))
-        weight = None if weight_l is None else np.array(weight_l).reshape(n, width)
+        weight = None if tins[0].weight is None else np.array([t.weight + [0.0] * (width - len(t.ids)) for t in tins])
         view = laws.unpack_neighbours(rows, O_rel, r_rel, mask, phase, flow_in, weight)
         guard = self._guard(first, [t for _, t, _, _ in todo])
         ks = np.array([a.k for a, _, _, _ in todo])
@@ -546,30 +543,13 @@ class AgentHost:
         width = max(len(t.ids) for _, t in todo)
         on = first.guard.enabled
         n_body = max((len(t.guard_rel) for _, t in todo), default=0) if on else 0
-        rows_l: list[np.ndarray] = []
-        O_l: list[float] = []
-        r_l: list[complex] = []
-        mask_l: list[bool] = []
-        flow_l: list[float] = []
-        split_l: list[float] = []
+        rows, O_rel, r_rel, mask, flow_in, split = padded_slots([t for _, t in todo], width)
         g_rel = np.zeros((m, n_body), complex)
         g_psi = np.zeros((m, n_body))
         g_err = np.full((m, n_body), np.inf)
         g_counts = np.zeros(m, np.intp)
-        for i, (_, t) in enumerate(todo):  # every agent's slots padded to the widest (the kernel reads its own only)
-            M = len(t.ids)
-            pad = width - M
-            rows_l += t.rows
-            rows_l += [NO_ROW] * pad
-            O_l += t.O_rel
-            O_l += [0.0] * pad
-            r_l += t.r_rel
-            r_l += [0j] * pad
-            mask_l += t.mask
-            mask_l += [False] * pad
-            flow_l += [0.0] * width if t.flow_in is None else t.flow_in + [0.0] * pad
-            split_l += [1.0] * width if t.split is None else list(t.split) + [1.0] * pad
-            if on:
+        if on:  # every agent's sensed bodies padded to the most (the kernel reads its own only)
+            for i, (_, t) in enumerate(todo):
                 K = g_counts[i] = len(t.guard_rel)
                 g_rel[i, :K] = t.guard_rel
                 g_psi[i, :K] = t.guard_psi
@@ -579,11 +559,10 @@ class AgentHost:
         state = np.array([a.flat_state() for a, _ in todo])
         memory = np.array([a.safety_memory for a, _ in todo])
         new, row, v, om, holding, clamped, finite, flows_out, status = first._laws.agents_tick(
-            np.array(rows_l).reshape(m, width, laws.WIDTH), counts, np.array(O_l).reshape(m, width),
-            np.array(r_l, complex).reshape(m, width), np.array(mask_l, bool).reshape(m, width),
-            np.array([a._d_star0 for a, _ in todo]), np.array([a._phi0 for a, _ in todo]), np.array([t.sensing.psi for _, t in todo]),
+            rows, counts, O_rel, r_rel, mask, np.array([a._d_star0 for a, _ in todo]), np.array([a._phi0 for a, _ in todo]),
+            np.array([t.sensing.psi for _, t in todo]),
             state, np.array([a.lockstep_dt(s) for a, s in batch]), first._law_vector, first._saturate, first._integrator, first._mode,
-            np.array(flow_l).reshape(m, width), np.array(split_l).reshape(m, width), np.array([a.reset_draw(n) for a, _ in todo]),
+            flow_in, split, np.array([a.reset_draw(n) for a, _ in todo]),
             on, first._guard_vector, g_rel, g_counts, g_psi, memory, g_err)  # fmt: skip
         sane = finite & limits.sane_rows(row, np.array([float(a.state.varpi_hat[0]) for a, _ in todo]))
         vs, oms, holds, clamps, sts, sanes = v.tolist(), om.tolist(), holding.tolist(), clamped.tolist(), status.tolist(), sane.tolist()

@@ -39,3 +39,17 @@ class RecordingBus:
 
     def publisher(self, key: str) -> None:
         return None
+
+
+def record_signatures(monkeypatch, module, name: str) -> list[tuple]:
+    """Wrap the compiled function ``module.name`` so that each call appends its argument-type signature
+    (numba's ``typeof_pyval`` of every argument) to the returned list, then calls it."""
+    real = getattr(module, name)
+    calls: list[tuple] = []
+
+    def recording(*args):
+        calls.append(tuple(real.typeof_pyval(a) for a in args))
+        return real(*args)
+
+    monkeypatch.setattr(module, name, recording)
+    return calls

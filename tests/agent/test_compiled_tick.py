@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from agent_helpers import record_signatures
 
 from swarm.agent.runtime import AgentOptions, AgentProcess, _flat_state, _state_of_flat, pick_engine
 from swarm.compiled import laws as kernel
@@ -356,13 +357,7 @@ def test_an_agents_ticks_call_only_signatures_it_loaded_before_going_alive(froze
     lockstep (the bool mask). A signature the warm-up misses is compiled in the first tick, on the
     event loop, by every agent at once: a 40-agent swarm on 2 cores then never started (18 Dec)."""
     real = kernel.agent_tick
-    calls: list[tuple] = []
-
-    def recording(*args):
-        calls.append(tuple(real.typeof_pyval(a) for a in args))
-        return real(*args)
-
-    monkeypatch.setattr(kernel, "agent_tick", recording)
+    calls = record_signatures(monkeypatch, kernel, "agent_tick")
     positions = np.array([[0.0, 2.0], [5.0, -13.0], [-5.0, -13.0], [8.0, -3.0], [-8.0, -3.0]])
     realtime = agents("auto", config)
     warmed = set(calls)

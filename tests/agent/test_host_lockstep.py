@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from agent_helpers import RecordingBus
+from agent_helpers import RecordingBus, record_signatures
 from test_compiled_tick import CONFIGS, VARIANTS, random_case
 
 from swarm.agent.host import AgentHost
@@ -134,14 +134,7 @@ def test_a_hosts_batched_step_is_each_agents_own_tick(config: str, overrides: li
 def test_a_hosts_batched_step_calls_only_the_signature_it_loaded_before_going_alive(monkeypatch, config: str, overrides: list[str]) -> None:
     """The host loads agents_tick's lockstep signature at its construction (runtime.warm_compiled_tick,
     ``batch``): a signature it missed would compile in the first step, ~10 s on the event loop."""
-    real = kernel.agents_tick
-    calls: list[tuple] = []
-
-    def recording(*args):
-        calls.append(tuple(real.typeof_pyval(a) for a in args))
-        return real(*args)
-
-    monkeypatch.setattr(kernel, "agents_tick", recording)
+    calls = record_signatures(monkeypatch, kernel, "agents_tick")
     loaded = load(str(CONFIGS / config), overrides=overrides)
     host = AgentHost(loaded, [1, 2, 3, 4, 5], AgentOptions(k=1, clock="lockstep", engine="compiled"), RecordingBus(), Lifecycle())
     warmed = set(calls)
